@@ -1,0 +1,42 @@
+# manip_observer: the paper's setup (section V) for every node, replay_bag and run_experiment.
+# Units: SI (rad, rad/s, N m, kg m^2, s, Hz). Per-joint lists take one value per joint in the
+# order of `joints`, or one value for all joints.
+/**:
+  ros__parameters:
+    # joints: the estimated joints, in the order of every vector and effort command.
+    #   Not set here: default every movable joint of the URDF, in URDF order.
+    urdf_path: ''                # '' = the shipped PUMA-560 links 2-3 URDF
+    rotor_inertia: [4.71, 0.83]  # kg m^2, im1 and im2 of the paper (PUMA URDF only)
+
+sim_arm:
+  ros__parameters:
+    publish_rate: 150.0          # Hz, potentiometer sampling (section V.B)
+    physics_rate: 1500.0         # Hz, a common multiple of 150 and 250
+    noise_stddev_deg: 0.0818     # degrees, sigma of the potentiometer noise
+    quantization_bits: 0         # 0 = none; 12 = the paper's A/D converter
+    seed: 0
+    initial_position: [0.0, 0.0]   # rad: both links horizontal
+    initial_velocity: [0.0, 0.0]   # rad/s
+
+observer:
+  ros__parameters:
+    estimator: observer          # observer | filtered_diff
+    gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
+    max_gap: 0.05                # s: a longer gap or backward jump restarts the estimator
+
+controller:
+  ros__parameters:
+    control_rate: 250.0          # Hz
+    kp: [100.0, 500.0]           # N m/rad, the paper's K_p
+    # K_d: not given in the paper. Fixed before any result was looked at as the critically
+    # damped value of the nominal error dynamics at q = 0 without friction, 2 sqrt(K_p H_ii(0)):
+    # 2 sqrt(100 * 7.5383) = 54.9 and 2 sqrt(500 * 1.166) = 48.3; used for both estimators.
+    kd: [55.0, 48.0]             # N m s/rad
+    goal_position: [1.0, 1.5]    # rad: the end of the rest-to-rest quintic move
+    move_start: 1.0              # s after the first estimate
+    move_duration: 3.0           # s
+
+run_experiment:
+  ros__parameters:
+    duration: 11.0               # s, the paper's run length
+    seeds: 10

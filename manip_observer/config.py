@@ -1,0 +1,120 @@
+"""
+The package's parameters outside ROS: the YAML file read by replay_bag and run_experiment.
+
+The file has the layout of a ROS 2 parameter file; a node's parameters are the shared ``/**``
+keys overlaid by its own section. Defaults are the package's ``config/manip_observer.yaml``.
+"""
+
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import yaml
+
+from .model import ArmModel, ModelError
+from .paths import default_params, default_urdf
+
+#: PUMA-560 links 2-3 defaults that only apply to the shipped URDF
+PUMA_ROTOR_INERTIA = (4.71, 0.83)
+
+
+class ConfigError(ValueError):
+    """A parameter file or value that cannot be used; the message is one line."""
+
+
+def load_params(path: Optional['str | Path'] = None) -> dict:
+    """
+    Read a parameter file into ``{node_name: {parameter: value}}``, shared keys merged in.
+
+    :param path: the YAML file; default the package's own
+    :raises ConfigError: on a missing or malformed file
+    """
+    path = Path(path) if path else default_params()
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read parameter file ({exc.strerror})') from None
+    try:
+        doc = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}' if mark else ''
+        raise ConfigError(f'{path}: not valid YAML{where}') from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f'{path}: expected a mapping of node names to ros__parameters')
+    nodes = {}
+    for name, section in doc.items():
+        params = (section or {}).get('ros__parameters', {}) if isinstance(section, dict) else None
+        if not isinstance(params, dict):
+            raise ConfigError(f'{path}: section {name!r} has no ros__parameters mapping')
+        nodes[str(name).lstrip('/')] = params
+    shared = nodes.pop('**', {})
+    merged = {name: {**shared, **params} for name, params in nodes.items()}
+    merged['**'] = dict(shared)
+    return merged
+
+
+def node_params(params: dict, node: str) -> dict:
+    """Return the parameters of ``node`` (the shared keys when it has no section)."""
+    return dict(params.get(node, params.get('**', {})))
+
+
+def is_shipped_urdf(urdf_path: str) -> bool:
+    """Return whether ``urdf_path`` names the shipped PUMA URDF ('' does)."""
+    if not urdf_path:
+        return True
+    try:
+        return Path(urdf_path).resolve() == default_urdf().resolve()
+    except FileNotFoundError:
+        return False
+
+
+def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
+             rotor_inertia: Optional[Sequence[float]] = None) -> ArmModel:
+    """
+    Build the arm model the way every executable does.
+
+    The PUMA's rotor inertia (4.71, 0.83) is the default on the shipped URDF only; on any other
+    URDF an unset rotor inertia, or the PUMA's own values carried over from the package's
+    parameter file, mean zero.
+
+    :param urdf_path: a URDF file; '' for the shipped PUMA-560 links 2-3
+    :param joints: the estimated joints; default every movable joint of the URDF
+    :param rotor_inertia: kg m^2 per joint or one for all
+    :raises ModelError: on an unusable URDF, joint list or rotor inertia
+    """
+    shipped = is_shipped_urdf(urdf_path)
+    path = default_urdf() if not urdf_path else Path(urdf_path)
+    ri = list(rotor_inertia) if rotor_inertia is not None else []
+    if shipped and not ri:
+        ri = list(PUMA_ROTOR_INERTIA)
+    if not shipped and tuple(ri) == PUMA_ROTOR_INERTIA:
+        ri = []
+    arm = ArmModel.from_urdf(path, joints or None, None)
+    if shipped and len(ri) == len(PUMA_ROTOR_INERTIA) and arm.nv != len(ri):
+        ri = []  # a joint subset of the PUMA: the per-joint defaults no longer line up
+    arm.set_rotor_inertia(ri)
+    return arm
+
+
+def per_joint_or_default(values: Optional[Sequence[float]], n: int,
+                         puma_default: Sequence[float]) -> Optional[list]:
+    """
+    Return ``values`` unless they are the PUMA's per-joint default applied to another arm.
+
+    :param values: the configured list
+    :param n: the arm's joint count
+    :param puma_default: the PUMA value of the package's parameter file
+    :returns: the list, or None to let the consumer use its own default
+    """
+    if values is None or len(values) == 0:
+        return None
+    values = [float(v) for v in values]
+    if len(values) != n and len(values) == len(puma_default) \
+            and np.allclose(values, puma_default):
+        return None
+    return values
+
+
+__all__ = ['ConfigError', 'ModelError', 'load_params', 'node_params', 'load_arm',
+           'per_joint_or_default', 'is_shipped_urdf']

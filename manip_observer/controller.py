@@ -1,0 +1,71 @@
+"""The computed-torque tracking controller of eq. (6), fed by any velocity estimate."""
+
+from typing import Sequence, Tuple
+
+import numpy as np
+
+from .model import ArmModel, per_joint
+
+
+class NonFiniteEffort(ValueError):
+    """An effort command with a NaN or an infinity: it must not reach the arm."""
+
+
+def limit_effort(tau: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """
+    Clamp ``tau`` to [-limit, limit] after rejecting non-finite values.
+
+    (``max(-L, min(L, nan))`` would be +L: a NaN must be refused, not clamped.)
+
+    :param tau: effort per joint (N m)
+    :param limit: the effort limit per joint (N m), > 0; a non-positive or non-finite limit
+        means no limit
+    :raises NonFiniteEffort: when any value of ``tau`` is NaN or infinite
+    """
+    tau = np.asarray(tau, dtype=float)
+    if not np.all(np.isfinite(tau)):
+        raise NonFiniteEffort(f'non-finite effort {tau.tolist()}')
+    lim = np.where((limit > 0) & np.isfinite(limit), limit, np.inf)
+    return np.clip(tau, -lim, lim)
+
+
+class ComputedTorqueController:
+    """
+    Eq. (6):  tau = H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) - K_d (v - q_d') - K_p (q - q_d)
+
+    with q the measured position and v the velocity estimate (observer or baseline).
+    """
+
+    def __init__(self, model: ArmModel, kp: Sequence[float], kd: Sequence[float]):
+        """
+        Create the controller.
+
+        :param model: the arm
+        :param kp: K_p per joint or one for all (N m/rad), > 0
+        :param kd: K_d per joint or one for all (N m s/rad), >= 0
+        """
+        self.model = model.fork()
+        self.kp = per_joint(kp, model.joint_names, 'kp')
+        self.kd = per_joint(kd, model.joint_names, 'kd')
+        if np.any(self.kp <= 0):
+            raise ValueError('kp: must be > 0')
+        if np.any(self.kd < 0):
+            raise ValueError('kd: must be >= 0')
+
+    def feedforward(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
+                    qd_ddot: np.ndarray) -> np.ndarray:
+        """Return H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) (N m)."""
+        m = self.model
+        return (m.inertia(q) @ qd_ddot + m.coriolis(q, v) @ qd_dot + m.friction(qd_dot)
+                + m.gravity(q))
+
+    def compute(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
+                qd_ddot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Return the limited effort command and its feed-forward part (both N m).
+
+        :raises NonFiniteEffort: when the command is not finite (nothing must be sent then)
+        """
+        ff = self.feedforward(q, v, qd, qd_dot, qd_ddot)
+        tau = ff - self.kd * (v - qd_dot) - self.kp * (q - qd)
+        return limit_effort(tau, self.model.effort_limit), ff

@@ -1,0 +1,110 @@
+"""
+One estimation path: validation, the held effort and an estimator, sample by sample.
+
+``observer_node``, ``replay_bag`` and ``run_experiment`` all feed measurements and effort
+commands through :class:`EstimationPipeline`, so the same messages give the same estimates.
+"""
+
+from collections import Counter
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .effort import HeldEffort
+from .estimators import make_estimator, VelocityEstimator
+from .model import ArmModel
+from .validation import JointStateValidator
+
+
+@dataclass
+class Estimate:
+    """One accepted sample and its velocity estimate."""
+
+    t: float            # s, the measurement's stamp
+    q: np.ndarray       # rad, the measured position used (model order)
+    v: np.ndarray       # rad/s, the estimate
+    restart: str = ''   # why the estimator started again at this sample, if it did
+
+
+class EstimationPipeline:
+    """Validate joint states and effort commands, hold the effort, run the estimator."""
+
+    def __init__(self, model: ArmModel, estimator: str = 'observer',
+                 gains: Optional[Sequence[float]] = None, max_gap: float = 0.05):
+        """
+        Create the pipeline.
+
+        :param model: the arm; its ``joint_names`` give the order of q, v and effort commands
+        :param estimator: an estimator name (see :data:`manip_observer.estimators.ESTIMATORS`)
+        :param gains: the estimator's gains, one per joint or one for all
+        :param max_gap: seconds; a longer gap or backward jump restarts the estimator
+        """
+        self.model = model
+        self.estimator: VelocityEstimator = make_estimator(estimator, model, gains)
+        self.validator = JointStateValidator(model.joint_names, max_gap)
+        self.effort = HeldEffort(model.nv)
+        self.effort_rejected: Counter = Counter()
+        self.effort_accepted = 0
+        self.last_rejection = ''
+
+    @property
+    def rejected(self) -> Counter:
+        """Return rejections by reason, joint states and effort commands together."""
+        return self.validator.rejected + self.effort_rejected
+
+    def add_effort(self, t: float, values: Sequence[float]) -> bool:
+        """
+        Take an effort command that holds from ``t`` (s) on.
+
+        :param t: when the command takes effect (s)
+        :param values: N m per joint, in model order
+        :returns: whether it was accepted (rejections counted as ``effort_length`` or
+            ``effort_non_finite``)
+        """
+        tau = np.asarray(values, dtype=float).ravel()
+        if tau.size != self.model.nv:
+            self.effort_rejected['effort_length'] += 1
+            self.last_rejection = (f'effort command with {tau.size} values for '
+                                   f'{self.model.nv} joints')
+            return False
+        if not np.all(np.isfinite(tau)):
+            self.effort_rejected['effort_non_finite'] += 1
+            self.last_rejection = 'effort command with non-finite values'
+            return False
+        self.effort.add(t, tau)
+        self.effort_accepted += 1
+        return True
+
+    def _applied_effort(self, t0: float, t1: float) -> Optional[np.ndarray]:
+        first = self.effort.first_time
+        if first is None or first >= t1:
+            return None  # no command yet: the estimator takes the arm as held, g(q)
+        before = None
+        if first > t0:
+            before = self.model.gravity(self.estimator.q_prev)
+        return self.effort.mean(t0, t1, before=before)
+
+    def add_joint_state(self, stamp: float, names: Sequence[str],
+                        positions: Sequence[float]) -> Optional[Estimate]:
+        """
+        Take one joint-state sample.
+
+        :param stamp: sample time (s)
+        :param names: the message's joint names (any order; extra joints ignored)
+        :param positions: the message's positions (rad)
+        :returns: the estimate, or None when the sample was rejected (``last_rejection`` says
+            why; the counter by reason is :attr:`rejected`)
+        """
+        verdict = self.validator.check(stamp, names, positions)
+        if not verdict.ok:
+            self.last_rejection = f'{verdict.reason} ({verdict.detail})'
+            return None
+        est = self.estimator
+        if verdict.restart:
+            est.reset()
+        tau = None
+        if est.initialised and est.needs_effort:
+            tau = self._applied_effort(est.t_prev, stamp)
+        v = est.update(stamp, verdict.q, tau)
+        return Estimate(stamp, verdict.q, v, verdict.restart)

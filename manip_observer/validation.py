@@ -1,0 +1,121 @@
+"""
+Validation of joint-state samples, shared by the observer node, the bag replay and tests.
+
+A sample is accepted or rejected with a reason; rejections are counted by reason and never
+reach an estimator. Stamps decide whether the estimator must be restarted.
+"""
+
+from collections import Counter
+from dataclasses import dataclass
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+
+#: rejection reasons, in the order they are checked
+REASONS = ('empty', 'length_mismatch', 'duplicate_joint', 'missing_joint', 'non_finite',
+           'non_finite_stamp', 'duplicate_stamp', 'backward_stamp')
+
+
+@dataclass
+class Verdict:
+    """The outcome of one sample: ``q`` in model order when accepted, else the reason."""
+
+    q: Optional[np.ndarray] = None
+    reason: str = ''
+    detail: str = ''
+    restart: str = ''  # 'gap' or 'backward_jump' when the estimator must start again
+
+    @property
+    def ok(self) -> bool:
+        """Return whether the sample was accepted."""
+        return self.q is not None
+
+
+class JointStateValidator:
+    """
+    Check joint-state samples against the model's joints, by name.
+
+    Extra joints in a message are ignored; a missing joint rejects the sample.
+    """
+
+    def __init__(self, joint_names: Sequence[str], max_gap: float = 0.05):
+        """
+        Create a validator.
+
+        :param joint_names: the model's joints; ``q`` comes out in this order
+        :param max_gap: a forward gap (s) longer than this, or a backward jump longer than it,
+            restarts the estimator; a shorter backward step is rejected
+        """
+        self.joint_names = list(joint_names)
+        self.max_gap = float(max_gap)
+        self.rejected: Counter = Counter()
+        self.restarts: Counter = Counter()
+        self.accepted = 0
+        self.t_last: Optional[float] = None
+        self._last_names: Optional[tuple] = None
+        self._index: Optional[np.ndarray] = None
+
+    def _reject(self, reason: str, detail: str) -> Verdict:
+        self.rejected[reason] += 1
+        return Verdict(reason=reason, detail=detail)
+
+    def _indices(self, names: Sequence[str]):
+        key = tuple(names)
+        if key == self._last_names:
+            return self._index, ''
+        if len(set(key)) != len(key):
+            dup = sorted({n for n in key if key.count(n) > 1})
+            return None, 'duplicate_joint:' + ','.join(dup)
+        where = {n: k for k, n in enumerate(key)}
+        missing = [n for n in self.joint_names if n not in where]
+        if missing:
+            return None, 'missing_joint:' + ','.join(missing)
+        self._last_names = key
+        self._index = np.array([where[n] for n in self.joint_names], dtype=int)
+        return self._index, ''
+
+    def check(self, stamp: float, names: Sequence[str], positions: Sequence[float]) -> Verdict:
+        """
+        Validate one sample.
+
+        :param stamp: the sample time (s)
+        :param names: joint names of the message
+        :param positions: joint positions of the message (rad)
+        :returns: a :class:`Verdict`; on acceptance ``t_last`` advances to ``stamp``
+        """
+        if len(names) == 0 or len(positions) == 0:
+            return self._reject('empty', 'no joint names or no positions')
+        if len(names) != len(positions):
+            return self._reject('length_mismatch',
+                                f'{len(names)} names but {len(positions)} positions')
+        idx, problem = self._indices(names)
+        if idx is None:
+            reason, _, which = problem.partition(':')
+            return self._reject(reason, which)
+        q = np.asarray(positions, dtype=float)[idx]
+        if not np.all(np.isfinite(q)):
+            bad = [self.joint_names[k] for k in np.flatnonzero(~np.isfinite(q))]
+            return self._reject('non_finite', ','.join(bad))
+        if not math.isfinite(stamp):
+            return self._reject('non_finite_stamp', str(stamp))
+        restart = ''
+        if self.t_last is not None:
+            dt = stamp - self.t_last
+            if dt == 0.0:
+                return self._reject('duplicate_stamp', f'{stamp:.9f}')
+            if dt < 0.0:
+                if -dt <= self.max_gap:
+                    return self._reject('backward_stamp', f'{dt:.6f} s')
+                restart = 'backward_jump'
+            elif dt > self.max_gap:
+                restart = 'gap'
+        if restart:
+            self.restarts[restart] += 1
+        self.t_last = stamp
+        self.accepted += 1
+        return Verdict(q=q, restart=restart)
+
+    def reset(self) -> None:
+        """Forget the last stamp (counters are kept)."""
+        self.t_last = None

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Run the whole test suite (sets up .venv on first use). Extra arguments go to pytest.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=setup_env.sh
+source "$ROOT/scripts/setup_env.sh"
+cd "$ROOT"
+# Isolate ROS traffic: a random domain per session, localhost-only discovery.
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 102))}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export MPLBACKEND=Agg
+exec "$VENV_PY" -m pytest -q test "$@"
