@@ -1,0 +1,469 @@
+"""
+The paper's closed-loop comparison (section V), offline, without ROS.
+
+The plant (RK4 at ``physics_rate``), the potentiometer (``publish_rate``), the estimator (one
+:class:`~manip_observer.pipeline.EstimationPipeline`, exactly as observer_node runs it) and the
+eq. (6) controller (``control_rate``, estimate held between samples) share one time base:
+physics steps. Both estimators see the same noise sequence for a given seed.
+
+``run_experiment --out DIR [--seed N] [--seeds M] [--params YAML]`` writes ``DIR/metrics.json``,
+``DIR/summary.md`` and the figures ``fig2_torques.png``, ``fig3_filtered_diff_joint1.png``,
+``fig4_observer_joint1.png``.
+"""
+
+from dataclasses import dataclass, field
+import json
+from pathlib import Path
+import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from . import cli
+from .config import ConfigError, load_arm, load_params, node_params, per_joint_or_default
+from .controller import ComputedTorqueController, NonFiniteEffort
+from .model import ArmModel, ModelError, per_joint
+from .pipeline import EstimationPipeline
+from .plant import Plant
+from .sensor import Potentiometer
+from .trajectory import QuinticTrajectory
+
+ESTIMATOR_NAMES = ('observer', 'filtered_diff')
+METRIC_KEYS = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms')
+#: a run whose joint speed passes this (rad/s) has gone unstable and is stopped
+DIVERGED_SPEED = 50.0
+
+
+@dataclass
+class Setup:
+    """Everything a closed-loop run needs; defaults are the paper's section V."""
+
+    urdf_path: str = ''
+    joints: Optional[List[str]] = None
+    rotor_inertia: Optional[List[float]] = None
+    duration: float = 11.0              # s
+    physics_rate: float = 1500.0        # Hz
+    publish_rate: float = 150.0         # Hz, the potentiometer sampling
+    control_rate: float = 250.0         # Hz
+    noise_stddev_deg: float = 0.0818    # degrees
+    quantization_bits: int = 0
+    initial_position: List[float] = field(default_factory=lambda: [0.0, 0.0])   # rad
+    initial_velocity: List[float] = field(default_factory=lambda: [0.0, 0.0])   # rad/s
+    gains: Optional[List[float]] = None  # 1/s, K of the observer and a of the filter
+    max_gap: float = 0.05               # s
+    kp: List[float] = field(default_factory=lambda: [100.0, 500.0])  # N m/rad
+    kd: List[float] = field(default_factory=lambda: [55.0, 48.0])    # N m s/rad
+    goal_position: List[float] = field(default_factory=lambda: [1.0, 1.5])  # rad
+    move_start: float = 1.0             # s after the first estimate
+    move_duration: float = 3.0          # s
+    seeds: int = 10
+
+    @classmethod
+    def from_params(cls, path: Optional[str] = None) -> 'Setup':
+        """
+        Read the setup from a ROS 2 parameter file (the package's YAML by default).
+
+        :param path: the YAML file
+        :raises ConfigError: on an unreadable file or a value of the wrong type
+        """
+        params = load_params(path)
+        merged: Dict[str, object] = {}
+        for node in ('sim_arm', 'observer', 'controller', 'run_experiment'):
+            merged.update(node_params(params, node))
+        known = cls.__dataclass_fields__
+        kwargs = {}
+        for key, value in merged.items():
+            if key in known:
+                kwargs[key] = value
+        setup = cls(**kwargs)
+        try:
+            setup.duration = float(setup.duration)
+            setup.seeds = int(setup.seeds)
+            setup.quantization_bits = int(setup.quantization_bits)
+        except (TypeError, ValueError):
+            raise ConfigError(f'{path or "parameters"}: duration, seeds and quantization_bits '
+                              'must be numbers') from None
+        return setup
+
+    def steps_per(self, rate: float, name: str) -> int:
+        """Return the physics steps per period of ``rate``; it must divide physics_rate."""
+        ratio = self.physics_rate / rate
+        if rate <= 0 or abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError(f'{name}: {rate} Hz does not divide physics_rate '
+                              f'{self.physics_rate} Hz')
+        return int(round(ratio))
+
+
+@dataclass
+class Run:
+    """The recorded signals of one closed-loop run."""
+
+    estimator: str
+    seed: int
+    joint_names: List[str]
+    t_sample: np.ndarray     # s, sensor sample times
+    q_meas: np.ndarray       # rad, measured positions at the samples
+    q_true_s: np.ndarray     # rad, true positions at the samples
+    v_true_s: np.ndarray     # rad/s, true velocities at the samples
+    v_est: np.ndarray        # rad/s, estimates at the samples
+    t_ctrl: np.ndarray       # s, control times
+    q_true: np.ndarray       # rad, true positions at the control times
+    v_true: np.ndarray       # rad/s
+    q_des: np.ndarray        # rad
+    v_des: np.ndarray        # rad/s
+    tau: np.ndarray          # N m, the command sent
+    diverged: bool = False
+    saturated: float = 0.0   # fraction of commands at an effort limit
+
+    def metrics(self) -> dict:
+        """Return the per-joint figures of this run (lists, in joint order)."""
+        def rms(x):
+            return np.sqrt(np.mean(np.square(x), axis=0)).tolist()
+        dtau = np.diff(self.tau, axis=0) if len(self.tau) > 1 else np.zeros((1, len(self.tau[0])))
+        return {
+            'pos_err_rms_deg': rms(np.rad2deg(self.q_true - self.q_des)),
+            'vel_err_rms': rms(self.v_true - self.v_des),
+            'est_err_rms': rms(self.v_est - self.v_true_s),
+            'dtau_rms': rms(dtau),
+            'pos_err_max_deg': np.max(np.abs(np.rad2deg(self.q_true - self.q_des)),
+                                      axis=0).tolist(),
+            'tau_rms': rms(self.tau),
+            'saturated_fraction': float(self.saturated),
+            'diverged': bool(self.diverged),
+        }
+
+
+def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = None,
+             plant_arm: Optional[ArmModel] = None) -> Run:
+    """
+    Run the closed loop once.
+
+    :param setup: the experiment's parameters
+    :param estimator: ``observer`` or ``filtered_diff``
+    :param seed: the noise seed (same seed, same noise sequence for every estimator)
+    :param arm: the model the estimator and controller use (default from ``setup``)
+    :param plant_arm: the model the plant integrates (default ``arm``: an exact model)
+    """
+    if arm is None:
+        arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    plant_arm = arm if plant_arm is None else plant_arm
+    n = arm.nv
+    names = arm.joint_names
+    every_sample = setup.steps_per(setup.publish_rate, 'publish_rate')
+    every_control = setup.steps_per(setup.control_rate, 'control_rate')
+    n_steps = int(round(setup.duration * setup.physics_rate))
+
+    q0 = per_joint(setup.initial_position, names, 'initial_position')
+    v0 = per_joint(setup.initial_velocity, names, 'initial_velocity')
+    plant = Plant(plant_arm, q0, v0, setup.physics_rate)
+    sensor = Potentiometer(n, setup.noise_stddev_deg, seed, setup.quantization_bits,
+                           plant_arm.lower_limit, plant_arm.upper_limit)
+    gains = per_joint_or_default(setup.gains, n, (20.0, 30.0))
+    pipe = EstimationPipeline(arm, estimator, gains, setup.max_gap)
+    kp = per_joint_or_default(setup.kp, n, (100.0, 500.0)) or [100.0]
+    kd = per_joint_or_default(setup.kd, n, (55.0, 48.0)) or [20.0]
+    ctrl = ComputedTorqueController(arm, kp, kd)
+    goal = per_joint(setup.goal_position, names, 'goal_position')
+
+    rec_s: Dict[str, list] = {k: [] for k in ('t', 'qm', 'q', 'v', 've')}
+    rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}
+    tau_applied = plant_arm.gravity(plant.q)   # the arm is held until the first command
+    q_meas = v_hat = None
+    traj = None
+    diverged = False
+    saturated = 0
+    for k in range(n_steps + 1):
+        t = k / setup.physics_rate
+        if k % every_sample == 0:
+            qm = sensor.measure(plant.q)
+            est = pipe.add_joint_state(t, names, qm)
+            if est is not None:
+                q_meas, v_hat = est.q, est.v
+                if traj is None:
+                    traj = QuinticTrajectory(q_meas, goal, t + setup.move_start,
+                                             setup.move_duration)
+            rec_s['t'].append(t)
+            rec_s['qm'].append(qm)
+            rec_s['q'].append(plant.q.copy())
+            rec_s['v'].append(plant.v.copy())
+            rec_s['ve'].append(v_hat.copy() if v_hat is not None else np.full(n, np.nan))
+        if k % every_control == 0 and traj is not None:
+            qd, vd, ad = traj.sample(t)
+            try:
+                tau, _ = ctrl.compute(q_meas, v_hat, qd, vd, ad)
+            except NonFiniteEffort:
+                diverged = True
+                break
+            saturated += int(np.any(np.abs(tau) >= arm.effort_limit - 1e-12))
+            pipe.add_effort(t, tau)
+            tau_applied = tau
+            for key, val in (('t', t), ('q', plant.q.copy()), ('v', plant.v.copy()),
+                             ('qd', qd), ('vd', vd), ('tau', tau)):
+                rec_c[key].append(val)
+        if k < n_steps:
+            plant.step(tau_applied)
+            if not np.all(np.abs(plant.v) < DIVERGED_SPEED):
+                diverged = True
+                break
+    return Run(estimator, seed, names,
+               np.array(rec_s['t']), np.array(rec_s['qm']), np.array(rec_s['q']),
+               np.array(rec_s['v']), np.array(rec_s['ve']),
+               np.array(rec_c['t']), np.array(rec_c['q']), np.array(rec_c['v']),
+               np.array(rec_c['qd']), np.array(rec_c['vd']), np.array(rec_c['tau']),
+               diverged=diverged, saturated=saturated / max(len(rec_c['t']), 1))
+
+
+def _aggregate(per_seed: List[dict]) -> dict:
+    out: Dict[str, object] = {}
+    for key in METRIC_KEYS + ('pos_err_max_deg', 'tau_rms'):
+        arr = np.array([m[key] for m in per_seed], dtype=float)
+        out[key] = arr.mean(axis=0).tolist()
+        out[key + '_std'] = arr.std(axis=0, ddof=1).tolist() if len(arr) > 1 else [0.0] * arr.shape[1]
+        out[key + '_min'] = arr.min(axis=0).tolist()
+        out[key + '_max'] = arr.max(axis=0).tolist()
+    out['diverged_runs'] = int(sum(m['diverged'] for m in per_seed))
+    out['saturated_fraction'] = float(np.mean([m['saturated_fraction'] for m in per_seed]))
+    out['per_seed'] = per_seed
+    return out
+
+
+class _Progress:
+    """A progress bar on a terminal, one line per phase otherwise."""
+
+    def __init__(self, total: int, quiet: bool = False):
+        self.total = total
+        self.done = 0
+        self.quiet = quiet
+        self.bar = None
+        if not quiet and sys.stderr.isatty():
+            try:
+                from tqdm import tqdm
+                self.bar = tqdm(total=total, unit='run', file=sys.stderr)
+            except ImportError:
+                self.bar = None
+
+    def step(self, label: str) -> None:
+        self.done += 1
+        if self.bar is not None:
+            self.bar.set_postfix_str(label)
+            self.bar.update(1)
+        elif not self.quiet:
+            sys.stderr.write(f'run_experiment: [{self.done}/{self.total}] {label}\n')
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
+                   quiet: bool = False) -> dict:
+    """
+    Run both estimators over seeds ``seed .. seed + seeds - 1`` and return the metrics.
+
+    :param setup: the experiment's parameters
+    :param seed: the first noise seed
+    :param seeds: how many seeds (default ``setup.seeds``)
+    :param quiet: no progress output
+    :returns: ``{estimator: aggregated metrics, 'claims': ..., 'setup': ...}`` and the runs of the
+        first seed under ``'_runs'`` (not serialised)
+    """
+    seeds = setup.seeds if seeds is None else seeds
+    if seeds < 1:
+        raise ConfigError(f'seeds: must be >= 1, got {seeds}')
+    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    progress = _Progress(seeds * len(ESTIMATOR_NAMES), quiet)
+    per: Dict[str, List[dict]] = {name: [] for name in ESTIMATOR_NAMES}
+    first_runs: Dict[str, Run] = {}
+    try:
+        for s in range(seed, seed + seeds):
+            for name in ESTIMATOR_NAMES:
+                run = simulate(setup, name, s, arm)
+                m = run.metrics()
+                m['seed'] = s
+                per[name].append(m)
+                if s == seed:
+                    first_runs[name] = run
+                progress.step(f'seed {s} {name}')
+    finally:
+        progress.close()
+    result: Dict[str, object] = {name: _aggregate(per[name]) for name in ESTIMATOR_NAMES}
+    result['joints'] = arm.joint_names
+    result['seeds'] = list(range(seed, seed + seeds))
+    result['claims'] = claims(per['observer'], per['filtered_diff'], arm.joint_names)
+    result['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
+    result['_runs'] = first_runs
+    return result
+
+
+def claims(obs: List[dict], fd: List[dict], joints: Sequence[str]) -> dict:
+    """
+    Check the paper's claims seed by seed: lower tracking error and less torque chatter.
+
+    :returns: per claim and joint, the number of seeds where the observer is better, and
+        whether the claim holds on the mean over seeds
+    """
+    out = {}
+    for key, label in (('pos_err_rms_deg', 'lower position tracking error'),
+                       ('vel_err_rms', 'lower velocity tracking error'),
+                       ('est_err_rms', 'lower velocity estimation error'),
+                       ('dtau_rms', 'less torque chatter')):
+        o = np.array([m[key] for m in obs])
+        f = np.array([m[key] for m in fd])
+        out[key] = {
+            'claim': label,
+            'seeds_observer_better': (o < f).sum(axis=0).tolist(),
+            'seeds': len(obs),
+            'holds_on_mean': (o.mean(axis=0) < f.mean(axis=0)).tolist(),
+            'ratio_of_means': (o.mean(axis=0) / f.mean(axis=0)).tolist(),
+            'joints': list(joints),
+        }
+    return out
+
+
+def summary_markdown(result: dict) -> str:
+    """Return the result table and the per-claim verdicts as Markdown."""
+    joints = result['joints']
+    lines = ['| metric | joint | observer | filtered_diff | observer / filtered_diff |',
+             '|---|---|---|---|---|']
+    units = {'pos_err_rms_deg': 'deg', 'vel_err_rms': 'rad/s', 'est_err_rms': 'rad/s',
+             'dtau_rms': 'N m'}
+    for key in METRIC_KEYS:
+        for j, name in enumerate(joints):
+            o = result['observer'][key][j]
+            os_ = result['observer'][key + '_std'][j]
+            f = result['filtered_diff'][key][j]
+            fs = result['filtered_diff'][key + '_std'][j]
+            lines.append(f'| {key} ({units[key]}) | {name} | {o:.4g} ± {os_:.2g} | '
+                         f'{f:.4g} ± {fs:.2g} | {o / f:.3f} |')
+    n = len(result['seeds'])
+    lines += ['', f'Mean ± standard deviation over {n} seeds '
+              f'({result["seeds"][0]}..{result["seeds"][-1]}).', '',
+              '| paper claim | joint | seeds where the observer is better | holds on the mean |',
+              '|---|---|---|---|']
+    for c in result['claims'].values():
+        for j, name in enumerate(joints):
+            lines.append(f'| {c["claim"]} | {name} | {c["seeds_observer_better"][j]} / '
+                         f'{c["seeds"]} | {"yes" if c["holds_on_mean"][j] else "no"} |')
+    div = {k: result[k]['diverged_runs'] for k in ESTIMATOR_NAMES}
+    lines += ['', f'Diverged runs: observer {div["observer"]}, filtered_diff '
+              f'{div["filtered_diff"]}.']
+    return '\n'.join(lines) + '\n'
+
+
+def figures(runs: Dict[str, Run], out: Path) -> List[Path]:
+    """
+    Draw the counterparts of the paper's Figs. 2-4 for one seed.
+
+    :param runs: ``{estimator: Run}`` of the same seed
+    :param out: the folder to write PNGs into
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, sharey=True)
+    for ax, (name, title) in zip(axes, (('filtered_diff', '(a) numerical differentiation'),
+                                        ('observer', '(b) observer'))):
+        run = runs[name]
+        for j, joint in enumerate(run.joint_names):
+            ax.plot(run.t_ctrl, run.tau[:, j], lw=0.7, label=joint)
+        ax.set_title(f'Applied torque, {title}')
+        ax.set_ylabel('torque (N m)')
+        ax.grid(True, lw=0.3)
+        ax.legend(loc='upper right')
+    axes[-1].set_xlabel('time (s)')
+    fig.tight_layout()
+    p = out / 'fig2_torques.png'
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    for fig_no, name, label in ((3, 'filtered_diff', 'numerical differentiation'),
+                                (4, 'observer', 'observer')):
+        run = runs[name]
+        j = 0
+        fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+        axes[0, 0].plot(run.t_ctrl, np.rad2deg(run.q_des[:, j]), 'k--', lw=1, label='desired')
+        axes[0, 0].plot(run.t_ctrl, np.rad2deg(run.q_true[:, j]), lw=0.8, label='actual')
+        axes[0, 0].set_ylabel('position (deg)')
+        axes[0, 0].set_title('(a) desired vs. actual position')
+        axes[0, 0].legend()
+        axes[1, 0].plot(run.t_ctrl, np.rad2deg(run.q_true[:, j] - run.q_des[:, j]), lw=0.8)
+        axes[1, 0].set_ylabel('position error (deg)')
+        axes[1, 0].set_title('(b) position error')
+        axes[0, 1].plot(run.t_ctrl, run.v_des[:, j], 'k--', lw=1, label='desired')
+        axes[0, 1].plot(run.t_ctrl, run.v_true[:, j], lw=0.8, label='actual')
+        axes[0, 1].plot(run.t_sample, run.v_est[:, j], lw=0.5, alpha=0.6, label='estimate')
+        axes[0, 1].set_ylabel('velocity (rad/s)')
+        axes[0, 1].set_title('(c) desired vs. actual velocity')
+        axes[0, 1].legend()
+        axes[1, 1].plot(run.t_ctrl, run.v_true[:, j] - run.v_des[:, j], lw=0.8)
+        axes[1, 1].set_ylabel('velocity error (rad/s)')
+        axes[1, 1].set_title('(d) velocity error')
+        for ax in axes.flat:
+            ax.grid(True, lw=0.3)
+        for ax in axes[1]:
+            ax.set_xlabel('time (s)')
+        fig.suptitle(f'Trajectory tracking with the {label}, joint {run.joint_names[j]} '
+                     f'(seed {run.seed})')
+        fig.tight_layout()
+        p = out / f'fig{fig_no}_{name}_joint1.png'
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def write_results(result: dict, out: Path, with_figures: bool = True) -> List[Path]:
+    """Write metrics.json, summary.md and the figures into ``out``; return the paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    runs = result.get('_runs', {})
+    serial = {k: v for k, v in result.items() if not k.startswith('_')}
+    paths = [out / 'metrics.json', out / 'summary.md']
+    paths[0].write_text(json.dumps(serial, indent=1, sort_keys=False) + '\n')
+    paths[1].write_text(summary_markdown(result))
+    if with_figures and runs:
+        paths += figures(runs, out)
+    return paths
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
+    parser = cli.Parser(
+        prog='run_experiment',
+        description='Offline closed-loop comparison of the reduced-order observer and filtered '
+                    'numerical differentiation (the paper, section V), both on the same noise. '
+                    'Writes DIR/metrics.json, DIR/summary.md and PNG figures.')
+    parser.add_argument('--out', required=True, metavar='DIR', help='output folder')
+    parser.add_argument('--seed', type=int, default=0, help='first noise seed (default 0)')
+    parser.add_argument('--seeds', type=int, default=None,
+                        help='number of seeds (default: the YAML\'s, 10)')
+    parser.add_argument('--params', default=None, metavar='YAML',
+                        help='parameter file (default: the package\'s manip_observer.yaml)')
+    parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
+    parser.add_argument('--quiet', action='store_true', help='no progress output')
+    args = parser.parse_args(argv)
+    setup = Setup.from_params(args.params)
+    if args.seeds is not None and args.seeds < 1:
+        raise cli.BadInput(f'--seeds: must be >= 1, got {args.seeds}')
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise cli.BadInput(f'--out {out}: exists and is not a folder')
+    t0 = time.monotonic()
+    result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet)
+    paths = write_results(result, out, with_figures=not args.no_figures)
+    if not args.quiet:
+        sys.stdout.write(summary_markdown(result))
+        sys.stdout.write(f'\nwrote {", ".join(str(p) for p in paths)} '
+                         f'in {time.monotonic() - t0:.1f} s\n')
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console entry point of ``run_experiment``."""
+    return cli.run('run_experiment', _main, argv, bad_input=(ConfigError, ModelError))
+
+
+if __name__ == '__main__':
+    sys.exit(main())
