@@ -15,7 +15,7 @@ from .model import ArmModel, ModelError
 from .paths import default_params, default_urdf
 
 #: PUMA-560 links 2-3 defaults that only apply to the shipped URDF
-PUMA_ROTOR_INERTIA = (4.71, 0.83)
+PUMA_ROTOR_INERTIA = {'shoulder': 4.71, 'elbow': 0.83}  # kg m^2, im1 and im2
 
 
 class ConfigError(ValueError):
@@ -74,9 +74,9 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     """
     Build the arm model the way every executable does.
 
-    The PUMA's rotor inertia (4.71, 0.83) is the default on the shipped URDF only; on any other
-    URDF an unset rotor inertia, or the PUMA's own values carried over from the package's
-    parameter file, mean zero.
+    The PUMA's rotor inertia (shoulder 4.71, elbow 0.83) is the default on the shipped URDF only,
+    matched by joint name; on any other URDF an unset rotor inertia, or the PUMA's own values
+    carried over from the package's parameter file, mean zero.
 
     :param urdf_path: a URDF file; '' for the shipped PUMA-560 links 2-3
     :param joints: the estimated joints; default every movable joint of the URDF
@@ -85,14 +85,12 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     """
     shipped = is_shipped_urdf(urdf_path)
     path = default_urdf() if not urdf_path else Path(urdf_path)
-    ri = list(rotor_inertia) if rotor_inertia is not None else []
-    if shipped and not ri:
-        ri = list(PUMA_ROTOR_INERTIA)
-    if not shipped and tuple(ri) == PUMA_ROTOR_INERTIA:
-        ri = []
+    ri = [float(x) for x in rotor_inertia] if rotor_inertia is not None else []
     arm = ArmModel.from_urdf(path, joints or None, None)
-    if shipped and len(ri) == len(PUMA_ROTOR_INERTIA) and arm.nv != len(ri):
-        ri = []  # a joint subset of the PUMA: the per-joint defaults no longer line up
+    if tuple(ri) == tuple(PUMA_ROTOR_INERTIA.values()):
+        ri = []  # the package's PUMA default, not a value chosen for this joint list
+    if shipped and not ri:
+        ri = [PUMA_ROTOR_INERTIA[name] for name in arm.joint_names]
     arm.set_rotor_inertia(ri)
     return arm
 
