@@ -1,12 +1,332 @@
-"""Placeholder for `record_bag` until its issue lands."""
+"""
+record_bag: record ROS 2 topics to a rosbag2 bag (sqlite3 or mcap) without deserializing them.
 
+There is no ``ros2 bag`` in a pip install of ROS 2; this is the package's own recorder. Each
+topic's type is discovered from its publishers (polled on a timer, so topics that appear late
+are picked up), the subscription is raw (the CDR bytes go to the bag untouched) and the log time
+of a message is its receive time on the node's clock (ns). The bag is closed, and its
+``metadata.yaml`` written, on SIGINT, on SIGTERM and at ``--duration``.
+"""
+
+import importlib
+from pathlib import Path
+import signal
 import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+from manip_observer.cli import BadInput, EXIT_FAILURE, EXIT_OK, Parser, run
+
+PROG = 'record_bag'
+STORAGES = ('sqlite3', 'mcap')
+QOS_DEPTH = 10  # messages; the callback writes straight to the bag, so it keeps up
+DISCOVERY_PERIOD = 0.1  # seconds between polls of the ROS graph for the requested topics
+DISCOVERY_WARN_AFTER = 5.0  # seconds: warn once about a topic that has no publisher yet
+SPIN_PERIOD = 0.05  # seconds: longest wait before a stop request or the deadline is seen
+
+USAGE = """\
+record_bag -o BAG [--storage sqlite3|mcap] [--duration S] TOPIC... [--ros-args ...]"""
+
+DESCRIPTION = """\
+Record TOPICs (types discovered from their publishers; relative names are resolved against the
+node's namespace) to the rosbag2 bag folder BAG. Stops on SIGINT, SIGTERM or after --duration
+seconds, always closing the bag with its metadata.yaml, and prints the messages received and
+written per topic. Refuses an existing BAG. Exit 0 on success, 2 on bad usage, 1 on failure."""
 
 
-def main(argv=None) -> int:
-    """Say that this executable is not there yet and exit 2."""
-    sys.stderr.write('record_bag: not implemented yet in this version of manip_observer\n')
-    return 2
+def build_parser() -> Parser:
+    """Return the command-line parser of ``record_bag``."""
+    parser = Parser(prog=PROG, usage=USAGE, description=DESCRIPTION)
+    parser.add_argument('-o', '--output', required=True, metavar='BAG',
+                        help='bag folder to create (must not exist)')
+    parser.add_argument('--storage', choices=STORAGES, default='sqlite3',
+                        help='storage plugin (default: sqlite3)')
+    parser.add_argument('--duration', type=float, default=None, metavar='S',
+                        help='stop after S seconds (default: run until SIGINT or SIGTERM)')
+    parser.add_argument('topics', nargs='+', metavar='TOPIC', help='topics to record')
+    return parser
+
+
+def message_class(msgtype: str):
+    """
+    Return the Python class of a ROS message type.
+
+    :param msgtype: the type as the graph reports it, e.g. ``'sensor_msgs/msg/JointState'``
+    :raises KeyError: when the message package is not importable here
+    """
+    parts = msgtype.split('/')
+    if len(parts) != 3:
+        raise KeyError(f'{msgtype}: not a pkg/msg/Name type')
+    try:
+        return getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
+    except (ImportError, AttributeError) as exc:
+        raise KeyError(f'{msgtype}: message type not installed here ({exc})') from None
+
+
+class BagSink:
+    """
+    The bag being recorded (a :class:`manip_observer.bagio.BagWriter`), topics added on demand.
+
+    Types outside the Jazzy typestore are defined from their ``.msg`` file under
+    ``share/<pkg>/msg`` of ``sys.prefix`` or of the ament prefixes.
+    """
+
+    def __init__(self, path: Path, storage: str):
+        """
+        Open the bag (in a temporary sibling folder until :meth:`close` renames it into place).
+
+        :param path: the bag folder (must not exist)
+        :param storage: ``'sqlite3'`` or ``'mcap'``
+        :raises manip_observer.bagio.BagError: when the bag cannot be created
+        """
+        from manip_observer.bagio import BagWriter
+
+        self.path = path
+        self.writer = BagWriter(path, storage=storage).open()
+        self._store = None  # a typestore of our own for types outside the Jazzy one
+
+    def _definition(self, msgtype: str):
+        import os
+
+        from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+
+        if self._store is None:
+            self._store = get_typestore(Stores.ROS2_JAZZY)
+        prefixes = [sys.prefix] + [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(
+            os.pathsep) if p]
+        for _ in range(32):  # nested unknown types, one at a time
+            try:
+                msgdef, _ = self._store.generate_msgdef(msgtype, ros_version=2)
+                return msgdef, self._store.hash_rihs01(msgtype)
+            except KeyError as exc:
+                missing = str(exc.args[0]) if exc.args else msgtype
+            pkg, _, name = missing.partition('/msg/')
+            files = [Path(p) / 'share' / pkg / 'msg' / f'{name}.msg' for p in prefixes]
+            found = [f for f in files if f.is_file()]
+            if not found or missing in self._store.fielddefs:
+                raise KeyError(f'no message definition found for {missing}')
+            self._store.register(get_types_from_msg(found[0].read_text(), missing))
+        raise KeyError(f'{msgtype}: message definition nests too deeply')
+
+    def add(self, topic: str, msgtype: str):
+        """
+        Add a topic to the bag and return its connection.
+
+        :raises KeyError: when no message definition of ``msgtype`` can be found
+        """
+        from manip_observer.bagio import BagError, typestore
+
+        msgdef = rihs01 = None
+        if msgtype not in typestore().types:
+            msgdef, rihs01 = self._definition(msgtype)
+        try:
+            return self.writer.add_topic(topic, msgtype, msgdef=msgdef, rihs01=rihs01)
+        except BagError as exc:
+            raise KeyError(str(exc)) from None
+
+    def write(self, connection, stamp_ns: int, data: bytes):
+        """Write one serialized message with its log time in ns."""
+        self.writer.write(connection, stamp_ns, data)
+
+    def close(self):
+        """Finish the bag: write ``metadata.yaml`` and rename the bag into place."""
+        self.writer.close()
+
+
+def _make_node_class():
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    class RecordBag(Node):
+        """Raw subscriptions to the requested topics, each message written to the bag."""
+
+        def __init__(self, topics: Sequence[str], sink: BagSink, *, context=None):
+            """
+            Resolve the topic names and start polling the graph for their publishers.
+
+            :param topics: topic names, relative ones resolved against the node's namespace
+            :param sink: the open bag
+            """
+            super().__init__('record_bag', context=context)
+            self.sink = sink
+            self.topics: List[str] = []
+            for name in topics:
+                resolved = self.resolve_topic_name(name)
+                if resolved not in self.topics:
+                    self.topics.append(resolved)
+            self.types: Dict[str, str] = {}
+            self.received: Dict[str, int] = dict.fromkeys(self.topics, 0)
+            self.written: Dict[str, int] = dict.fromkeys(self.topics, 0)
+            self.failed: Dict[str, str] = {}
+            self._raw_subs = {}
+            self._bag_connections = {}
+            self._warned = set()
+            self._started = time.monotonic()
+            self.closed = False
+            self.discover()
+            self.discovery_timer = self.create_timer(DISCOVERY_PERIOD, self.discover)
+
+        def _qos(self, infos) -> QoSProfile:
+            # Depth 10, reliable and volatile, as ros2/examples do; best effort only when every
+            # publisher offers only that (a reliable subscription would get nothing from them),
+            # transient local when every publisher keeps its latest messages for late joiners.
+            qos = QoSProfile(depth=QOS_DEPTH)
+            offered = [i.qos_profile for i in infos]
+            if offered and all(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered):
+                qos.reliability = ReliabilityPolicy.BEST_EFFORT
+            if offered and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                               for q in offered):
+                qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+            return qos
+
+        def discover(self):
+            """Subscribe to every requested topic that has a publisher now."""
+            if self.closed:
+                return
+            for topic in self.topics:
+                if topic in self._raw_subs or topic in self.failed:
+                    continue
+                infos = self.get_publishers_info_by_topic(topic)
+                if not infos:
+                    waited = time.monotonic() - self._started
+                    if waited > DISCOVERY_WARN_AFTER and topic not in self._warned:
+                        self._warned.add(topic)
+                        self.get_logger().warning(
+                            f'{topic}: no publisher after {waited:.0f} s; still waiting')
+                    continue
+                types = sorted({i.topic_type for i in infos})
+                msgtype = types[0]
+                if len(types) > 1:
+                    self.get_logger().warning(
+                        f'{topic}: publishers of several types {types}; recording {msgtype}')
+                try:
+                    cls = message_class(msgtype)
+                    connection = self.sink.add(topic, msgtype)
+                except KeyError as exc:
+                    self.failed[topic] = str(exc.args[0]) if exc.args else msgtype
+                    self.get_logger().error(f'{topic}: not recorded: {self.failed[topic]}')
+                    continue
+                self.types[topic] = msgtype
+                self._bag_connections[topic] = connection
+                self._raw_subs[topic] = self.create_subscription(
+                    cls, topic, self._callback(topic), self._qos(infos), raw=True)
+                self.get_logger().info(f'recording {topic} [{msgtype}]')
+
+        def _callback(self, topic: str):
+            def on_message(data: bytes):
+                stamp_ns = self.get_clock().now().nanoseconds
+                self.received[topic] += 1
+                if self.closed:
+                    return
+                self.sink.write(self._bag_connections[topic], stamp_ns, data)
+                self.written[topic] += 1
+            return on_message
+
+        def close(self):
+            """Stop recording and close the bag (writes ``metadata.yaml``)."""
+            if self.closed:
+                return
+            self.closed = True
+            self.destroy_timer(self.discovery_timer)
+            for sub in self._raw_subs.values():
+                self.destroy_subscription(sub)
+            self.sink.close()
+
+        def report(self) -> str:
+            """Return the per-topic counts, one line per topic."""
+            lines = []
+            width = max(len(t) for t in self.topics)
+            for topic in self.topics:
+                msgtype = self.types.get(topic)
+                if msgtype is None:
+                    msgtype = ('not recorded: ' + self.failed[topic] if topic in self.failed
+                               else 'no publisher seen')
+                lines.append(f'  {topic:<{width}}  received {self.received[topic]:>7}  '
+                             f'written {self.written[topic]:>7}  {msgtype}')
+            return '\n'.join(lines)
+
+    return RecordBag
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
+    from rclpy.utilities import remove_ros_args
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(remove_ros_args([PROG] + argv)[1:])
+    if args.duration is not None and not args.duration > 0:
+        raise BadInput(f'--duration {args.duration}: must be a positive number of seconds')
+    bag = Path(args.output)
+    if bag.exists() or bag.is_symlink():
+        raise BadInput(f'{bag}: already exists; record_bag writes new bags only')
+    for topic in args.topics:
+        if not topic or topic.endswith('/') or ' ' in topic:
+            raise BadInput(f'{topic!r}: not a valid topic name')
+
+    stop = {'signal': None}
+
+    def request_stop(signum, _frame):
+        stop['signal'] = signum
+
+    # Our own handlers, installed before rclpy so that SIGINT and SIGTERM only ask the loop to
+    # stop; the bag is then closed in order rather than from inside a signal handler.
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    context = rclpy.context.Context()
+    rclpy.init(args=['record_bag'] + argv, context=context,
+               signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    sink = None
+    try:
+        from manip_observer.bagio import BagError
+        try:
+            sink = BagSink(bag, args.storage)
+        except BagError as exc:  # the message names the bag and the problem
+            raise BadInput(str(exc)) from None
+        node = _make_node_class()(args.topics, sink, context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        start = time.monotonic()
+        deadline = None if args.duration is None else start + args.duration
+        while stop['signal'] is None and context.ok():
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            executor.spin_once(timeout_sec=SPIN_PERIOD)
+        elapsed = time.monotonic() - start
+        node.close()
+        reason = ('duration' if stop['signal'] is None
+                  else signal.Signals(stop['signal']).name)
+        total = sum(node.written.values())
+        sys.stdout.write(f'{PROG}: {bag} ({args.storage}): {total} messages in {elapsed:.1f} s,'
+                         f' stopped by {reason}\n{node.report()}\n')
+        sys.stdout.flush()
+        missing = [t for t in node.topics if t not in node.types]
+        if missing:
+            sys.stderr.write(f'{PROG}: warning: nothing recorded on {", ".join(missing)}\n')
+        return EXIT_OK
+    except BaseException:
+        if node is not None and not node.closed and sink is not None:
+            try:
+                node.close()  # keep what was recorded: metadata.yaml is written either way
+            except Exception:  # noqa: B902 - already failing; report the first error
+                pass
+        elif node is None and sink is not None:
+            sink.writer.abort()
+        raise
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``record_bag``; return its exit code (0 ok, 2 bad usage, 1 failure)."""
+    code = run(PROG, _main, argv)
+    return EXIT_FAILURE if code not in (0, 1, 2) else code
 
 
 if __name__ == '__main__':
