@@ -34,7 +34,7 @@ class BagError(Exception):
 
 @lru_cache(maxsize=1)
 def typestore() -> Typestore:
-    """Return the ROS 2 Jazzy typestore (built once, then shared)."""
+    """Return the ROS 2 Jazzy typestore, built once and then shared."""
     return get_typestore(Stores.ROS2_JAZZY)
 
 
@@ -75,9 +75,19 @@ def deserialize(rawdata: bytes, msgtype: str) -> object:
         raise BagError(f'{msgtype}: cannot decode message ({_first_line(exc)})') from None
 
 
+def ns_to_sec(t_ns: int) -> float:
+    """
+    Return integer nanoseconds as float seconds, ``sec + nanosec * 1e-9``.
+
+    Stamps and log times both go through this one conversion, so equal times stay equal.
+    """
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return sec + nanosec * 1e-9
+
+
 def stamp_to_sec(stamp: object) -> float:
-    """Return a ``builtin_interfaces/msg/Time`` as seconds (float)."""
-    return stamp.sec + stamp.nanosec * 1e-9
+    """Return a ``builtin_interfaces/msg/Time`` as seconds (float), as :func:`ns_to_sec`."""
+    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
 
 
 def stamp_to_ns(stamp: object) -> int:
@@ -87,8 +97,8 @@ def stamp_to_ns(stamp: object) -> int:
 
 def time_msg(t_ns: int) -> object:
     """Return a ``builtin_interfaces/msg/Time`` for ``t_ns`` nanoseconds (>= 0)."""
-    Time = typestore().types['builtin_interfaces/msg/Time']
-    return Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
+    time_type = typestore().types['builtin_interfaces/msg/Time']
+    return time_type(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
 
 
 def joint_state(t_ns: int, names: Sequence[str], position: Sequence[float] = (),
@@ -167,7 +177,7 @@ class BagReader:
         if path.suffix not in ('.db3', '.mcap'):
             raise self._fail('not a rosbag2 bag (expected a bag directory, .db3 or .mcap file)')
 
-    def open(self) -> 'BagReader':
+    def open(self) -> 'BagReader':  # noqa: A003 - the rosbags name
         """
         Open the bag.
 
@@ -184,7 +194,7 @@ class BagReader:
             raise self._fail(f'missing file ({_first_line(exc)})') from None
         except PermissionError as exc:
             raise self._fail(f'permission denied ({_first_line(exc)})') from None
-        except Exception as exc:  # noqa: B902 - ReaderError, sqlite3, struct, ... all mean 'bad bag'
+        except Exception as exc:  # noqa: B902 - ReaderError, sqlite3, struct...: bad bag
             problem = _first_line(exc)
             if 'metadata' in problem.lower() or 'YAML' in problem:
                 raise self._fail(f'corrupt metadata.yaml ({problem})') from None
@@ -223,7 +233,7 @@ class BagReader:
 
     @property
     def connections(self) -> list:
-        """Return the bag's connections (rosbags ``Connection`` tuples)."""
+        """Return the bag's connections, rosbags ``Connection`` tuples."""
         return list(self._open_reader().connections)
 
     @property
@@ -305,6 +315,7 @@ class BagWriter:
         self._writer: Optional[Writer] = None
         self._tmpdir: Optional[Path] = None
         self._topics: dict = {}
+        self._keys: dict = {}
         self._closed = False
         self._busy = False
         self._close_pending = False
@@ -313,7 +324,7 @@ class BagWriter:
         return BagError(f'{self.path}: {problem}')
 
     # -- life cycle ----------------------------------------------------------------------------
-    def open(self) -> 'BagWriter':
+    def open(self) -> 'BagWriter':  # noqa: A003 - the rosbags name
         """
         Create the temporary bag.
 
@@ -428,11 +439,11 @@ class BagWriter:
         :param rihs01: the type hash (for types outside the typestore)
         :param qos: offered QoS profiles (rosbags ``Qos``), default none
         :returns: the connection to :meth:`write` to
-        :raises BagError: on a topic added twice or an unknown type without a definition
+        :raises BagError: on a topic and type added twice or an unknown type without a definition
         """
         writer = self._open_writer()
-        if name in self._topics:
-            raise self._fail(f'topic {name} added twice')
+        if (name, msgtype) in self._keys:
+            raise self._fail(f'topic {name} ({msgtype}) added twice')
         store = typestore()
         if msgtype in store.types:
             msgdef = rihs01 = None
@@ -443,12 +454,13 @@ class BagWriter:
                                          rihs01=rihs01, offered_qos_profiles=list(qos))
         except Exception as exc:  # noqa: B902
             raise self._fail(f'topic {name}: {_first_line(exc)}') from None
-        self._topics[name] = conn
+        self._topics.setdefault(name, conn)
+        self._keys[(name, msgtype)] = conn
         self.counts[name] += 0
         return conn
 
     def connection(self, topic: str) -> Connection:
-        """Return the connection of an added topic."""
+        """Return the (first) connection added for ``topic``."""
         try:
             return self._topics[topic]
         except KeyError:
@@ -486,5 +498,5 @@ class BagWriter:
 
 
 __all__ = ['BagError', 'BagMessage', 'BagReader', 'BagWriter', 'STORAGES', 'deserialize',
-           'float64_multi_array', 'joint_state', 'read_bag', 'serialize', 'stamp_to_ns',
-           'stamp_to_sec', 'time_msg', 'typestore']
+           'float64_multi_array', 'joint_state', 'ns_to_sec', 'read_bag', 'serialize',
+           'stamp_to_ns', 'stamp_to_sec', 'time_msg', 'typestore']
