@@ -31,7 +31,9 @@ def limit_effort(tau: np.ndarray, limit: np.ndarray) -> np.ndarray:
 
 class ComputedTorqueController:
     """
-    Eq. (6):  tau = H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) - K_d (v - q_d') - K_p (q - q_d)
+    The computed-torque controller of eq. (6).
+
+        tau = H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) - K_d (v - q_d') - K_p (q - q_d)
 
     with q the measured position and v the velocity estimate (observer or baseline).
     """

@@ -72,7 +72,8 @@ class HeldEffort:
         self._times.append(t)
         self._values.append(tau)
 
-    def mean(self, t0: float, t1: float, before: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
+    def mean(self, t0: float, t1: float,
+             before: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
         """
         Return the time-weighted mean of the held effort over [t0, t1].
 

@@ -219,7 +219,8 @@ def _aggregate(per_seed: List[dict]) -> dict:
     for key in METRIC_KEYS + ('pos_err_max_deg', 'tau_rms'):
         arr = np.array([m[key] for m in per_seed], dtype=float)
         out[key] = arr.mean(axis=0).tolist()
-        out[key + '_std'] = arr.std(axis=0, ddof=1).tolist() if len(arr) > 1 else [0.0] * arr.shape[1]
+        spread = arr.std(axis=0, ddof=1) if len(arr) > 1 else np.zeros(arr.shape[1])
+        out[key + '_std'] = spread.tolist()
         out[key + '_min'] = arr.min(axis=0).tolist()
         out[key + '_max'] = arr.max(axis=0).tolist()
     out['diverged_runs'] = int(sum(m['diverged'] for m in per_seed))
@@ -438,9 +439,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--out', required=True, metavar='DIR', help='output folder')
     parser.add_argument('--seed', type=int, default=0, help='first noise seed (default 0)')
     parser.add_argument('--seeds', type=int, default=None,
-                        help='number of seeds (default: the YAML\'s, 10)')
+                        help="number of seeds (default: the YAML's, 10)")
     parser.add_argument('--params', default=None, metavar='YAML',
-                        help='parameter file (default: the package\'s manip_observer.yaml)')
+                        help="parameter file (default: the package's manip_observer.yaml)")
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
     parser.add_argument('--quiet', action='store_true', help='no progress output')
     args = parser.parse_args(argv)

@@ -2,14 +2,12 @@
 
 from pathlib import Path
 
-import numpy as np
-import pytest
-
 import closed_forms as cf
 from manip_observer.config import load_arm
 from manip_observer.model import ArmModel, ModelError
 from manip_observer.paths import default_urdf
-
+import numpy as np
+import pytest
 
 
 def erd_urdf(rel: str) -> Path:
@@ -147,10 +145,10 @@ def test_continuous_joint_refused_with_one_line():
 
 
 @pytest.mark.parametrize('kwargs, words', [
-    (dict(joints=['shoulder', 'wrist']), 'no movable joint named wrist'),
-    (dict(joints=['shoulder', 'shoulder']), 'listed twice'),
-    (dict(rotor_inertia=[1.0, 2.0, 3.0]), '3 values for 2 joints'),
-    (dict(rotor_inertia=[-1.0]), '>= 0'),
+    ({'joints': ['shoulder', 'wrist']}, 'no movable joint named wrist'),
+    ({'joints': ['shoulder', 'shoulder']}, 'listed twice'),
+    ({'rotor_inertia': [1.0, 2.0, 3.0]}, '3 values for 2 joints'),
+    ({'rotor_inertia': [-1.0]}, '>= 0'),
 ])
 def test_bad_model_parameters_refused(kwargs, words):
     with pytest.raises(ModelError, match=words):

@@ -1,0 +1,124 @@
+"""Controller eq. (6), effort limits, the plant, quintic trajectories and the potentiometer."""
+
+import closed_forms as cf
+from manip_observer.config import load_arm
+from manip_observer.controller import ComputedTorqueController, limit_effort, NonFiniteEffort
+from manip_observer.plant import Plant
+from manip_observer.sensor import Potentiometer
+from manip_observer.trajectory import QuinticTrajectory
+import numpy as np
+import pytest
+
+KP, KD = np.array([100.0, 500.0]), np.array([55.0, 48.0])
+
+
+@pytest.fixture(scope='module')
+def arm():
+    return load_arm()
+
+
+def test_eq6_against_closed_forms(arm):
+    ctrl = ComputedTorqueController(arm, KP, KD)
+    q, v = np.array([0.3, 0.4]), np.array([0.5, -0.2])
+    qd, vd, ad = np.array([0.31, 0.38]), np.array([0.45, -0.25]), np.array([1.0, -2.0])
+    tau, ff = ctrl.compute(q, v, qd, vd, ad)
+    ff_ref = cf.H(q) @ ad + cf.C(q, v) @ vd + cf.F @ vd + cf.g(q)
+    ref = ff_ref - KD * (v - vd) - KP * (q - qd)
+    np.testing.assert_allclose(ff, ff_ref, atol=1e-9)
+    np.testing.assert_allclose(tau, ref, atol=1e-9)
+
+
+def test_effort_limits_after_rejecting_non_finite(arm):
+    np.testing.assert_array_equal(limit_effort(np.array([500.0, -500.0]), arm.effort_limit),
+                                  [186.4, -89.4])
+    with pytest.raises(NonFiniteEffort):
+        limit_effort(np.array([np.nan, 0.0]), arm.effort_limit)
+    ctrl = ComputedTorqueController(arm, KP, KD)
+    with pytest.raises(NonFiniteEffort):
+        ctrl.compute(np.zeros(2), np.array([np.inf, 0.0]), np.zeros(2), np.zeros(2), np.zeros(2))
+
+
+def test_plant_under_zero_effort_falls_as_aba_predicts(arm):
+    q0 = np.array([0.2, 0.3])
+    plant = Plant(arm, q0, physics_rate=1000.0)
+    a0 = arm.psi(q0, np.zeros(2), np.zeros(2))
+    assert np.all(a0 < 0)                              # it falls
+    plant.step(np.zeros(2))
+    h = 1e-3
+    np.testing.assert_allclose(plant.q, q0 + 0.5 * a0 * h**2, rtol=0, atol=1e-8)
+    for _ in range(499):
+        plant.step(np.zeros(2))
+    assert plant.q[0] < q0[0] - 0.1                    # fallen well below the start
+    # RK4: fourth order; halving the step cuts the error about 16 times
+
+    def end(rate):
+        p = Plant(arm, q0, physics_rate=rate)
+        for _ in range(int(0.5 * rate)):
+            p.step(np.zeros(2))
+        return p.q
+    ref = end(8000.0)
+    e1 = np.linalg.norm(end(250.0) - ref)
+    e2 = np.linalg.norm(end(500.0) - ref)
+    assert 10 < e1 / e2 < 20
+
+
+def test_plant_held_by_gravity_stays(arm):
+    q0 = np.array([0.2, 0.3])
+    plant = Plant(arm, q0)
+    for _ in range(1500):
+        plant.step(arm.gravity(plant.q))
+    np.testing.assert_allclose(plant.q, q0, atol=1e-9)
+
+
+def test_quintic_boundary_conditions():
+    q0, q1 = np.array([0.0, 0.2]), np.array([1.0, 1.5])
+    tr = QuinticTrajectory(q0, q1, 1.0, 3.0)
+    for t, q in ((0.0, q0), (1.0, q0), (4.0, q1), (9.0, q1)):
+        qd, vd, ad = tr.sample(t)
+        np.testing.assert_allclose(qd, q, atol=1e-12)
+        np.testing.assert_allclose(vd, 0.0, atol=1e-12)
+        np.testing.assert_allclose(ad, 0.0, atol=1e-12)
+    qd, vd, ad = tr.sample(2.5)
+    np.testing.assert_allclose(qd, 0.5 * (q0 + q1), atol=1e-12)
+    np.testing.assert_allclose(vd, 1.875 * (q1 - q0) / 3.0, atol=1e-12)
+    np.testing.assert_allclose(ad, 0.0, atol=1e-12)
+    # derivatives are consistent with the position
+    eps = 1e-6
+    for t in (1.3, 2.0, 3.7):
+        np.testing.assert_allclose((tr.sample(t + eps)[0] - tr.sample(t - eps)[0]) / (2 * eps),
+                                   tr.sample(t)[1], atol=1e-7)
+        np.testing.assert_allclose((tr.sample(t + eps)[1] - tr.sample(t - eps)[1]) / (2 * eps),
+                                   tr.sample(t)[2], atol=1e-6)
+
+
+def test_potentiometer_noise_and_seed():
+    q = np.array([0.3, -0.2])
+    a = Potentiometer(2, 0.0818, seed=5)
+    b = Potentiometer(2, 0.0818, seed=5)
+    xs = np.array([a.measure(q) for _ in range(20000)])
+    ys = np.array([b.measure(q) for _ in range(20000)])
+    np.testing.assert_array_equal(xs, ys)
+    sd = np.rad2deg(xs.std(axis=0))
+    assert np.all(np.abs(sd - 0.0818) < 0.0818 * 0.03)        # 20000 samples: about 0.5 %
+    assert np.all(np.abs(np.rad2deg(xs.mean(axis=0) - q)) < 0.005)
+
+
+def test_potentiometer_quantization_after_noise():
+    p = Potentiometer(1, 0.0818, seed=1, bits=12, low=[-np.pi], high=[np.pi])
+    step = 2 * np.pi / 4095
+    xs = np.array([p.measure(np.array([0.1234]))[0] for _ in range(2000)])
+    counts = (xs + np.pi) / step
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
+    assert len(np.unique(xs)) > 1                 # the noise (0.0014 rad) spans levels (0.0015)
+    noiseless = Potentiometer(1, 0.0, bits=12, low=[-np.pi], high=[np.pi])
+    assert noiseless.measure(np.array([10.0]))[0] == pytest.approx(np.pi)   # saturates
+
+
+def test_closed_loop_converges_without_noise(arm):
+    from manip_observer.experiment import Setup, simulate
+    setup = Setup(noise_stddev_deg=0.0, duration=8.0)
+    run = simulate(setup, 'observer', 0, arm)
+    err_end = np.abs(run.q_true[-1] - run.q_des[-1])
+    assert np.all(err_end < 1e-5)
+    np.testing.assert_allclose(run.q_des[-1], setup.goal_position, atol=1e-12)
+    assert np.max(np.abs(run.v_est[-20:] - run.v_true_s[-20:])) < 1e-6

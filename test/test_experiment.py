@@ -1,0 +1,72 @@
+"""run_experiment: determinism, the output files and the paper's headline at its gains."""
+
+import json
+
+from manip_observer.experiment import main, run_experiment, Setup, simulate
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope='module')
+def paper():
+    """Both estimators over the default 10 seeds at the paper's setup (about 20 s)."""
+    return run_experiment(Setup.from_params(), seed=0, quiet=True)
+
+
+def test_same_seed_same_numbers():
+    setup = Setup.from_params()
+    setup.duration = 2.0
+    a = simulate(setup, 'observer', 7)
+    b = simulate(setup, 'observer', 7)
+    np.testing.assert_array_equal(a.tau, b.tau)
+    np.testing.assert_array_equal(a.v_est, b.v_est)
+    c = simulate(setup, 'filtered_diff', 7)
+    np.testing.assert_array_equal(a.q_meas[0], c.q_meas[0])   # same noise for both methods
+    d = simulate(setup, 'observer', 8)
+    assert not np.array_equal(a.q_meas, d.q_meas)
+
+
+def test_paper_headline_observer_tracks_better_on_both_joints(paper):
+    obs, fd = paper['observer'], paper['filtered_diff']
+    assert len(obs['per_seed']) == 10
+    assert obs['diverged_runs'] == 0 and fd['diverged_runs'] == 0
+    for j in range(2):
+        assert obs['pos_err_rms_deg'][j] < fd['pos_err_rms_deg'][j]
+        assert obs['vel_err_rms'][j] < fd['vel_err_rms'][j]
+
+
+def test_metrics_have_the_contract_keys(paper):
+    for name in ('observer', 'filtered_diff'):
+        m = paper[name]
+        for key in ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms'):
+            assert len(m[key]) == 2 and all(np.isfinite(m[key]))
+            assert len(m[key + '_std']) == 2
+            assert all(len(s[key]) == 2 for s in m['per_seed'])
+
+
+def test_cli_writes_metrics_summary_and_figures(tmp_path, capsys):
+    out = tmp_path / 'exp'
+    assert main(['--out', str(out), '--seeds', '2', '--seed', '3', '--quiet']) == 0
+    metrics = json.loads((out / 'metrics.json').read_text())
+    assert metrics['seeds'] == [3, 4]
+    assert set(metrics) >= {'observer', 'filtered_diff', 'claims'}
+    for name in ('fig2_torques.png', 'fig3_filtered_diff_joint1.png', 'fig4_observer_joint1.png'):
+        assert (out / name).stat().st_size > 10000
+    assert '| pos_err_rms_deg (deg) | shoulder |' in (out / 'summary.md').read_text()
+    # same seed, same numbers
+    out2 = tmp_path / 'exp2'
+    assert main(['--out', str(out2), '--seeds', '2', '--seed', '3', '--quiet',
+                 '--no-figures']) == 0
+    assert json.loads((out2 / 'metrics.json').read_text())['observer'] == metrics['observer']
+
+
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys):
+    assert main(['--out', str(tmp_path / 'x'), '--seeds', '0']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'seeds' in err
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('controller: [1, 2\n')
+    assert main(['--out', str(tmp_path / 'y'), '--params', str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'bad.yaml' in err
+    assert main(['--params']) == 2
