@@ -1,0 +1,176 @@
+"""
+The tracking and estimation summary of a recorded run, read back from its bag.
+
+``python -m manip_observer.launch_summary BAG [--json FILE]`` prints, per joint, the RMS
+tracking error (true position minus the desired one, the desired trajectory interpolated
+linearly at the true samples' stamps) and the RMS estimation error (estimated minus true
+velocity, matched by stamp), and per topic the messages recorded and the achieved rate. It is
+what ``scripts/launch.sh`` prints at the end of a run.
+"""
+
+import json
+import math
+from pathlib import Path
+import sys
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from manip_observer.bagio import BagError, BagReader, stamp_to_ns
+from manip_observer.cli import BadInput, Parser, run
+
+PROG = 'launch_summary'
+TRUE_TOPIC = '/joint_states_true'
+DESIRED_TOPIC = '/desired_joint_states'
+ESTIMATED_TOPIC = '/joint_states_estimated'
+
+
+def _rms(values: np.ndarray) -> List[float]:
+    if values.shape[0] == 0:
+        return [math.nan] * values.shape[1]
+    return [float(x) for x in np.sqrt(np.mean(values ** 2, axis=0))]
+
+
+def _joint_series(stamps: List[int], names: List[List[str]], values: List[Sequence[float]],
+                  joints: List[str]):
+    """Return (stamps ns, array [n, len(joints)]) of the samples that carry every joint."""
+    t_out, v_out = [], []
+    if not joints:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 0))
+    for stamp, name, value in zip(stamps, names, values):
+        index = {n: i for i, n in enumerate(name)}
+        if len(value) != len(name) or any(j not in index for j in joints):
+            continue
+        t_out.append(stamp)
+        v_out.append([value[index[j]] for j in joints])
+    return (np.asarray(t_out, dtype=np.int64),
+            np.asarray(v_out, dtype=np.float64).reshape(-1, len(joints)))
+
+
+def summarize(bag: Path) -> Dict:
+    """
+    Compute the summary of a run from its bag.
+
+    :param bag: the bag recorded by ``scripts/launch.sh`` (sqlite3 or mcap)
+    :returns: ``{'bag', 'duration_s', 'topics': {topic: {'type', 'count', 'rate_hz'}},
+        'joints', 'tracking': {'pos_err_rms_deg', 'pos_err_max_deg', 'samples'},
+        'estimation': {'est_err_rms', 'est_err_max', 'matched'}}``; errors are per joint
+        (degrees for positions, rad/s for velocities), NaN where the bag lacks the topics
+    :raises BagError: when the bag cannot be read
+    """
+    log_times: Dict[str, List[int]] = {}
+    types: Dict[str, str] = {}
+    wanted = (TRUE_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC)
+    series: Dict[str, Dict[str, list]] = {t: {'stamp': [], 'name': [], 'position': [],
+                                              'velocity': []} for t in wanted}
+    with BagReader(bag) as reader:
+        types = dict(reader.topics)
+        for topic in types:
+            log_times[topic] = []
+        for message in reader.messages():
+            log_times[message.topic].append(message.timestamp)
+            if message.topic in wanted and message.msgtype == 'sensor_msgs/msg/JointState':
+                msg = reader.deserialize(message.rawdata, message.msgtype)
+                entry = series[message.topic]
+                entry['stamp'].append(stamp_to_ns(msg.header.stamp))
+                entry['name'].append(list(msg.name))
+                entry['position'].append(np.asarray(msg.position, dtype=np.float64))
+                entry['velocity'].append(np.asarray(msg.velocity, dtype=np.float64))
+
+    topics = {}
+    all_times = [t for times in log_times.values() for t in times]
+    for topic, times in sorted(log_times.items()):
+        span = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
+        rate = (len(times) - 1) / span if span > 0 else math.nan
+        topics[topic] = {'type': types[topic], 'count': len(times), 'rate_hz': rate}
+    duration = (max(all_times) - min(all_times)) * 1e-9 if all_times else 0.0
+
+    true = series[TRUE_TOPIC]
+    joints = true['name'][0] if true['name'] else []
+    for topic in (DESIRED_TOPIC, ESTIMATED_TOPIC):
+        if not joints and series[topic]['name']:
+            joints = series[topic]['name'][0]
+    n = len(joints)
+    nan = [math.nan] * n
+
+    tracking = {'pos_err_rms_deg': nan, 'pos_err_max_deg': nan, 'samples': 0}
+    t_true, q_true = _joint_series(true['stamp'], true['name'], true['position'], joints)
+    des = series[DESIRED_TOPIC]
+    t_des, q_des = _joint_series(des['stamp'], des['name'], des['position'], joints)
+    if n and len(t_des) > 1 and len(t_true):
+        order = np.argsort(t_des, kind='stable')
+        t_des, q_des = t_des[order], q_des[order]
+        inside = (t_true >= t_des[0]) & (t_true <= t_des[-1])
+        t_in = t_true[inside]
+        if len(t_in):
+            x = (t_in - t_des[0]) * 1e-9
+            xp = (t_des - t_des[0]) * 1e-9
+            q_d = np.column_stack([np.interp(x, xp, q_des[:, j]) for j in range(n)])
+            err = np.degrees(q_true[inside] - q_d)
+            tracking = {'pos_err_rms_deg': _rms(err),
+                        'pos_err_max_deg': [float(v) for v in np.max(np.abs(err), axis=0)],
+                        'samples': int(len(t_in))}
+
+    estimation = {'est_err_rms': nan, 'est_err_max': nan, 'matched': 0}
+    est = series[ESTIMATED_TOPIC]
+    t_est, v_est = _joint_series(est['stamp'], est['name'], est['velocity'], joints)
+    t_tv, v_true = _joint_series(true['stamp'], true['name'], true['velocity'], joints)
+    if n and len(t_est) and len(t_tv):
+        by_stamp = {int(t): i for i, t in enumerate(t_tv)}
+        pairs = [(i, by_stamp[int(t)]) for i, t in enumerate(t_est) if int(t) in by_stamp]
+        if pairs:
+            i_est, i_true = (np.asarray(p) for p in zip(*pairs))
+            err = v_est[i_est] - v_true[i_true]
+            estimation = {'est_err_rms': _rms(err),
+                          'est_err_max': [float(v) for v in np.max(np.abs(err), axis=0)],
+                          'matched': len(pairs)}
+
+    return {'bag': str(bag), 'duration_s': duration, 'topics': topics, 'joints': list(joints),
+            'tracking': tracking, 'estimation': estimation}
+
+
+def format_summary(summary: Dict) -> str:
+    """Return the summary as the text ``scripts/launch.sh`` prints."""
+    def row(values):
+        return '  '.join(f'{v:10.4f}' for v in values)
+
+    joints = summary['joints']
+    lines = [f'Summary of {summary["bag"]} ({summary["duration_s"]:.2f} s recorded)']
+    lines.append('  ' + ' ' * 38 + '  '.join(f'{j:>10}' for j in joints))
+    tracking, estimation = summary['tracking'], summary['estimation']
+    lines.append(f'  {"tracking error RMS, true q - q_d (deg)":<38}'
+                 f'{row(tracking["pos_err_rms_deg"])}   ({tracking["samples"]} samples)')
+    lines.append(f'  {"tracking error max (deg)":<38}{row(tracking["pos_err_max_deg"])}')
+    lines.append(f'  {"estimation error RMS, v^ - v (rad/s)":<38}'
+                 f'{row(estimation["est_err_rms"])}   ({estimation["matched"]} matched)')
+    lines.append(f'  {"estimation error max (rad/s)":<38}{row(estimation["est_err_max"])}')
+    lines.append('  topics:')
+    for topic, info in summary['topics'].items():
+        lines.append(f'    {topic:<30} {info["count"]:>7} messages  {info["rate_hz"]:8.1f} Hz'
+                     f'  {info["type"]}')
+    return '\n'.join(lines)
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
+    parser = Parser(prog=PROG, description='Print the tracking and estimation summary of a '
+                    'bag recorded by scripts/launch.sh.')
+    parser.add_argument('bag', metavar='BAG', help='the bag folder')
+    parser.add_argument('--json', metavar='FILE', help='also write the summary as JSON')
+    args = parser.parse_args(argv)
+    try:
+        summary = summarize(Path(args.bag))
+    except BagError as exc:
+        raise BadInput(str(exc)) from None
+    print(format_summary(summary))
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2) + '\n')
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Print the summary of a bag; exit 2 when it cannot be read."""
+    return run(PROG, _main, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

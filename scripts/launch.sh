@@ -1,0 +1,245 @@
+#!/usr/bin/env bash
+# Run the paper's experiment live: the simulated arm, the observer, the controller and the
+# recorder, for the whole move plus settling; then stop them all and print the tracking and
+# estimation summary read back from the recorded bag. Sets up .venv on first use.
+# Exit 0 on a clean run (also when stopped early with Ctrl-C), 2 on bad usage, 1 when a process
+# died early, did not stop cleanly, or the bag is missing.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+PROG=launch.sh
+TOPICS=(/joint_states /joint_states_true /joint_states_estimated /effort_controller/commands
+        /desired_joint_states)
+SETTLE=4          # seconds after the end of the move before the default stop
+NODE_STOP_WAIT=5  # seconds a node gets to stop on SIGINT before SIGTERM
+BAG_STOP_WAIT=15  # seconds the recorder gets to close the bag on SIGINT before SIGTERM
+KILL_WAIT=2       # seconds between SIGTERM and SIGKILL
+
+usage() {
+  cat <<EOF
+usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
+
+Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
+each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
+tracking and estimation summary of the bag.
+
+  --duration S    seconds to run (default: move_start + move_duration of FILE + $SETTLE s)
+  --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
+  --params FILE   parameter file (default: config/manip_observer.yaml)
+  --estimator E   the observer's estimator: observer | filtered_diff (default: from FILE)
+
+Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
+domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
+EOF
+}
+
+bad_usage() {
+  echo "$PROG: $*" >&2
+  exit 2
+}
+
+DURATION=''
+BAG=''
+PARAMS="$ROOT/config/manip_observer.yaml"
+ESTIMATOR=''
+while [ $# -gt 0 ]; do
+  case "$1" in
+    -h|--help) usage; exit 0 ;;
+    --duration|--record|--params|--estimator)
+      [ $# -ge 2 ] || bad_usage "$1: expects a value"
+      case "$1" in
+        --duration) DURATION="$2" ;;
+        --record) BAG="$2" ;;
+        --params) PARAMS="$2" ;;
+        --estimator) ESTIMATOR="$2" ;;
+      esac
+      shift 2 ;;
+    *) bad_usage "unknown argument '$1' (see --help)" ;;
+  esac
+done
+if [ -n "$DURATION" ] && ! [[ "$DURATION" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)$ ]]; then
+  bad_usage "--duration $DURATION: not a number of seconds"
+fi
+[ -f "$PARAMS" ] && [ -r "$PARAMS" ] || bad_usage "--params $PARAMS: no such readable file"
+if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
+  bad_usage "--estimator $ESTIMATOR: not an estimator name"
+fi
+if [ -z "$BAG" ]; then
+  BAG="$ROOT/bags/run-$(date +%Y%m%d-%H%M%S)"
+fi
+if [ -e "$BAG" ] || [ -L "$BAG" ]; then
+  bad_usage "--record $BAG: already exists; give a new bag folder"
+fi
+
+# shellcheck source=setup_env.sh
+source "$ROOT/scripts/setup_env.sh"
+set +e  # from here on, failures are handled one by one: everything started must be stopped
+BIN="$(dirname "$VENV_PY")"
+
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 102))}"
+# Every process of this run inherits the mark, so a caller can check none is left behind.
+export MANIP_OBSERVER_LAUNCH_ID="${MANIP_OBSERVER_LAUNCH_ID:-$$-$(date +%s%N)}"
+
+if [ -z "$DURATION" ]; then
+  if ! DURATION="$("$VENV_PY" - "$PARAMS" "$SETTLE" <<'EOF'
+import sys
+import yaml
+with open(sys.argv[1]) as f:
+    doc = yaml.safe_load(f) or {}
+p = (doc.get('controller') or {}).get('ros__parameters') or {}
+print(float(p.get('move_start', 1.0)) + float(p.get('move_duration', 3.0)) + float(sys.argv[2]))
+EOF
+)"; then
+    bad_usage "--params $PARAMS: cannot read move_start and move_duration"
+  fi
+fi
+duration_us="$(awk -v d="$DURATION" 'BEGIN { printf "%d", d * 1000000 }')"
+[ "$duration_us" -gt 0 ] || bad_usage "--duration $DURATION: must be positive"
+
+LOG_DIR="$(mktemp -d "${TMPDIR:-/tmp}/manip_observer-launch.XXXXXX")"
+NAMES=()
+PIDS=()
+STATUS=()   # exit code of each process once reaped, '' while running
+FAILED=0
+STOP_REQUESTED=0
+CLEANED=0
+
+now_us() {
+  local t="${EPOCHREALTIME/./}"
+  echo "${t#0}"
+}
+
+# start NAME CMD...: in a session of its own (process group = PID), output to LOG_DIR/NAME.log.
+# A background job of a non-interactive shell is no group leader, so setsid does not fork and
+# $! is the PID of the program itself (env and the wheels' bootstrapper exec in place). Such a
+# job also starts with SIGINT and SIGQUIT ignored; env restores them, so SIGINT stops it.
+start() {
+  local name="$1"
+  shift
+  setsid env --default-signal=INT,QUIT "$@" >"$LOG_DIR/$name.log" 2>&1 </dev/null &
+  NAMES+=("$name")
+  PIDS+=("$!")
+  STATUS+=('')
+}
+
+alive() {
+  kill -0 "${PIDS[$1]}" 2>/dev/null && [ -z "${STATUS[$1]}" ]
+}
+
+reap() {  # reap I: record the exit code of a process that has ended
+  local rc=0
+  wait "${PIDS[$1]}" 2>/dev/null || rc=$?
+  STATUS[$1]="$rc"
+}
+
+# signal_group I SIG: to the process group, and to the process itself if the group is gone.
+signal_group() {
+  kill -s "$2" -- "-${PIDS[$1]}" 2>/dev/null || kill -s "$2" "${PIDS[$1]}" 2>/dev/null || true
+}
+
+group_alive() {
+  kill -0 -- "-${PIDS[$1]}" 2>/dev/null
+}
+
+# stop WAIT I...: SIGINT, wait up to WAIT s, then SIGTERM, then SIGKILL (whole groups).
+stop() {
+  local wait_s="$1" i t0 sig
+  shift
+  for i in "$@"; do
+    if [ -z "${STATUS[$i]}" ]; then signal_group "$i" INT; fi
+  done
+  for sig in TERM KILL; do
+    t0="$(now_us)"
+    while :; do
+      local running=0
+      for i in "$@"; do
+        if [ -z "${STATUS[$i]}" ] && ! kill -0 "${PIDS[$i]}" 2>/dev/null; then reap "$i"; fi
+        if [ -z "${STATUS[$i]}" ] || group_alive "$i"; then running=1; fi
+      done
+      [ "$running" = 1 ] || return 0
+      [ $(( $(now_us) - t0 )) -lt $(( wait_s * 1000000 )) ] || break
+      sleep 0.05
+    done
+    for i in "$@"; do
+      if [ -z "${STATUS[$i]}" ] || group_alive "$i"; then
+        echo "$PROG: ${NAMES[$i]} did not stop within ${wait_s} s; sending SIG$sig" >&2
+        FAILED=1
+        signal_group "$i" "$sig"
+      fi
+    done
+    wait_s="$KILL_WAIT"
+  done
+  for i in "$@"; do
+    if [ -z "${STATUS[$i]}" ]; then reap "$i"; fi
+  done
+}
+
+cleanup() {
+  [ "$CLEANED" = 0 ] || return 0
+  CLEANED=1
+  local all=() i
+  for i in "${!PIDS[@]}"; do all+=("$i"); done
+  if [ "${#all[@]}" -gt 0 ]; then stop "$NODE_STOP_WAIT" "${all[@]}"; fi
+}
+
+on_signal() {
+  STOP_REQUESTED=1
+}
+
+trap on_signal INT TERM
+trap cleanup EXIT
+
+echo "$PROG: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE," \
+     "${DURATION} s, params $PARAMS, bag $BAG" >&2
+ROS_ARGS=(--ros-args --params-file "$PARAMS")
+OBSERVER_ARGS=("${ROS_ARGS[@]}")
+if [ -n "$ESTIMATOR" ]; then OBSERVER_ARGS+=(-p "estimator:=$ESTIMATOR"); fi
+
+start record_bag "$BIN/record_bag" -o "$BAG" "${TOPICS[@]}" "${ROS_ARGS[@]}"
+start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
+start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
+start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}"
+REC=0
+
+deadline=$(( $(now_us) + duration_us ))
+while [ "$STOP_REQUESTED" = 0 ] && [ "$(now_us)" -lt "$deadline" ]; do
+  for i in "${!PIDS[@]}"; do
+    if ! alive "$i"; then
+      reap "$i"
+      echo "$PROG: ${NAMES[$i]} died early (exit ${STATUS[$i]}); its log:" >&2
+      tail -n 20 "$LOG_DIR/${NAMES[$i]}.log" >&2
+      FAILED=1
+    fi
+  done
+  [ "$FAILED" = 0 ] || break
+  sleep 0.1
+done
+if [ "$STOP_REQUESTED" = 1 ]; then echo "$PROG: interrupted; stopping" >&2; fi
+
+# The recorder first, so that the bag ends while the loop is still closed, then the nodes.
+trap '' INT TERM  # a second Ctrl-C must not cut the orderly stop short
+stop "$BAG_STOP_WAIT" "$REC"
+stop "$NODE_STOP_WAIT" 1 2 3
+CLEANED=1
+for i in "${!PIDS[@]}"; do
+  if [ "${STATUS[$i]}" != 0 ] && [ "$FAILED" = 0 ]; then
+    echo "$PROG: ${NAMES[$i]} exited ${STATUS[$i]} on SIGINT; its log:" >&2
+    tail -n 20 "$LOG_DIR/${NAMES[$i]}.log" >&2
+    FAILED=1
+  fi
+done
+grep -v '^\[' "$LOG_DIR/record_bag.log" >&2 || true
+
+if [ ! -f "$BAG/metadata.yaml" ]; then
+  echo "$PROG: no bag at $BAG (record_bag exited ${STATUS[$REC]}); logs in $LOG_DIR" >&2
+  exit 1
+fi
+if ! "$VENV_PY" -m manip_observer.launch_summary "$BAG"; then
+  FAILED=1
+fi
+if [ "$FAILED" != 0 ]; then
+  echo "$PROG: the run failed; logs in $LOG_DIR" >&2
+  exit 1
+fi
+rm -rf "$LOG_DIR"
+exit 0
