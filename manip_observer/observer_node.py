@@ -1,13 +1,156 @@
-"""Placeholder for `observer_node` until its issue lands."""
+"""
+The velocity estimator node: joint_states (+ effort commands) -> joint_states_estimated.
 
-import sys
+Every message goes through :class:`~manip_observer.pipeline.EstimationPipeline`, the one
+validation and estimation path the bag replay and the offline experiment use too. Effort
+commands hold from their receipt time on the node's ROS clock; joint states are taken at their
+``header.stamp``. Joints are matched by name: any order, extra joints ignored.
+"""
+
+from collections import Counter, deque
+
+import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from .config import per_joint_or_default
+from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
+from .model import ModelError
+from .pipeline import EstimationPipeline
+from .ros_common import (declare, joint_state, load_arm_from_params, log_final, now_ns,
+                         ns_to_seconds, ParamError, ParamSpec, QOS_DEPTH, run_node,
+                         SHARED_PARAMS, stamp_to_seconds)
+
+PROG = 'observer_node'
+SUMMARY = """\
+Joint-velocity estimator (node observer): subscribes joint_states (sensor_msgs/JointState,
+positions) and effort_controller/commands (std_msgs/Float64MultiArray, joints order), publishes
+joint_states_estimated (position = the measured position used, velocity = the estimate, same
+stamp as the measurement). Works with any serial-chain URDF; joints are matched by name."""
+
+PARAMS = SHARED_PARAMS + (
+    ParamSpec('estimator', Parameter.Type.STRING,
+              f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer'),
+    ParamSpec('gains', Parameter.Type.DOUBLE_ARRAY,
+              '1/s per joint (or one for all): K of the observer, a of filtered_diff; checked '
+              f'for stability at the nominal {NOMINAL_PERIOD * 1e3:.3f} ms sample interval',
+              read_only=False, default_doc='[20.0, 30.0] on a two-joint arm, 20 per joint '
+              'otherwise'),
+    ParamSpec('max_gap', Parameter.Type.DOUBLE,
+              's: a longer gap between samples, or a longer backward jump, restarts the '
+              'estimator', 0.05, low=1e-4, high=3600.0),
+)
+
+#: the PUMA gains of the package's parameter file (ignored on another arm)
+PUMA_GAINS = (20.0, 30.0)
 
 
-def main(argv=None) -> int:
-    """Say that this executable is not there yet and exit 2."""
-    sys.stderr.write('observer_node: not implemented yet in this version of manip_observer\n')
-    return 2
+class ObserverNode(Node):
+    """Estimate joint velocities from joint_states and the effort commands."""
+
+    def __init__(self, **kwargs):
+        """
+        Create the node from its parameters.
+
+        :param kwargs: passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``)
+        :raises ModelError: on an unusable URDF, joint list, estimator name or gains
+        :raises ParamError: on a bad parameter value
+        """
+        super().__init__('observer', **kwargs)
+        self.arm = load_arm_from_params(self)
+        spec = {s.name: s for s in PARAMS}
+        name = declare(self, spec['estimator'])
+        if name not in ESTIMATORS:
+            raise ParamError(f'parameter estimator: unknown name {name!r} '
+                             f'(known: {", ".join(ESTIMATORS)})')
+        defaults = make_estimator(name, self.arm).default_gains()
+        gains = declare(self, spec['gains'], defaults.tolist())
+        gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
+        max_gap = declare(self, spec['max_gap'])
+        self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap)
+        effective = self.pipeline.estimator.gains.tolist()
+        if gains is None or list(gains) != effective:
+            # make the parameter say what is used (e.g. the PUMA's values on another arm)
+            self.set_parameters([Parameter('gains', Parameter.Type.DOUBLE_ARRAY, effective)])
+        self.published = 0
+        self.dropped: Counter = Counter()   # estimates not published, by reason
+
+        self.pub = self.create_publisher(JointState, 'joint_states_estimated', QOS_DEPTH)
+        self.sub_js = self.create_subscription(
+            JointState, 'joint_states', self._on_joint_state, QOS_DEPTH)
+        self.sub_cmd = self.create_subscription(
+            Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
+        # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
+        self.effort_times: deque = deque(maxlen=10000)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(
+            f'{self.arm.source}: joints {", ".join(self.arm.joint_names)}; estimator {name}, '
+            f'gains {effective}')
+
+    # -- parameters ----------------------------------------------------------------------------
+    def _check_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name == 'gains':
+                try:
+                    self.pipeline.estimator.check_gains(list(p.value or []))
+                except ModelError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params) -> None:
+        for p in params:
+            if p.name == 'gains':
+                self.pipeline.estimator.set_gains(list(p.value or []))
+                self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
+
+    # -- messages ------------------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        t = ns_to_seconds(now_ns(self))
+        if self.pipeline.add_effort(t, msg.data):
+            self.effort_times.append(t)
+        else:
+            self._warn_rejected()
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        est = self.pipeline.add_joint_state(stamp_to_seconds(msg.header.stamp), msg.name,
+                                            msg.position)
+        if est is None:
+            self._warn_rejected()
+            return
+        if est.restart:
+            self.get_logger().info(f'estimator restarted ({est.restart}) at {est.t:.6f} s')
+        if not np.all(np.isfinite(est.v)):
+            # a finite but absurd effort can still overflow the model: start again, send nothing
+            self.dropped['non_finite_estimate'] += 1
+            self.pipeline.estimator.reset()
+            self.get_logger().error('non-finite velocity estimate not published; estimator '
+                                    'restarted', throttle_duration_sec=1.0)
+            return
+        self.pub.publish(joint_state(self.arm.joint_names, msg.header.stamp, est.q, est.v))
+        self.published += 1
+
+    def _warn_rejected(self) -> None:
+        rejected = self.pipeline.rejected
+        self.get_logger().warn(
+            f'rejected: {self.pipeline.last_rejection} ({sum(rejected.values())} so far: '
+            f'{dict(rejected)})', throttle_duration_sec=1.0)
+
+    def destroy_node(self):
+        """Log what was estimated and rejected, then destroy the node."""
+        log_final(self, f'published {self.published} estimates; rejected '
+                  f'{dict(self.pipeline.rejected) or 0}; dropped {dict(self.dropped) or 0}')
+        return super().destroy_node()
+
+
+def main(args=None) -> int:
+    """Run the observer node; ``args`` is the command line without the program name."""
+    return run_node(PROG, ObserverNode, SUMMARY, PARAMS, args)
 
 
 if __name__ == '__main__':
+    import sys
     sys.exit(main())

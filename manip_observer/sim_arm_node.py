@@ -1,13 +1,266 @@
-"""Placeholder for `sim_arm_node` until its issue lands."""
+"""
+The simulated arm: eq. (1) integrated under the latest effort command, potentiometer output.
 
-import sys
+Time runs on the node's ROS clock. Physics steps lie on a fixed grid t_k = t_origin + k / f_p
+(``physics_rate`` f_p), samples on every m-th step (m = f_p / ``publish_rate``), so the stamps
+form an exact 150 Hz grid. On each timer tick at clock time T every sample due by T is
+integrated to and published, stamped with its sample time. An effort command received at time
+t holds (zero-order) from the first physics step starting at or after t; before the first
+command the arm is held by gravity compensation g(q).
+"""
+
+from collections import Counter, deque
+import math
+from typing import Optional
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from .config import per_joint_or_default
+from .controller import limit_effort
+from .model import per_joint
+from .plant import Plant
+from .ros_common import (declare, joint_state, load_arm_from_params, log_final, now_ns,
+                         ns_to_stamp, ParamError, ParamSpec, QOS_DEPTH, run_node,
+                         SHARED_PARAMS)
+from .sensor import Potentiometer
+
+PROG = 'sim_arm_node'
+SUMMARY = """\
+Simulated arm (node sim_arm): integrates the arm's dynamics (RK4, fixed step) under the latest
+effort command from effort_controller/commands (std_msgs/Float64MultiArray, joints order) and
+publishes joint_states (noisy potentiometer positions, stamped with the sample time) and
+joint_states_true (noise-free position, velocity and applied effort, same stamp)."""
+
+PARAMS = SHARED_PARAMS + (
+    ParamSpec('publish_rate', Parameter.Type.DOUBLE,
+              'Hz, potentiometer sampling rate of joint_states', 150.0, low=1.0, high=10000.0),
+    ParamSpec('physics_rate', Parameter.Type.DOUBLE,
+              'Hz, integration rate; an integer multiple of publish_rate', 1500.0,
+              low=1.0, high=1.0e6),
+    ParamSpec('noise_stddev_deg', Parameter.Type.DOUBLE,
+              'degrees, sigma of the zero-mean Gaussian position noise', 0.0818,
+              low=0.0, high=90.0),
+    ParamSpec('quantization_bits', Parameter.Type.INTEGER,
+              'A/D bits over the URDF joint range, applied after the noise; 0 = none', 0,
+              low=0, high=32),
+    ParamSpec('seed', Parameter.Type.INTEGER, 'random seed of the noise', 0,
+              low=0, high=2**31 - 1),
+    ParamSpec('initial_position', Parameter.Type.DOUBLE_ARRAY,
+              'rad per joint (or one for all), the state at start',
+              default_doc='0 per joint, clipped into the URDF limits'),
+    ParamSpec('initial_velocity', Parameter.Type.DOUBLE_ARRAY,
+              'rad/s per joint (or one for all), the state at start', default_doc='0'),
+)
+
+#: the PUMA values of the package's parameter file (ignored on another arm)
+PUMA_INITIAL = (0.0, 0.0)
 
 
-def main(argv=None) -> int:
-    """Say that this executable is not there yet and exit 2."""
-    sys.stderr.write('sim_arm_node: not implemented yet in this version of manip_observer\n')
-    return 2
+class TimingStats:
+    """Achieved publish period (wall time between ticks that published) and its jitter."""
+
+    def __init__(self, nominal: float):
+        """
+        Start empty.
+
+        :param nominal: the nominal period (s)
+        """
+        self.nominal = nominal
+        self.ticks = 0
+        self.samples = 0
+        self.late_ticks = 0     # ticks that had to publish more than one sample
+        self._last: Optional[int] = None
+        self._n = 0
+        self._mean = 0.0
+        self._m2 = 0.0
+        self.max_dev = 0.0      # s, largest |period - nominal|
+        self.max_latency = 0.0  # s, largest (publish time - sample stamp)
+        self._lat_sum = 0.0
+
+    def record(self, tick_ns: int, stamp_ns: int, published: int) -> None:
+        """
+        Record one timer tick.
+
+        :param tick_ns: the clock time of the tick (ns)
+        :param stamp_ns: the stamp of the last sample it published (ns)
+        :param published: how many samples it published
+        """
+        self.ticks += 1
+        self.samples += published
+        self.late_ticks += published > 1
+        latency = (tick_ns - stamp_ns) * 1e-9
+        self._lat_sum += latency
+        self.max_latency = max(self.max_latency, latency)
+        if self._last is not None:
+            period = (tick_ns - self._last) * 1e-9
+            self._n += 1
+            delta = period - self._mean
+            self._mean += delta / self._n
+            self._m2 += delta * (period - self._mean)
+            self.max_dev = max(self.max_dev, abs(period - self.nominal))
+        self._last = tick_ns
+
+    def summary(self) -> dict:
+        """Return the statistics: periods in s (mean, std = jitter, max deviation)."""
+        return {
+            'ticks': self.ticks, 'samples': self.samples, 'late_ticks': self.late_ticks,
+            'nominal_period': self.nominal,
+            'mean_period': self._mean if self._n else float('nan'),
+            'jitter_std': math.sqrt(self._m2 / self._n) if self._n else float('nan'),
+            'max_period_deviation': self.max_dev,
+            'mean_latency': self._lat_sum / self.ticks if self.ticks else float('nan'),
+            'max_latency': self.max_latency,
+        }
+
+
+class SimArmNode(Node):
+    """The simulated arm, its potentiometers, and the zero-order-held effort input."""
+
+    def __init__(self, **kwargs):
+        """
+        Create the node from its parameters.
+
+        :param kwargs: passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``)
+        :raises ModelError: on an unusable URDF or joint list
+        :raises ParamError: on a bad parameter value
+        """
+        super().__init__('sim_arm', **kwargs)
+        self.arm = load_arm_from_params(self)
+        arm = self.arm
+        n = arm.nv
+        spec = {s.name: s for s in PARAMS}
+        publish_rate = declare(self, spec['publish_rate'])
+        physics_rate = declare(self, spec['physics_rate'])
+        ratio = physics_rate / publish_rate
+        self.steps_per_sample = int(round(ratio))
+        if self.steps_per_sample < 1 or abs(ratio - self.steps_per_sample) > 1e-9:
+            raise ParamError(f'parameter physics_rate: {physics_rate:g} Hz is not an integer '
+                             f'multiple of publish_rate {publish_rate:g} Hz')
+        self.publish_rate = publish_rate
+        self.physics_rate = physics_rate
+        noise = declare(self, spec['noise_stddev_deg'])
+        bits = declare(self, spec['quantization_bits'])
+        seed = declare(self, spec['seed'])
+        q0_default = np.clip(np.zeros(n), arm.lower_limit, arm.upper_limit)
+        q0 = declare(self, spec['initial_position'], q0_default.tolist())
+        v0 = declare(self, spec['initial_velocity'], [0.0] * n)
+        q0 = per_joint_or_default(q0, n, PUMA_INITIAL)
+        q0 = q0_default if q0 is None else per_joint(q0, arm.joint_names, 'initial_position')
+        v0 = per_joint(per_joint_or_default(v0, n, PUMA_INITIAL), arm.joint_names,
+                       'initial_velocity', default=0.0)
+        low = high = None
+        if bits:
+            low, high = arm.lower_limit, arm.upper_limit
+            if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))
+                    and np.all(high > low)):
+                raise ParamError('parameter quantization_bits: needs finite URDF joint limits '
+                                 'as the potentiometer range')
+        self.sensor = Potentiometer(n, noise, seed=seed, bits=bits, low=low, high=high)
+        self.plant = Plant(arm, q0, v0, physics_rate)
+
+        self.rejected: Counter = Counter()
+        self._commands: deque = deque()   # (receipt ns, tau) not yet applied
+        self._tau: Optional[np.ndarray] = None  # the command in force, None before the first
+        self.applied = arm.gravity(self.plant.q)  # N m, over the last step
+        self._step = 0                     # physics steps done
+        self._sample = 0                   # samples published (sample i is step i*m)
+
+        self.pub_meas = self.create_publisher(JointState, 'joint_states', QOS_DEPTH)
+        self.pub_true = self.create_publisher(JointState, 'joint_states_true', QOS_DEPTH)
+        self.sub_cmd = self.create_subscription(
+            Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
+        timer_period = 1.0 / publish_rate  # seconds
+        self.timing = TimingStats(timer_period)
+        self._origin_ns = now_ns(self)  # the physics grid starts with the timer
+        self.timer = self.create_timer(timer_period, self._on_tick)
+        self.get_logger().info(
+            f'{arm.source}: joints {", ".join(arm.joint_names)}; physics {physics_rate:g} Hz, '
+            f'joint_states {publish_rate:g} Hz, noise {noise:g} deg, q0 {q0.tolist()}')
+
+    # -- time grid -----------------------------------------------------------------------------
+    def step_time_ns(self, k: int) -> int:
+        """Return the clock time (ns) at which physics step ``k`` starts."""
+        return self._origin_ns + int(round(k * 1e9 / self.physics_rate))
+
+    def sample_time_ns(self, i: int) -> int:
+        """Return the clock time (ns) of sample ``i`` (1 is the first one published)."""
+        return self.step_time_ns(i * self.steps_per_sample)
+
+    # -- callbacks -----------------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        t = now_ns(self)
+        tau = np.asarray(msg.data, dtype=float)
+        n = self.arm.nv
+        if tau.size != n:
+            self._reject('effort_length', f'effort command with {tau.size} values for {n} '
+                         'joints ignored; the previous command holds')
+            return
+        if not np.all(np.isfinite(tau)):
+            self._reject('effort_non_finite', 'effort command with non-finite values ignored; '
+                         'the previous command holds')
+            return
+        self._commands.append((t, limit_effort(tau, self.arm.effort_limit)))
+
+    def _reject(self, reason: str, message: str) -> None:
+        self.rejected[reason] += 1
+        self.get_logger().warn(f'{message} ({sum(self.rejected.values())} rejected so far)',
+                               throttle_duration_sec=1.0)
+
+    def _on_tick(self) -> None:
+        now = now_ns(self)
+        published = 0
+        while self.sample_time_ns(self._sample + 1) <= now:
+            self._sample += 1
+            self._integrate_to(self._sample * self.steps_per_sample)
+            self._publish(self.sample_time_ns(self._sample))
+            published += 1
+        if published:
+            self.timing.record(now, self.sample_time_ns(self._sample), published)
+
+    def _integrate_to(self, k_end: int) -> None:
+        plant = self.plant
+        while self._step < k_end:
+            t_k = self.step_time_ns(self._step)
+            while self._commands and self._commands[0][0] <= t_k:
+                self._tau = self._commands.popleft()[1]
+            tau = self._tau if self._tau is not None else self.arm.gravity(plant.q)
+            plant.step(tau)
+            self.applied = tau
+            self._step += 1
+
+    def _publish(self, stamp_ns: int) -> None:
+        stamp = ns_to_stamp(stamp_ns)
+        names = self.arm.joint_names
+        q = self.plant.q
+        self.pub_meas.publish(joint_state(names, stamp, self.sensor.measure(q)))
+        self.pub_true.publish(joint_state(names, stamp, q, self.plant.v, self.applied))
+
+    # -- reporting -----------------------------------------------------------------------------
+    def timing_stats(self) -> dict:
+        """Return the achieved publish period and jitter (see :class:`TimingStats`)."""
+        return self.timing.summary()
+
+    def destroy_node(self):
+        """Log the timing statistics and the rejected commands, then destroy the node."""
+        s = self.timing_stats()
+        if s['ticks']:
+            log_final(
+                self, f'published {s["samples"]} samples; period {s["mean_period"] * 1e3:.3f} ms '
+                f'(nominal {s["nominal_period"] * 1e3:.3f}), jitter {s["jitter_std"] * 1e3:.3f} '
+                f'ms std, {s["max_period_deviation"] * 1e3:.3f} ms max; {s["late_ticks"]} late '
+                f'ticks; rejected commands {dict(self.rejected) or 0}')
+        return super().destroy_node()
+
+
+def main(args=None) -> int:
+    """Run the sim_arm node; ``args`` is the command line without the program name."""
+    return run_node(PROG, SimArmNode, SUMMARY, PARAMS, args)
 
 
 if __name__ == '__main__':
+    import sys
     sys.exit(main())

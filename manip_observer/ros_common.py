@@ -1,0 +1,286 @@
+"""
+ROS-side helpers shared by the nodes: parameters, the arm model, JointState and time.
+
+The math lives in the rest of the package and never imports rclpy; this module is the thin
+layer between it and ROS: typed parameters with descriptors (and the ``--help`` text made from
+the same table), the :class:`~manip_observer.model.ArmModel` built from the shared parameters,
+stamps as float seconds, and the common ``main()`` of every node.
+"""
+
+from dataclasses import dataclass
+import sys
+from typing import Any, Callable, List, Optional, Sequence
+
+from builtin_interfaces.msg import Time
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, ParameterException
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+from .cli import BadInput, EXIT_BAD_INPUT, EXIT_OK, run
+from .config import ConfigError, load_arm
+from .model import ArmModel, ModelError
+
+#: depth of every publisher and subscription (the ros2/examples default)
+QOS_DEPTH = 10
+
+_TYPE_NAMES = {
+    Parameter.Type.BOOL: 'bool',
+    Parameter.Type.INTEGER: 'integer',
+    Parameter.Type.DOUBLE: 'double',
+    Parameter.Type.STRING: 'string',
+    Parameter.Type.DOUBLE_ARRAY: 'double[]',
+    Parameter.Type.STRING_ARRAY: 'string[]',
+    Parameter.Type.INTEGER_ARRAY: 'integer[]',
+}
+
+
+class ParamError(ValueError):
+    """A parameter value the node cannot start with; the message is one line."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """
+    One node parameter: its type, default, description and range.
+
+    ``default`` None (or an empty list) leaves the parameter unset unless it is given; the
+    node then works out the value (``default_doc`` says how, for ``--help``).
+    """
+
+    name: str
+    ptype: Parameter.Type
+    description: str
+    default: Any = None
+    read_only: bool = True
+    low: Optional[float] = None    # inclusive range of a scalar, enforced by rclpy
+    high: Optional[float] = None
+    default_doc: str = ''
+
+    def descriptor(self) -> ParameterDescriptor:
+        """Return the ParameterDescriptor declared for this parameter."""
+        desc = ParameterDescriptor(description=self.description, read_only=self.read_only)
+        if self.low is not None and self.high is not None:
+            if self.ptype == Parameter.Type.DOUBLE:
+                desc.floating_point_range = [FloatingPointRange(
+                    from_value=float(self.low), to_value=float(self.high), step=0.0)]
+            elif self.ptype == Parameter.Type.INTEGER:
+                desc.integer_range = [IntegerRange(
+                    from_value=int(self.low), to_value=int(self.high), step=1)]
+        return desc
+
+    def help_line(self) -> str:
+        """Return this parameter's line of the ``--help`` text."""
+        default = self.default_doc or repr(self.default)
+        rng = ''
+        if self.low is not None and self.high is not None:
+            rng = f', range [{self.low:g}, {self.high:g}]'
+        mode = 'read-only' if self.read_only else 'tunable'
+        return (f'  {self.name} ({_TYPE_NAMES.get(self.ptype, self.ptype.name)}, {mode}{rng}; '
+                f'default {default})\n      {self.description}')
+
+
+#: the parameters every node shares (the ``/**`` section of the parameter file)
+SHARED_PARAMS = (
+    ParamSpec('joints', Parameter.Type.STRING_ARRAY,
+              'the estimated joints, in the order of every vector and effort command; '
+              'URDF joints outside the list are locked at neutral',
+              default_doc='every movable joint of the URDF, in URDF order'),
+    ParamSpec('urdf_path', Parameter.Type.STRING,
+              "the arm's URDF file; '' for the shipped PUMA-560 links 2-3", default=''),
+    ParamSpec('rotor_inertia', Parameter.Type.DOUBLE_ARRAY,
+              'kg m^2 per joint (or one for all), reflected rotor inertia added to H',
+              default_doc='[4.71, 0.83] on the shipped PUMA URDF, 0 on any other'),
+)
+
+
+def declare(node: Node, spec: ParamSpec, default: Any = None) -> Any:
+    """
+    Declare one parameter with its descriptor and return its value (None when unset).
+
+    :param node: the node
+    :param spec: the parameter
+    :param default: overrides ``spec.default`` (e.g. a default worked out from the arm)
+    :raises ParamError: on a value of the wrong type or out of range
+    """
+    value = spec.default if default is None else default
+    if isinstance(value, (list, tuple)):
+        value = list(value)
+        if spec.ptype == Parameter.Type.DOUBLE_ARRAY:
+            value = [float(v) for v in value]
+        if not value:
+            value = None  # an empty list would be typed as a byte array
+    elif spec.ptype == Parameter.Type.DOUBLE and value is not None:
+        value = float(value)
+    try:
+        node.declare_parameter(spec.name, spec.ptype if value is None else value,
+                               spec.descriptor())
+        result = node.get_parameter(spec.name).value
+    except ParameterUninitializedException:
+        return None
+    except InvalidParameterTypeException:
+        kind = _TYPE_NAMES.get(spec.ptype, spec.ptype.name)
+        hint = ' (write 1.0, not 1)' if 'double' in kind else ''
+        raise ParamError(f'parameter {spec.name}: expected a {kind} value{hint}') from None
+    except ParameterException as exc:
+        raise ParamError(f'parameter {spec.name}: {_first_line(exc)}') from None
+    if isinstance(result, (list, tuple)) or type(result).__name__ == 'array':
+        result = list(result)
+    return result
+
+
+def load_arm_from_params(node: Node) -> ArmModel:
+    """
+    Declare the shared parameters and build the arm model from them.
+
+    :param node: the node
+    :raises ModelError: on an unusable URDF, joint list or rotor inertia (one line)
+    """
+    joints = declare(node, SHARED_PARAMS[0])
+    urdf_path = declare(node, SHARED_PARAMS[1])
+    rotor_inertia = declare(node, SHARED_PARAMS[2])
+    return load_arm(urdf_path or '', joints or None, rotor_inertia)
+
+
+def ns_to_seconds(nanoseconds: int) -> float:
+    """Return a time in integer nanoseconds as float seconds (the math's time unit)."""
+    return nanoseconds / 1e9
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    """Return a ``builtin_interfaces/Time`` as integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def stamp_to_seconds(stamp: Time) -> float:
+    """Return a ``builtin_interfaces/Time`` as float seconds."""
+    return ns_to_seconds(stamp_to_ns(stamp))
+
+
+def ns_to_stamp(nanoseconds: int) -> Time:
+    """Return integer nanoseconds as a ``builtin_interfaces/Time``."""
+    sec, nanosec = divmod(int(nanoseconds), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def now_ns(node: Node) -> int:
+    """Return the node's ROS clock time in integer nanoseconds."""
+    return node.get_clock().now().nanoseconds
+
+
+def joint_state(names: Sequence[str], stamp: Time, position: Sequence[float] = (),
+                velocity: Sequence[float] = (), effort: Sequence[float] = ()) -> JointState:
+    """
+    Build a JointState message from arrays in ``names`` order.
+
+    :param names: joint names
+    :param stamp: header stamp
+    :param position: rad (or m), empty for none
+    :param velocity: rad/s, empty for none
+    :param effort: N m, empty for none
+    """
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(names)
+    msg.position = [float(x) for x in position]
+    msg.velocity = [float(x) for x in velocity]
+    msg.effort = [float(x) for x in effort]
+    return msg
+
+
+def log_final(node: Node, text: str) -> None:
+    """
+    Log a closing line (e.g. statistics at shutdown) through the node's logger.
+
+    After Ctrl-C rclpy has already shut the context down and ``/rosout`` is gone: the line then
+    goes to stderr in the logger's format instead.
+
+    :param node: the node
+    :param text: the message
+    """
+    if node.context.ok():
+        node.get_logger().info(text)
+    else:
+        sys.stderr.write(f'[INFO] [{node.get_name()}]: {text}\n')
+
+
+def usage(prog: str, summary: str, specs: Sequence[ParamSpec]) -> str:
+    """
+    Return the ``--help`` text of a node: what it does and every parameter.
+
+    :param prog: the executable's name
+    :param summary: what the node does, a few lines
+    :param specs: its parameters, shared ones included
+    """
+    lines = [f'usage: {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE]]', '',
+             summary.strip(), '', 'parameters:']
+    lines += [spec.help_line() for spec in specs]
+    return '\n'.join(lines) + '\n'
+
+
+def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
+             specs: Sequence[ParamSpec], args: Optional[List[str]] = None) -> int:
+    """
+    Run a node the Jazzy way with the package's exit codes (0 ok, 2 bad input, 1 failure).
+
+    ``-h``/``--help`` before ``--ros-args`` prints the usage and returns 0; any other
+    argument outside ``--ros-args`` is bad usage. A bad parameter or URDF gives one line on
+    stderr and exit 2.
+
+    :param prog: the executable's name, the prefix of every message
+    :param node_factory: builds the node (after ``rclpy.init``)
+    :param summary: what the node does, for ``--help``
+    :param specs: its parameters, for ``--help``
+    :param args: the command line without the program name; default ``sys.argv[1:]``
+    """
+    argv = list(sys.argv[1:] if args is None else args)
+
+    def _main(argv: List[str]) -> int:
+        own = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
+        own = [a for a in own if a != '--']
+        if '-h' in own or '--help' in own:
+            sys.stdout.write(usage(prog, summary, specs))
+            return EXIT_OK
+        if own:
+            raise BadInput(f'unrecognized arguments: {" ".join(own)} (see --help)')
+        try:
+            rclpy.init(args=[prog] + argv)
+        except Exception as exc:  # noqa: B902 - rcl raises RCLError on bad --ros-args
+            raise BadInput(f'bad ROS arguments ({_first_line(exc)})') from None
+        node = None
+        try:
+            try:
+                node = node_factory()
+            except (ModelError, ConfigError, ParamError, BadInput):
+                raise
+            except ValueError as exc:
+                raise BadInput(str(exc)) from None
+            except Exception as exc:  # noqa: B902 - e.g. RCLError on an unreadable params file
+                if type(exc).__name__ == 'RCLError':
+                    raise BadInput(_first_line(exc)) from None
+                raise
+            try:
+                rclpy.spin(node)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                pass
+        finally:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+        return EXIT_OK
+
+    return run(prog, _main, argv, bad_input=(ModelError, ConfigError, ParamError))
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+__all__ = ['EXIT_BAD_INPUT', 'QOS_DEPTH', 'ParamError', 'ParamSpec', 'SHARED_PARAMS',
+           'declare', 'load_arm_from_params', 'log_final', 'ns_to_seconds', 'stamp_to_ns',
+           'stamp_to_seconds', 'ns_to_stamp', 'now_ns', 'joint_state', 'usage', 'run_node']
