@@ -19,7 +19,8 @@ from typing import Dict, Optional, Sequence
 import numpy as np
 
 from . import cli
-from .bagio import BagError, BagReader, BagWriter, joint_state, ns_to_sec, stamp_to_ns
+from .bagio import (BagError, BagReader, BagWriter, joint_state, ns_to_sec, stamp_to_ns,
+                    typestore)
 from .config import ConfigError, load_arm, load_params, node_params, per_joint_or_default
 from .model import ModelError
 from .pipeline import EstimationPipeline
@@ -31,12 +32,15 @@ ESTIMATED_TOPIC = '/joint_states_estimated'
 TRUTH_TOPIC = '/joint_states_true'
 #: the PUMA per-joint gains of the package's YAML (they do not apply to another arm)
 PUMA_GAINS = (20.0, 30.0)
+USAGE = ('%(prog)s INPUT_BAG -o OUTPUT_BAG [--estimator NAME] [--gains G...] [--params YAML]\n'
+         '       [--urdf PATH] [--joints J...] [--rotor-inertia I...] [--joint-states-topic T]\n'
+         '       [--effort-topic T] [--report FILE.json]')
 
 
 def build_parser() -> cli.Parser:
     """Return the command-line parser."""
     p = cli.Parser(
-        prog=PROG,
+        prog=PROG, usage=USAGE,
         description='Run a joint-velocity estimator over a recorded rosbag2 bag (sqlite3 or '
                     'mcap) and write a sqlite3 bag with the input topics and '
                     f'{ESTIMATED_TOPIC}. Defaults come from the parameter file (observer '
@@ -184,15 +188,20 @@ def replay(args) -> dict:
         bar = _progress(reader.message_count)
         with BagWriter(out, storage='sqlite3') as writer:
             copy = {}
+            store = typestore()
             for conn in reader.connections:
                 if conn.topic == ESTIMATED_TOPIC:
                     continue
                 key = (conn.topic, conn.msgtype)
-                if key not in copy:
-                    copy[key] = writer.add_topic(
-                        conn.topic, conn.msgtype, msgdef=conn.msgdef.data or None,
-                        rihs01=conn.digest or None,
-                        qos=getattr(conn.ext, 'offered_qos_profiles', ()))
+                if key in copy:
+                    continue
+                if conn.msgtype not in store.types and not (conn.msgdef.data and conn.digest):
+                    copy[key] = None  # a type with no definition anywhere: cannot be copied
+                    continue
+                copy[key] = writer.add_topic(
+                    conn.topic, conn.msgtype, msgdef=conn.msgdef.data or None,
+                    rihs01=conn.digest or None,
+                    qos=getattr(conn.ext, 'offered_qos_profiles', ()))
             est_conn = writer.add_topic(ESTIMATED_TOPIC, JOINT_STATE)
             try:
                 for m in reader.messages():
@@ -202,7 +211,11 @@ def replay(args) -> dict:
                     if m.topic == ESTIMATED_TOPIC:
                         dropped[m.topic] += 1
                         continue
-                    writer.write(copy[(m.topic, m.msgtype)], m.timestamp, m.rawdata)
+                    out_conn = copy[(m.topic, m.msgtype)]
+                    if out_conn is None:
+                        dropped[m.topic] += 1
+                        continue
+                    writer.write(out_conn, m.timestamp, m.rawdata)
                     if m.topic == effort_topic:
                         msg = reader.deserialize(m.rawdata, m.msgtype)
                         pipe.add_effort(ns_to_sec(m.timestamp), msg.data)
@@ -271,7 +284,8 @@ def format_summary(s: dict) -> str:
         f'  restarts:  {_counts(s["restarts"])}',
     ]
     if s['dropped']:
-        lines.append(f'  dropped:   {_counts(s["dropped"])} (replaced by the new estimate)')
+        lines.append(f'  dropped:   {_counts(s["dropped"])} (an input {ESTIMATED_TOPIC} is '
+                     'replaced by the new estimate; a type with no definition is not copied)')
     if 'est_err_rms' in s:
         if s['est_err_rms'] is None:
             lines.append(f'  est_err_rms: no {TRUTH_TOPIC} sample matches an estimate')

@@ -3,13 +3,12 @@
 from pathlib import Path
 import shutil
 
-import numpy as np
-import pytest
-from rosbags.highlevel import AnyReader
-
 from manip_observer.bagio import (BagError, BagReader, BagWriter, deserialize,
                                   float64_multi_array, joint_state, ns_to_sec, serialize,
                                   stamp_to_ns, stamp_to_sec, STORAGES, typestore)
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
 
 T0 = 1_700_000_000_123_456_789  # ns, an epoch-like start
 EXT = {'sqlite3': '.db3', 'mcap': '.mcap'}
