@@ -1,0 +1,105 @@
+"""Every console script keeps the contract: -h, exit 2 on bad usage, a clean stop on SIGINT."""
+
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+import rclpy
+from rclpy.node import Node
+
+BIN = Path(sys.executable).parent
+EXECUTABLES = ['sim_arm_node', 'observer_node', 'controller_node', 'record_bag', 'replay_bag',
+               'run_experiment']
+RUN_TIMEOUT = 60.0  # seconds for a -h or a refused call
+START_TIMEOUT = 30.0  # seconds for a node to appear in the ROS graph
+STOP_TIMEOUT = 15.0  # seconds for a node to exit after SIGINT
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def run(args, cwd=None) -> subprocess.CompletedProcess:
+    """Run an executable to completion, bounded."""
+    return subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True,
+                          timeout=RUN_TIMEOUT, cwd=cwd)
+
+
+@pytest.mark.parametrize('exe', EXECUTABLES)
+def test_help_exits_0(exe):
+    proc = run([exe, '-h'])
+    assert proc.returncode == 0, proc.stderr
+    assert 'usage' in proc.stdout.lower()
+    assert exe in proc.stdout
+
+
+@pytest.mark.parametrize('exe', EXECUTABLES)
+def test_bad_usage_is_one_line_exit_2(exe, tmp_path):
+    proc = run([exe, '--no-such-option'], cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    assert lines[0].startswith(exe), lines[0]
+
+
+@pytest.fixture
+def graph():
+    """Yield a node in a fresh Context to look at the ROS graph with."""
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    node = Node(f'graph_{uuid.uuid4().hex[:8]}', context=context)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def wait_for_node(graph: Node, name: str, ns: str, proc: subprocess.Popen):
+    """Wait until node ``ns/name`` is in the graph; fail if ``proc`` exits or time runs out."""
+    deadline = time.monotonic() + START_TIMEOUT
+    while (name, ns) not in graph.get_node_names_and_namespaces():
+        if proc.poll() is not None:
+            pytest.fail(f'{name} exited early with {proc.returncode}: '
+                        f'{proc.communicate()[1][-2000:]}')
+        if time.monotonic() > deadline:
+            pytest.fail(f'{name} did not appear in the ROS graph within {START_TIMEOUT} s')
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize('exe, node_name, extra', [
+    ('sim_arm_node', 'sim_arm', []),
+    ('observer_node', 'observer', []),
+    ('controller_node', 'controller', []),
+    ('record_bag', 'record_bag', ['-o', '{tmp}/bag', '/joint_states']),
+])
+def test_stops_cleanly_on_sigint(graph, tmp_path, exe, node_name, extra):
+    # a namespace of its own, so that nodes of other tests do not count
+    ns = f'/t{uuid.uuid4().hex[:8]}'
+    args = [a.format(tmp=tmp_path) for a in extra] + ['--ros-args', '-r', f'__ns:={ns}']
+    proc = subprocess.Popen([str(BIN / exe), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        wait_for_node(graph, node_name, ns, proc)
+        proc.send_signal(signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f'{exe} did not stop within {STOP_TIMEOUT} s of SIGINT')
+        assert proc.returncode == 0, err[-2000:]
+        assert 'Traceback' not in err
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+    try:
+        os.killpg(proc.pid, 0)
+        pytest.fail(f'{exe} left processes in its group')
+    except ProcessLookupError:
+        pass
+    if exe == 'record_bag':
+        assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
