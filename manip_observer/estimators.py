@@ -63,7 +63,7 @@ class VelocityEstimator(ABC):
             return self.default_gains()
         k = per_joint(gains, self.model.joint_names, f'{self.name} gains')
         if np.any(k <= 0.0):
-            raise ModelError(f'{self.name} gains: must be > 0, got {list(k)}')
+            raise ModelError(f'{self.name} gains: must be > 0, got {k.tolist()}')
         self._check_stability(k, period)
         return k
 
