@@ -1,0 +1,140 @@
+"""scripts/launch.sh as a process: the live loop runs, is recorded, summarised, and stopped."""
+
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import uuid
+
+import pytest
+
+from manip_observer.bagio import BagReader
+from manip_observer.launch_summary import summarize
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / 'scripts' / 'launch.sh'
+LAUNCH_TIMEOUT = 90.0  # seconds: a 6 s run, start-up and the orderly stop, with a wide margin
+GOAL = (1.0, 1.5)  # rad: goal_position of config/manip_observer.yaml
+
+# Bounds from runs of `launch.sh --duration 6` on the 2-core development machine (3 runs):
+# tracking RMS 0.12-0.30 deg (shoulder), 0.14-0.23 deg (elbow); estimation RMS 0.029-0.030 and
+# 0.046-0.055 rad/s. The bounds are about twice the worst run, to leave room for scheduling
+# jitter on a loaded machine; an arm that does not follow, or an estimate that does not track
+# the truth, is off by far more (e.g. 0.5 rad/s without the effort input).
+TRACKING_RMS_MAX_DEG = 0.6
+ESTIMATION_RMS_MAX = (0.07, 0.11)  # rad/s per joint
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def processes_marked(mark: str) -> list:
+    """Return the PIDs whose environment holds ``MANIP_OBSERVER_LAUNCH_ID=<mark>``."""
+    needle = f'MANIP_OBSERVER_LAUNCH_ID={mark}'.encode()
+    found = []
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if needle in (entry / 'environ').read_bytes().split(b'\0'):
+                found.append(int(entry.name))
+        except OSError:  # gone meanwhile, or not ours to read
+            pass
+    return found
+
+
+def launch(*args, mark: str, timeout: float = LAUNCH_TIMEOUT):
+    """Run launch.sh in a session of its own; kill its group on time-out. Return the result."""
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
+    proc = subprocess.Popen(['bash', str(LAUNCH), *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+        return proc.returncode, out, err
+    except subprocess.TimeoutExpired:
+        pytest.fail(f'launch.sh did not finish within {timeout} s')
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+        for pid in processes_marked(mark):  # the nodes run in sessions of their own
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def test_launch_runs_records_and_summarises(tmp_path):
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    rc, out, err = launch('--duration', '6', '--record', str(bag), mark=mark)
+    left = processes_marked(mark)
+    assert rc == 0, err[-3000:]
+    assert left == [], f'processes left running: {left}'
+    assert (bag / 'metadata.yaml').is_file()
+
+    summary = summarize(bag)
+    topics = summary['topics']
+    assert set(topics) == {'/joint_states', '/joint_states_true', '/joint_states_estimated',
+                           '/effort_controller/commands', '/desired_joint_states'}
+    assert 135.0 <= topics['/joint_states']['rate_hz'] <= 165.0
+    assert 135.0 <= topics['/joint_states_true']['rate_hz'] <= 165.0
+    assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
+    assert 235.0 <= topics['/effort_controller/commands']['rate_hz'] <= 265.0
+    assert 235.0 <= topics['/desired_joint_states']['rate_hz'] <= 265.0
+    # 6 s minus start-up: at least 4 s of measurements
+    assert topics['/joint_states']['count'] >= 4 * 150
+
+    # the desired trajectory moved (so the errors below are those of a moving arm)
+    with BagReader(bag) as reader:
+        q_d = [reader.deserialize(m.rawdata, m.msgtype).position
+               for m in reader.messages(['/desired_joint_states'])]
+    # from the arm's initial (measured, noisy: sigma 0.0014 rad) position, q = 0
+    assert all(abs(q_d[0][j]) < 0.01 for j in range(2))
+    assert all(max(q[j] for q in q_d) >= 0.5 * GOAL[j] for j in range(2))
+
+    assert summary['joints'] == ['shoulder', 'elbow']
+    tracking, estimation = summary['tracking'], summary['estimation']
+    assert tracking['samples'] >= 500 and estimation['matched'] >= 500
+    for j in range(2):
+        assert math.isfinite(tracking['pos_err_rms_deg'][j])
+        assert tracking['pos_err_rms_deg'][j] < TRACKING_RMS_MAX_DEG, tracking
+        assert math.isfinite(estimation['est_err_rms'][j])
+        assert estimation['est_err_rms'][j] < ESTIMATION_RMS_MAX[j], estimation
+
+    # the printed summary is that of the bag
+    assert f'Summary of {bag}' in out
+    assert 'tracking error RMS' in out and 'estimation error RMS' in out
+    shown = next(line for line in out.splitlines() if 'tracking error RMS' in line)
+    assert f'{tracking["pos_err_rms_deg"][0]:.4f}' in shown
+
+
+def test_a_node_that_dies_early_fails_the_run(tmp_path):
+    params = tmp_path / 'bad.yaml'
+    text = (ROOT / 'config' / 'manip_observer.yaml').read_text()
+    assert 'gains: [20.0, 30.0]' in text
+    params.write_text(text.replace('gains: [20.0, 30.0]', 'gains: [-20.0, 30.0]'))
+    mark = uuid.uuid4().hex
+    rc, out, err = launch('--duration', '6', '--record', str(tmp_path / 'bag'), '--params',
+                          str(params), mark=mark)
+    assert rc == 1, err[-3000:]
+    assert 'observer_node died early' in err
+    assert processes_marked(mark) == []
+
+
+@pytest.mark.parametrize('args', [
+    ['--bogus'], ['--duration'], ['--duration', 'soon'], ['--params', '/no/such/file.yaml'],
+])
+def test_bad_usage_exits_2(tmp_path, args):
+    rc, out, err = launch('--record', str(tmp_path / 'bag'), *args, mark=uuid.uuid4().hex,
+                          timeout=30.0)
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_existing_bag_is_refused(tmp_path):
+    rc, out, err = launch('--record', str(tmp_path), mark=uuid.uuid4().hex, timeout=30.0)
+    assert rc == 2
+    assert 'already exists' in err
