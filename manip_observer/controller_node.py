@@ -183,7 +183,8 @@ class ControllerNode(Node):
         t_ns = now_ns(self)
         qd, qd_dot, qd_ddot = self.trajectory.sample(ns_to_seconds(t_ns))
         try:
-            tau, ff = self.controller.compute(self.q, self.v, qd, qd_dot, qd_ddot)
+            with np.errstate(over='ignore', invalid='ignore'):  # a non-finite tau is refused
+                tau, ff = self.controller.compute(self.q, self.v, qd, qd_dot, qd_ddot)
         except NonFiniteEffort as exc:
             self.rejected['non_finite_effort'] += 1
             self.get_logger().error(f'{exc}: not sent ({self.rejected["non_finite_effort"]} '

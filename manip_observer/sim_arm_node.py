@@ -168,6 +168,7 @@ class SimArmNode(Node):
         self.applied = arm.gravity(self.plant.q)  # N m, over the last step
         self._step = 0                     # physics steps done
         self._sample = 0                   # samples published (sample i is step i*m)
+        self.last_command = None           # (receipt ns, first step it was applied to)
 
         self.pub_meas = self.create_publisher(JointState, 'joint_states', QOS_DEPTH)
         self.pub_true = self.create_publisher(JointState, 'joint_states_true', QOS_DEPTH)
@@ -226,7 +227,8 @@ class SimArmNode(Node):
         while self._step < k_end:
             t_k = self.step_time_ns(self._step)
             while self._commands and self._commands[0][0] <= t_k:
-                self._tau = self._commands.popleft()[1]
+                t_cmd, self._tau = self._commands.popleft()
+                self.last_command = (t_cmd, self._step)
             tau = self._tau if self._tau is not None else self.arm.gravity(plant.q)
             plant.step(tau)
             self.applied = tau

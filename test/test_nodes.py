@@ -1,0 +1,404 @@
+"""The three nodes: each alone against scripted inputs, then together in one executor."""
+
+from pathlib import Path
+import subprocess
+import sys
+
+from manip_observer.controller import ComputedTorqueController
+from manip_observer.controller_node import ControllerNode
+from manip_observer.observer_node import ObserverNode
+from manip_observer.pipeline import EstimationPipeline
+from manip_observer.plant import Plant
+from manip_observer.ros_common import joint_state, ns_to_stamp, ParamError, stamp_to_ns
+from manip_observer.ros_common import stamp_to_seconds
+from manip_observer.sim_arm_node import SimArmNode
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from ros_helpers import Harness
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+pytestmark = pytest.mark.timeout(60)
+
+ROOT = Path(__file__).resolve().parent.parent
+UR5 = next(Path(sys.prefix).glob('lib/python3*/site-packages/cmeel.prefix/share/'
+                                 'example-robot-data/robots/ur_description/urdf/ur5_robot.urdf'),
+           None)
+
+
+@pytest.fixture
+def ros():
+    harness = Harness()
+    try:
+        yield harness
+    finally:
+        harness.close()
+
+
+def params(**values):
+    """Return parameter overrides from keyword arguments."""
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+def finite(msgs, field):
+    return all(np.all(np.isfinite(getattr(m, field))) for m in msgs)
+
+
+# -- sim_arm -----------------------------------------------------------------------------------
+def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
+    q0 = [0.3, -0.2]
+    sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        noise_stddev_deg=0.0, initial_position=q0)))
+    meas = ros.collect(JointState, 'joint_states')
+    true = ros.collect(JointState, 'joint_states_true')
+    cmd = ros.publisher(Float64MultiArray, 'effort_controller/commands')
+    assert ros.spin_until(lambda: len(true) >= 20, 5.0)
+    # held by gravity compensation before the first command: at rest, effort g(q0)
+    held = list(true)
+    g0 = sim.arm.gravity(np.array(q0))
+    for m in held:
+        np.testing.assert_allclose(m.position, q0, atol=1e-12)
+        np.testing.assert_allclose(m.velocity, 0.0, atol=1e-12)
+        np.testing.assert_allclose(m.effort, g0, atol=1e-12)
+    n_held = len(true)
+    cmd.publish(Float64MultiArray(data=[0.0, 0.0]))
+    assert ros.spin_until(lambda: len(true) >= n_held + 60, 5.0)
+    assert ros.spin_until(lambda: len(meas) >= len(true), 1.0)
+
+    # the command applies from the first physics step starting at or after its receipt
+    t_cmd, k_cmd = sim.last_command
+    assert sim.step_time_ns(k_cmd - 1) < t_cmd <= sim.step_time_ns(k_cmd)
+    # every later sample equals the Plant from rest, stepped (K - k_cmd) times under zero effort
+    plant = Plant(sim.arm, np.array(q0), physics_rate=1500.0)
+    steps = {sim.sample_time_ns(i): i * sim.steps_per_sample for i in range(1, 2000)}
+    moving = [m for m in true if steps[stamp_to_ns(m.header.stamp)] > k_cmd]
+    assert len(moving) >= 50
+    for m in moving:
+        while plant.steps < steps[stamp_to_ns(m.header.stamp)] - k_cmd:
+            plant.step(np.zeros(2))
+        np.testing.assert_allclose(m.position, plant.q, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(m.velocity, plant.v, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(m.effort, 0.0, atol=0)
+    # it falls: the first step's acceleration is pin.aba's under zero effort, q goes down
+    qdd = sim.arm.psi(np.array(q0), np.zeros(2), np.zeros(2))
+    assert np.all(qdd < 0) and np.all(np.array(moving[-1].position) < np.array(q0))
+
+    # joint_states: the same stamps, noise-free positions here, velocity and effort empty
+    by_stamp = {stamp_to_ns(m.header.stamp): m for m in true}
+    for m in meas:
+        assert m.name == ['shoulder', 'elbow'] and not m.velocity and not m.effort
+        np.testing.assert_array_equal(m.position, by_stamp[stamp_to_ns(m.header.stamp)].position)
+    # 150 Hz stamps exactly (to the nanosecond rounding), achieved period close to it
+    stamps = np.array([stamp_to_ns(m.header.stamp) for m in meas])
+    assert np.all(np.abs(np.diff(stamps) - 1e9 / 150.0) <= 1.0)
+    stats = sim.timing_stats()
+    assert stats['samples'] == len(meas)
+    assert abs(stats['mean_period'] - 1 / 150.0) < 0.1 / 150.0, stats
+    print('sim_arm alone:', stats)
+
+
+def test_sim_arm_rejects_bad_commands_and_keeps_the_last_one(ros):
+    sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        noise_stddev_deg=0.0, initial_position=[0.0, 0.0])))
+    true = ros.collect(JointState, 'joint_states_true')
+    cmd = ros.publisher(Float64MultiArray, 'effort_controller/commands')
+    good = sim.arm.gravity(np.zeros(2)) + [0.0, 1.0]
+    cmd.publish(Float64MultiArray(data=good.tolist()))
+    assert ros.spin_until(lambda: sim.last_command is not None, 5.0)
+    cmd.publish(Float64MultiArray(data=[1.0]))
+    cmd.publish(Float64MultiArray(data=[float('nan'), 0.0]))
+    cmd.publish(Float64MultiArray(data=[0.0, float('inf')]))
+    assert ros.spin_until(lambda: sum(sim.rejected.values()) == 3, 5.0)
+    n = len(true)
+    assert ros.spin_until(lambda: len(true) >= n + 5, 2.0)
+    assert sim.rejected == {'effort_length': 1, 'effort_non_finite': 2}
+    np.testing.assert_array_equal(true[-1].effort, good)
+    assert finite(true, 'position') and finite(true, 'velocity') and finite(true, 'effort')
+
+
+def test_sim_arm_refuses_rates_that_are_not_multiples(ros):
+    with pytest.raises(ParamError, match='physics_rate'):
+        SimArmNode(context=ros.context, parameter_overrides=params(physics_rate=1000.0))
+
+
+# -- observer ----------------------------------------------------------------------------------
+def drive_observer(ros, node, script, timeout=5.0):
+    """
+    Play ``script`` to the observer in lockstep, each message handled before the next.
+
+    :param script: ('effort', values) and ('js', names, positions) items; a joint state is
+        stamped with the tester's clock when it is sent
+    :returns: the estimates received and the joint states sent (stamp, names, positions)
+    """
+    out = ros.collect(JointState, 'joint_states_estimated')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    pub_cmd = ros.publisher(Float64MultiArray, 'effort_controller/commands')
+    sent = []
+    for item in script:
+        handled = sum(node.pipeline.rejected.values()) + node.pipeline.effort_accepted + \
+            node.published
+        if item[0] == 'effort':
+            pub_cmd.publish(Float64MultiArray(data=list(item[1])))
+        else:
+            stamp = ros.tester.get_clock().now().to_msg()
+            pub_js.publish(joint_state(item[1], stamp, item[2]))
+            sent.append((stamp, item[1], item[2]))
+
+        def done():
+            return sum(node.pipeline.rejected.values()) + node.pipeline.effort_accepted + \
+                node.published > handled
+        assert ros.spin_until(done, timeout), f'the observer did not handle {item}'
+    assert ros.spin_until(lambda: len(out) >= node.published, 2.0)
+    return out, sent
+
+
+def replay_reference(node, script, sent, estimator, gains=None):
+    """Feed an EstimationPipeline the same calls the node made (effort at its receipt times)."""
+    ref = EstimationPipeline(node.arm, estimator, gains, max_gap=0.05)
+    effort_times = iter(node.effort_times)
+    js = iter(sent)
+    estimates = []
+    for item in script:
+        if item[0] == 'effort':
+            values = np.asarray(item[1], dtype=float)
+            if values.size == node.arm.nv and np.all(np.isfinite(values)):
+                assert ref.add_effort(next(effort_times), values)
+            else:
+                assert not ref.add_effort(0.0, values)
+        else:
+            stamp, names, positions = next(js)
+            est = ref.add_joint_state(stamp_to_seconds(stamp), names, positions)
+            if est is not None:
+                estimates.append(est)
+    return ref, estimates
+
+
+def puma_script(n_samples=40):
+    """Shuffled names with an extra joint, efforts between samples, and bad messages."""
+    names = ['elbow', 'gripper', 'shoulder']
+    script = []
+    for i in range(n_samples):
+        t = i / 150.0
+        shoulder, elbow = 0.2 * np.sin(2.0 * t), -0.1 + 0.3 * t
+        script.append(('effort', [40.0 + 5.0 * np.cos(t), 10.0 - i * 0.1]))
+        script.append(('js', names, [elbow, 0.04, shoulder]))
+        if i == 10:
+            script += [('js', names, [float('nan'), 0.0, 0.1]),        # non-finite
+                       ('js', ['elbow', 'gripper'], [0.1, 0.0]),        # shoulder missing
+                       ('js', names, [0.1, 0.2]),                       # 3 names, 2 positions
+                       ('effort', [1.0, 2.0, 3.0]),                     # wrong length
+                       ('effort', [float('nan'), 1.0])]                 # non-finite effort
+    return script
+
+
+@pytest.mark.parametrize('estimator', ['observer', 'filtered_diff'])
+def test_observer_node_equals_the_pipeline_fed_the_same_messages(ros, estimator):
+    node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        estimator=estimator)))
+    script = puma_script()
+    out, sent = drive_observer(ros, node, script)
+    ref, expected = replay_reference(node, script, sent, estimator)
+    assert len(out) == len(expected) == 40
+    for msg, est in zip(out, expected):
+        assert msg.name == ['shoulder', 'elbow']
+        assert stamp_to_seconds(msg.header.stamp) == est.t
+        np.testing.assert_array_equal(msg.position, est.q)
+        np.testing.assert_array_equal(msg.velocity, est.v)
+    assert finite(out, 'velocity') and finite(out, 'position')
+    assert np.any(np.abs([m.velocity for m in out]) > 0.05)  # the estimates are not trivial
+    assert node.pipeline.rejected == ref.rejected == {
+        'non_finite': 1, 'missing_joint': 1, 'length_mismatch': 1, 'effort_length': 1,
+        'effort_non_finite': 1}
+    # the stamps are the measurements' stamps
+    assert [m.header.stamp for m in out] == [s[0] for s in sent if not np.isnan(s[2][0])
+                                             and len(s[1]) == 3 and len(s[2]) == 3]
+
+
+def test_observer_node_gains_callback_refuses_bad_gains(ros):
+    node = ros.add(ObserverNode(context=ros.context))
+    assert list(node.get_parameter('gains').value) == [20.0, 30.0]
+    for bad in ([1.0, 2.0, 3.0], [-1.0, 30.0], [400.0, 30.0]):
+        result = node.set_parameters([Parameter('gains', value=bad)])[0]
+        assert not result.successful and result.reason, bad
+        assert list(node.get_parameter('gains').value) == [20.0, 30.0]
+        np.testing.assert_array_equal(node.pipeline.estimator.gains, [20.0, 30.0])
+    assert 'unstable' in node.set_parameters([Parameter('gains', value=[400.0])])[0].reason
+    result = node.set_parameters([Parameter('gains', value=[10.0, 15.0])])[0]
+    assert result.successful
+    np.testing.assert_array_equal(node.pipeline.estimator.gains, [10.0, 15.0])
+    ro = node.set_parameters([Parameter('estimator', value='filtered_diff')])[0]
+    assert not ro.successful and node.pipeline.estimator.name == 'observer'
+
+
+@pytest.mark.skipif(UR5 is None, reason='example-robot-data is not installed')
+def test_observer_node_on_the_ur5(ros):
+    # the PUMA values of the package's parameter file do not apply to the UR5: ignored
+    node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        urdf_path=str(UR5), rotor_inertia=[4.71, 0.83], gains=[20.0, 30.0])))
+    joints = node.arm.joint_names
+    assert len(joints) == 6 and list(node.get_parameter('gains').value) == [20.0] * 6
+    rng = np.random.default_rng(1)
+    names = list(reversed(joints)) + ['finger_joint']
+    q = np.array([0.1, -1.0, 1.2, -0.5, 0.3, 0.0])
+    script = []
+    for i in range(30):
+        q = q + 0.004 * np.arange(1, 7) + 1e-4 * rng.standard_normal(6)
+        script.append(('effort', (node.arm.gravity(q) + 0.5).tolist()))
+        script.append(('js', names, list(reversed(q.tolist())) + [0.0]))
+    out, sent = drive_observer(ros, node, script)
+    ref, expected = replay_reference(node, script, sent, 'observer')
+    assert len(out) == len(expected) == 30
+    for msg, est in zip(out, expected):
+        assert msg.name == joints
+        np.testing.assert_array_equal(msg.velocity, est.v)
+    assert finite(out, 'velocity') and not node.pipeline.rejected
+
+
+# -- controller --------------------------------------------------------------------------------
+def test_controller_node_commands_eq6_limited_in_joint_order(ros):
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        move_start=0.1, move_duration=0.5)))
+    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+    desired = ros.collect(JointState, 'desired_joint_states')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    q = np.array([0.2, -0.3])
+    v = np.array([0.5, -0.4])
+    stamp = ros.tester.get_clock().now().to_msg()
+    # shuffled order, an extra joint
+    pub_js.publish(joint_state(['gripper', 'elbow', 'shoulder'], stamp, [0.0, q[1], q[0]]))
+    assert ros.spin_until(lambda: node.q is not None, 5.0)
+    assert not cmds  # nothing before the first estimate
+    pub_est.publish(joint_state(['elbow', 'shoulder'], stamp, q[::-1], v[::-1]))
+    assert ros.spin_until(lambda: len(desired) >= 60, 5.0)
+    assert ros.spin_until(lambda: len(cmds) >= len(desired), 1.0)
+    np.testing.assert_array_equal(node.trajectory.q_start, q)  # from the measured position
+    np.testing.assert_array_equal(node.trajectory.q_goal, [1.0, 1.5])
+    reference = ComputedTorqueController(node.arm, [100.0, 500.0], [55.0, 48.0])
+    limit = node.arm.effort_limit
+    saturated = 0
+    for cmd, des in zip(cmds, desired):
+        t = stamp_to_seconds(des.header.stamp)
+        qd, qd_dot, qd_ddot = node.trajectory.sample(t)
+        tau, ff = reference.compute(q, v, qd, qd_dot, qd_ddot)
+        np.testing.assert_array_equal(cmd.data, tau)
+        np.testing.assert_array_equal(des.position, qd)
+        np.testing.assert_array_equal(des.velocity, qd_dot)
+        np.testing.assert_array_equal(des.effort, ff)
+        assert des.name == ['shoulder', 'elbow']
+        assert np.all(np.abs(cmd.data) <= limit)
+        saturated += np.any(np.abs(cmd.data) == limit)
+    # q held at 0.2 while q_d goes to 1.5 on the elbow: K_p (1.8) saturates it by the end
+    assert saturated > 0
+    stamps = [stamp_to_seconds(d.header.stamp) for d in desired]
+    assert 0.8 * 0.004 < np.mean(np.diff(stamps)) < 1.2 * 0.004
+
+
+def test_controller_node_rejects_bad_inputs_and_never_sends_non_finite(ros):
+    node = ros.add(ControllerNode(context=ros.context))
+    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    names = ['shoulder', 'elbow']
+    clock = ros.tester.get_clock()
+    pub_js.publish(joint_state(names, clock.now().to_msg(), [0.0, float('nan')]))
+    pub_js.publish(joint_state(['shoulder'], clock.now().to_msg(), [0.0]))
+    assert ros.spin_until(lambda: sum(node.rejected.values()) == 2, 5.0)
+    assert node.q is None
+    pub_js.publish(joint_state(names, clock.now().to_msg(), [0.0, 0.0]))
+    # finite but absurd: K_d v overflows to infinity, the command must not go out
+    pub_est.publish(joint_state(names, clock.now().to_msg(), [0.0, 0.0], [1e308, 0.0]))
+    assert ros.spin_until(lambda: node.rejected['non_finite_effort'] >= 3, 5.0)
+    assert not cmds
+    pub_est.publish(joint_state(names, clock.now().to_msg(), [0.0, 0.0], [float('nan'), 0.0]))
+    assert ros.spin_until(lambda: node.rejected['estimate_non_finite'] == 1, 5.0)
+    pub_est.publish(joint_state(names, clock.now().to_msg(), [0.0, 0.0], [0.0, 0.0]))
+    assert ros.spin_until(lambda: len(cmds) >= 5, 5.0)
+    assert finite(cmds, 'data')
+    assert dict(node.rejected, non_finite_effort=0) == {
+        'joint_states_non_finite': 1, 'joint_states_missing_joint': 1,
+        'estimate_non_finite': 1, 'non_finite_effort': 0}
+
+
+def test_controller_node_gain_callback(ros):
+    node = ros.add(ControllerNode(context=ros.context))
+    for name, bad in (('kp', [-1.0, 500.0]), ('kp', [1.0, 2.0, 3.0]), ('kd', [-5.0]),
+                      ('kp', [float('nan'), 1.0])):
+        result = node.set_parameters([Parameter(name, value=bad)])[0]
+        assert not result.successful and result.reason, (name, bad)
+    np.testing.assert_array_equal(node.controller.kp, [100.0, 500.0])
+    np.testing.assert_array_equal(node.controller.kd, [55.0, 48.0])
+    assert list(node.get_parameter('kp').value) == [100.0, 500.0]
+    assert node.set_parameters([Parameter('kd', value=[30.0])])[0].successful
+    np.testing.assert_array_equal(node.controller.kd, [30.0, 30.0])
+    np.testing.assert_array_equal(node.controller.kp, [100.0, 500.0])
+    assert not node.set_parameters([Parameter('control_rate', value=100.0)])[0].successful
+
+
+# -- executables -------------------------------------------------------------------------------
+@pytest.mark.parametrize('exe', ['sim_arm_node', 'observer_node', 'controller_node'])
+def test_executable_help_and_bad_input(exe):
+    module = f'manip_observer.{exe}'
+    res = subprocess.run([sys.executable, '-m', module, '--help'], capture_output=True,
+                         text=True, timeout=30, cwd=ROOT)
+    assert res.returncode == 0 and 'urdf_path' in res.stdout and 'joints' in res.stdout
+    res = subprocess.run([sys.executable, '-m', module, '--ros-args', '-p',
+                          'urdf_path:=/no/such.urdf'], capture_output=True, text=True,
+                         timeout=30, cwd=ROOT)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines() == [f'{exe}: /no/such.urdf: URDF file not found']
+
+
+# -- the three together ------------------------------------------------------------------------
+def test_three_nodes_track_the_trajectory(ros):
+    yaml = str(ROOT / 'config' / 'manip_observer.yaml')
+    from_file = ['--ros-args', '--params-file', yaml]
+    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file))
+    obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file))
+    ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
+        '-p', 'move_start:=0.3', '-p', 'move_duration:=3.0']))
+    true = ros.collect(JointState, 'joint_states_true')
+    est = ros.collect(JointState, 'joint_states_estimated')
+    desired = ros.collect(JointState, 'desired_joint_states')
+    assert ros.spin_until(lambda: ctl.trajectory is not None, 10.0)
+    end = ctl.trajectory.t_end + 0.2
+    assert ros.spin_until(
+        lambda: true and stamp_to_seconds(true[-1].header.stamp) > end, 8.0)
+    assert ros.spin_until(lambda: len(est) >= len(true) - 2, 1.0)
+    by_stamp = {stamp_to_ns(m.header.stamp): m for m in true}
+    t0 = ctl.trajectory.t0
+    pairs = [(by_stamp[stamp_to_ns(e.header.stamp)], e) for e in est
+             if stamp_to_ns(e.header.stamp) in by_stamp
+             and stamp_to_seconds(e.header.stamp) >= t0]
+    assert len(pairs) > 0.9 * 150 * 3.2
+    t = np.array([stamp_to_seconds(m.header.stamp) for m, _ in pairs])
+    q = np.array([m.position for m, _ in pairs])
+    v = np.array([m.velocity for m, _ in pairs])
+    v_hat = np.array([e.velocity for _, e in pairs])
+    q_d = np.array([ctl.trajectory.sample(ti)[0] for ti in t])
+    est_rms = np.sqrt(np.mean((v_hat - v) ** 2, axis=0))
+    pos_rms_deg = np.degrees(np.sqrt(np.mean((q - q_d) ** 2, axis=0)))
+    pos_max_deg = np.degrees(np.max(np.abs(q - q_d), axis=0))
+    final_deg = np.degrees(np.abs(q[-1] - [1.0, 1.5]))
+    stats = sim.timing_stats()
+    ctl_period = np.diff([stamp_to_seconds(d.header.stamp) for d in desired])
+    print(f'controller period mean {np.mean(ctl_period) * 1e3:.3f} ms, max '
+          f'{np.max(ctl_period) * 1e3:.3f} ms')
+    print(f'3 nodes: est_err_rms {est_rms} rad/s, pos_err_rms {pos_rms_deg} deg, max '
+          f'{pos_max_deg} deg, final {final_deg} deg; peak speed {np.max(np.abs(v), axis=0)}; '
+          f'timing {stats}; rejected {obs.pipeline.rejected} {ctl.rejected} {sim.rejected}')
+    assert not obs.pipeline.rejected and not ctl.rejected and not sim.rejected
+    # measured over 11 runs on 2 shared cores: est_err_rms 0.029 / 0.045 rad/s (0.054 at most,
+    # in a run with a stall), pos_err_rms 0.12-0.24 / 0.17-0.59 deg, max error 0.2-0.4 /
+    # 0.3-3.4 deg (a process stall of ~0.1 s at a bad moment), final 0.05-0.2 / <0.3 deg
+    assert np.all(est_rms < 0.06), est_rms
+    assert np.all(pos_rms_deg < 0.75), pos_rms_deg
+    assert np.all(pos_max_deg < 4.0), pos_max_deg
+    assert np.all(final_deg < 0.5), final_deg
+    assert abs(stats['mean_period'] - 1 / 150.0) < 0.1 / 150.0, stats
+
+
+def test_stamp_conversions_round_trip():
+    for ns in (0, 1, 999_999_999, 1_797_278_975_858_397_264):
+        assert stamp_to_ns(ns_to_stamp(ns)) == ns
