@@ -193,7 +193,8 @@ echo "$PROG: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RA
      "${DURATION} s, params $PARAMS, bag $BAG" >&2
 ROS_ARGS=(--ros-args --params-file "$PARAMS")
 OBSERVER_ARGS=("${ROS_ARGS[@]}")
-if [ -n "$ESTIMATOR" ]; then OBSERVER_ARGS+=(-p "estimator:=$ESTIMATOR"); fi
+# Node-qualified: a plain -p is a /** override, which the file's observer: section outranks.
+if [ -n "$ESTIMATOR" ]; then OBSERVER_ARGS+=(-p "observer:estimator:=$ESTIMATOR"); fi
 
 start record_bag "$BIN/record_bag" -o "$BAG" "${TOPICS[@]}" "${ROS_ARGS[@]}"
 start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"

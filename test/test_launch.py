@@ -110,16 +110,23 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert f'{tracking["pos_err_rms_deg"][0]:.4f}' in shown
 
 
-def test_a_node_that_dies_early_fails_the_run(tmp_path):
-    params = tmp_path / 'bad.yaml'
-    text = (ROOT / 'config' / 'manip_observer.yaml').read_text()
-    assert 'gains: [20.0, 30.0]' in text
-    params.write_text(text.replace('gains: [20.0, 30.0]', 'gains: [-20.0, 30.0]'))
+@pytest.mark.parametrize('case', ['bad_gains', 'unknown_estimator'])
+def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
+    if case == 'bad_gains':
+        params = tmp_path / 'bad.yaml'
+        text = (ROOT / 'config' / 'manip_observer.yaml').read_text()
+        assert 'gains: [20.0, 30.0]' in text
+        params.write_text(text.replace('gains: [20.0, 30.0]', 'gains: [-20.0, 30.0]'))
+        extra = ['--params', str(params)]
+    else:  # also shows that --estimator reaches the observer over the file's observer: entry
+        extra = ['--estimator', 'no_such_estimator']
     mark = uuid.uuid4().hex
-    rc, out, err = launch('--duration', '6', '--record', str(tmp_path / 'bag'), '--params',
-                          str(params), mark=mark)
+    rc, out, err = launch('--duration', '6', '--record', str(tmp_path / 'bag'), *extra,
+                          mark=mark)
     assert rc == 1, err[-3000:]
     assert 'observer_node died early' in err
+    if case == 'unknown_estimator':
+        assert 'no_such_estimator' in err
     assert processes_marked(mark) == []
 
 
