@@ -7,6 +7,7 @@ the same table), the :class:`~manip_observer.model.ArmModel` built from the shar
 stamps as float seconds, and the common ``main()`` of every node.
 """
 
+import array
 from dataclasses import dataclass
 import sys
 from typing import Any, Callable, List, Optional, Sequence
@@ -128,7 +129,7 @@ def declare(node: Node, spec: ParamSpec, default: Any = None) -> Any:
         raise ParamError(f'parameter {spec.name}: expected a {kind} value{hint}') from None
     except ParameterException as exc:
         raise ParamError(f'parameter {spec.name}: {_first_line(exc)}') from None
-    if isinstance(result, (list, tuple)) or type(result).__name__ == 'array':
+    if isinstance(result, (list, tuple, array.array)):
         result = list(result)
     return result
 
