@@ -16,8 +16,8 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from manip_observer.bagio import BagError, BagReader, stamp_to_ns
-from manip_observer.cli import BadInput, Parser, run
+from .bagio import BagError, BagReader, stamp_to_ns
+from .cli import BadInput, Parser, run
 
 PROG = 'launch_summary'
 TRUE_TOPIC = '/joint_states_true'

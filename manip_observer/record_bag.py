@@ -15,7 +15,7 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence
 
-from manip_observer.cli import BadInput, EXIT_FAILURE, EXIT_OK, Parser, run
+from .cli import BadInput, EXIT_FAILURE, EXIT_OK, Parser, run
 
 PROG = 'record_bag'
 STORAGES = ('sqlite3', 'mcap')
@@ -79,7 +79,7 @@ class BagSink:
         :param storage: ``'sqlite3'`` or ``'mcap'``
         :raises manip_observer.bagio.BagError: when the bag cannot be created
         """
-        from manip_observer.bagio import BagWriter
+        from .bagio import BagWriter
 
         self.path = path
         self.writer = BagWriter(path, storage=storage).open()
@@ -114,7 +114,7 @@ class BagSink:
 
         :raises KeyError: when no message definition of ``msgtype`` can be found
         """
-        from manip_observer.bagio import BagError, typestore
+        from .bagio import BagError, typestore
 
         msgdef = rihs01 = None
         if msgtype not in typestore().types:
@@ -282,7 +282,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     node = None
     sink = None
     try:
-        from manip_observer.bagio import BagError
+        from .bagio import BagError
         try:
             sink = BagSink(bag, args.storage)
         except BagError as exc:  # the message names the bag and the problem

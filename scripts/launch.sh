@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# shellcheck source-path=SCRIPTDIR
 # Run the paper's experiment live: the simulated arm, the observer, the controller and the
 # recorder, for the whole move plus settling; then stop them all and print the tracking and
 # estimation summary read back from the recorded bag. Sets up .venv on first use.
@@ -59,7 +60,9 @@ done
 if [ -n "$DURATION" ] && ! [[ "$DURATION" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)$ ]]; then
   bad_usage "--duration $DURATION: not a number of seconds"
 fi
-[ -f "$PARAMS" ] && [ -r "$PARAMS" ] || bad_usage "--params $PARAMS: no such readable file"
+if ! [ -f "$PARAMS" ] || ! [ -r "$PARAMS" ]; then
+  bad_usage "--params $PARAMS: no such readable file"
+fi
 if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
   bad_usage "--estimator $ESTIMATOR: not an estimator name"
 fi
@@ -174,6 +177,7 @@ stop() {
   done
 }
 
+# shellcheck disable=SC2317  # cleanup and on_signal run from the traps below
 cleanup() {
   [ "$CLEANED" = 0 ] || return 0
   CLEANED=1
@@ -182,6 +186,7 @@ cleanup() {
   if [ "${#all[@]}" -gt 0 ]; then stop "$NODE_STOP_WAIT" "${all[@]}"; fi
 }
 
+# shellcheck disable=SC2317
 on_signal() {
   STOP_REQUESTED=1
 }

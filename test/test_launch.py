@@ -7,10 +7,9 @@ import signal
 import subprocess
 import uuid
 
-import pytest
-
 from manip_observer.bagio import BagReader
 from manip_observer.launch_summary import summarize
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / 'scripts' / 'launch.sh'

@@ -9,14 +9,13 @@ import threading
 import time
 import uuid
 
+from manip_observer.bagio import BagReader
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
-
-from manip_observer.bagio import BagReader
 
 BIN = Path(sys.executable).parent
 STOP_TIMEOUT = 20.0  # seconds for record_bag to close its bag after a signal
