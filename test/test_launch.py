@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 import signal
 import subprocess
+import time
 import uuid
 
 from manip_observer.bagio import BagReader
@@ -144,3 +145,38 @@ def test_existing_bag_is_refused(tmp_path):
     rc, out, err = launch('--record', str(tmp_path), mark=uuid.uuid4().hex, timeout=30.0)
     assert rc == 2
     assert 'already exists' in err
+
+
+def test_ctrl_c_stops_everything_and_still_summarises(tmp_path):
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
+    proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        # the recorder has its bag open (in a partial folder beside BAG) and is recording
+        deadline = time.monotonic() + 30.0
+        while not list(tmp_path.glob('.bag.partial-*/bag/*.db3')):
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            assert time.monotonic() < deadline, 'record_bag did not open its bag within 30 s'
+            time.sleep(0.05)
+        time.sleep(1.0)  # seconds of recording, so that the summary has messages to show
+        proc.send_signal(signal.SIGINT)  # what Ctrl-C sends the script
+        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+        left = processes_marked(mark)
+        for pid in left:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    assert proc.returncode == 0, err[-3000:]
+    assert 'interrupted' in err
+    assert left == []
+    assert (bag / 'metadata.yaml').is_file()
+    assert summarize(bag)['topics']['/joint_states']['count'] > 0
+    assert f'Summary of {bag}' in out
