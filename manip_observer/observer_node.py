@@ -7,9 +7,8 @@ commands hold from their receipt time on the node's ROS clock; joint states are 
 ``header.stamp``. Joints are matched by name: any order, extra joints ignored.
 """
 
-from collections import Counter, deque
+from collections import deque
 
-import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -76,7 +75,6 @@ class ObserverNode(Node):
             # make the parameter say what is used (e.g. the PUMA's values on another arm)
             self.set_parameters([Parameter('gains', Parameter.Type.DOUBLE_ARRAY, effective)])
         self.published = 0
-        self.dropped: Counter = Counter()   # estimates not published, by reason
 
         self.pub = self.create_publisher(JointState, 'joint_states_estimated', QOS_DEPTH)
         self.sub_js = self.create_subscription(
@@ -123,13 +121,6 @@ class ObserverNode(Node):
             return
         if est.restart:
             self.get_logger().info(f'estimator restarted ({est.restart}) at {est.t:.6f} s')
-        if not np.all(np.isfinite(est.v)):
-            # a finite but absurd effort can still overflow the model: start again, send nothing
-            self.dropped['non_finite_estimate'] += 1
-            self.pipeline.estimator.reset()
-            self.get_logger().error('non-finite velocity estimate not published; estimator '
-                                    'restarted', throttle_duration_sec=1.0)
-            return
         self.pub.publish(joint_state(self.arm.joint_names, msg.header.stamp, est.q, est.v))
         self.published += 1
 
@@ -142,7 +133,7 @@ class ObserverNode(Node):
     def destroy_node(self):
         """Log what was estimated and rejected, then destroy the node."""
         log_final(self, f'published {self.published} estimates; rejected '
-                  f'{dict(self.pipeline.rejected) or 0}; dropped {dict(self.dropped) or 0}')
+                  f'{dict(self.pipeline.rejected) or 0}')
         return super().destroy_node()
 
 

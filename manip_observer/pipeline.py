@@ -45,13 +45,14 @@ class EstimationPipeline:
         self.validator = JointStateValidator(model.joint_names, max_gap)
         self.effort = HeldEffort(model.nv)
         self.effort_rejected: Counter = Counter()
+        self.estimate_rejected: Counter = Counter()
         self.effort_accepted = 0
         self.last_rejection = ''
 
     @property
     def rejected(self) -> Counter:
-        """Return rejections by reason, joint states and effort commands together."""
-        return self.validator.rejected + self.effort_rejected
+        """Return rejections by reason: joint states, effort commands and estimates together."""
+        return self.validator.rejected + self.effort_rejected + self.estimate_rejected
 
     def add_effort(self, t: float, values: Sequence[float]) -> bool:
         """
@@ -93,8 +94,8 @@ class EstimationPipeline:
         :param stamp: sample time (s)
         :param names: the message's joint names (any order; extra joints ignored)
         :param positions: the message's positions (rad)
-        :returns: the estimate, or None when the sample was rejected (``last_rejection`` says
-            why; the counter by reason is :attr:`rejected`)
+        :returns: the estimate, or None when the sample was rejected or its estimate was not
+            finite (``last_rejection`` says why; the counter by reason is :attr:`rejected`)
         """
         verdict = self.validator.check(stamp, names, positions)
         if not verdict.ok:
@@ -107,4 +108,11 @@ class EstimationPipeline:
         if est.initialised and est.needs_effort:
             tau = self._applied_effort(est.t_prev, stamp)
         v = est.update(stamp, verdict.q, tau)
+        if not np.all(np.isfinite(v)):
+            # a finite but absurd effort can still overflow the model: never hand out a NaN;
+            # the estimator starts again from the next sample
+            est.reset()
+            self.estimate_rejected['non_finite_estimate'] += 1
+            self.last_rejection = 'non_finite_estimate (estimator restarted)'
+            return None
         return Estimate(stamp, verdict.q, v, verdict.restart)

@@ -131,3 +131,17 @@ def test_pipeline_restarts_after_a_gap(arm):
     est = pipe.add_joint_state(1.0, NAMES, [0.5, 0.0])
     assert est.restart == 'gap'
     np.testing.assert_array_equal(est.v, [0.0, 0.0])
+
+
+def test_pipeline_never_returns_a_non_finite_estimate(arm):
+    pipe = EstimationPipeline(arm, 'observer')
+    pipe.add_joint_state(0.0, NAMES, [0.0, 0.0])
+    pipe.add_effort(0.0, [1e308, 1e308])         # finite, but overflows the model
+    outs = [pipe.add_joint_state(0.01 * k, NAMES, [0.0, 0.0]) for k in range(1, 4)]
+    assert outs[0] is not None and np.all(np.isfinite(outs[0].v))   # huge, still finite
+    assert outs[1] is None                        # then it overflows: not handed out
+    assert pipe.rejected == {'non_finite_estimate': 1}
+    assert outs[2] is not None and np.all(outs[2].v == 0.0)         # started again
+    pipe.add_effort(0.035, [10.0, 1.0])
+    est = pipe.add_joint_state(0.04, NAMES, [0.0, 0.0])
+    assert est is not None and np.all(np.isfinite(est.v))
