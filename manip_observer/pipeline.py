@@ -14,7 +14,7 @@ import numpy as np
 from .effort import HeldEffort
 from .estimators import make_estimator, VelocityEstimator
 from .model import ArmModel
-from .validation import JointStateValidator
+from .validation import check_effort, JointStateValidator
 
 
 @dataclass
@@ -63,17 +63,12 @@ class EstimationPipeline:
         :returns: whether it was accepted (rejections counted as ``effort_length`` or
             ``effort_non_finite``)
         """
-        tau = np.asarray(values, dtype=float).ravel()
-        if tau.size != self.model.nv:
-            self.effort_rejected['effort_length'] += 1
-            self.last_rejection = (f'effort command with {tau.size} values for '
-                                   f'{self.model.nv} joints')
+        verdict = check_effort(values, self.model.nv)
+        if not verdict.ok:
+            self.effort_rejected[verdict.reason] += 1
+            self.last_rejection = verdict.detail
             return False
-        if not np.all(np.isfinite(tau)):
-            self.effort_rejected['effort_non_finite'] += 1
-            self.last_rejection = 'effort command with non-finite values'
-            return False
-        self.effort.add(t, tau)
+        self.effort.add(t, verdict.q)
         self.effort_accepted += 1
         return True
 

@@ -27,6 +27,7 @@ from .ros_common import (declare, joint_state, load_arm_from_params, log_final, 
                          ns_to_stamp, ParamError, ParamSpec, QOS_DEPTH, run_node,
                          SHARED_PARAMS)
 from .sensor import Potentiometer
+from .validation import check_effort
 
 PROG = 'sim_arm_node'
 SUMMARY = """\
@@ -194,16 +195,11 @@ class SimArmNode(Node):
     # -- callbacks -----------------------------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
         t = now_ns(self)
-        tau = np.asarray(msg.data, dtype=float)
-        n = self.arm.nv
-        if tau.size != n:
-            self._reject('effort_length', f'effort command with {tau.size} values for {n} '
-                         'joints ignored; the previous command holds')
+        verdict = check_effort(msg.data, self.arm.nv)
+        if not verdict.ok:
+            self._reject(verdict.reason, f'{verdict.detail} ignored; the previous command holds')
             return
-        if not np.all(np.isfinite(tau)):
-            self._reject('effort_non_finite', 'effort command with non-finite values ignored; '
-                         'the previous command holds')
-            return
+        tau = verdict.q
         self._commands.append((t, limit_effort(tau, self.arm.effort_limit)))
 
     def _reject(self, reason: str, message: str) -> None:

@@ -32,6 +32,24 @@ class Verdict:
         return self.q is not None
 
 
+def check_effort(values: Sequence[float], n: int) -> Verdict:
+    """
+    Validate one effort command: ``n`` finite values.
+
+    :param values: N m per joint, in model order
+    :param n: the joint count
+    :returns: a :class:`Verdict` whose ``q`` holds the effort when accepted; otherwise
+        ``reason`` is ``effort_length`` or ``effort_non_finite``
+    """
+    tau = np.asarray(values, dtype=float).ravel()
+    if tau.size != n:
+        return Verdict(reason='effort_length',
+                       detail=f'effort command with {tau.size} values for {n} joints')
+    if not np.all(np.isfinite(tau)):
+        return Verdict(reason='effort_non_finite', detail='effort command with non-finite values')
+    return Verdict(q=tau)
+
+
 class JointStateValidator:
     """
     Check joint-state samples against the model's joints, by name.
