@@ -16,6 +16,13 @@ from .paths import default_params, default_urdf
 
 #: PUMA-560 links 2-3 defaults that only apply to the shipped URDF
 PUMA_ROTOR_INERTIA = {'shoulder': 4.71, 'elbow': 0.83}  # kg m^2, im1 and im2
+#: the PUMA's per-joint lists of the package's parameter file; on another arm they are ignored
+#: (see :func:`per_joint_or_default`)
+PUMA_GAINS = (20.0, 30.0)      # 1/s, K of the observer and a of the filter
+PUMA_KP = (100.0, 500.0)       # N m/rad
+PUMA_KD = (55.0, 48.0)         # N m s/rad
+PUMA_GOAL = (1.0, 1.5)         # rad
+PUMA_INITIAL = (0.0, 0.0)      # rad, rad/s
 
 
 class ConfigError(ValueError):

@@ -19,7 +19,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .config import is_shipped_urdf, per_joint_or_default
+from .config import is_shipped_urdf, per_joint_or_default, PUMA_GOAL, PUMA_KD, PUMA_KP
 from .controller import ComputedTorqueController, NonFiniteEffort
 from .model import per_joint
 from .ros_common import (declare, joint_state, load_arm_from_params, log_final, now_ns,
@@ -57,10 +57,6 @@ PARAMS = SHARED_PARAMS + (
               low=1e-3, high=3600.0),
 )
 
-#: the PUMA values of the package's parameter file (ignored on another arm)
-PUMA_KP = (100.0, 500.0)
-PUMA_KD = (55.0, 48.0)
-PUMA_GOAL = (1.0, 1.5)
 #: s; a measurement older than the last one by more than this is taken as a restart
 MAX_BACKWARD = 1.0
 

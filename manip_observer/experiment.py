@@ -21,7 +21,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from . import cli
-from .config import ConfigError, load_arm, load_params, node_params, per_joint_or_default
+from .config import (ConfigError, load_arm, load_params, node_params, per_joint_or_default,
+                     PUMA_GAINS, PUMA_KD, PUMA_KP)
 from .controller import ComputedTorqueController, NonFiniteEffort
 from .model import ArmModel, ModelError, per_joint
 from .pipeline import EstimationPipeline
@@ -159,10 +160,10 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     plant = Plant(plant_arm, q0, v0, setup.physics_rate)
     sensor = Potentiometer(n, setup.noise_stddev_deg, seed, setup.quantization_bits,
                            plant_arm.lower_limit, plant_arm.upper_limit)
-    gains = per_joint_or_default(setup.gains, n, (20.0, 30.0))
+    gains = per_joint_or_default(setup.gains, n, PUMA_GAINS)
     pipe = EstimationPipeline(arm, estimator, gains, setup.max_gap)
-    kp = per_joint_or_default(setup.kp, n, (100.0, 500.0)) or [100.0]
-    kd = per_joint_or_default(setup.kd, n, (55.0, 48.0)) or [20.0]
+    kp = per_joint_or_default(setup.kp, n, PUMA_KP) or [100.0]
+    kd = per_joint_or_default(setup.kd, n, PUMA_KD) or [20.0]
     ctrl = ComputedTorqueController(arm, kp, kd)
     goal = per_joint(setup.goal_position, names, 'goal_position')
 

@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .config import per_joint_or_default
+from .config import per_joint_or_default, PUMA_GAINS
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
 from .model import ModelError
 from .pipeline import EstimationPipeline
@@ -42,9 +42,6 @@ PARAMS = SHARED_PARAMS + (
               's: a longer gap between samples, or a longer backward jump, restarts the '
               'estimator', 0.05, low=1e-4, high=3600.0),
 )
-
-#: the PUMA gains of the package's parameter file (ignored on another arm)
-PUMA_GAINS = (20.0, 30.0)
 
 
 class ObserverNode(Node):

@@ -21,7 +21,8 @@ import numpy as np
 from . import cli
 from .bagio import (BagError, BagReader, BagWriter, joint_state, ns_to_sec, stamp_to_ns,
                     typestore)
-from .config import ConfigError, load_arm, load_params, node_params, per_joint_or_default
+from .config import (ConfigError, load_arm, load_params, node_params, per_joint_or_default,
+                     PUMA_GAINS)
 from .model import ModelError
 from .pipeline import EstimationPipeline
 
@@ -30,8 +31,6 @@ JOINT_STATE = 'sensor_msgs/msg/JointState'
 EFFORT = 'std_msgs/msg/Float64MultiArray'
 ESTIMATED_TOPIC = '/joint_states_estimated'
 TRUTH_TOPIC = '/joint_states_true'
-#: the PUMA per-joint gains of the package's YAML (they do not apply to another arm)
-PUMA_GAINS = (20.0, 30.0)
 USAGE = ('%(prog)s INPUT_BAG -o OUTPUT_BAG [--estimator NAME] [--gains G...] [--params YAML]\n'
          '       [--urdf PATH] [--joints J...] [--rotor-inertia I...] [--joint-states-topic T]\n'
          '       [--effort-topic T] [--report FILE.json]')

@@ -19,7 +19,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .config import per_joint_or_default
+from .config import per_joint_or_default, PUMA_INITIAL
 from .controller import limit_effort
 from .model import per_joint
 from .plant import Plant
@@ -56,9 +56,6 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('initial_velocity', Parameter.Type.DOUBLE_ARRAY,
               'rad/s per joint (or one for all), the state at start', default_doc='0'),
 )
-
-#: the PUMA values of the package's parameter file (ignored on another arm)
-PUMA_INITIAL = (0.0, 0.0)
 
 
 class TimingStats:
