@@ -7,12 +7,15 @@
     #   Not set here: default every movable joint of the URDF, in URDF order.
     urdf_path: ''                # '' = the shipped PUMA-560 links 2-3 URDF
     rotor_inertia: [4.71, 0.83]  # kg m^2, im1 and im2 of the paper (PUMA URDF only)
+    sample_period: 0.0066666666666666671  # s, the sensor's Delta (1/150) gains are checked at
+    position_noise_stddev_deg: 0.0818  # degrees, the sensor's sigma (section V.B)
 
 sim_arm:
   ros__parameters:
     publish_rate: 150.0          # Hz, potentiometer sampling (section V.B)
     physics_rate: 1500.0         # Hz, a common multiple of 150 and 250
-    noise_stddev_deg: 0.0818     # degrees, sigma of the potentiometer noise
+    # noise_stddev_deg: degrees, sigma of the potentiometer noise; unset = follows
+    #   position_noise_stddev_deg above
     quantization_bits: 0         # 0 = none; 12 = the paper's A/D converter
     seed: 0
     initial_position: [0.0, 0.0]   # rad: both links horizontal

@@ -47,7 +47,10 @@ class Setup:
     physics_rate: float = 1500.0        # Hz
     publish_rate: float = 150.0         # Hz, the potentiometer sampling
     control_rate: float = 250.0         # Hz
-    noise_stddev_deg: float = 0.0818    # degrees
+    noise_stddev_deg: float = 0.0818    # degrees, the simulated sensor's sigma
+    position_noise_stddev_deg: float = 0.0818  # degrees, the sigma the estimators assume
+    sample_period: float = 1.0 / 150.0  # s, the Delta the gains are checked at
+    allow_unsafe_gains: bool = False    # run gains the stability check refuses (studies)
     quantization_bits: int = 0
     initial_position: List[float] = field(default_factory=lambda: [0.0, 0.0])   # rad
     initial_velocity: List[float] = field(default_factory=lambda: [0.0, 0.0])   # rad/s
@@ -77,13 +80,19 @@ class Setup:
         for key, value in merged.items():
             if key in known:
                 kwargs[key] = value
+        if 'noise_stddev_deg' not in merged and 'position_noise_stddev_deg' in merged:
+            kwargs['noise_stddev_deg'] = merged['position_noise_stddev_deg']  # it follows
         setup = cls(**kwargs)
         try:
+            setup.noise_stddev_deg = float(setup.noise_stddev_deg)
+            setup.position_noise_stddev_deg = float(setup.position_noise_stddev_deg)
+            setup.sample_period = float(setup.sample_period)
             setup.duration = float(setup.duration)
             setup.seeds = int(setup.seeds)
             setup.quantization_bits = int(setup.quantization_bits)
         except (TypeError, ValueError):
-            raise ConfigError(f'{path or "parameters"}: duration, seeds and quantization_bits '
+            raise ConfigError(f'{path or "parameters"}: duration, seeds, quantization_bits, '
+                              'noise_stddev_deg, position_noise_stddev_deg and sample_period '
                               'must be numbers') from None
         return setup
 
@@ -161,7 +170,8 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     sensor = Potentiometer(n, setup.noise_stddev_deg, seed, setup.quantization_bits,
                            plant_arm.lower_limit, plant_arm.upper_limit)
     gains = per_joint_or_default(setup.gains, n, PUMA_GAINS)
-    pipe = EstimationPipeline(arm, estimator, gains, setup.max_gap)
+    pipe = EstimationPipeline(arm, estimator, gains, setup.max_gap,
+                              unsafe=setup.allow_unsafe_gains, period=setup.sample_period)
     kp = per_joint_or_default(setup.kp, n, PUMA_KP) or [100.0]
     kd = per_joint_or_default(setup.kd, n, PUMA_KD) or [20.0]
     ctrl = ComputedTorqueController(arm, kp, kd)

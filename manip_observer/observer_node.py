@@ -19,8 +19,8 @@ from .config import per_joint_or_default, PUMA_GAINS
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
 from .model import ModelError
 from .pipeline import EstimationPipeline
-from .ros_common import (declare, joint_state, load_arm_from_params, log_final, now_ns,
-                         ns_to_seconds, ParamError, ParamSpec, QOS_DEPTH, run_node,
+from .ros_common import (declare, declare_shared, joint_state, load_arm_from_params, log_final,
+                         now_ns, ns_to_seconds, ParamError, ParamSpec, QOS_DEPTH, run_node,
                          SHARED_PARAMS, stamp_to_seconds)
 
 PROG = 'observer_node'
@@ -35,7 +35,8 @@ PARAMS = SHARED_PARAMS + (
               f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer'),
     ParamSpec('gains', Parameter.Type.DOUBLE_ARRAY,
               '1/s per joint (or one for all): K of the observer, a of filtered_diff; checked '
-              f'for stability at the nominal {NOMINAL_PERIOD * 1e3:.3f} ms sample interval',
+              'for stability at the sample_period (default '
+              f'{NOMINAL_PERIOD * 1e3:.3f} ms)',
               read_only=False, default_doc='[20.0, 30.0] on a two-joint arm, 20 per joint '
               'otherwise'),
     ParamSpec('max_gap', Parameter.Type.DOUBLE,
@@ -62,11 +63,13 @@ class ObserverNode(Node):
         if name not in ESTIMATORS:
             raise ParamError(f'parameter estimator: unknown name {name!r} '
                              f'(known: {", ".join(ESTIMATORS)})')
-        defaults = make_estimator(name, self.arm).default_gains()
+        self.sample_period = declare_shared(self, 'sample_period')  # s
+        defaults = make_estimator(name, self.arm, period=self.sample_period).default_gains()
         gains = declare(self, spec['gains'], defaults.tolist())
         gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
         max_gap = declare(self, spec['max_gap'])
-        self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap)
+        self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap,
+                                           period=self.sample_period)
         effective = self.pipeline.estimator.gains.tolist()
         if gains is None or list(gains) != effective:
             # make the parameter say what is used (e.g. the PUMA's values on another arm)
@@ -91,7 +94,7 @@ class ObserverNode(Node):
         for p in params:
             if p.name == 'gains':
                 try:
-                    self.pipeline.estimator.check_gains(list(p.value or []))
+                    self.pipeline.estimator.check_gains(list(p.value or []), self.sample_period)
                 except ModelError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
@@ -99,7 +102,7 @@ class ObserverNode(Node):
     def _apply_parameters(self, params) -> None:
         for p in params:
             if p.name == 'gains':
-                self.pipeline.estimator.set_gains(list(p.value or []))
+                self.pipeline.estimator.set_gains(list(p.value or []), self.sample_period)
                 self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
 
     # -- messages ------------------------------------------------------------------------------

@@ -7,12 +7,12 @@ commands through :class:`EstimationPipeline`, so the same messages give the same
 
 from collections import Counter
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
 from .effort import HeldEffort
-from .estimators import make_estimator, VelocityEstimator
+from .estimators import make_estimator, NOMINAL_PERIOD, VelocityEstimator
 from .model import ArmModel
 from .validation import check_effort, JointStateValidator
 
@@ -31,7 +31,9 @@ class EstimationPipeline:
     """Validate joint states and effort commands, hold the effort, run the estimator."""
 
     def __init__(self, model: ArmModel, estimator: str = 'observer',
-                 gains: Optional[Sequence[float]] = None, max_gap: float = 0.05):
+                 gains: Optional[Sequence[float]] = None, max_gap: float = 0.05, *,
+                 unsafe: bool = False, period: float = NOMINAL_PERIOD,
+                 options: Optional[Dict[str, Any]] = None):
         """
         Create the pipeline.
 
@@ -39,9 +41,13 @@ class EstimationPipeline:
         :param estimator: an estimator name (see :data:`manip_observer.estimators.ESTIMATORS`)
         :param gains: the estimator's gains, one per joint or one for all
         :param max_gap: seconds; a longer gap or backward jump restarts the estimator
+        :param unsafe: skip the gains' stability check (studies of unstable settings only)
+        :param period: the sample interval the gains are checked at (s)
+        :param options: the estimator's own settings (see ``options`` of its class)
         """
         self.model = model
-        self.estimator: VelocityEstimator = make_estimator(estimator, model, gains)
+        self.estimator: VelocityEstimator = make_estimator(
+            estimator, model, gains, unsafe=unsafe, period=period, **(options or {}))
         self.validator = JointStateValidator(model.joint_names, max_gap)
         self.effort = HeldEffort(model.nv)
         self.effort_rejected: Counter = Counter()

@@ -23,6 +23,7 @@ from .bagio import (BagError, BagReader, BagWriter, joint_state, ns_to_sec, stam
                     typestore)
 from .config import (ConfigError, load_arm, load_params, node_params, per_joint_or_default,
                      PUMA_GAINS)
+from .estimators import NOMINAL_PERIOD
 from .model import ModelError
 from .pipeline import EstimationPipeline
 
@@ -94,14 +95,17 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
     estimator = str(_setting(args.estimator, observer, 'estimator', 'observer'))
     try:
         max_gap = float(observer.get('max_gap', 0.05))
+        period = float(observer.get('sample_period', NOMINAL_PERIOD))  # s
     except (TypeError, ValueError):
-        raise ConfigError(f'max_gap: not a number ({observer.get("max_gap")!r})') from None
+        raise ConfigError('max_gap, sample_period: not numbers '
+                          f'({observer.get("max_gap")!r}, '
+                          f'{observer.get("sample_period")!r})') from None
     arm = load_arm(urdf, joints, rotor)
     if args.gains is not None:
         gains = list(args.gains)
     else:
         gains = per_joint_or_default(observer.get('gains'), arm.nv, PUMA_GAINS)
-    return EstimationPipeline(arm, estimator, gains, max_gap)
+    return EstimationPipeline(arm, estimator, gains, max_gap, period=period)
 
 
 def _check_type(reader: BagReader, topic: str, expected: str) -> bool:

@@ -96,6 +96,13 @@ SHARED_PARAMS = (
     ParamSpec('rotor_inertia', Parameter.Type.DOUBLE_ARRAY,
               'kg m^2 per joint (or one for all), reflected rotor inertia added to H',
               default_doc='[4.71, 0.83] on the shipped PUMA URDF, 0 on any other'),
+    ParamSpec('sample_period', Parameter.Type.DOUBLE,
+              "s, the sensor's sample interval Delta that estimator gains are checked against",
+              1.0 / 150.0, low=1e-6, high=10.0, default_doc='1/150 (150 Hz)'),
+    ParamSpec('position_noise_stddev_deg', Parameter.Type.DOUBLE,
+              "degrees, the sensor's position noise sigma (Kalman filters and gain checks use "
+              "it; the sim arm's noise_stddev_deg follows it unless set)", 0.0818,
+              low=0.0, high=90.0),
 )
 
 
@@ -132,6 +139,18 @@ def declare(node: Node, spec: ParamSpec, default: Any = None) -> Any:
     if isinstance(result, (list, tuple, array.array)):
         result = list(result)
     return result
+
+
+def declare_shared(node: Node, name: str) -> Any:
+    """
+    Declare one of :data:`SHARED_PARAMS` by name and return its value.
+
+    :param node: the node
+    :param name: the parameter's name, e.g. ``sample_period``
+    :raises ParamError: on a value of the wrong type or out of range
+    """
+    spec = {s.name: s for s in SHARED_PARAMS}[name]
+    return declare(node, spec)
 
 
 def load_arm_from_params(node: Node) -> ArmModel:
@@ -283,5 +302,6 @@ def _first_line(exc: BaseException) -> str:
 
 
 __all__ = ['EXIT_BAD_INPUT', 'QOS_DEPTH', 'ParamError', 'ParamSpec', 'SHARED_PARAMS',
-           'declare', 'load_arm_from_params', 'log_final', 'ns_to_seconds', 'stamp_to_ns',
-           'stamp_to_seconds', 'ns_to_stamp', 'now_ns', 'joint_state', 'usage', 'run_node']
+           'declare', 'declare_shared', 'load_arm_from_params', 'log_final', 'ns_to_seconds',
+           'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns', 'joint_state', 'usage',
+           'run_node']

@@ -23,8 +23,8 @@ from .config import per_joint_or_default, PUMA_INITIAL
 from .controller import limit_effort
 from .model import per_joint
 from .plant import Plant
-from .ros_common import (declare, joint_state, load_arm_from_params, log_final, now_ns,
-                         ns_to_stamp, ParamError, ParamSpec, QOS_DEPTH, run_node,
+from .ros_common import (declare, declare_shared, joint_state, load_arm_from_params, log_final,
+                         now_ns, ns_to_stamp, ParamError, ParamSpec, QOS_DEPTH, run_node,
                          SHARED_PARAMS)
 from .sensor import Potentiometer
 from .validation import check_effort
@@ -43,8 +43,8 @@ PARAMS = SHARED_PARAMS + (
               'Hz, integration rate; an integer multiple of publish_rate', 1500.0,
               low=1.0, high=1.0e6),
     ParamSpec('noise_stddev_deg', Parameter.Type.DOUBLE,
-              'degrees, sigma of the zero-mean Gaussian position noise', 0.0818,
-              low=0.0, high=90.0),
+              'degrees, sigma of the zero-mean Gaussian position noise',
+              low=0.0, high=90.0, default_doc='position_noise_stddev_deg'),
     ParamSpec('quantization_bits', Parameter.Type.INTEGER,
               'A/D bits over the URDF joint range, applied after the noise; 0 = none', 0,
               low=0, high=32),
@@ -141,6 +141,8 @@ class SimArmNode(Node):
         self.publish_rate = publish_rate
         self.physics_rate = physics_rate
         noise = declare(self, spec['noise_stddev_deg'])
+        if noise is None:
+            noise = declare_shared(self, 'position_noise_stddev_deg')  # degrees
         bits = declare(self, spec['quantization_bits'])
         seed = declare(self, spec['seed'])
         q0_default = np.clip(np.zeros(n), arm.lower_limit, arm.upper_limit)

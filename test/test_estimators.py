@@ -176,3 +176,44 @@ def test_reset_restarts_from_zero(arm):
     est.reset()
     assert not est.initialised
     np.testing.assert_array_equal(est.update(1.0, np.ones(2)), np.zeros(2))
+
+
+@pytest.mark.parametrize('name', ['observer', 'filtered_diff'])
+def test_reset_with_a_start_velocity_starts_there(arm, name):
+    est = make_estimator(name, arm)
+    q = np.array([0.2, 0.5])
+    est.update(0.0, q, arm.gravity(q))
+    est.reset(np.array([0.3, -0.2]))
+    np.testing.assert_array_equal(est.update(1.0, q, arm.gravity(q)), [0.3, -0.2])
+    v = est.update(1.0 + DELTA, q + np.array([0.3, -0.2]) * DELTA, arm.gravity(q))
+    assert np.all(np.abs(v - [0.3, -0.2]) < 0.1)   # it continues from there, no jump to 0
+    with pytest.raises(ModelError, match='finite'):
+        est.reset([np.nan, 0.0])
+
+
+@pytest.mark.parametrize('name', ['observer', 'filtered_diff'])
+def test_noise_gain_closed_form_matches_a_still_arm(arm, name):
+    from manip_observer.estimators.base import measured_noise_gain
+    est = make_estimator(name, arm, [20.0, 60.0])
+    k = np.array([20.0, 60.0])
+    np.testing.assert_allclose(est.noise_gain(DELTA), measured_noise_gain(est, DELTA),
+                               rtol=0.03)
+    if name == 'filtered_diff':
+        np.testing.assert_allclose(est.noise_gain(DELTA), k * np.sqrt(2 / (2 - k * DELTA)))
+
+
+def test_unsafe_skips_only_the_stability_check(arm):
+    with pytest.raises(ModelError, match='unstable'):
+        make_estimator('filtered_diff', arm, [400.0])
+    est = make_estimator('filtered_diff', arm, [400.0], unsafe=True)
+    np.testing.assert_array_equal(est.gains, [400.0, 400.0])
+    with pytest.raises(ModelError, match='> 0'):
+        make_estimator('filtered_diff', arm, [-1.0], unsafe=True)
+    with pytest.raises(ModelError, match='finite'):
+        make_estimator('observer', arm, [np.inf], unsafe=True)
+    # the period the gains are checked at: 200 1/s is fine at 150 Hz, not at 50 Hz
+    make_estimator('filtered_diff', arm, [200.0])
+    with pytest.raises(ModelError, match='unstable'):
+        make_estimator('filtered_diff', arm, [200.0], period=1.0 / 50.0)
+    with pytest.raises(ModelError, match='unknown option'):
+        make_estimator('observer', arm, bogus=1)

@@ -70,3 +70,17 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count('\n') == 1 and 'bad.yaml' in err
     assert main(['--params']) == 2
+
+
+def test_shared_sensor_keys_are_read_and_the_sim_noise_follows(tmp_path):
+    default = Setup.from_params()
+    assert default.sample_period == pytest.approx(1.0 / 150.0)
+    assert default.noise_stddev_deg == default.position_noise_stddev_deg == 0.0818
+    p = tmp_path / 'p.yaml'
+    p.write_text('/**:\n  ros__parameters:\n    position_noise_stddev_deg: 0.2\n'
+                 '    sample_period: 0.01\n')
+    s = Setup.from_params(str(p))
+    assert (s.noise_stddev_deg, s.position_noise_stddev_deg, s.sample_period) == (0.2, 0.2, 0.01)
+    p.write_text('/**:\n  ros__parameters:\n    position_noise_stddev_deg: 0.2\n'
+                 'sim_arm:\n  ros__parameters:\n    noise_stddev_deg: 0.05\n')
+    assert Setup.from_params(str(p)).noise_stddev_deg == 0.05    # set: it no longer follows

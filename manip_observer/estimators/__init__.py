@@ -1,0 +1,45 @@
+"""
+Joint-velocity estimators behind one interface, and their registry.
+
+Each estimator is a :class:`~manip_observer.estimators.base.VelocityEstimator` in its own
+module; :data:`ESTIMATORS` maps the contract's names to the classes and :func:`make_estimator`
+builds one by name. The node, the bag replay and the offline experiment use these only.
+"""
+
+from typing import Any, Dict, Optional, Sequence, Type
+
+from .base import (NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD, STABILITY_BOUND,
+                   VelocityEstimator)
+from .filtered_diff import FilteredDifferentiator
+from .observer import ReducedOrderObserver
+from ..model import ArmModel, ModelError
+
+#: the estimators by name (the names of INTERFACES.md)
+ESTIMATORS: Dict[str, Type[VelocityEstimator]] = {
+    cls.name: cls for cls in (ReducedOrderObserver, FilteredDifferentiator)}
+
+
+def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] = None, *,
+                   unsafe: bool = False, period: float = NOMINAL_PERIOD,
+                   **options: Any) -> VelocityEstimator:
+    """
+    Create an estimator by name.
+
+    :param name: one of :data:`ESTIMATORS`
+    :param model: the arm
+    :param gains: one per joint or one for all; default the estimator's own
+    :param unsafe: skip the stability check (positivity and finiteness are still checked)
+    :param period: the sample interval the gains are checked at (s)
+    :param options: the estimator's own settings (its class's ``options``)
+    :raises ModelError: on an unknown name, bad gains or a bad option
+    """
+    try:
+        cls = ESTIMATORS[name]
+    except KeyError:
+        raise ModelError(f'estimator: unknown name {name!r} (known: {", ".join(ESTIMATORS)})') \
+            from None
+    return cls(model, gains, unsafe=unsafe, period=period, **options)
+
+
+__all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'make_estimator', 'NOMINAL_NOISE_STDDEV_DEG',
+           'NOMINAL_PERIOD', 'ReducedOrderObserver', 'STABILITY_BOUND', 'VelocityEstimator']

@@ -1,0 +1,207 @@
+"""
+The interface every joint-velocity estimator implements, and its shared constants.
+
+Every estimator is fed, sample by sample, the measurement time t(i) (s), the measured joint
+positions q(i) (rad) and the effort tau(i-1) applied over [t(i-1), t(i)] (N m; None when no
+command has been applied yet, which the model-based ones read as "the arm is held": g(q)).
+It returns its velocity estimate at t(i) (rad/s). The node, the bag replay and the offline
+experiment all drive estimators through :meth:`VelocityEstimator.update` only.
+"""
+
+from abc import ABC, abstractmethod
+from typing import Any, Dict, Optional, Sequence
+
+import numpy as np
+
+from ..model import ArmModel, ModelError, per_joint
+
+#: discrete stability margin: (K + H^-1 F) * Delta must stay below this (2 is the bound)
+STABILITY_BOUND = 2.0
+#: the sample interval the gains are checked against by default (s), 150 Hz
+NOMINAL_PERIOD = 1.0 / 150.0
+#: the potentiometer's sigma of the paper, section V.B (degrees)
+NOMINAL_NOISE_STDDEV_DEG = 0.0818
+
+
+class VelocityEstimator(ABC):
+    """
+    Estimate joint velocities from sampled joint positions (and, optionally, efforts).
+
+    Subclasses set ``name``, ``needs_effort`` and ``options`` (their own keyword settings and
+    defaults) and implement :meth:`_check_stability`, :meth:`_step` and, when they keep more
+    state than the velocity, :meth:`_start`.
+    """
+
+    name = ''
+    needs_effort = False
+    #: the estimator's own settings beyond the gains: {keyword: default}
+    options: Dict[str, Any] = {}
+    #: what the gains are, with their unit (for messages and ``-h``)
+    gain_doc = '1/s'
+
+    def __init__(self, model: ArmModel, gains: Optional[Sequence[float]] = None, *,
+                 unsafe: bool = False, period: float = NOMINAL_PERIOD, **options: Any):
+        """
+        Create an estimator for ``model``'s joints.
+
+        :param model: the arm (its ``joint_names`` fix the order of every vector)
+        :param gains: one per joint or one for all (unit: ``gain_doc``); default the class's
+        :param unsafe: skip the stability check of the gains (positivity and finiteness are
+            still checked): for studies that run unstable settings on purpose
+        :param period: the sample interval the gains are checked at (s)
+        :param options: the estimator's own settings (see ``options``)
+        :raises ModelError: on bad gains or an unknown or bad option
+        """
+        unknown = sorted(set(options) - set(self.options))
+        if unknown:
+            known = ', '.join(self.options) or 'none'
+            raise ModelError(f'{self.name}: unknown option {", ".join(unknown)} (known: {known})')
+        if not (np.isfinite(period) and period > 0.0):
+            raise ModelError(f'{self.name}: sample period must be > 0 s, got {period}')
+        self.model = model.fork()
+        self.n = model.nv
+        self.unsafe = bool(unsafe)
+        self.period = float(period)
+        self.settings: Dict[str, Any] = {**self.options, **options}
+        self._configure()
+        self.gains = self.check_gains(gains)
+        self.t_prev: Optional[float] = None
+        self.q_prev = np.zeros(self.n)
+        self.estimate = np.zeros(self.n)
+        self._start_velocity = np.zeros(self.n)
+
+    def _configure(self) -> None:
+        """Check and convert ``self.settings`` (called before the gains are checked)."""
+
+    # -- gains ---------------------------------------------------------------------------------
+    def default_gains(self) -> np.ndarray:
+        """Return the gains used when none are given."""
+        return np.full(self.n, 20.0)
+
+    def check_gains(self, gains: Optional[Sequence[float]],
+                    period: Optional[float] = None) -> np.ndarray:
+        """
+        Validate gains and return them per joint; nothing is changed.
+
+        :param gains: one per joint, one for all, or None for the defaults
+        :param period: the sample interval the discrete law must be stable at (s); default
+            the estimator's ``period``
+        :raises ModelError: on a wrong count, a non-finite or non-positive value, or (unless
+            ``unsafe``) an unstable discrete law
+        """
+        if gains is None or len(gains) == 0:
+            return self.default_gains()
+        k = per_joint(gains, self.model.joint_names, f'{self.name} gains')
+        if not np.all(np.isfinite(k)):
+            raise ModelError(f'{self.name} gains: must be finite, got {k.tolist()}')
+        if np.any(k <= 0.0):
+            raise ModelError(f'{self.name} gains: must be > 0, got {k.tolist()}')
+        if not self.unsafe:
+            self._check_stability(k, self.period if period is None else period)
+        return k
+
+    @abstractmethod
+    def _check_stability(self, k: np.ndarray, period: float) -> None:
+        """Raise ModelError when gains ``k`` make the discrete law unstable at ``period``."""
+
+    def set_gains(self, gains: Sequence[float], period: Optional[float] = None) -> None:
+        """Replace the gains after :meth:`check_gains` accepted them (the state is kept)."""
+        self.gains = self.check_gains(gains, period)
+        self._gains_changed()
+
+    def _gains_changed(self) -> None:
+        """Recompute what depends on the gains (e.g. a steady-state filter gain)."""
+
+    # -- noise ---------------------------------------------------------------------------------
+    def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
+        """
+        Return, per joint, sigma_v / sigma_q at rest: estimate noise over white position noise.
+
+        The steady-state ratio of the estimate's standard deviation (rad/s) to that of white
+        position noise (rad) sampled every ``period`` seconds, the arm at rest and held. This
+        base version measures it on a simulated still arm; estimators with a closed form
+        override it.
+
+        :param period: the sample interval (s); default the estimator's ``period``
+        :returns: 1/s per joint
+        """
+        period = self.period if period is None else float(period)
+        return measured_noise_gain(self, period)
+
+    # -- running -------------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        """Return whether a first sample has been taken."""
+        return self.t_prev is not None
+
+    def reset(self, velocity: Optional[Sequence[float]] = None) -> None:
+        """
+        Forget the state: the next sample starts the estimator again.
+
+        :param velocity: the velocity it starts from (rad/s per joint); default zeros
+        """
+        start = np.zeros(self.n) if velocity is None else np.asarray(velocity, dtype=float)
+        if start.shape != (self.n,) or not np.all(np.isfinite(start)):
+            raise ModelError(f'{self.name} reset: need {self.n} finite velocities, got '
+                             f'{np.asarray(velocity).tolist()}')
+        self.t_prev = None
+        self._start_velocity = start.copy()
+        self.estimate = start.copy()
+
+    def update(self, t: float, q: np.ndarray, tau: Optional[np.ndarray] = None) -> np.ndarray:
+        """
+        Take one sample and return the velocity estimate at ``t``.
+
+        The caller guarantees a finite ``q`` and ``t`` strictly after the previous sample (the
+        validation in :mod:`manip_observer.validation` does that).
+
+        :param t: sample time (s)
+        :param q: measured joint positions (rad)
+        :param tau: effort applied over [t_prev, t] (N m), None before any command
+        :returns: the estimate (rad/s); a copy
+        """
+        q = np.asarray(q, dtype=float)
+        if self.t_prev is None:
+            self.estimate = self._start_velocity.copy()
+            self._start(q)
+        else:
+            delta = t - self.t_prev
+            self._step(delta, q, tau)
+        self.t_prev = t
+        self.q_prev = q
+        return self.estimate.copy()
+
+    def _start(self, q: np.ndarray) -> None:
+        """
+        Start from the first sample ``q`` (rad); ``self.estimate`` holds the start velocity.
+
+        Must not overwrite ``self.estimate``: a restart may give a non-zero start velocity.
+        """
+
+    @abstractmethod
+    def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
+        """Advance the estimate over ``delta`` seconds to the sample ``q``."""
+
+
+def measured_noise_gain(est: VelocityEstimator, period: float, samples: int = 20000,
+                        seed: int = 12345) -> np.ndarray:
+    """
+    Measure sigma_v / sigma_q of a copy of ``est`` on a still, held arm with white noise.
+
+    :param est: the estimator (its class, gains and settings are copied; it is not changed)
+    :param period: the sample interval (s)
+    :param samples: how many samples; the first tenth is dropped as the start transient
+    :param seed: the noise seed
+    :returns: 1/s per joint
+    """
+    clone = type(est)(est.model, est.gains, unsafe=True, period=period, **est.settings)
+    arm = clone.model
+    q0 = np.clip(np.zeros(clone.n), arm.lower_limit, arm.upper_limit)
+    tau = arm.gravity(q0)
+    sigma = np.deg2rad(NOMINAL_NOISE_STDDEV_DEG)  # rad
+    rng = np.random.default_rng(seed)
+    noise = sigma * rng.standard_normal((samples, clone.n))
+    out = np.empty((samples, clone.n))
+    for i in range(samples):
+        out[i] = clone.update(i * period, q0 + noise[i], tau)
+    return np.std(out[samples // 10:], axis=0) / sigma

@@ -1,0 +1,68 @@
+"""The paper's reduced-order velocity observer, eq. (3)-(5), discretised."""
+
+from typing import Optional
+
+import numpy as np
+
+from .base import STABILITY_BOUND, VelocityEstimator
+from ..model import ModelError
+
+
+class ReducedOrderObserver(VelocityEstimator):
+    """
+    The paper's reduced-order velocity observer, eq. (3)-(5), discretised.
+
+        x(i) = x(i-1) + K [q(i) - q(i-1)] + Delta [psi(i-1) - K x(i-1)]
+        psi(i-1) = H^-1(q(i-1)) [tau(i-1) - C(q(i-1), x(i-1)) x(i-1) - F x(i-1) - g(q(i-1))]
+
+    with Delta = t(i) - t(i-1) measured from the stamps; x(0) = 0 (or the restart velocity).
+    """
+
+    name = 'observer'
+    needs_effort = True
+    gain_doc = '1/s, K'
+
+    def default_gains(self) -> np.ndarray:
+        """Return the paper's K = diag(20, 30) on a two-joint arm, 20 per joint otherwise."""
+        if self.n == 2:
+            return np.array([20.0, 30.0])
+        return np.full(self.n, 20.0)
+
+    def _friction_rate(self) -> np.ndarray:
+        """Return |diag(H^-1 F)| at the neutral configuration (1/s), the model's own damping."""
+        q0 = np.clip(np.zeros(self.n), self.model.lower_limit, self.model.upper_limit)
+        hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.F))
+        return np.abs(np.diag(hinv_f))
+
+    def _check_stability(self, k: np.ndarray, period: float) -> None:
+        # (K + H^-1 F) Delta < 2 at the neutral configuration: the error dynamics' rate per joint
+        rate = k + self._friction_rate()
+        worst = float(np.max(rate * period))
+        if worst >= STABILITY_BOUND:
+            j = int(np.argmax(rate))
+            raise ModelError(
+                f'observer gains: (K + H^-1 F) Delta = {worst:.3g} >= {STABILITY_BOUND} on joint '
+                f'{self.model.joint_names[j]} at Delta = {period:.4g} s; the discrete law is '
+                'unstable, lower the gain')
+
+    def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
+        """
+        Return sigma_v / sigma_q at rest (1/s per joint), from the linearised discrete law.
+
+        At rest, x(i) = p x(i-1) + K [n(i) - n(i-1)] with p = 1 - (K + h) Delta, h the diagonal
+        of H^-1 F (the noise through g(q) is neglected): Var x = K^2 sigma^2 2 / (1 + p), i.e.
+        K sqrt(2 / (2 - (K + h) Delta)) -- the filter's K sqrt(2 / (2 - K Delta)) when h = 0.
+
+        :param period: the sample interval (s); default the estimator's ``period``
+        """
+        period = self.period if period is None else float(period)
+        c = (self.gains + self._friction_rate()) * period
+        return self.gains * np.sqrt(2.0 / (2.0 - c))
+
+    def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
+        x = self.estimate
+        q_prev = self.q_prev
+        if tau is None:
+            tau = self.model.gravity(q_prev)
+        psi = self.model.psi(q_prev, x, tau)
+        self.estimate = x + self.gains * (q - q_prev) + delta * (psi - self.gains * x)
