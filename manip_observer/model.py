@@ -55,6 +55,7 @@ class ArmModel:
         self.effort_limit = np.asarray(model.effortLimit, dtype=float)[self._perm].copy()
         self.lower_limit = np.asarray(model.lowerPositionLimit, dtype=float)[self._perm].copy()
         self.upper_limit = np.asarray(model.upperPositionLimit, dtype=float)[self._perm].copy()
+        self.velocity_limit = np.asarray(model.velocityLimit, dtype=float)[self._perm].copy()
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -175,6 +176,27 @@ class ArmModel:
     def friction(self, v: np.ndarray) -> np.ndarray:
         """Return F v (N m), the viscous joint friction."""
         return self.F * v
+
+    def friction_slope(self) -> np.ndarray:
+        """Return d f / d v per joint at v = 0 (N m s/rad): the friction's damping rate."""
+        return self.F.copy()
+
+    def configurations(self, count: int = 64, seed: int = 0) -> np.ndarray:
+        """
+        Return ``count`` configurations spread over the joint range (rad), q = 0 first.
+
+        Joints without finite limits are sampled over [-pi, pi]. Used by the worst-case checks
+        of :mod:`manip_observer.safety`.
+
+        :param count: how many configurations
+        :param seed: the random seed of the spread
+        """
+        low = np.where(np.isfinite(self.lower_limit), self.lower_limit, -np.pi)
+        high = np.where(np.isfinite(self.upper_limit), self.upper_limit, np.pi)
+        rng = np.random.default_rng(seed)
+        qs = low + (high - low) * rng.random((count, self.nv))
+        qs[0] = np.clip(np.zeros(self.nv), low, high)
+        return qs
 
     def psi(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """

@@ -1,18 +1,24 @@
-"""Rest-to-rest fifth-order polynomial trajectories, one per joint."""
+"""Fifth-order polynomial trajectories, one per joint: rest-to-rest moves, re-plans and stops."""
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
+
+#: samples per trajectory when its peak velocity and acceleration are checked
+_CHECK_SAMPLES = 101
 
 
 class QuinticTrajectory:
     """
-    q_d(t) from ``q_start`` to ``q_goal`` over [t0, t0 + duration], at rest at both ends.
+    q_d(t) from ``q_start`` to ``q_goal`` over [t0, t0 + duration], at rest at the end.
 
-    With s = (t - t0) / T: q_d = q0 + (q1 - q0)(10 s^3 - 15 s^4 + 6 s^5); held before and after.
+    The start may be moving (``v_start``, ``a_start``: a re-plan from the arm's state); by
+    default it is at rest too, and with s = (t - t0) / T:
+    q_d = q0 + (q1 - q0)(10 s^3 - 15 s^4 + 6 s^5). Held at q0 before t0 and at q1 after.
     """
 
-    def __init__(self, q_start: np.ndarray, q_goal: np.ndarray, t0: float, duration: float):
+    def __init__(self, q_start: np.ndarray, q_goal: np.ndarray, t0: float, duration: float,
+                 v_start: Optional[np.ndarray] = None, a_start: Optional[np.ndarray] = None):
         """
         Create the move.
 
@@ -20,6 +26,8 @@ class QuinticTrajectory:
         :param q_goal: rad per joint
         :param t0: start time (s)
         :param duration: move time T (s), > 0
+        :param v_start: rad/s per joint at t0, default 0
+        :param a_start: rad/s^2 per joint at t0, default 0
         """
         if not duration > 0.0:
             raise ValueError(f'trajectory duration: must be > 0 s, got {duration}')
@@ -27,8 +35,20 @@ class QuinticTrajectory:
         self.q_goal = np.asarray(q_goal, dtype=float)
         if self.q_start.shape != self.q_goal.shape:
             raise ValueError('trajectory: start and goal have different joint counts')
+        zero = np.zeros_like(self.q_start)
+        self.v_start = zero if v_start is None else np.asarray(v_start, dtype=float)
+        self.a_start = zero if a_start is None else np.asarray(a_start, dtype=float)
         self.t0 = float(t0)
         self.duration = float(duration)
+        T = self.duration
+        h = self.q_goal - self.q_start
+        v0, a0 = self.v_start, self.a_start
+        # coefficients of q_d(t0 + tau) = sum c_k tau^k with q_d'(T) = q_d''(T) = 0
+        self._c = np.array([
+            self.q_start, v0, a0 / 2.0,
+            (20 * h - 12 * v0 * T - 3 * a0 * T**2) / (2 * T**3),
+            (-30 * h + 16 * v0 * T + 3 * a0 * T**2) / (2 * T**4),
+            (12 * h - 6 * v0 * T - a0 * T**2) / (2 * T**5)])
 
     @property
     def t_end(self) -> float:
@@ -41,10 +61,82 @@ class QuinticTrajectory:
 
         :param t: time (s)
         """
-        T = self.duration
-        s = min(max((t - self.t0) / T, 0.0), 1.0)
-        d = self.q_goal - self.q_start
-        p = 10 * s**3 - 15 * s**4 + 6 * s**5
-        dp = (30 * s**2 - 60 * s**3 + 30 * s**4) / T
-        ddp = (60 * s - 180 * s**2 + 120 * s**3) / T**2
-        return self.q_start + d * p, d * dp, d * ddp
+        zero = np.zeros_like(self.q_start)
+        if t < self.t0:
+            return self.q_start.copy(), zero, zero.copy()
+        if t >= self.t_end:
+            return self.q_goal.copy(), zero, zero.copy()
+        tau = t - self.t0
+        c = self._c
+        q = c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5]))))
+        v = c[1] + tau * (2 * c[2] + tau * (3 * c[3] + tau * (4 * c[4] + tau * 5 * c[5])))
+        a = 2 * c[2] + tau * (6 * c[3] + tau * (12 * c[4] + tau * 20 * c[5]))
+        return q, v, a
+
+    def peaks(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Return the largest |q_d'| (rad/s) and |q_d''| (rad/s^2) per joint over the move."""
+        ts = self.t0 + np.linspace(0.0, self.duration, _CHECK_SAMPLES)[:-1]
+        samples = [self.sample(t) for t in ts]
+        v = np.max(np.abs([s[1] for s in samples]), axis=0)
+        a = np.max(np.abs([s[2] for s in samples]), axis=0)
+        return v, a
+
+
+def time_scaled(q_start: np.ndarray, q_goal: np.ndarray, t0: float, v_max: np.ndarray,
+                a_max: np.ndarray, v_start: Optional[np.ndarray] = None,
+                min_duration: float = 0.1, max_duration: float = 60.0) -> QuinticTrajectory:
+    """
+    Return the shortest quintic from (q_start, v_start, 0) to rest at q_goal within the limits.
+
+    The peak |q_d'| stays within ``v_max`` (or the start speed, if that is already above it) and
+    the peak |q_d''| within ``a_max``, checked on samples of the move; the duration is found by
+    bisection between ``min_duration`` and ``max_duration``.
+
+    :param q_start: rad per joint
+    :param q_goal: rad per joint
+    :param t0: start time (s)
+    :param v_max: rad/s per joint, > 0 (e.g. the URDF velocity limits)
+    :param a_max: rad/s^2 per joint, > 0
+    :param v_start: rad/s per joint at t0 (e.g. the velocity estimate), default 0
+    :param min_duration: s, the shortest move considered
+    :param max_duration: s, the longest; used when nothing shorter fits
+    """
+    v0 = np.zeros_like(np.asarray(q_start, dtype=float)) if v_start is None else v_start
+    v_cap = np.maximum(np.asarray(v_max, dtype=float), np.abs(v0))
+
+    def fits(T: float) -> bool:
+        v, a = QuinticTrajectory(q_start, q_goal, t0, T, v0).peaks()
+        return bool(np.all(v <= v_cap * (1 + 1e-9)) and np.all(a <= a_max))
+
+    if fits(min_duration):
+        return QuinticTrajectory(q_start, q_goal, t0, min_duration, v0)
+    lo, hi = min_duration, min_duration
+    while not fits(hi):
+        lo, hi = hi, hi * 2.0
+        if hi >= max_duration:
+            return QuinticTrajectory(q_start, q_goal, t0, max_duration, v0)
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return QuinticTrajectory(q_start, q_goal, t0, hi, v0)
+
+
+def stopping(q: np.ndarray, v: np.ndarray, a: np.ndarray, t0: float, a_max: np.ndarray,
+             min_duration: float = 0.25) -> QuinticTrajectory:
+    """
+    Return a smooth stop from the desired state (q, v, a): q_d' and q_d'' continuous, no step.
+
+    The stop ends at rest at q + v T / 2 + a T^2 / 12, which makes the polynomial a quartic
+    whose speed falls monotonically (for a = 0, v (1 - s)^2 (1 + 2 s)); T is the longest of
+    ``min_duration`` and 1.5 |v| / a_max over the joints (its peak deceleration is 1.5 v / T).
+
+    :param q: rad per joint, the desired position when the stop starts
+    :param v: rad/s per joint
+    :param a: rad/s^2 per joint
+    :param t0: s, when the stop starts
+    :param a_max: rad/s^2 per joint, > 0
+    :param min_duration: s
+    """
+    T = float(max(min_duration, np.max(1.5 * np.abs(v) / a_max)))
+    goal = q + v * T / 2.0 + a * T**2 / 12.0
+    return QuinticTrajectory(q, goal, t0, T, v, a)

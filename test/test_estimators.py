@@ -7,6 +7,7 @@ from manip_observer.estimators import (FilteredDifferentiator, make_estimator,
 from manip_observer.model import ModelError
 from manip_observer.pipeline import EstimationPipeline
 from manip_observer.plant import Plant
+from manip_observer.safety import worst_damping_rate
 import numpy as np
 import pytest
 
@@ -124,19 +125,27 @@ def test_wrong_start_on_moving_arm_decays_to_the_floor(arm):
 
 
 def test_gains_breaking_discrete_stability_refused(arm):
-    hinv_f = np.abs(np.diag(np.linalg.solve(arm.inertia(np.zeros(2)), np.diag(arm.F))))
-    # K Delta < 2 alone, but (K + H^-1 F) Delta >= 2 on the shoulder: refused
-    k = 2.0 / DELTA - 0.5 * hinv_f[0]
-    assert k * DELTA < 2
-    with pytest.raises(ModelError, match='unstable'):
-        ReducedOrderObserver(arm, [k, 30.0])
-    ReducedOrderObserver(arm, [2.0 / DELTA - 1.5 * hinv_f[0], 30.0])  # just inside: accepted
-    with pytest.raises(ModelError, match='unstable'):
-        FilteredDifferentiator(arm, [300.0])
+    hinv_f0 = np.abs(np.diag(np.linalg.solve(arm.inertia(np.zeros(2)), np.diag(arm.F))))
+    worst = worst_damping_rate(arm)
+    # the worst H^-1 F over the joint range, not the neutral one, bounds the rate
+    assert np.all(worst >= hinv_f0 - 1e-12) and np.any(worst > hinv_f0 * 1.01)
+    # (K + worst H^-1 F) Delta <= 1: just outside refused, just inside accepted
+    k = 1.0 / DELTA - worst[0]
+    with pytest.raises(ModelError, match=r'rate x sample_period = 1.0\d* > 1 on joint shoulder'):
+        ReducedOrderObserver(arm, [k + 0.01, 30.0])
+    ReducedOrderObserver(arm, [k - 0.01, 30.0])
+    # K = 290 passed the old (K + H^-1 F) Delta < 2 at q = 0; its noise is 2.3 rad/s
+    with pytest.raises(ModelError, match='keep the rate below 150'):
+        ReducedOrderObserver(arm, [290.0, 30.0])
+    with pytest.raises(ModelError, match='filtered_diff gains'):
+        FilteredDifferentiator(arm, [151.0])
+    FilteredDifferentiator(arm, [150.0])
     with pytest.raises(ModelError, match='> 0'):
         ReducedOrderObserver(arm, [20.0, -1.0])
     with pytest.raises(ModelError, match='3 values for 2 joints'):
         ReducedOrderObserver(arm, [20.0, 30.0, 40.0])
+    # a study that runs an unsafe gain on purpose says so
+    ReducedOrderObserver(arm, [290.0, 30.0], unsafe=True)
 
 
 def test_gains_one_for_all(arm):
@@ -203,7 +212,7 @@ def test_noise_gain_closed_form_matches_a_still_arm(arm, name):
 
 
 def test_unsafe_skips_only_the_stability_check(arm):
-    with pytest.raises(ModelError, match='unstable'):
+    with pytest.raises(ModelError, match='rate x sample_period'):
         make_estimator('filtered_diff', arm, [400.0])
     est = make_estimator('filtered_diff', arm, [400.0], unsafe=True)
     np.testing.assert_array_equal(est.gains, [400.0, 400.0])
@@ -211,9 +220,9 @@ def test_unsafe_skips_only_the_stability_check(arm):
         make_estimator('filtered_diff', arm, [-1.0], unsafe=True)
     with pytest.raises(ModelError, match='finite'):
         make_estimator('observer', arm, [np.inf], unsafe=True)
-    # the period the gains are checked at: 200 1/s is fine at 150 Hz, not at 50 Hz
-    make_estimator('filtered_diff', arm, [200.0])
-    with pytest.raises(ModelError, match='unstable'):
-        make_estimator('filtered_diff', arm, [200.0], period=1.0 / 50.0)
+    # the period the gains are checked at: 100 1/s is fine at 150 Hz, not at 50 Hz
+    make_estimator('filtered_diff', arm, [100.0])
+    with pytest.raises(ModelError, match='rate x sample_period'):
+        make_estimator('filtered_diff', arm, [100.0], period=1.0 / 50.0)
     with pytest.raises(ModelError, match='unknown option'):
         make_estimator('observer', arm, bogus=1)

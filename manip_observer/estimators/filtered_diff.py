@@ -4,8 +4,8 @@ from typing import Optional
 
 import numpy as np
 
-from .base import STABILITY_BOUND, VelocityEstimator
-from ..model import ModelError
+from .base import VelocityEstimator
+from ..safety import check_rate
 
 
 class FilteredDifferentiator(VelocityEstimator):
@@ -27,11 +27,8 @@ class FilteredDifferentiator(VelocityEstimator):
         return np.full(self.n, 20.0)
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
-        # the filter's pole is 1 - a Delta: stable for a Delta < 2
-        worst = float(np.max(k) * period)
-        if worst >= STABILITY_BOUND:
-            raise ModelError(f'filtered_diff gains: a*Delta = {worst:.3g} >= {STABILITY_BOUND} at '
-                             f'Delta = {period:.4g} s; the filter is unstable')
+        # the filter's pole is 1 - a Delta: refused below 0 (it would alternate; unstable at -1)
+        check_rate('filtered_diff gains (a)', self.model, k, period)
 
     def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
         """

@@ -4,8 +4,8 @@ from typing import Optional
 
 import numpy as np
 
-from .base import STABILITY_BOUND, VelocityEstimator
-from ..model import ModelError
+from .base import VelocityEstimator
+from ..safety import check_rate, worst_damping_rate
 
 
 class ReducedOrderObserver(VelocityEstimator):
@@ -35,15 +35,11 @@ class ReducedOrderObserver(VelocityEstimator):
         return np.abs(np.diag(hinv_f))
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
-        # (K + H^-1 F) Delta < 2 at the neutral configuration: the error dynamics' rate per joint
-        rate = k + self._friction_rate()
-        worst = float(np.max(rate * period))
-        if worst >= STABILITY_BOUND:
-            j = int(np.argmax(rate))
-            raise ModelError(
-                f'observer gains: (K + H^-1 F) Delta = {worst:.3g} >= {STABILITY_BOUND} on joint '
-                f'{self.model.joint_names[j]} at Delta = {period:.4g} s; the discrete law is '
-                'unstable, lower the gain')
+        # (K + H^-1 F) Delta <= 1 with the worst friction damping over the joint range: the
+        # error decays without alternating sign (the law itself diverges at 2)
+        if getattr(self, '_worst_damping', None) is None:
+            self._worst_damping = worst_damping_rate(self.model)
+        check_rate('observer gains (K + H^-1 F)', self.model, k + self._worst_damping, period)
 
     def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
         """
