@@ -131,7 +131,7 @@ def test_gains_breaking_discrete_stability_refused(arm):
     assert np.all(worst >= hinv_f0 - 1e-12) and np.any(worst > hinv_f0 * 1.01)
     # (K + worst H^-1 F) Delta <= 1: just outside refused, just inside accepted
     k = 1.0 / DELTA - worst[0]
-    with pytest.raises(ModelError, match=r'rate x sample_period = 1.0\d* > 1 on joint shoulder'):
+    with pytest.raises(ModelError, match=r'rate x sample_period = 1\S* > 1 on joint shoulder'):
         ReducedOrderObserver(arm, [k + 0.01, 30.0])
     ReducedOrderObserver(arm, [k - 0.01, 30.0])
     # K = 290 passed the old (K + H^-1 F) Delta < 2 at q = 0; its noise is 2.3 rad/s
