@@ -3,18 +3,52 @@ One estimation path: validation, the held effort and an estimator, sample by sam
 
 ``observer_node``, ``replay_bag`` and ``run_experiment`` all feed measurements and effort
 commands through :class:`EstimationPipeline`, so the same messages give the same estimates.
+
+Beyond the format checks of :mod:`manip_observer.validation`, the pipeline guards against
+values that are finite but absurd (:class:`Guards`): positions outside the URDF limits, samples
+farther from the estimator's prediction than the arm can move in one sample (outliers, with
+re-acquisition after a run of mutually consistent ones), efforts beyond the URDF limits
+(clamped, as the arm clamps them), efforts that stopped arriving (the kinematic fallback takes
+over), estimates beyond ``max_velocity`` or not finite (restart from a least-squares slope),
+and a stuck sensor.
 """
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Sequence
+import math
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
 from .effort import HeldEffort
-from .estimators import make_estimator, NOMINAL_PERIOD, VelocityEstimator
-from .model import ArmModel
+from .estimators import FilteredDifferentiator, make_estimator, NOMINAL_PERIOD
+from .estimators import VelocityEstimator
+from .model import ArmModel, per_joint
+from .monitors import slope, StuckDetector
 from .validation import check_effort, JointStateValidator
+
+#: s, default of Guards.effort_timeout: 25 periods of the 250 Hz controller
+EFFORT_TIMEOUT = 0.1
+
+
+@dataclass
+class Guards:
+    """
+    The pipeline's magnitude and consistency checks; a zero disables a time-out.
+
+    The defaults suit a 150 Hz potentiometer arm; the nodes take them from parameters.
+    """
+
+    noise_stddev: float = math.radians(0.0818)  # rad, the sensor's sigma
+    position_margin: float = 0.05       # rad outside the URDF limits still accepted
+    outlier_sigmas: float = 6.0         # k: the gate is (velocity limit) Delta + k sigma
+    reacquire_samples: int = 5          # consecutive consistent outliers that re-acquire
+    effort_timeout: float = EFFORT_TIMEOUT  # s; an older effort is not taken as applied
+    max_velocity: Optional[Sequence[float]] = None  # rad/s; None: the URDF velocity limits
+    max_clock_skew: float = 1.0         # s between a stamp and its receipt time
+    stuck_timeout: float = 0.5          # s
+    slope_samples: int = 8              # samples of the least-squares restart velocity
+    fallback_gains: Optional[Sequence[float]] = None  # 1/s, the kinematic fallback's a
 
 
 @dataclass
@@ -25,6 +59,7 @@ class Estimate:
     q: np.ndarray       # rad, the measured position used (model order)
     v: np.ndarray       # rad/s, the estimate
     restart: str = ''   # why the estimator started again at this sample, if it did
+    flag: str = ''      # 'stale_effort' when the kinematic fallback gave it
 
 
 class EstimationPipeline:
@@ -33,7 +68,7 @@ class EstimationPipeline:
     def __init__(self, model: ArmModel, estimator: str = 'observer',
                  gains: Optional[Sequence[float]] = None, max_gap: float = 0.05, *,
                  unsafe: bool = False, period: float = NOMINAL_PERIOD,
-                 options: Optional[Dict[str, Any]] = None):
+                 options: Optional[Dict[str, Any]] = None, guards: Optional[Guards] = None):
         """
         Create the pipeline.
 
@@ -44,14 +79,33 @@ class EstimationPipeline:
         :param unsafe: skip the gains' stability check (studies of unstable settings only)
         :param period: the sample interval the gains are checked at (s)
         :param options: the estimator's own settings (see ``options`` of its class)
+        :param guards: the magnitude checks; default :class:`Guards` ()
         """
         self.model = model
+        self.guards = g = guards or Guards()
         self.estimator: VelocityEstimator = make_estimator(
             estimator, model, gains, unsafe=unsafe, period=period, **(options or {}))
-        self.validator = JointStateValidator(model.joint_names, max_gap)
+        self.validator = JointStateValidator(
+            model.joint_names, max_gap, lower=model.lower_limit, upper=model.upper_limit,
+            margin=g.position_margin, max_clock_skew=g.max_clock_skew)
         self.effort = HeldEffort(model.nv)
+        self.effort_limit = np.where(model.effort_limit > 0, model.effort_limit, np.inf)
+        vmax = model.velocity_limit if g.max_velocity is None else \
+            per_joint(g.max_velocity, model.joint_names, 'max_velocity')
+        self.max_velocity = np.where(np.isfinite(vmax) & (vmax > 0), vmax, np.inf)
+        # the kinematic estimate a model-based estimator falls back to without a fresh effort
+        self.kinematic: Optional[VelocityEstimator] = None
+        if self.estimator.needs_effort:
+            self.kinematic = FilteredDifferentiator(model, g.fallback_gains, period=period)
+        self.stuck = StuckDetector(model, g.stuck_timeout,
+                                   still_band=max(6.0 * g.noise_stddev, 2e-3))
+        self._history: deque = deque(maxlen=max(2, g.slope_samples))
+        self._pending: List[tuple] = []   # consecutive outliers consistent with each other
+        self._last_effort: Optional[float] = None
+        self.effort_stale = False
         self.effort_rejected: Counter = Counter()
         self.estimate_rejected: Counter = Counter()
+        self.events: Counter = Counter()  # what the guards did, apart from rejections
         self.effort_accepted = 0
         self.last_rejection = ''
 
@@ -62,19 +116,24 @@ class EstimationPipeline:
 
     def add_effort(self, t: float, values: Sequence[float]) -> bool:
         """
-        Take an effort command that holds from ``t`` (s) on.
+        Take an effort command that holds from ``t`` (s) on, clamped to the effort limits.
 
         :param t: when the command takes effect (s)
         :param values: N m per joint, in model order
         :returns: whether it was accepted (rejections counted as ``effort_length`` or
-            ``effort_non_finite``)
+            ``effort_non_finite``; a clamped one is accepted and counted as ``effort_clamped``)
         """
         verdict = check_effort(values, self.model.nv)
         if not verdict.ok:
             self.effort_rejected[verdict.reason] += 1
             self.last_rejection = verdict.detail
             return False
-        self.effort.add(t, verdict.q)
+        tau = verdict.q
+        if np.any(np.abs(tau) > self.effort_limit):
+            self.events['effort_clamped'] += 1  # the arm applies no more than its limit
+            tau = np.clip(tau, -self.effort_limit, self.effort_limit)
+        self.effort.add(t, tau)
+        self._last_effort = t if self._last_effort is None else max(self._last_effort, t)
         self.effort_accepted += 1
         return True
 
@@ -87,33 +146,112 @@ class EstimationPipeline:
             before = self.model.gravity(self.estimator.q_prev)
         return self.effort.mean(t0, t1, before=before)
 
-    def add_joint_state(self, stamp: float, names: Sequence[str],
-                        positions: Sequence[float]) -> Optional[Estimate]:
+    def _reject(self, reason: str, detail: str) -> None:
+        self.validator.rejected[reason] += 1
+        self.last_rejection = f'{reason} ({detail})'
+
+    def _restart_velocity(self, fallback: Optional[np.ndarray]) -> np.ndarray:
+        v = slope(list(self._history))
+        if v is None or not np.all(np.isfinite(v)):
+            v = fallback if fallback is not None else np.zeros(self.model.nv)
+        return v
+
+    def _gate(self, stamp: float, q: np.ndarray) -> str:
+        """Return '' to accept ``q``, 'outlier' to reject it, 'reacquired' to restart on it."""
+        est, g = self.estimator, self.guards
+        if not est.initialised or g.outlier_sigmas <= 0:
+            return ''
+        noise = g.outlier_sigmas * g.noise_stddev
+        dt = stamp - est.t_prev
+        predicted = est.q_prev + est.estimate * dt
+        if np.all(np.abs(q - predicted) <= self.max_velocity * dt + noise):
+            self._pending.clear()
+            return ''
+        if self._pending:
+            t_p, q_p = self._pending[-1]
+            if not np.all(np.abs(q - q_p) <= self.max_velocity * (stamp - t_p) + noise):
+                self._pending.clear()
+        self._pending.append((stamp, q))
+        if len(self._pending) < max(1, g.reacquire_samples):
+            return 'outlier'
+        return 'reacquired'
+
+    def add_joint_state(self, stamp: float, names: Sequence[str], positions: Sequence[float],
+                        received: Optional[float] = None) -> Optional[Estimate]:
         """
         Take one joint-state sample.
 
         :param stamp: sample time (s)
         :param names: the message's joint names (any order; extra joints ignored)
         :param positions: the message's positions (rad)
-        :returns: the estimate, or None when the sample was rejected or its estimate was not
-            finite (``last_rejection`` says why; the counter by reason is :attr:`rejected`)
+        :param received: when the message was received (s, the clock efforts are held on);
+            given, a zero stamp or one farther than ``max_clock_skew`` from it is rejected
+        :returns: the estimate, or None when the sample was rejected (``last_rejection`` says
+            why; the counter by reason is :attr:`rejected`)
         """
-        verdict = self.validator.check(stamp, names, positions)
+        verdict = self.validator.check(stamp, names, positions, received)
         if not verdict.ok:
             self.last_rejection = f'{verdict.reason} ({verdict.detail})'
             return None
-        est = self.estimator
-        if verdict.restart:
-            est.reset()
-        tau = None
-        if est.initialised and est.needs_effort:
-            tau = self._applied_effort(est.t_prev, stamp)
-        v = est.update(stamp, verdict.q, tau)
-        if not np.all(np.isfinite(v)):
-            # a finite but absurd effort can still overflow the model: never hand out a NaN;
-            # the estimator starts again from the next sample
-            est.reset()
-            self.estimate_rejected['non_finite_estimate'] += 1
-            self.last_rejection = 'non_finite_estimate (estimator restarted)'
+        q = verdict.q
+        est, kin = self.estimator, self.kinematic
+        restart = verdict.restart
+        if restart:
+            self._restart_all(None)
+        gate = self._gate(stamp, q)
+        if gate == 'outlier':
+            dev = np.abs(q - est.q_prev)
+            self._reject('outlier', f'{float(np.max(dev)):.4g} rad from the prediction')
             return None
-        return Estimate(stamp, verdict.q, v, verdict.restart)
+        if gate == 'reacquired':
+            # a run of consistent samples: the arm did move; start again on them
+            self._history = deque(self._pending, maxlen=self._history.maxlen)
+            self._pending = []
+            self._restart_all(self._restart_velocity(None))
+            self.events['reacquired'] += 1
+            restart = 'reacquired'
+        v_kin = kin.update(stamp, q) if kin is not None else None
+        tau = None
+        stale = False
+        if est.initialised and est.needs_effort:
+            g = self.guards
+            stale = (self._last_effort is not None and g.effort_timeout > 0
+                     and stamp - self._last_effort > g.effort_timeout)
+            if not stale:
+                tau = self._applied_effort(est.t_prev, stamp)
+        if stale:
+            # no effort known to be applied: the kinematic estimate, the model-based one kept
+            # in step with it so that it resumes from there
+            if not self.effort_stale:
+                self.events['effort_stale'] += 1
+            self.effort_stale = True
+            est.reset(v_kin)
+            v = est.update(stamp, q)
+        else:
+            if self.effort_stale:
+                self.events['effort_resumed'] += 1
+            self.effort_stale = False
+            v = est.update(stamp, q, tau)
+        if not (np.all(np.isfinite(v)) and np.all(np.abs(v) <= self.max_velocity)):
+            # an absurd estimate is never handed out: start again from the measurements
+            why = 'non_finite_estimate' if not np.all(np.isfinite(v)) else 'overspeed'
+            self.events[f'restart_{why}'] += 1
+            self._history.append((stamp, q))
+            v = self._restart_velocity(v_kin)
+            est.reset(v)
+            v = est.update(stamp, q)
+            restart = restart or why
+        else:
+            self._history.append((stamp, q))
+        applied = tau if tau is not None else self.model.gravity(q)
+        self.stuck.update(stamp, q, v, applied)
+        return Estimate(stamp, q, v, restart, 'stale_effort' if stale else '')
+
+    def _restart_all(self, velocity: Optional[np.ndarray]) -> None:
+        self.estimator.reset(velocity)
+        if self.kinematic is not None:
+            self.kinematic.reset(velocity)
+        self.stuck.reset()
+        if velocity is None:
+            self._history.clear()
+            self._pending.clear()

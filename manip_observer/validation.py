@@ -14,7 +14,19 @@ import numpy as np
 
 #: rejection reasons, in the order they are checked
 REASONS = ('empty', 'length_mismatch', 'duplicate_joint', 'missing_joint', 'non_finite',
-           'non_finite_stamp', 'duplicate_stamp', 'backward_stamp')
+           'out_of_limits', 'non_finite_stamp', 'zero_stamp', 'clock_skew', 'duplicate_stamp',
+           'backward_stamp')
+
+#: what to do about a rejection that a publisher, not the data, causes (logged once)
+HINTS = {
+    'zero_stamp': 'the publisher leaves header.stamp unset: stamp each sample with the time '
+                  'it was taken (header.stamp = node.get_clock().now())',
+    'clock_skew': 'header.stamp is far from this node\'s clock: stamp samples with the time '
+                  'they were taken, on a clock synchronised with this host (chrony/PTP), or '
+                  'with use_sim_time on both sides when a bag is played with --clock',
+    'out_of_limits': 'the position lies outside the URDF joint limits: check the joint\'s '
+                     'calibration, zero offset and units (rad), or the URDF\'s limits',
+}
 
 
 @dataclass
@@ -57,16 +69,31 @@ class JointStateValidator:
     Extra joints in a message are ignored; a missing joint rejects the sample.
     """
 
-    def __init__(self, joint_names: Sequence[str], max_gap: float = 0.05):
+    def __init__(self, joint_names: Sequence[str], max_gap: float = 0.05, *,
+                 lower: Optional[np.ndarray] = None, upper: Optional[np.ndarray] = None,
+                 margin: float = 0.0, max_clock_skew: float = 0.0):
         """
         Create a validator.
 
         :param joint_names: the model's joints; ``q`` comes out in this order
         :param max_gap: a forward gap (s) longer than this, or a backward jump longer than it,
             restarts the estimator; a shorter backward step is rejected
+        :param lower: rad per joint; a value below ``lower - margin`` is rejected (None: no
+            limit; a non-finite limit is no limit)
+        :param upper: rad per joint, likewise above ``upper + margin``
+        :param margin: rad, how far outside the limits a value is still accepted
+        :param max_clock_skew: s; a stamp farther than this from the receipt time (when one is
+            given) is rejected; 0 = not checked
         """
         self.joint_names = list(joint_names)
         self.max_gap = float(max_gap)
+        n = len(self.joint_names)
+        inf = np.full(n, np.inf)
+        self.lower = -inf if lower is None else np.where(np.isfinite(lower), lower, -np.inf)
+        self.upper = inf if upper is None else np.where(np.isfinite(upper), upper, np.inf)
+        self.lower = self.lower - margin
+        self.upper = self.upper + margin
+        self.max_clock_skew = float(max_clock_skew)
         self.rejected: Counter = Counter()
         self.restarts: Counter = Counter()
         self.accepted = 0
@@ -93,13 +120,15 @@ class JointStateValidator:
         self._index = np.array([where[n] for n in self.joint_names], dtype=int)
         return self._index, ''
 
-    def check(self, stamp: float, names: Sequence[str], positions: Sequence[float]) -> Verdict:
+    def check(self, stamp: float, names: Sequence[str], positions: Sequence[float],
+              received: Optional[float] = None) -> Verdict:
         """
         Validate one sample.
 
         :param stamp: the sample time (s)
         :param names: joint names of the message
         :param positions: joint positions of the message (rad)
+        :param received: when it was received (s, same clock), for the clock-skew check
         :returns: a :class:`Verdict`; on acceptance ``t_last`` advances to ``stamp``
         """
         if len(names) == 0 or len(positions) == 0:
@@ -115,8 +144,18 @@ class JointStateValidator:
         if not np.all(np.isfinite(q)):
             bad = [self.joint_names[k] for k in np.flatnonzero(~np.isfinite(q))]
             return self._reject('non_finite', ','.join(bad))
+        outside = (q < self.lower) | (q > self.upper)
+        if np.any(outside):
+            j = int(np.flatnonzero(outside)[0])
+            return self._reject('out_of_limits', f'{self.joint_names[j]} at {q[j]:.6g} rad')
         if not math.isfinite(stamp):
             return self._reject('non_finite_stamp', str(stamp))
+        if received is not None:  # a message's stamp, not the experiment's own clock
+            if stamp == 0.0:
+                return self._reject('zero_stamp', 'header.stamp is 0')
+            if self.max_clock_skew > 0.0 and abs(stamp - received) > self.max_clock_skew:
+                return self._reject('clock_skew',
+                                    f'stamp {stamp - received:+.3f} s from its receipt time')
         restart = ''
         if self.t_last is not None:
             dt = stamp - self.t_last

@@ -223,7 +223,7 @@ def test_observer_node_gains_callback_refuses_bad_gains(ros):
         assert not result.successful and result.reason, bad
         assert list(node.get_parameter('gains').value) == [20.0, 30.0]
         np.testing.assert_array_equal(node.pipeline.estimator.gains, [20.0, 30.0])
-    assert 'unstable' in node.set_parameters([Parameter('gains', value=[400.0])])[0].reason
+    assert 'keep the rate below' in node.set_parameters([Parameter('gains', value=[400.0])])[0].reason
     result = node.set_parameters([Parameter('gains', value=[10.0, 15.0])])[0]
     assert result.successful
     np.testing.assert_array_equal(node.pipeline.estimator.gains, [10.0, 15.0])

@@ -134,14 +134,101 @@ def test_pipeline_restarts_after_a_gap(arm):
 
 
 def test_pipeline_never_returns_a_non_finite_estimate(arm):
-    pipe = EstimationPipeline(arm, 'observer')
+    free = arm.fork()
+    free.effort_limit[:] = 0.0                    # no effort limit: nothing is clamped
+    pipe = EstimationPipeline(free, 'observer')
     pipe.add_joint_state(0.0, NAMES, [0.0, 0.0])
     pipe.add_effort(0.0, [1e308, 1e308])         # finite, but overflows the model
     outs = [pipe.add_joint_state(0.01 * k, NAMES, [0.0, 0.0]) for k in range(1, 4)]
-    assert outs[0] is not None and np.all(np.isfinite(outs[0].v))   # huge, still finite
-    assert outs[1] is None                        # then it overflows: not handed out
-    assert pipe.rejected == {'non_finite_estimate': 1}
-    assert outs[2] is not None and np.all(outs[2].v == 0.0)         # started again
-    pipe.add_effort(0.035, [10.0, 1.0])
-    est = pipe.add_joint_state(0.04, NAMES, [0.0, 0.0])
-    assert est is not None and np.all(np.isfinite(est.v))
+    # never a NaN, never beyond the URDF velocity limit: restarted from the measurements
+    for est in outs:
+        assert est is not None and np.all(np.isfinite(est.v))
+        assert np.all(np.abs(est.v) <= free.velocity_limit)
+    assert pipe.events['restart_overspeed'] + pipe.events['restart_non_finite_estimate'] >= 2
+    np.testing.assert_allclose(outs[-1].v, 0.0, atol=1e-12)   # the arm is still: slope 0
+    assert pipe.rejected == {}
+
+
+def test_absurd_effort_is_clamped_to_the_urdf_limits(arm):
+    pipe = EstimationPipeline(arm, 'observer')
+    ref = EstimationPipeline(arm, 'observer')
+    pipe.add_joint_state(0.0, NAMES, [0.0, 0.0])
+    ref.add_joint_state(0.0, NAMES, [0.0, 0.0])
+    assert pipe.add_effort(0.0, [1e6, -1e6])
+    ref.add_effort(0.0, [186.4, -89.4])
+    assert pipe.events['effort_clamped'] == 1
+    for k in range(1, 4):
+        a = pipe.add_joint_state(k / 150.0, NAMES, [0.0, 0.0])
+        b = ref.add_joint_state(k / 150.0, NAMES, [0.0, 0.0])
+        np.testing.assert_array_equal(a.v, b.v)   # exactly as if the limit had been sent
+
+
+def test_overspeed_restarts_from_a_least_squares_slope(arm):
+    from manip_observer.pipeline import Guards
+    pipe = EstimationPipeline(arm, 'observer', guards=Guards(max_velocity=[0.5]))
+    rng = np.random.default_rng(1)
+    sigma = np.radians(0.0818)
+    speed = np.array([0.3, -0.2])                # rad/s, the arm's true motion
+    outs = []
+    for k in range(40):
+        t = k / 150.0
+        if k == 10:
+            pipe.add_effort(t, [186.4, 89.4])    # a wrong effort drives the estimate away
+        q = speed * t + sigma * rng.standard_normal(2)
+        outs.append(pipe.add_joint_state(t, NAMES, q))
+    restarts = [e for e in outs if e.restart == 'overspeed']
+    assert restarts, 'the estimate beyond max_velocity must restart the estimator'
+    first = restarts[0]
+    # the restart velocity is the slope over the last samples, not a two-point difference:
+    # within 0.1 rad/s of the true speed (a two-point difference has 0.3 rad/s of noise)
+    np.testing.assert_allclose(first.v, speed, atol=0.1)
+    assert all(np.all(np.abs(e.v) <= 0.5) for e in outs)
+
+
+def test_outlier_gate_rejects_a_glitch_and_reacquires_a_real_jump(arm):
+    pipe = EstimationPipeline(arm, 'filtered_diff')
+    for k in range(10):
+        assert pipe.add_joint_state(k / 150.0, NAMES, [0.1, 0.2]) is not None
+    # one 0.3 rad glitch: rejected, the next good sample accepted
+    assert pipe.add_joint_state(10 / 150.0, NAMES, [0.4, 0.2]) is None
+    assert pipe.rejected['outlier'] == 1
+    assert pipe.add_joint_state(11 / 150.0, NAMES, [0.1, 0.2]) is not None
+    # a real jump (e.g. the sensor re-zeroed): rejected until 5 consistent samples, then taken
+    outs = [pipe.add_joint_state((12 + k) / 150.0, NAMES, [0.6, 0.2]) for k in range(6)]
+    assert outs[:4] == [None] * 4
+    assert outs[4] is not None and outs[4].restart == 'reacquired'
+    np.testing.assert_allclose(outs[4].v, 0.0, atol=1e-9)   # the consistent samples are still
+    assert pipe.events['reacquired'] == 1 and pipe.rejected['outlier'] == 5
+    # a 1e10 rad sample is outside the limits
+    assert pipe.add_joint_state(20 / 150.0, NAMES, [1e10, 0.2]) is None
+    assert pipe.rejected['out_of_limits'] == 1
+
+
+def test_stale_effort_falls_back_to_the_kinematic_estimate(arm):
+    pipe = EstimationPipeline(arm, 'observer')
+    kin = EstimationPipeline(arm, 'filtered_diff')
+    g0 = arm.gravity(np.zeros(2))
+    pipe.add_effort(0.0, g0)
+    flags = []
+    for k in range(60):
+        t = k / 150.0
+        q = [0.2 * t, 0.0]
+        est = pipe.add_joint_state(t, NAMES, q)
+        ref = kin.add_joint_state(t, NAMES, q)
+        flags.append(est.flag)
+        if t > 0.1 + 1.0 / 150.0:                # the only effort is older than 0.1 s
+            assert est.flag == 'stale_effort'
+            np.testing.assert_array_equal(est.v, ref.v)
+    assert flags[0] == '' and pipe.events['effort_stale'] == 1
+    pipe.add_effort(60 / 150.0, g0)               # fresh again: the model-based estimate
+    est = pipe.add_joint_state(60 / 150.0, NAMES, [0.2 * 60 / 150.0, 0.0])
+    assert est.flag == '' and pipe.events['effort_resumed'] == 1
+
+
+def test_stamp_checks_need_the_receipt_time(arm):
+    pipe = EstimationPipeline(arm, 'filtered_diff')
+    assert pipe.add_joint_state(0.0, NAMES, [0.0, 0.0], received=100.0) is None
+    assert pipe.rejected['zero_stamp'] == 1
+    assert pipe.add_joint_state(50.0, NAMES, [0.0, 0.0], received=100.0) is None
+    assert pipe.rejected['clock_skew'] == 1
+    assert pipe.add_joint_state(99.99, NAMES, [0.0, 0.0], received=100.0) is not None

@@ -350,7 +350,7 @@ BAD = {
     'observer without effort topic': (
         lambda p: [make_bag(p / 'in', [(T0, T0, PUMA, [0, 0])])], 'needs effort'),
     'negative gain': (lambda p: [_good(p), '--gains', '-1'], 'gains'),
-    'unstable gain': (lambda p: [_good(p), '--gains', '400'], 'unstable'),
+    'unstable gain': (lambda p: [_good(p), '--gains', '400'], 'keep the rate below'),
     'wrong gain count': (lambda p: [_good(p), '--gains', '1', '2', '3'], '3 values'),
     'missing URDF': (lambda p: [_good(p), '--urdf', p / 'arm.urdf'], 'arm.urdf'),
     'bad joints': (lambda p: [_good(p), '--joints', 'wrist'], 'wrist'),

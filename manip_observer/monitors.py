@@ -1,0 +1,158 @@
+"""
+Run-time monitors shared by the observer pipeline and the controller (no ROS).
+
+- :class:`StuckDetector`: a joint that the model says must move (or that is driven by a
+  saturated command) while its measurement stays still, for a whole window: a stuck sensor.
+- :class:`SourceTracker`: a joint that two publishers report.
+- :func:`slope`: the least-squares velocity over the last samples, the restart velocity.
+"""
+
+from typing import Dict, Hashable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .model import ArmModel
+
+
+def slope(samples: Sequence[Tuple[float, np.ndarray]]) -> Optional[np.ndarray]:
+    """
+    Return the least-squares slope (rad/s) of positions over time, None with fewer than 2.
+
+    Over M samples of noise sigma at interval Delta its noise is sigma sqrt(12 / (M (M^2 - 1)))
+    / Delta: 0.03 rad/s for M = 8 at 150 Hz and the paper's sigma, against 0.3 rad/s for a
+    two-point difference.
+
+    :param samples: (t in s, q in rad) pairs in time order
+    """
+    if len(samples) < 2:
+        return None
+    t = np.array([s[0] for s in samples])
+    q = np.array([s[1] for s in samples])
+    tc = t - t.mean()
+    den = float(tc @ tc)
+    if den <= 0.0:
+        return None
+    return tc @ (q - q.mean(axis=0)) / den
+
+
+class StuckDetector:
+    """
+    Flag joints whose measurement does not move while the arm is driven to move.
+
+    Over each window of ``timeout`` s a shadow of the arm is integrated from the window's first
+    measured position and velocity estimate under the applied effort (the model's forward
+    dynamics). A joint is stuck when, over the whole window, its measurement stays within
+    ``still_band`` of where it started while the shadow moved by more than ``moved_band`` or
+    its command stayed saturated.
+    """
+
+    def __init__(self, model: ArmModel, timeout: float, still_band: float,
+                 moved_band: float = 0.1, saturation: float = 0.98):
+        """
+        Create the detector.
+
+        :param model: the model of the shadow (its own data)
+        :param timeout: s, the window; <= 0 disables the detector
+        :param still_band: rad, how little the measurement moves (above its noise)
+        :param moved_band: rad, how far the shadow must move
+        :param saturation: share of the effort limit that counts as saturated
+        """
+        self.model = model.fork()
+        self.timeout = float(timeout)
+        self.still_band = float(still_band)
+        self.moved_band = float(moved_band)
+        self.saturated_at = saturation * np.where(model.effort_limit > 0, model.effort_limit,
+                                                  np.inf)
+        self.stuck: List[str] = []
+        self.detections = 0
+        self._t0: Optional[float] = None
+
+    def _open(self, t: float, q: np.ndarray, v: np.ndarray) -> None:
+        self._t0 = self._t = t
+        self._q0 = q.copy()
+        self._qs, self._vs = q.copy(), np.asarray(v, dtype=float).copy()
+        self._still = np.ones(q.size, dtype=bool)
+        self._saturated = np.ones(q.size, dtype=bool)
+
+    def reset(self) -> None:
+        """Forget the window (e.g. after a restart); a detection is kept until disproved."""
+        self._t0 = None
+
+    def update(self, t: float, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> List[str]:
+        """
+        Take one sample and return the joints found stuck (empty when none).
+
+        :param t: s
+        :param q: rad, the measured position
+        :param v: rad/s, the velocity estimate
+        :param tau: N m, the effort applied since the previous sample
+        """
+        if self.timeout <= 0.0:
+            return []
+        if self._t0 is None:
+            self._open(t, q, v)
+            return self.stuck
+        dt = t - self._t
+        self._t = t
+        with np.errstate(all='ignore'):
+            acc = self.model.forward_dynamics(self._qs, self._vs, tau)
+            self._vs = self._vs + acc * dt
+            self._qs = self._qs + self._vs * dt
+        self._still &= np.abs(q - self._q0) <= self.still_band
+        self._saturated &= np.abs(tau) >= self.saturated_at
+        if t - self._t0 >= self.timeout:
+            moved = np.abs(self._qs - self._q0)
+            moved = np.where(np.isfinite(moved), moved, np.inf)
+            driven = (moved > self.moved_band) | self._saturated
+            stuck = [n for n, s in zip(self.model.joint_names, self._still & driven) if s]
+            if stuck and not self.stuck:
+                self.detections += 1
+            self.stuck = stuck
+            self._open(t, q, v)
+        return self.stuck
+
+
+class SourceTracker:
+    """Which publisher reports which joint; a joint reported by two is flagged."""
+
+    def __init__(self, joint_names: Sequence[str], window: float = 1.0):
+        """
+        Create the tracker.
+
+        :param joint_names: the joints that matter
+        :param window: s; a source not heard from for this long no longer counts
+        """
+        self.joint_names = set(joint_names)
+        self.window = float(window)
+        self._seen: Dict[str, Dict[Hashable, float]] = {}
+        self.conflicts = 0
+
+    def update(self, t: float, source: Hashable, names: Sequence[str]) -> List[str]:
+        """
+        Record that ``source`` reported ``names`` at ``t`` (s); return the joints with two.
+
+        :param t: s
+        :param source: the publisher's identity (e.g. its GID)
+        :param names: the joint names of its message
+        """
+        doubled = []
+        for name in names:
+            if name not in self.joint_names:
+                continue
+            seen = self._seen.setdefault(name, {})
+            seen[source] = t
+            for other in [s for s, last in seen.items() if t - last > self.window]:
+                del seen[other]
+            if len(seen) > 1:
+                doubled.append(name)
+        if doubled:
+            self.conflicts += 1
+        return doubled
+
+    def owner(self, name: str) -> Optional[Hashable]:
+        """Return the first source still reporting ``name`` (the one kept), None if none."""
+        seen = self._seen.get(name)
+        return next(iter(seen)) if seen else None
+
+
+__all__ = ['SourceTracker', 'StuckDetector', 'slope']
