@@ -39,11 +39,11 @@ class StuckDetector:
     """
     Flag joints whose measurement does not move while the arm is driven to move.
 
-    Over each window of ``timeout`` s a shadow of the arm is integrated from the window's first
-    measured position and velocity estimate under the applied effort (the model's forward
-    dynamics). A joint is stuck when, over the whole window, its measurement stays within
-    ``still_band`` of where it started while the shadow moved by more than ``moved_band`` or
-    its command stayed saturated.
+    Over each window of ``timeout`` s the motion the model predicts is summed from the velocity
+    estimate and the forward dynamics under the applied effort, sample by sample (v Delta +
+    psi Delta^2 / 2). A joint is stuck when, over the whole window, its measurement stays
+    within ``still_band`` of where it started while the predicted motion exceeds
+    ``moved_band`` or its command stayed saturated.
     """
 
     def __init__(self, model: ArmModel, timeout: float, still_band: float,
@@ -70,7 +70,7 @@ class StuckDetector:
     def _open(self, t: float, q: np.ndarray, v: np.ndarray) -> None:
         self._t0 = self._t = t
         self._q0 = q.copy()
-        self._qs, self._vs = q.copy(), np.asarray(v, dtype=float).copy()
+        self._qs = q.copy()
         self._still = np.ones(q.size, dtype=bool)
         self._saturated = np.ones(q.size, dtype=bool)
 
@@ -95,9 +95,9 @@ class StuckDetector:
         dt = t - self._t
         self._t = t
         with np.errstate(all='ignore'):
-            acc = self.model.forward_dynamics(self._qs, self._vs, tau)
-            self._vs = self._vs + acc * dt
-            self._qs = self._qs + self._vs * dt
+            # the motion the model predicts from the estimate and the applied effort
+            acc = self.model.forward_dynamics(q, v, tau)
+            self._qs = self._qs + v * dt + 0.5 * acc * dt * dt
         self._still &= np.abs(q - self._q0) <= self.still_band
         self._saturated &= np.abs(tau) >= self.saturated_at
         if t - self._t0 >= self.timeout:

@@ -1,0 +1,280 @@
+"""
+The controller's watchdog: what eq. (6) is fed, and whether it commands at all (no ROS).
+
+Modes, and what moves between them (``t`` is the controller's clock, inputs are aged by their
+receipt time):
+
+- ``waiting``: no estimate yet; nothing is commanded (the arm holds itself).
+- ``tracking``: measurement and estimate fresh; eq. (6) on the desired trajectory.
+- ``degraded`` (``on_stale_estimate: continue``) / ``holding`` (``hold``, the default): the
+  estimate is older than ``input_timeout`` but the measurements are fresh; the velocity comes
+  from the controller's own filtered differentiation of the measurements. Holding replaces
+  the trajectory by a smooth stop from the desired state (velocity and acceleration
+  continuous: the torque does not step by K_d q'), and the arm is brought to rest there.
+  A second controller on the effort topic also holds.
+- ``braking``: the measurements are older than ``input_timeout`` (or the sensor is stuck):
+  eq. (6) on the state propagated through the model under the commands sent, towards a stop,
+  for at most ``hold_timeout`` s; then
+- ``fault``: nothing is commanded until :meth:`Supervisor.reset` (the arm's own command
+  time-out then holds it).
+When fresh data returns, the move is re-planned from the arm's state (q, v, 0) to the goal,
+time-scaled to the URDF velocity limits and half the effort limits. Every command's change
+is limited to ``max_effort_rate``.
+"""
+
+from collections import Counter
+from dataclasses import dataclass
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .controller import ComputedTorqueController, limit_effort
+from .estimators import FilteredDifferentiator
+from .model import ArmModel, per_joint
+from .monitors import StuckDetector
+from .safety import acceleration_limit
+from .trajectory import QuinticTrajectory, stopping, time_scaled
+
+MODES = ('waiting', 'tracking', 'degraded', 'holding', 'braking', 'fault')
+#: modes in which the controller is holding the arm rather than following the user's move
+HOLD_MODES = ('holding', 'braking', 'fault')
+ON_STALE = ('hold', 'continue')
+#: the model's state is propagated in steps no longer than this while braking (s)
+_PROPAGATION_STEP = 1e-3
+
+
+@dataclass
+class WatchdogSettings:
+    """The watchdog's parameters (the node's ``input_timeout`` and friends)."""
+
+    input_timeout: float = 0.05           # s
+    on_stale_estimate: str = 'hold'       # 'hold' | 'continue'
+    hold_timeout: float = 0.2             # s of braking before the fault latches
+    max_effort_rate: Optional[Sequence[float]] = None  # N m/s; None: 50 x effort limit
+    stuck_timeout: float = 0.5            # s; 0 disables the stuck-sensor check
+    noise_stddev: float = np.radians(0.0818)  # rad, the sensor's sigma
+    min_stop_duration: float = 0.25       # s, the shortest stop
+
+
+@dataclass
+class Command:
+    """What one control tick sends: the limited effort and the desired state."""
+
+    tau: np.ndarray     # N m
+    qd: np.ndarray      # rad
+    vd: np.ndarray      # rad/s
+    ff: np.ndarray      # N m, the feed-forward part
+
+
+class Supervisor:
+    """Feed eq. (6) with fresh inputs, hold or brake on stale ones, latch a fault."""
+
+    def __init__(self, arm: ArmModel, controller: ComputedTorqueController,
+                 goal: Optional[np.ndarray], move_start: float, move_duration: float,
+                 settings: Optional[WatchdogSettings] = None,
+                 fallback_gains: Optional[Sequence[float]] = None):
+        """
+        Create the watchdog.
+
+        :param arm: the model (limits, forward dynamics of the braking state)
+        :param controller: eq. (6)
+        :param goal: rad per joint, the end of the move; None: hold the first position
+        :param move_start: s after the first estimate at which the move starts
+        :param move_duration: s, the move's duration (also the shortest re-plan)
+        :param settings: the watchdog's parameters
+        :param fallback_gains: 1/s, a of the controller's own filtered differentiation
+        """
+        self.arm = arm.fork()
+        self.controller = controller
+        self.s = s = settings or WatchdogSettings()
+        if s.on_stale_estimate not in ON_STALE:
+            raise ValueError(f'on_stale_estimate: {s.on_stale_estimate!r} is not one of '
+                             f'{", ".join(ON_STALE)}')
+        self.goal = None if goal is None else np.asarray(goal, dtype=float)
+        self.move_start = float(move_start)
+        self.move_duration = float(move_duration)
+        limit = np.where(arm.effort_limit > 0, arm.effort_limit, np.inf)
+        rate = 50.0 * limit if s.max_effort_rate is None else \
+            per_joint(s.max_effort_rate, arm.joint_names, 'max_effort_rate')
+        self.max_effort_rate = np.where(np.isfinite(rate) & (rate > 0), rate, np.inf)
+        self.v_max = np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0),
+                              arm.velocity_limit, 2.0)
+        self.a_max = acceleration_limit(arm)
+        self.fallback = FilteredDifferentiator(arm, fallback_gains)
+        self.stuck = StuckDetector(arm, s.stuck_timeout, still_band=max(6 * s.noise_stddev,
+                                                                        2e-3))
+        self.mode = 'waiting'
+        self.reason = ''
+        self.transitions: Counter = Counter()
+        self.log: List[Tuple[float, str, str, str]] = []   # (t, from, to, why)
+        self.trajectory: Optional[QuinticTrajectory] = None
+        self.q: Optional[np.ndarray] = None       # rad, latest measurement
+        self.v_est: Optional[np.ndarray] = None   # rad/s, latest estimate
+        self.t_meas: Optional[float] = None       # s, receipt of the latest measurement
+        self.t_est: Optional[float] = None
+        self.tau_prev: Optional[np.ndarray] = None
+        self.t_prev: Optional[float] = None
+        self.external_hold = ''                   # why something outside holds the arm
+        self._brake_start = 0.0
+        self._shadow: Optional[Tuple[np.ndarray, np.ndarray]] = None
+        self._v_used: Optional[np.ndarray] = None
+
+    # -- inputs --------------------------------------------------------------------------------
+    def on_measurement(self, t: float, stamp: float, q: np.ndarray) -> None:
+        """
+        Take a validated measurement.
+
+        :param t: s, its receipt time on the controller's clock
+        :param stamp: s, its sample time (the fallback filter's Delta)
+        :param q: rad per joint
+        """
+        self.q = np.asarray(q, dtype=float)
+        self.t_meas = t
+        if self.fallback.initialised and stamp - self.fallback.t_prev > 0.25:
+            self.fallback.reset()
+        v = self.fallback.update(stamp, self.q)
+        tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(self.q)
+        v_used = self.v_est if self._fresh(self.t_est, t) else v
+        self.stuck.update(stamp, self.q, v_used, tau)
+
+    def on_estimate(self, t: float, v: np.ndarray) -> None:
+        """
+        Take a validated velocity estimate; the first one starts the move.
+
+        :param t: s, its receipt time
+        :param v: rad/s per joint
+        """
+        self.v_est = np.asarray(v, dtype=float)
+        self.t_est = t
+        if self.mode == 'waiting' and self.q is not None:
+            goal = self.q.copy() if self.goal is None else self.goal
+            self.trajectory = QuinticTrajectory(self.q.copy(), goal, t + self.move_start,
+                                                self.move_duration)
+            self._enter(t, 'tracking', 'first estimate')
+
+    def reset(self, t: float) -> Tuple[bool, str]:
+        """
+        Clear a latched fault; the move is re-planned from the arm's state.
+
+        :param t: s, now
+        :returns: (done, message)
+        """
+        if self.mode != 'fault':
+            return False, f'no fault to reset (mode {self.mode})'
+        if not self._fresh(self.t_meas, t) or not self._fresh(self.t_est, t):
+            return False, 'inputs are still stale: joint_states and joint_states_estimated ' \
+                'must arrive within input_timeout before a reset'
+        self.stuck.stuck = []
+        self.stuck.reset()
+        self.tau_prev = None
+        self._replan(t, self.v_est)
+        self._enter(t, 'tracking', 'reset')
+        return True, 'fault cleared; re-planned from the arm\'s state'
+
+    # -- the tick ------------------------------------------------------------------------------
+    def _fresh(self, t_in: Optional[float], t: float) -> bool:
+        return t_in is not None and t - t_in <= self.s.input_timeout
+
+    def _enter(self, t: float, mode: str, why: str) -> None:
+        if mode == self.mode:
+            return
+        self.log.append((t, self.mode, mode, why))
+        self.transitions[f'{self.mode}->{mode}'] += 1
+        self.mode, self.reason = mode, why
+
+    def _desired_state(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.trajectory.sample(t)
+
+    def _stop(self, t: float) -> None:
+        qd, vd, ad = self._desired_state(t)
+        self.trajectory = stopping(qd, vd, ad, t, self.a_max, self.s.min_stop_duration)
+
+    def _replan(self, t: float, v: np.ndarray) -> None:
+        goal = self.q.copy() if self.goal is None else self.goal
+        self.trajectory = time_scaled(self.q.copy(), goal, t, self.v_max, self.a_max, v,
+                                      min_duration=self.move_duration)
+
+    def _propagate(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        q, v = self._shadow
+        tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(q)
+        span = max(0.0, t - (self.t_prev if self.t_prev is not None else t))
+        steps = max(1, int(np.ceil(span / _PROPAGATION_STEP)))
+        h = span / steps
+        for _ in range(steps):
+            v = v + h * self.arm.forward_dynamics(q, v, tau)
+            q = q + h * v
+        self._shadow = (q, v)
+        return q, v
+
+    def tick(self, t: float) -> Optional[Command]:
+        """
+        Run one control step at ``t`` (s); return the command, or None to send nothing.
+
+        :raises manip_observer.controller.NonFiniteEffort: when eq. (6) is not finite
+        """
+        if self.mode in ('waiting', 'fault'):
+            return None
+        meas_ok = self._fresh(self.t_meas, t) and not self.stuck.stuck
+        est_ok = self._fresh(self.t_est, t)
+        if not meas_ok:
+            if self.mode != 'braking':
+                why = (f'stuck sensor on {", ".join(self.stuck.stuck)}' if self.stuck.stuck
+                       else f'joint_states older than {self.s.input_timeout:g} s')
+                self._shadow = (self.q.copy(), (self._v_used if self._v_used is not None
+                                                else np.zeros(self.arm.nv)).copy())
+                self._brake_start = t
+                self._stop(t)
+                self._enter(t, 'braking', why)
+            if t - self._brake_start > self.s.hold_timeout:
+                self._enter(t, 'fault', f'no fresh joint_states within hold_timeout '
+                            f'{self.s.hold_timeout:g} s of braking ({self.reason})')
+                self.t_prev = t
+                return None
+            q, v = self._propagate(t)
+        else:
+            q = self.q
+            v = self.v_est if est_ok else self.fallback.estimate
+            if self.mode == 'braking':
+                # fresh data before the fault latched: re-plan from where the arm is
+                if est_ok:
+                    self._replan(t, v)
+                else:
+                    self._stop_at_arm(t, v)
+                self._enter(t, 'tracking' if est_ok else 'holding', 'joint_states fresh again')
+            if self.external_hold:
+                if self.mode != 'holding':
+                    self._stop(t)
+                    self._enter(t, 'holding', self.external_hold)
+            elif not est_ok and self.mode == 'tracking':
+                why = f'joint_states_estimated older than {self.s.input_timeout:g} s'
+                if self.s.on_stale_estimate == 'hold':
+                    self._stop(t)
+                    self._enter(t, 'holding', why)
+                else:
+                    self._enter(t, 'degraded', why)
+            elif est_ok and self.mode in ('holding', 'degraded'):
+                self._replan(t, v)
+                self._enter(t, 'tracking', 'joint_states_estimated fresh again')
+        qd, vd, ad = self._desired_state(t)
+        tau, ff = self.controller.compute(q, v, qd, vd, ad)
+        tau = self._rate_limited(t, tau, q)
+        self._v_used = v
+        self.tau_prev, self.t_prev = tau, t
+        return Command(tau, qd, vd, ff)
+
+    def _stop_at_arm(self, t: float, v: np.ndarray) -> None:
+        self.trajectory = stopping(self.q.copy(), v, np.zeros_like(v), t, self.a_max,
+                                   self.s.min_stop_duration)
+
+    def _rate_limited(self, t: float, tau: np.ndarray, q: np.ndarray) -> np.ndarray:
+        prev = self.tau_prev if self.tau_prev is not None else self.arm.gravity(q)
+        dt = t - self.t_prev if self.t_prev is not None else 0.0
+        if dt <= 0.0:
+            dt = 1.0 / 250.0 if self.t_prev is None else 0.0
+        step = self.max_effort_rate * dt
+        return limit_effort(np.clip(tau, prev - step, prev + step), self.arm.effort_limit)
+
+    @property
+    def holding(self) -> bool:
+        """Return whether the watchdog holds the arm (holding, braking or fault)."""
+        return self.mode in HOLD_MODES

@@ -1,0 +1,120 @@
+"""The controller's watchdog on the offline closed loop: faults injected, outcomes measured."""
+
+from manip_observer.config import load_arm
+from manip_observer.controller import ComputedTorqueController
+from manip_observer.pipeline import EstimationPipeline
+from manip_observer.plant import Plant
+from manip_observer.safety import check_pd_gains, SafetyError
+from manip_observer.sensor import Potentiometer
+from manip_observer.supervisor import Supervisor, WatchdogSettings
+from manip_observer.trajectory import QuinticTrajectory, stopping, time_scaled
+import numpy as np
+import pytest
+
+KILL = 2.5  # s, mid-move (the move runs from 1 s to 4 s)
+
+
+@pytest.fixture(scope='module')
+def arm():
+    return load_arm()
+
+
+def closed_loop(arm, *, est_until=None, meas_until=None, stuck_at=None, duration=7.0,
+                settings=None):
+    """Run plant, potentiometer, observer pipeline and the supervised eq. (6); return a log."""
+    plant = Plant(arm, np.zeros(2), physics_rate=1500.0)
+    sensor = Potentiometer(2, 0.0818, seed=0)
+    pipe = EstimationPipeline(arm, 'observer')
+    sup = Supervisor(arm, ComputedTorqueController(arm, [100.0, 500.0], [55.0, 48.0]),
+                     np.array([1.0, 1.5]), 1.0, 3.0, settings)
+    tau = arm.gravity(plant.q)
+    frozen = None
+    log = []
+    for k in range(int(duration * 1500) + 1):
+        t = k / 1500.0
+        if k % 10 == 0 and (meas_until is None or t < meas_until):
+            qm = sensor.measure(plant.q)
+            if stuck_at is not None and t >= stuck_at:
+                frozen = qm if frozen is None else frozen
+                qm = frozen
+            sup.on_measurement(t, t, qm)
+            est = pipe.add_joint_state(t, arm.joint_names, qm)
+            if est is not None and (est_until is None or t < est_until):
+                sup.on_estimate(t, est.v)
+        if k % 6 == 0:
+            cmd = sup.tick(t)
+            if cmd is not None:
+                tau = cmd.tau
+                pipe.add_effort(t, tau)
+            log.append((t, sup.mode, plant.q.copy(), None if cmd is None else cmd.tau))
+        plant.step(tau)
+    return sup, log
+
+
+def test_quintic_from_a_moving_state_and_its_time_scaling(arm):
+    traj = QuinticTrajectory([0.0, 0.0], [1.0, -0.5], 2.0, 1.5, v_start=[0.4, 0.1],
+                             a_start=[0.0, 0.2])
+    q, v, a = traj.sample(2.0)
+    np.testing.assert_allclose(v, [0.4, 0.1])
+    np.testing.assert_allclose(a, [0.0, 0.2])
+    q, v, a = traj.sample(3.5 - 1e-9)
+    np.testing.assert_allclose(q, [1.0, -0.5], atol=1e-6)
+    np.testing.assert_allclose(v, 0.0, atol=1e-6)
+    fast = time_scaled(np.zeros(2), np.array([3.0, -3.0]), 0.0, np.array([1.0, 1.0]),
+                       np.array([2.0, 2.0]), v_start=np.array([0.5, 0.0]))
+    v_peak, a_peak = fast.peaks()
+    assert np.all(v_peak <= 1.0 + 1e-9) and np.all(a_peak <= 2.0)
+    # the shortest: 5 % shorter breaks a limit
+    v2, a2 = QuinticTrajectory(np.zeros(2), [3.0, -3.0], 0.0, 0.95 * fast.duration,
+                               [0.5, 0.0]).peaks()
+    assert np.any(v2 > 1.0) or np.any(a2 > 2.0)
+    stop = stopping(np.zeros(2), np.array([0.6, -0.3]), np.zeros(2), 0.0, np.array([5.0, 5.0]))
+    ts = np.linspace(0.0, stop.duration, 50)
+    speeds = np.array([stop.sample(t)[1] for t in ts])
+    assert np.all(np.diff(np.abs(speeds), axis=0) <= 1e-12)      # slows down monotonically
+    np.testing.assert_allclose(stop.sample(0.0)[1], [0.6, -0.3])  # no step in q_d'
+
+
+def test_stale_estimate_holds_and_brings_the_arm_to_rest_near_the_held_position(arm):
+    sup, log = closed_loop(arm, est_until=KILL)
+    assert ('tracking', 'holding') in [(a, b) for _, a, b, _ in sup.log]
+    q_kill = next(q for t, _, q, _ in log if t >= KILL)
+    moved = max(np.max(np.abs(q - q_kill)) for t, _, q, _ in log if t >= KILL)
+    assert np.degrees(moved) < 15.0
+    rest = log[-1][2]
+    np.testing.assert_allclose(np.degrees(rest - sup.trajectory.q_goal), 0.0, atol=0.5)
+    # the hold does not step the torque by K_d q' (35-45 N m at peak speed)
+    taus = np.array([tau for t, _, _, tau in log if tau is not None and KILL - 0.1 < t < KILL + 1])
+    assert np.max(np.abs(np.diff(taus, axis=0))) < 20.0
+
+
+def test_continue_keeps_moving_on_the_fallback(arm):
+    sup, log = closed_loop(arm, est_until=KILL,
+                           settings=WatchdogSettings(on_stale_estimate='continue'))
+    assert sup.mode == 'degraded'
+    np.testing.assert_allclose(log[-1][2], [1.0, 1.5], atol=np.radians(2.0))
+
+
+def test_stale_measurements_brake_then_stop_commanding(arm):
+    settings = WatchdogSettings()
+    sup, log = closed_loop(arm, meas_until=KILL, settings=settings)
+    assert sup.mode == 'fault'
+    last = max(t for t, _, _, tau in log if tau is not None)
+    assert last <= KILL + settings.input_timeout + settings.hold_timeout + 0.01
+    taus = np.array([tau for _, _, _, tau in log if tau is not None])
+    assert np.all(np.abs(taus) < 0.99 * arm.effort_limit)
+    ok, why = sup.reset(last + 1.0)
+    assert not ok and 'stale' in why     # no reset while the inputs are stale
+
+
+def test_stuck_sensor_is_found_and_the_controller_holds(arm):
+    sup, _ = closed_loop(arm, stuck_at=KILL)
+    assert [why for *_, why in sup.log if 'stuck' in why]
+    assert sup.mode == 'fault'
+
+
+def test_unsafe_pd_gains_refused(arm):
+    check_pd_gains(arm, [100.0, 500.0], [55.0, 48.0], 250.0)
+    for kp, kd in (([1e12, 500.0], [55.0, 48.0]), ([100.0, 500.0], [1e308, 48.0])):
+        with pytest.raises(SafetyError, match='unstable'):
+            check_pd_gains(arm, kp, kd, 250.0)
