@@ -7,9 +7,17 @@ q is the latest ``joint_states`` measurement, v the latest ``joint_states_estima
 (held between estimates). The controller starts on the first estimate: the rest-to-rest quintic
 move runs from the measured position then to ``goal_position``, starting ``move_start`` seconds
 later. Commands are limited to the URDF effort limits; a non-finite one is never sent.
+
+A watchdog (:mod:`manip_observer.supervisor`) ages both inputs by their receipt time: a stale
+estimate makes the controller hold (or continue on its own filtered differentiation), stale
+measurements or a stuck sensor make it brake for ``hold_timeout`` and then stop commanding
+until ``~/reset`` (std_srvs/Trigger). A second publisher on the effort topic holds the arm; a
+joint that two sources publish on ``joint_states`` is flagged and only its first source used.
+The node's status goes to ``/diagnostics`` every second.
 """
 
 from collections import Counter
+import math
 from typing import Optional
 
 import numpy as np
@@ -18,14 +26,20 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
 
-from .config import is_shipped_urdf, per_joint_or_default, PUMA_GOAL, PUMA_KD, PUMA_KP
+from .config import is_shipped_urdf, per_joint_or_default, PUMA_GAINS, PUMA_GOAL, PUMA_KD
+from .config import PUMA_KP
 from .controller import ComputedTorqueController, NonFiniteEffort
+from .estimators import FilteredDifferentiator
 from .model import per_joint
-from .ros_common import (declare, joint_state, load_arm_from_params, log_final, now_ns,
-                         ns_to_seconds, ns_to_stamp, ParamSpec, QOS_DEPTH, run_node,
-                         SHARED_PARAMS, stamp_to_seconds)
-from .trajectory import QuinticTrajectory
+from .monitors import SourceTracker
+from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
+                         load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp,
+                         OK, ParamError, ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS,
+                         stamp_to_seconds, WARN)
+from .safety import check_noise_torque, check_pd_gains, check_within_limits
+from .supervisor import HOLD_MODES, ON_STALE, Supervisor, WatchdogSettings
 from .validation import JointStateValidator
 
 PROG = 'controller_node'
@@ -55,6 +69,25 @@ PARAMS = SHARED_PARAMS + (
               's after the first estimate at which the move starts', 1.0, low=0.0, high=3600.0),
     ParamSpec('move_duration', Parameter.Type.DOUBLE, 's, duration T of the quintic move', 3.0,
               low=1e-3, high=3600.0),
+    ParamSpec('input_timeout', Parameter.Type.DOUBLE,
+              's: an input older than this is stale (must exceed one sample_period)', 0.05,
+              low=1e-4, high=10.0),
+    ParamSpec('on_stale_estimate', Parameter.Type.STRING,
+              f'{" | ".join(ON_STALE)}: on a stale estimate (fresh measurements) bring the arm '
+              'to rest (hold) or go on tracking on the own filtered differentiation '
+              '(continue)', 'hold'),
+    ParamSpec('hold_timeout', Parameter.Type.DOUBLE,
+              's of braking on the model-propagated state when joint_states are stale; then '
+              'nothing is commanded until ~/reset', 0.2, low=0.0, high=10.0),
+    ParamSpec('fallback_gains', Parameter.Type.DOUBLE_ARRAY,
+              '1/s per joint (or one for all), a of the own filtered differentiation used on '
+              'a stale estimate', default_doc='[20.0, 30.0] on a two-joint arm, 20 otherwise'),
+    ParamSpec('max_effort_rate', Parameter.Type.DOUBLE_ARRAY,
+              'N m/s per joint (or one for all), the largest change of the command',
+              default_doc='50 x the URDF effort limit'),
+    ParamSpec('stuck_timeout', Parameter.Type.DOUBLE,
+              's: a joint driven to move whose measurement stays still this long is a stuck '
+              'sensor (ERROR, brake, fault); 0 = off', 0.5, low=0.0, high=60.0),
 )
 
 #: s; a measurement older than the last one by more than this is taken as a restart
@@ -100,14 +133,36 @@ class ControllerNode(Node):
             self.goal = per_joint(goal, arm.joint_names, 'goal_position')
         self.move_start = declare(self, spec['move_start'])
         self.move_duration = declare(self, spec['move_duration'])
+        self.sample_period = declare_shared(self, 'sample_period')  # s
+        sigma = math.radians(declare_shared(self, 'position_noise_stddev_deg'))  # rad
+        self.sigma = sigma
+        settings = WatchdogSettings(
+            input_timeout=declare(self, spec['input_timeout']),
+            on_stale_estimate=declare(self, spec['on_stale_estimate']),
+            hold_timeout=declare(self, spec['hold_timeout']),
+            max_effort_rate=declare(self, spec['max_effort_rate']),
+            stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma)
+        if settings.input_timeout <= self.sample_period:
+            raise ParamError(f'parameter input_timeout: {settings.input_timeout:g} s is not '
+                             f'longer than one sample_period ({self.sample_period:.4g} s)')
+        if settings.on_stale_estimate not in ON_STALE:
+            raise ParamError(f'parameter on_stale_estimate: {settings.on_stale_estimate!r} is '
+                             f'not one of {", ".join(ON_STALE)}')
+        fallback = per_joint_or_default(declare(self, spec['fallback_gains']), n, PUMA_GAINS)
+        self.fallback_gains = FilteredDifferentiator(arm, fallback,
+                                                     period=self.sample_period).gains
+        if self.goal is not None:
+            check_within_limits('goal_position', arm, self.goal)
+        self._check_gains(self.controller)
+        self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
+                                     self.move_duration, settings, self.fallback_gains)
 
         self._meas = JointStateValidator(arm.joint_names, MAX_BACKWARD)
         self._est = JointStateValidator(arm.joint_names, MAX_BACKWARD)
-        self.q: Optional[np.ndarray] = None   # rad, latest measurement
-        self.v: Optional[np.ndarray] = None   # rad/s, latest estimate
-        self.trajectory: Optional[QuinticTrajectory] = None
+        self.sources = SourceTracker(arm.joint_names)
         self.rejected: Counter = Counter()
         self.published = 0
+        self._logged = 0   # transitions of the supervisor already logged
 
         self.pub_cmd = self.create_publisher(
             Float64MultiArray, 'effort_controller/commands', QOS_DEPTH)
@@ -116,8 +171,12 @@ class ControllerNode(Node):
             JointState, 'joint_states', self._on_joint_state, QOS_DEPTH)
         self.sub_est = self.create_subscription(
             JointState, 'joint_states_estimated', self._on_estimate, QOS_DEPTH)
+        self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         timer_period = 1.0 / self.control_rate  # seconds
         self.timer = self.create_timer(timer_period, self._on_tick)
+        graph_period = 0.5  # seconds between checks of the effort topic's publishers
+        self.graph_timer = self.create_timer(graph_period, self._check_publishers)
+        self.health = Health(self, self.control_rate, self._health)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
@@ -134,24 +193,37 @@ class ControllerNode(Node):
                 kd = list(p.value or [])
         return ComputedTorqueController(self.arm, kp, kd)
 
+    def _check_gains(self, controller: ComputedTorqueController) -> None:
+        check_pd_gains(self.arm, controller.kp, controller.kd, self.control_rate)
+        noise = FilteredDifferentiator(self.arm, self.fallback_gains, period=self.sample_period)
+        check_noise_torque('kd with the fallback filter', self.arm, controller.kd,
+                           noise.noise_gain(self.sample_period) * self.sigma)
+
     def _check_parameters(self, params) -> SetParametersResult:
         try:
-            self._gains_after(params)
-        except ValueError as exc:  # ModelError is a ValueError
-            return SetParametersResult(successful=False, reason=str(exc))
+            if any(p.name in ('kp', 'kd') for p in params):
+                self._check_gains(self._gains_after(params))
+        except (ValueError, TypeError) as exc:  # ModelError is a ValueError
+            return SetParametersResult(successful=False, reason=str(exc).splitlines()[0])
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, params) -> None:
         if any(p.name in ('kp', 'kd') for p in params):
             self.controller = self._gains_after(params)
+            self.supervisor.controller = self.controller
             self.get_logger().info(f'kp now {self.controller.kp.tolist()}, '
                                    f'kd {self.controller.kd.tolist()}')
 
     # -- messages ------------------------------------------------------------------------------
-    def _on_joint_state(self, msg: JointState) -> None:
+    def _on_joint_state(self, msg: JointState, info: dict) -> None:
+        t = ns_to_seconds(now_ns(self))
+        doubled = self.sources.update(t, info.get('publication_sequence_number'), msg.name)
+        if doubled:
+            self._reject('joint_states_two_sources',
+                         f'joint {", ".join(doubled)} published by more than one source')
         verdict = self._meas.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.position)
         if verdict.ok:
-            self.q = verdict.q
+            self.supervisor.on_measurement(t, stamp_to_seconds(msg.header.stamp), verdict.q)
         else:
             self._reject('joint_states_' + verdict.reason, verdict.detail)
 
@@ -160,40 +232,96 @@ class ControllerNode(Node):
         if not verdict.ok:
             self._reject('estimate_' + verdict.reason, verdict.detail)
             return
-        self.v = verdict.q
-        if self.trajectory is None and self.q is not None:
-            t0 = ns_to_seconds(now_ns(self)) + self.move_start
-            goal = self.q if self.goal is None else self.goal
-            self.trajectory = QuinticTrajectory(self.q.copy(), goal, t0, self.move_duration)
-            self.get_logger().info(f'first estimate: moving from {self.q.tolist()} to '
-                                   f'{np.asarray(goal).tolist()} in {self.move_start:g} s')
+        self.supervisor.on_estimate(ns_to_seconds(now_ns(self)), verdict.q)
+        self._log_transitions()
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
         self.get_logger().warn(f'{reason} ({detail}); {sum(self.rejected.values())} rejected '
                                f'so far', throttle_duration_sec=1.0)
 
+    def _log_transitions(self) -> None:
+        sup = self.supervisor
+        for t, old, new, why in sup.log[self._logged:]:
+            text = f'{old} -> {new}: {why}'
+            if new in HOLD_MODES or new == 'degraded':
+                level = self.get_logger().error if new in ('braking', 'fault') else \
+                    self.get_logger().warn
+                level(text + ('; call ~/reset (std_srvs/Trigger) to resume'
+                              if new == 'fault' else ''))
+            else:
+                self.get_logger().info(text)
+        self._logged = len(sup.log)
+
+    def _check_publishers(self) -> None:
+        count = self.count_publishers(self.pub_cmd.topic_name)
+        sup = self.supervisor
+        if count > 1 and not sup.external_hold:
+            sup.external_hold = f'{count} publishers on {self.pub_cmd.topic_name}'
+            self.rejected['second_controller'] += 1
+            self.get_logger().error(f'{sup.external_hold}: another controller drives this arm; '
+                                    'holding until it is gone')
+        elif count <= 1 and sup.external_hold:
+            self.get_logger().info(f'{self.pub_cmd.topic_name}: the other publisher is gone')
+            sup.external_hold = ''
+
+    def _on_reset(self, request, response):
+        done, message = self.supervisor.reset(ns_to_seconds(now_ns(self)))
+        self._log_transitions()
+        response.success, response.message = done, message
+        self.get_logger().info(f'~/reset: {message}')
+        return response
+
     def _on_tick(self) -> None:
-        if self.trajectory is None:
-            return  # not started: the arm is held by whatever holds it
         t_ns = now_ns(self)
-        qd, qd_dot, qd_ddot = self.trajectory.sample(ns_to_seconds(t_ns))
         try:
             with np.errstate(over='ignore', invalid='ignore'):  # a non-finite tau is refused
-                tau, ff = self.controller.compute(self.q, self.v, qd, qd_dot, qd_ddot)
+                cmd = self.supervisor.tick(ns_to_seconds(t_ns))
         except NonFiniteEffort as exc:
             self.rejected['non_finite_effort'] += 1
             self.get_logger().error(f'{exc}: not sent ({self.rejected["non_finite_effort"]} '
                                     'so far)', throttle_duration_sec=1.0)
             return
-        self.pub_cmd.publish(Float64MultiArray(data=tau.tolist()))
-        self.pub_des.publish(joint_state(self.arm.joint_names, ns_to_stamp(t_ns), qd, qd_dot,
-                                         ff))
+        finally:
+            self._log_transitions()
+        if cmd is None:
+            return  # not started, or a latched fault: nothing is commanded
+        self.pub_cmd.publish(Float64MultiArray(data=cmd.tau.tolist()))
+        self.pub_des.publish(joint_state(self.arm.joint_names, ns_to_stamp(t_ns), cmd.qd,
+                                         cmd.vd, cmd.ff))
         self.published += 1
+        self.health.tick()
+
+    def _health(self):
+        sup = self.supervisor
+        t = ns_to_seconds(now_ns(self))
+        age = {name: f'{t - t_in:.3f}' if t_in is not None else 'never'
+               for name, t_in in (('joint_states_age_s', sup.t_meas),
+                                  ('estimate_age_s', sup.t_est))}
+        values = dict(age, mode=sup.mode, commands=self.published,
+                      rejected=dict(self.rejected), transitions=dict(sup.transitions))
+        if sup.mode in HOLD_MODES:
+            return ERROR, f'{sup.mode}: {sup.reason}', values
+        if sup.mode == 'degraded' or self.rejected:
+            return WARN, sup.reason if sup.mode == 'degraded' else 'rejections', values
+        return OK, sup.mode, values
+
+    @property
+    def q(self) -> Optional[np.ndarray]:
+        """Return the latest accepted measurement (rad), None before the first."""
+        return self.supervisor.q
+
+    @property
+    def trajectory(self):
+        """Return the desired trajectory in force (a QuinticTrajectory), None before the start."""
+        return self.supervisor.trajectory
 
     def destroy_node(self):
         """Log what was sent and rejected, then destroy the node."""
-        log_final(self, f'sent {self.published} commands; rejected {dict(self.rejected) or 0}')
+        sup = self.supervisor
+        log_final(self, f'sent {self.published} commands; rejected {dict(self.rejected) or 0}; '
+                  f'watchdog {dict(sup.transitions) or 0}, mode {sup.mode}; '
+                  f'{self.health.closing()}')
         return super().destroy_node()
 
 

@@ -3,11 +3,11 @@ Run-time monitors shared by the observer pipeline and the controller (no ROS).
 
 - :class:`StuckDetector`: a joint that the model says must move (or that is driven by a
   saturated command) while its measurement stays still, for a whole window: a stuck sensor.
-- :class:`SourceTracker`: a joint that two publishers report.
+- :class:`SourceTracker`: a joint that two publishers report (from sequence numbers).
 - :func:`slope`: the least-squares velocity over the last samples, the restart velocity.
 """
 
-from typing import Dict, Hashable, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -16,7 +16,7 @@ from .model import ArmModel
 
 def slope(samples: Sequence[Tuple[float, np.ndarray]]) -> Optional[np.ndarray]:
     """
-    Return the least-squares slope (rad/s) of positions over time, None with fewer than 2.
+    Return the least-squares velocity (rad/s) of the samples; None with fewer than 2.
 
     Over M samples of noise sigma at interval Delta its noise is sigma sqrt(12 / (M (M^2 - 1)))
     / Delta: 0.03 rad/s for M = 8 at 150 Hz and the paper's sigma, against 0.3 rad/s for a
@@ -113,46 +113,54 @@ class StuckDetector:
 
 
 class SourceTracker:
-    """Which publisher reports which joint; a joint reported by two is flagged."""
+    """
+    Joints that two publishers report, told from the publishers' sequence numbers.
 
-    def __init__(self, joint_names: Sequence[str], window: float = 1.0):
+    Each publisher numbers its messages 1, 2, 3, ...; one source gives a joint strictly
+    increasing numbers. A joint whose number fails to increase ``repeats`` times within
+    ``window`` s is reported by two sources (a single restarted publisher does it once).
+    """
+
+    def __init__(self, joint_names: Sequence[str], window: float = 1.0, repeats: int = 3):
         """
         Create the tracker.
 
         :param joint_names: the joints that matter
-        :param window: s; a source not heard from for this long no longer counts
+        :param window: s
+        :param repeats: non-increasing numbers within ``window`` that flag a joint
         """
         self.joint_names = set(joint_names)
         self.window = float(window)
-        self._seen: Dict[str, Dict[Hashable, float]] = {}
-        self.conflicts = 0
+        self.repeats = int(repeats)
+        self._last: Dict[str, int] = {}
+        self._events: Dict[str, List[float]] = {}
+        self.flagged: List[str] = []
 
-    def update(self, t: float, source: Hashable, names: Sequence[str]) -> List[str]:
+    def update(self, t: float, sequence: Optional[int], names: Sequence[str]) -> List[str]:
         """
-        Record that ``source`` reported ``names`` at ``t`` (s); return the joints with two.
+        Record a message numbered ``sequence`` at ``t`` (s); return the joints flagged now.
 
         :param t: s
-        :param source: the publisher's identity (e.g. its GID)
-        :param names: the joint names of its message
+        :param sequence: the publisher's sequence number (None when the middleware gives none)
+        :param names: the joint names of the message
         """
-        doubled = []
+        if sequence is None:
+            return []
+        flagged = []
         for name in names:
             if name not in self.joint_names:
                 continue
-            seen = self._seen.setdefault(name, {})
-            seen[source] = t
-            for other in [s for s, last in seen.items() if t - last > self.window]:
-                del seen[other]
-            if len(seen) > 1:
-                doubled.append(name)
-        if doubled:
-            self.conflicts += 1
-        return doubled
-
-    def owner(self, name: str) -> Optional[Hashable]:
-        """Return the first source still reporting ``name`` (the one kept), None if none."""
-        seen = self._seen.get(name)
-        return next(iter(seen)) if seen else None
+            last = self._last.get(name)
+            self._last[name] = sequence
+            events = self._events.setdefault(name, [])
+            if last is not None and sequence <= last:
+                events.append(t)
+            while events and t - events[0] > self.window:
+                events.pop(0)
+            if len(events) >= self.repeats:
+                flagged.append(name)
+        self.flagged = flagged
+        return flagged
 
 
 __all__ = ['SourceTracker', 'StuckDetector', 'slope']

@@ -8,11 +8,15 @@ stamps as float seconds, and the common ``main()`` of every node.
 """
 
 import array
+import ctypes
 from dataclasses import dataclass
+import os
+import signal
 import sys
 from typing import Any, Callable, List, Optional, Sequence
 
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, ParameterException
@@ -28,6 +32,15 @@ from .model import ArmModel, ModelError
 
 #: depth of every publisher and subscription (the ros2/examples default)
 QOS_DEPTH = 10
+#: s between two /diagnostics statuses of a node
+DIAGNOSTICS_PERIOD = 1.0
+#: an achieved rate below this share of the nominal one is a WARN
+RATE_WARN_SHARE = 0.9
+#: the environment variable that makes a node die with the process that started it
+PARENT_PID_ENV = 'MANIP_OBSERVER_PARENT_PID'
+#: diagnostic levels as ints (the message field is a byte)
+OK, WARN, ERROR = (ord(x) for x in (DiagnosticStatus.OK, DiagnosticStatus.WARN,
+                                    DiagnosticStatus.ERROR))
 
 _TYPE_NAMES = {
     Parameter.Type.BOOL: 'bool',
@@ -228,6 +241,97 @@ def log_final(node: Node, text: str) -> None:
         sys.stderr.write(f'[INFO] [{node.get_name()}]: {text}\n')
 
 
+class Health:
+    """
+    A node's status on ``/diagnostics`` every second: level, message, counters, rate, ages.
+
+    The node calls :meth:`tick` for each output it produces (the rate is counted from those)
+    and gives a ``report`` callable returning ``(level, message, values)``; a rate below
+    :data:`RATE_WARN_SHARE` of ``nominal_rate`` raises an OK to WARN. The worst level and
+    lowest rate seen are kept for the node's closing line.
+    """
+
+    def __init__(self, node: Node, nominal_rate: float,
+                 report: Callable[[], 'tuple[int, str, dict]']):
+        """
+        Start publishing.
+
+        :param node: the node
+        :param nominal_rate: Hz of the output counted by :meth:`tick` (0: not checked)
+        :param report: returns (level, message, {key: value}) of the node's own state
+        """
+        self.node = node
+        self.nominal_rate = float(nominal_rate)
+        self.report = report
+        self.outputs = 0
+        self._last_outputs = 0
+        self._last_ns = now_ns(node)
+        self.rate = float('nan')        # Hz over the last period
+        self.min_rate = float('inf')    # Hz, the lowest full-period rate while running
+        self.worst_level = OK
+        self.pub = node.create_publisher(DiagnosticArray, '/diagnostics', QOS_DEPTH)
+        self.timer = node.create_timer(DIAGNOSTICS_PERIOD, self.publish)
+
+    def tick(self, count: int = 1) -> None:
+        """Count ``count`` outputs."""
+        self.outputs += count
+
+    def publish(self) -> None:
+        """Publish the status now (the timer's callback)."""
+        t = now_ns(self.node)
+        span = (t - self._last_ns) * 1e-9
+        produced = self.outputs - self._last_outputs
+        self._last_ns, self._last_outputs = t, self.outputs
+        level, message, values = self.report()
+        if span > 0 and self.outputs > produced:  # a full period after the first output
+            self.rate = produced / span
+            self.min_rate = min(self.min_rate, self.rate)
+            if self.nominal_rate > 0 and self.rate < RATE_WARN_SHARE * self.nominal_rate:
+                if level == OK:
+                    level = WARN
+                    message = f'rate {self.rate:.1f} Hz < 90 % of {self.nominal_rate:g} Hz'
+        self.worst_level = max(self.worst_level, level)
+        status = DiagnosticStatus(level=bytes([level]), name=self.node.get_fully_qualified_name(),
+                                  message=message, hardware_id='manip_observer')
+        values = dict(values, rate_hz=f'{self.rate:.2f}',
+                      nominal_rate_hz=f'{self.nominal_rate:g}', outputs=str(self.outputs))
+        status.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = ns_to_stamp(t)
+        self.pub.publish(msg)
+
+    def closing(self) -> str:
+        """Return the closing words: worst level and lowest rate."""
+        names = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR'}
+        low = f'{self.min_rate:.1f}' if self.min_rate != float('inf') else 'n/a'
+        level = names.get(self.worst_level, self.worst_level)
+        return f'worst status {level}, lowest rate {low} Hz'
+
+
+def die_with_parent() -> None:
+    """
+    Make this process get SIGTERM when the process named by MANIP_OBSERVER_PARENT_PID dies.
+
+    ``launch.sh`` sets the variable: its nodes then stop even when it is SIGKILLed (Linux's
+    parent-death signal; elsewhere nothing happens). When that parent is already gone, this
+    process stops at once.
+    """
+    parent = os.environ.get(PARENT_PID_ENV, '')
+    if not parent.isdigit() or not sys.platform.startswith('linux'):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _sighup_stops(_signum, _frame) -> None:
+    raise KeyboardInterrupt  # a closed terminal stops a node as cleanly as Ctrl-C
+
+
 def usage(prog: str, summary: str, specs: Sequence[ParamSpec]) -> str:
     """
     Return the ``--help`` text of a node: what it does and every parameter.
@@ -271,6 +375,8 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
             rclpy.init(args=[prog] + argv)
         except Exception as exc:  # noqa: B902 - rcl raises RCLError on bad --ros-args
             raise BadInput(f'bad ROS arguments ({_first_line(exc)})') from None
+        signal.signal(signal.SIGHUP, _sighup_stops)
+        die_with_parent()
         node = None
         try:
             try:
@@ -301,7 +407,8 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-__all__ = ['EXIT_BAD_INPUT', 'QOS_DEPTH', 'ParamError', 'ParamSpec', 'SHARED_PARAMS',
+__all__ = ['ERROR', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 'ParamError', 'ParamSpec',
+           'SHARED_PARAMS', 'WARN', 'die_with_parent',
            'declare', 'declare_shared', 'load_arm_from_params', 'log_final', 'ns_to_seconds',
            'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns', 'joint_state', 'usage',
            'run_node']

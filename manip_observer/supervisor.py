@@ -169,7 +169,7 @@ class Supervisor:
         self.tau_prev = None
         self._replan(t, self.v_est)
         self._enter(t, 'tracking', 'reset')
-        return True, 'fault cleared; re-planned from the arm\'s state'
+        return True, "fault cleared; re-planned from the arm's state"
 
     # -- the tick ------------------------------------------------------------------------------
     def _fresh(self, t_in: Optional[float], t: float) -> bool:

@@ -21,11 +21,11 @@ REASONS = ('empty', 'length_mismatch', 'duplicate_joint', 'missing_joint', 'non_
 HINTS = {
     'zero_stamp': 'the publisher leaves header.stamp unset: stamp each sample with the time '
                   'it was taken (header.stamp = node.get_clock().now())',
-    'clock_skew': 'header.stamp is far from this node\'s clock: stamp samples with the time '
+    'clock_skew': "header.stamp is far from this node's clock: stamp samples with the time "
                   'they were taken, on a clock synchronised with this host (chrony/PTP), or '
                   'with use_sim_time on both sides when a bag is played with --clock',
-    'out_of_limits': 'the position lies outside the URDF joint limits: check the joint\'s '
-                     'calibration, zero offset and units (rad), or the URDF\'s limits',
+    'out_of_limits': "the position lies outside the URDF joint limits: check the joint's "
+                     "calibration, zero offset and units (rad), or the URDF's limits",
 }
 
 

@@ -223,7 +223,8 @@ def test_observer_node_gains_callback_refuses_bad_gains(ros):
         assert not result.successful and result.reason, bad
         assert list(node.get_parameter('gains').value) == [20.0, 30.0]
         np.testing.assert_array_equal(node.pipeline.estimator.gains, [20.0, 30.0])
-    assert 'keep the rate below' in node.set_parameters([Parameter('gains', value=[400.0])])[0].reason
+    result = node.set_parameters([Parameter('gains', value=[400.0])])[0]
+    assert 'keep the rate below' in result.reason
     result = node.set_parameters([Parameter('gains', value=[10.0, 15.0])])[0]
     assert result.successful
     np.testing.assert_array_equal(node.pipeline.estimator.gains, [10.0, 15.0])
@@ -243,7 +244,7 @@ def test_observer_node_on_the_ur5(ros):
     q = np.array([0.1, -1.0, 1.2, -0.5, 0.3, 0.0])
     script = []
     for i in range(30):
-        q = q + 0.004 * np.arange(1, 7) + 1e-4 * rng.standard_normal(6)
+        q = q + 0.0005 * np.arange(1, 7) + 1e-4 * rng.standard_normal(6)
         script.append(('effort', (node.arm.gravity(q) + 0.5).tolist()))
         script.append(('js', names, list(reversed(q.tolist())) + [0.0]))
     out, sent = drive_observer(ros, node, script)
@@ -257,8 +258,10 @@ def test_observer_node_on_the_ur5(ros):
 
 # -- controller --------------------------------------------------------------------------------
 def test_controller_node_commands_eq6_limited_in_joint_order(ros):
+    # one measurement and one estimate: the watchdog's time-out and rate limit are lifted here
+    # (test_faults covers them)
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.1, move_duration=0.5)))
+        move_start=0.1, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12])))
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     desired = ros.collect(JointState, 'desired_joint_states')
     pub_js = ros.publisher(JointState, 'joint_states')
@@ -296,7 +299,8 @@ def test_controller_node_commands_eq6_limited_in_joint_order(ros):
 
 
 def test_controller_node_rejects_bad_inputs_and_never_sends_non_finite(ros):
-    node = ros.add(ControllerNode(context=ros.context))
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        input_timeout=10.0)))
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     pub_js = ros.publisher(JointState, 'joint_states')
     pub_est = ros.publisher(JointState, 'joint_states_estimated')
