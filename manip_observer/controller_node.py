@@ -242,13 +242,15 @@ class ControllerNode(Node):
 
     def _log_transitions(self) -> None:
         sup = self.supervisor
-        for t, old, new, why in sup.log[self._logged:]:
+        for _, old, new, why in sup.log[self._logged:]:
             text = f'{old} -> {new}: {why}'
-            if new in HOLD_MODES or new == 'degraded':
-                level = self.get_logger().error if new in ('braking', 'fault') else \
-                    self.get_logger().warn
-                level(text + ('; call ~/reset (std_srvs/Trigger) to resume'
-                              if new == 'fault' else ''))
+            # one call site per severity: rclpy refuses a site whose severity changes
+            if new == 'fault':
+                self.get_logger().error(text + '; call ~/reset (std_srvs/Trigger) to resume')
+            elif new == 'braking':
+                self.get_logger().error(text)
+            elif new in ('holding', 'degraded'):
+                self.get_logger().warn(text)
             else:
                 self.get_logger().info(text)
         self._logged = len(sup.log)

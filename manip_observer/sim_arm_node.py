@@ -7,6 +7,12 @@ form an exact 150 Hz grid. On each timer tick at clock time T every sample due b
 integrated to and published, stamped with its sample time. An effort command received at time
 t holds (zero-order) from the first physics step starting at or after t; before the first
 command the arm is held by gravity compensation g(q).
+
+It fails like a hydraulic arm whose valves close: when no command has arrived for
+``command_timeout`` s (or while a second publisher sends commands) the joints are locked where
+they are (``on_timeout: hold``; ``zero`` applies zero effort instead) until a fresh command
+from a single publisher arrives. ``joint_states_true`` reports the effort actually applied
+(g(q) while locked). Its status goes to ``/diagnostics`` every second.
 """
 
 from collections import Counter, deque
@@ -23,9 +29,9 @@ from .config import per_joint_or_default, PUMA_INITIAL
 from .controller import limit_effort
 from .model import per_joint
 from .plant import Plant
-from .ros_common import (declare, declare_shared, joint_state, load_arm_from_params, log_final,
-                         now_ns, ns_to_stamp, ParamError, ParamSpec, QOS_DEPTH, run_node,
-                         SHARED_PARAMS)
+from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
+                         load_arm_from_params, log_final, now_ns, ns_to_stamp, OK, ParamError,
+                         ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, WARN)
 from .sensor import Potentiometer
 from .validation import check_effort
 
@@ -55,7 +61,15 @@ PARAMS = SHARED_PARAMS + (
               default_doc='0 per joint, clipped into the URDF limits'),
     ParamSpec('initial_velocity', Parameter.Type.DOUBLE_ARRAY,
               'rad/s per joint (or one for all), the state at start', default_doc='0'),
+    ParamSpec('command_timeout', Parameter.Type.DOUBLE,
+              's without a command after which on_timeout applies; 0 = never', 0.1,
+              low=0.0, high=3600.0),
+    ParamSpec('on_timeout', Parameter.Type.STRING,
+              'hold | zero: lock the joints where they are (valves closed) or apply zero '
+              'effort, when commands time out or a second controller publishes', 'hold'),
 )
+
+ON_TIMEOUT = ('hold', 'zero')
 
 
 class TimingStats:
@@ -159,6 +173,11 @@ class SimArmNode(Node):
                     and np.all(high > low)):
                 raise ParamError('parameter quantization_bits: needs finite URDF joint limits '
                                  'as the potentiometer range')
+        self.command_timeout_ns = int(declare(self, spec['command_timeout']) * 1e9)
+        self.on_timeout = declare(self, spec['on_timeout'])
+        if self.on_timeout not in ON_TIMEOUT:
+            raise ParamError(f'parameter on_timeout: {self.on_timeout!r} is not one of '
+                             f'{", ".join(ON_TIMEOUT)}')
         self.sensor = Potentiometer(n, noise, seed=seed, bits=bits, low=low, high=high)
         self.plant = Plant(arm, q0, v0, physics_rate)
 
@@ -169,6 +188,9 @@ class SimArmNode(Node):
         self._step = 0                     # physics steps done
         self._sample = 0                   # samples published (sample i is step i*m)
         self.last_command = None           # (receipt ns, first step it was applied to)
+        self.locked = ''                   # why the joints are locked (valves closed), if so
+        self.second_controller = ''        # set while a second publisher sends commands
+        self.events: Counter = Counter()   # timeouts, locks and releases
 
         self.pub_meas = self.create_publisher(JointState, 'joint_states', QOS_DEPTH)
         self.pub_true = self.create_publisher(JointState, 'joint_states_true', QOS_DEPTH)
@@ -178,6 +200,9 @@ class SimArmNode(Node):
         self.timing = TimingStats(timer_period)
         self._origin_ns = now_ns(self)  # the physics grid starts with the timer
         self.timer = self.create_timer(timer_period, self._on_tick)
+        graph_period = 0.5  # seconds between checks of the command topic's publishers
+        self.graph_timer = self.create_timer(graph_period, self._check_publishers)
+        self.health = Health(self, publish_rate, self._health)
         self.get_logger().info(
             f'{arm.source}: joints {", ".join(arm.joint_names)}; physics {physics_rate:g} Hz, '
             f'joint_states {publish_rate:g} Hz, noise {noise:g} deg, q0 {q0.tolist()}')
@@ -214,6 +239,7 @@ class SimArmNode(Node):
             self._integrate_to(self._sample * self.steps_per_sample)
             self._publish(self.sample_time_ns(self._sample))
             published += 1
+        self.health.tick(published)
         if published:
             self.timing.record(now, self.sample_time_ns(self._sample), published)
 
@@ -221,13 +247,66 @@ class SimArmNode(Node):
         plant = self.plant
         while self._step < k_end:
             t_k = self.step_time_ns(self._step)
+            fresh = False
             while self._commands and self._commands[0][0] <= t_k:
                 t_cmd, self._tau = self._commands.popleft()
                 self.last_command = (t_cmd, self._step)
+                fresh = True
             tau = self._tau if self._tau is not None else self.arm.gravity(plant.q)
-            plant.step(tau)
-            self.applied = tau
+            why = self._why_not_commanded(t_k)
+            if why and why != self.locked:
+                self._lock(why)
+            elif self.locked and not why and fresh:
+                self._release()
+            if self.locked and self.on_timeout == 'hold':
+                # valves closed: the joints stay where they are, the actuators hold g(q)
+                plant.v = np.zeros_like(plant.v)
+                self.applied = self.arm.gravity(plant.q)
+            else:
+                if self.locked:
+                    tau = np.zeros_like(tau)
+                plant.step(tau)
+                self.applied = tau
             self._step += 1
+
+    def _why_not_commanded(self, t_k: int) -> str:
+        if self.second_controller:
+            return self.second_controller
+        if self.last_command is None or self.command_timeout_ns <= 0:
+            return ''
+        if t_k - self.last_command[0] > self.command_timeout_ns:
+            return f'no command for {self.command_timeout_ns * 1e-9:g} s'
+        return ''
+
+    def _lock(self, why: str) -> None:
+        self.locked = why
+        self.events['locked'] += 1
+        action = 'joints locked' if self.on_timeout == 'hold' else 'zero effort'
+        self.get_logger().error(f'{why}: {action} until a fresh command from one controller')
+
+    def _release(self) -> None:
+        self.get_logger().info(f'commands again: released ({self.locked} before)')
+        self.locked = ''
+        self.events['released'] += 1
+
+    def _check_publishers(self) -> None:
+        count = self.count_publishers(self.sub_cmd.topic_name)
+        if count > 1 and not self.second_controller:
+            self.second_controller = f'{count} publishers on {self.sub_cmd.topic_name}'
+            self.events['second_controller'] += 1
+        elif count <= 1:
+            self.second_controller = ''
+
+    def _health(self):
+        values = {'locked': self.locked or 'no', 'events': dict(self.events),
+                  'rejected_commands': dict(self.rejected)}
+        if self.last_command is not None:
+            values['command_age_s'] = f'{(now_ns(self) - self.last_command[0]) * 1e-9:.3f}'
+        if self.locked:
+            return ERROR, self.locked, values
+        if self.rejected:
+            return WARN, 'commands rejected', values
+        return OK, 'running', values
 
     def _publish(self, stamp_ns: int) -> None:
         stamp = ns_to_stamp(stamp_ns)
@@ -249,7 +328,8 @@ class SimArmNode(Node):
                 self, f'published {s["samples"]} samples; period {s["mean_period"] * 1e3:.3f} ms '
                 f'(nominal {s["nominal_period"] * 1e3:.3f}), jitter {s["jitter_std"] * 1e3:.3f} '
                 f'ms std, {s["max_period_deviation"] * 1e3:.3f} ms max; {s["late_ticks"]} late '
-                f'ticks; rejected commands {dict(self.rejected) or 0}')
+                f'ticks; rejected commands {dict(self.rejected) or 0}; events '
+                f'{dict(self.events) or 0}; {self.health.closing()}')
         return super().destroy_node()
 
 

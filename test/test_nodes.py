@@ -48,8 +48,9 @@ def finite(msgs, field):
 # -- sim_arm -----------------------------------------------------------------------------------
 def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
     q0 = [0.3, -0.2]
+    # one command, then free fall: the command time-out (test_faults) is switched off here
     sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
-        noise_stddev_deg=0.0, initial_position=q0)))
+        noise_stddev_deg=0.0, initial_position=q0, command_timeout=0.0)))
     meas = ros.collect(JointState, 'joint_states')
     true = ros.collect(JointState, 'joint_states_true')
     cmd = ros.publisher(Float64MultiArray, 'effort_controller/commands')
@@ -366,12 +367,13 @@ def test_three_nodes_track_the_trajectory(ros):
     est = ros.collect(JointState, 'joint_states_estimated')
     desired = ros.collect(JointState, 'desired_joint_states')
     assert ros.spin_until(lambda: ctl.trajectory is not None, 10.0)
-    end = ctl.trajectory.t_end + 0.2
+    first = ctl.trajectory  # a stall of the loaded machine may make the watchdog re-plan
+    end = first.t_end + 0.2
     assert ros.spin_until(
         lambda: true and stamp_to_seconds(true[-1].header.stamp) > end, 8.0)
     assert ros.spin_until(lambda: len(est) >= len(true) - 2, 1.0)
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in true}
-    t0 = ctl.trajectory.t0
+    t0 = first.t0
     pairs = [(by_stamp[stamp_to_ns(e.header.stamp)], e) for e in est
              if stamp_to_ns(e.header.stamp) in by_stamp
              and stamp_to_seconds(e.header.stamp) >= t0]
@@ -380,7 +382,10 @@ def test_three_nodes_track_the_trajectory(ros):
     q = np.array([m.position for m, _ in pairs])
     v = np.array([m.velocity for m, _ in pairs])
     v_hat = np.array([e.velocity for _, e in pairs])
-    q_d = np.array([ctl.trajectory.sample(ti)[0] for ti in t])
+    # q_d as the controller sent it (the first plan, or its re-plan after a stall)
+    t_des = np.array([stamp_to_seconds(d.header.stamp) for d in desired])
+    q_des = np.array([d.position for d in desired])
+    q_d = np.stack([np.interp(t, t_des, q_des[:, j]) for j in range(2)], axis=1)
     est_rms = np.sqrt(np.mean((v_hat - v) ** 2, axis=0))
     pos_rms_deg = np.degrees(np.sqrt(np.mean((q - q_d) ** 2, axis=0)))
     pos_max_deg = np.degrees(np.max(np.abs(q - q_d), axis=0))
@@ -391,7 +396,8 @@ def test_three_nodes_track_the_trajectory(ros):
           f'{np.max(ctl_period) * 1e3:.3f} ms')
     print(f'3 nodes: est_err_rms {est_rms} rad/s, pos_err_rms {pos_rms_deg} deg, max '
           f'{pos_max_deg} deg, final {final_deg} deg; peak speed {np.max(np.abs(v), axis=0)}; '
-          f'timing {stats}; rejected {obs.pipeline.rejected} {ctl.rejected} {sim.rejected}')
+          f'timing {stats}; rejected {obs.pipeline.rejected} {ctl.rejected} {sim.rejected}; '
+          f'watchdog {ctl.supervisor.log}')
     assert not obs.pipeline.rejected and not ctl.rejected and not sim.rejected
     # measured over 11 runs on 2 shared cores: est_err_rms 0.029 / 0.045 rad/s (0.054 at most,
     # in a run with a stall), pos_err_rms 0.12-0.24 / 0.17-0.59 deg, max error 0.2-0.4 /
