@@ -102,6 +102,19 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     return arm
 
 
+def controller_defaults(arm: ArmModel) -> tuple:
+    """
+    Return the default K_p (N m/rad), K_d (N m s/rad) and goal (rad) of eq. (6) for ``arm``.
+
+    The paper's PUMA values on the shipped URDF; otherwise K_p = 100 per joint, K_d critically
+    damped at q = 0 (2 sqrt(K_p H_jj(0))), and no goal (hold the start position: ``()``).
+    """
+    if is_shipped_urdf(arm.source) and arm.joint_names == ['shoulder', 'elbow']:
+        return PUMA_KP, PUMA_KD, PUMA_GOAL
+    h0 = arm.inertia(np.clip(np.zeros(arm.nv), arm.lower_limit, arm.upper_limit))
+    return (100.0,) * arm.nv, tuple(np.round(2.0 * np.sqrt(100.0 * np.diag(h0)), 1)), ()
+
+
 def per_joint_or_default(values: Optional[Sequence[float]], n: int,
                          puma_default: Sequence[float]) -> Optional[list]:
     """
@@ -122,4 +135,4 @@ def per_joint_or_default(values: Optional[Sequence[float]], n: int,
 
 
 __all__ = ['ConfigError', 'ModelError', 'load_params', 'node_params', 'load_arm',
-           'per_joint_or_default', 'is_shipped_urdf']
+           'per_joint_or_default', 'is_shipped_urdf', 'controller_defaults']

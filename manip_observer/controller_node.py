@@ -28,8 +28,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from .config import is_shipped_urdf, per_joint_or_default, PUMA_GAINS, PUMA_GOAL, PUMA_KD
-from .config import PUMA_KP
+from .config import controller_defaults, per_joint_or_default, PUMA_GAINS, PUMA_GOAL
+from .config import PUMA_KD, PUMA_KP
 from .controller import ComputedTorqueController, NonFiniteEffort
 from .estimators import FilteredDifferentiator
 from .model import per_joint
@@ -109,14 +109,7 @@ class ControllerNode(Node):
         arm = self.arm = load_arm_from_params(self)
         n = arm.nv
         spec = {s.name: s for s in PARAMS}
-        puma = is_shipped_urdf(arm.source) and arm.joint_names == ['shoulder', 'elbow']
-        if puma:
-            kp_default, kd_default, goal_default = PUMA_KP, PUMA_KD, PUMA_GOAL
-        else:
-            kp_default = (100.0,) * n
-            h0 = arm.inertia(np.clip(np.zeros(n), arm.lower_limit, arm.upper_limit))
-            kd_default = tuple(np.round(2.0 * np.sqrt(100.0 * np.diag(h0)), 1))
-            goal_default = ()
+        kp_default, kd_default, goal_default = controller_defaults(arm)
         kp = per_joint_or_default(declare(self, spec['kp'], list(kp_default)), n, PUMA_KP)
         kd = per_joint_or_default(declare(self, spec['kd'], list(kd_default)), n, PUMA_KD)
         self.controller = ComputedTorqueController(arm, kp or kp_default, kd or kd_default)

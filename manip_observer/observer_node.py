@@ -5,9 +5,17 @@ Every message goes through :class:`~manip_observer.pipeline.EstimationPipeline`,
 validation and estimation path the bag replay and the offline experiment use too. Effort
 commands hold from their receipt time on the node's ROS clock; joint states are taken at their
 ``header.stamp``. Joints are matched by name: any order, extra joints ignored.
+
+The pipeline's guards (:class:`~manip_observer.pipeline.Guards`) are the node's parameters:
+positions outside the URDF limits and outliers are rejected and counted, efforts clamped to
+the URDF limits, a stale effort hands over to the kinematic fallback, an estimate beyond
+``max_velocity`` restarts the estimator, a stuck sensor is an ERROR on ``/diagnostics``. Gains
+whose noise torque through the controller's K_d (``kd``) would exceed half the effort limit
+are refused.
 """
 
 from collections import deque
+import math
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
@@ -15,13 +23,16 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .config import per_joint_or_default, PUMA_GAINS
+from .config import controller_defaults, per_joint_or_default, PUMA_GAINS, PUMA_KD
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
-from .model import ModelError
-from .pipeline import EstimationPipeline
-from .ros_common import (declare, declare_shared, joint_state, load_arm_from_params, log_final,
-                         now_ns, ns_to_seconds, ParamError, ParamSpec, QOS_DEPTH, run_node,
-                         SHARED_PARAMS, stamp_to_seconds)
+from .model import ModelError, per_joint
+from .monitors import SourceTracker
+from .pipeline import EFFORT_TIMEOUT, EstimationPipeline, Guards
+from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
+                         load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, ParamError,
+                         ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, stamp_to_seconds, WARN)
+from .safety import check_noise_torque
+from .validation import HINTS
 
 PROG = 'observer_node'
 SUMMARY = """\
@@ -42,6 +53,33 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('max_gap', Parameter.Type.DOUBLE,
               's: a longer gap between samples, or a longer backward jump, restarts the '
               'estimator', 0.05, low=1e-4, high=3600.0),
+    ParamSpec('effort_timeout', Parameter.Type.DOUBLE,
+              's: an effort command older than this is no longer taken as applied (the '
+              'kinematic fallback estimates, flagged); 0 = never', EFFORT_TIMEOUT,
+              low=0.0, high=3600.0),
+    ParamSpec('max_velocity', Parameter.Type.DOUBLE_ARRAY,
+              'rad/s per joint (or one for all): a larger estimate restarts the estimator '
+              'from a least-squares slope; also the outlier gate\'s speed',
+              default_doc='the URDF velocity limits'),
+    ParamSpec('max_clock_skew', Parameter.Type.DOUBLE,
+              's: a joint_states stamp farther than this from its receipt time is rejected; '
+              '0 = not checked', 1.0, low=0.0, high=3600.0),
+    ParamSpec('stuck_timeout', Parameter.Type.DOUBLE,
+              's: a joint driven to move whose measurement stays still this long is a stuck '
+              'sensor (ERROR); 0 = off', 0.5, low=0.0, high=60.0),
+    ParamSpec('position_margin', Parameter.Type.DOUBLE,
+              'rad: a position farther outside the URDF limits is rejected', 0.05,
+              low=0.0, high=100.0),
+    ParamSpec('outlier_sigmas', Parameter.Type.DOUBLE,
+              'k: a sample farther from the prediction than max_velocity x Delta + k sigma is '
+              'an outlier; 0 = no gate', 6.0, low=0.0, high=1e6),
+    ParamSpec('reacquire_samples', Parameter.Type.INTEGER,
+              'consecutive, mutually consistent outliers after which the estimator restarts '
+              'on them (the arm really moved)', 5, low=1, high=10000),
+    ParamSpec('kd', Parameter.Type.DOUBLE_ARRAY,
+              "N m s/rad per joint: the controller's K_d, for refusing gains whose noise "
+              'torque 3 K_d sigma_v exceeds half the effort limit',
+              default_doc="the controller's default (the PUMA's [55.0, 48.0])"),
 )
 
 
@@ -68,13 +106,29 @@ class ObserverNode(Node):
         gains = declare(self, spec['gains'], defaults.tolist())
         gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
         max_gap = declare(self, spec['max_gap'])
+        self.sigma = math.radians(declare_shared(self, 'position_noise_stddev_deg'))  # rad
+        guards = Guards(
+            noise_stddev=self.sigma, effort_timeout=declare(self, spec['effort_timeout']),
+            max_velocity=declare(self, spec['max_velocity']),
+            max_clock_skew=declare(self, spec['max_clock_skew']),
+            stuck_timeout=declare(self, spec['stuck_timeout']),
+            position_margin=declare(self, spec['position_margin']),
+            outlier_sigmas=declare(self, spec['outlier_sigmas']),
+            reacquire_samples=declare(self, spec['reacquire_samples']))
+        kd_default = controller_defaults(self.arm)[1]
+        kd = per_joint_or_default(declare(self, spec['kd'], list(kd_default)), self.arm.nv,
+                                  PUMA_KD)
+        self.kd = per_joint(kd or kd_default, self.arm.joint_names, 'kd')
         self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap,
-                                           period=self.sample_period)
+                                           period=self.sample_period, guards=guards)
+        self._check_noise(self.pipeline.estimator)
         effective = self.pipeline.estimator.gains.tolist()
         if gains is None or list(gains) != effective:
             # make the parameter say what is used (e.g. the PUMA's values on another arm)
             self.set_parameters([Parameter('gains', Parameter.Type.DOUBLE_ARRAY, effective)])
         self.published = 0
+        self.sources = SourceTracker(self.arm.joint_names)
+        self._hinted: set = set()   # rejection reasons whose fix has been logged
 
         self.pub = self.create_publisher(JointState, 'joint_states_estimated', QOS_DEPTH)
         self.sub_js = self.create_subscription(
@@ -83,6 +137,7 @@ class ObserverNode(Node):
             Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
         # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
         self.effort_times: deque = deque(maxlen=10000)
+        self.health = Health(self, 1.0 / self.sample_period, self._health)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
@@ -94,7 +149,10 @@ class ObserverNode(Node):
         for p in params:
             if p.name == 'gains':
                 try:
-                    self.pipeline.estimator.check_gains(list(p.value or []), self.sample_period)
+                    est = self.pipeline.estimator
+                    trial = type(est)(self.arm, list(p.value or []), period=self.sample_period,
+                                      **est.settings)
+                    self._check_noise(trial)
                 except ModelError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
@@ -105,6 +163,11 @@ class ObserverNode(Node):
                 self.pipeline.estimator.set_gains(list(p.value or []), self.sample_period)
                 self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
 
+    def _check_noise(self, est) -> None:
+        sigma_v = est.noise_gain(self.sample_period) * self.sigma
+        check_noise_torque(f'{est.name} gains {est.gains.tolist()} with kd', self.arm, self.kd,
+                           sigma_v)
+
     # -- messages ------------------------------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
         t = ns_to_seconds(now_ns(self))
@@ -113,9 +176,15 @@ class ObserverNode(Node):
         else:
             self._warn_rejected()
 
-    def _on_joint_state(self, msg: JointState) -> None:
+    def _on_joint_state(self, msg: JointState, info: dict) -> None:
+        received = ns_to_seconds(now_ns(self))
+        doubled = self.sources.update(received, info.get('publication_sequence_number'),
+                                      msg.name)
+        if doubled:
+            self.get_logger().error(f'joint_states: joint {", ".join(doubled)} published by '
+                                    'more than one source', throttle_duration_sec=1.0)
         est = self.pipeline.add_joint_state(stamp_to_seconds(msg.header.stamp), msg.name,
-                                            msg.position)
+                                            msg.position, received)
         if est is None:
             self._warn_rejected()
             return
@@ -123,17 +192,38 @@ class ObserverNode(Node):
             self.get_logger().info(f'estimator restarted ({est.restart}) at {est.t:.6f} s')
         self.pub.publish(joint_state(self.arm.joint_names, msg.header.stamp, est.q, est.v))
         self.published += 1
+        self.health.tick()
 
     def _warn_rejected(self) -> None:
+        reason = self.pipeline.last_rejection.split(' ')[0]
+        if reason in HINTS and reason not in self._hinted:
+            self._hinted.add(reason)
+            self.get_logger().error(f'joint_states {reason}: {HINTS[reason]}')
         rejected = self.pipeline.rejected
         self.get_logger().warn(
             f'rejected: {self.pipeline.last_rejection} ({sum(rejected.values())} so far: '
             f'{dict(rejected)})', throttle_duration_sec=1.0)
 
+    def _health(self):
+        pipe = self.pipeline
+        values = {'estimates': self.published, 'rejected': dict(pipe.rejected),
+                  'events': dict(pipe.events), 'estimator': pipe.estimator.name,
+                  'effort_stale': pipe.effort_stale}
+        if pipe.stuck.stuck:
+            return ERROR, f'stuck sensor on {", ".join(pipe.stuck.stuck)}', values
+        if self.sources.flagged:
+            return ERROR, f'two sources publish {", ".join(self.sources.flagged)}', values
+        if pipe.effort_stale:
+            return WARN, 'no fresh effort: kinematic fallback', values
+        if pipe.rejected:
+            return WARN, f'{sum(pipe.rejected.values())} rejected', values
+        return OK, 'running', values
+
     def destroy_node(self):
         """Log what was estimated and rejected, then destroy the node."""
         log_final(self, f'published {self.published} estimates; rejected '
-                  f'{dict(self.pipeline.rejected) or 0}')
+                  f'{dict(self.pipeline.rejected) or 0}; events '
+                  f'{dict(self.pipeline.events) or 0}; {self.health.closing()}')
         return super().destroy_node()
 
 

@@ -359,7 +359,10 @@ def test_executable_help_and_bad_input(exe):
 def test_three_nodes_track_the_trajectory(ros):
     yaml = str(ROOT / 'config' / 'manip_observer.yaml')
     from_file = ['--ros-args', '--params-file', yaml]
-    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file))
+    # one executor runs all three: on a loaded machine a stall past the 0.1 s command time-out
+    # would lock the arm (test_faults covers that); here only tracking is measured
+    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
+        '-p', 'sim_arm:command_timeout:=0.5']))
     obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file))
     ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
         '-p', 'move_start:=0.3', '-p', 'move_duration:=3.0']))
