@@ -88,6 +88,10 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('stuck_timeout', Parameter.Type.DOUBLE,
               's: a joint driven to move whose measurement stays still this long is a stuck '
               'sensor (ERROR, brake, fault); 0 = off', 0.5, low=0.0, high=60.0),
+    ParamSpec('hold_gain_scale', Parameter.Type.DOUBLE,
+              'the share of K_p and K_d used while holding or braking: a loop of lower '
+              'bandwidth keeps its phase margin with the lagging fallback velocity', 0.5,
+              low=0.01, high=1.0),
 )
 
 #: s; a measurement older than the last one by more than this is taken as a restart
@@ -134,7 +138,8 @@ class ControllerNode(Node):
             on_stale_estimate=declare(self, spec['on_stale_estimate']),
             hold_timeout=declare(self, spec['hold_timeout']),
             max_effort_rate=declare(self, spec['max_effort_rate']),
-            stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma)
+            stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma,
+            hold_gain_scale=declare(self, spec['hold_gain_scale']))
         if settings.input_timeout <= self.sample_period:
             raise ParamError(f'parameter input_timeout: {settings.input_timeout:g} s is not '
                              f'longer than one sample_period ({self.sample_period:.4g} s)')

@@ -59,7 +59,7 @@ PARAMS = SHARED_PARAMS + (
               low=0.0, high=3600.0),
     ParamSpec('max_velocity', Parameter.Type.DOUBLE_ARRAY,
               'rad/s per joint (or one for all): a larger estimate restarts the estimator '
-              'from a least-squares slope; also the outlier gate\'s speed',
+              "from a least-squares slope; also the outlier gate's speed",
               default_doc='the URDF velocity limits'),
     ParamSpec('max_clock_skew', Parameter.Type.DOUBLE,
               's: a joint_states stamp farther than this from its receipt time is rejected; '

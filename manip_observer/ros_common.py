@@ -329,7 +329,8 @@ def die_with_parent() -> None:
 
 
 def _sighup_stops(_signum, _frame) -> None:
-    raise KeyboardInterrupt  # a closed terminal stops a node as cleanly as Ctrl-C
+    # a closed terminal stops a node as SIGTERM does: through rclpy's own handler
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 def usage(prog: str, summary: str, specs: Sequence[ParamSpec]) -> str:

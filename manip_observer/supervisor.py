@@ -54,6 +54,7 @@ class WatchdogSettings:
     stuck_timeout: float = 0.5            # s; 0 disables the stuck-sensor check
     noise_stddev: float = np.radians(0.0818)  # rad, the sensor's sigma
     min_stop_duration: float = 0.25       # s, the shortest stop
+    hold_gain_scale: float = 0.5          # K_p and K_d scale while holding or braking
 
 
 @dataclass
@@ -190,6 +191,8 @@ class Supervisor:
         self.trajectory = stopping(qd, vd, ad, t, self.a_max, self.s.min_stop_duration)
 
     def _replan(self, t: float, v: np.ndarray) -> None:
+        if self.trajectory is not None and t < self.trajectory.t0:
+            return  # the move has not started: the arm is held at its start until then
         goal = self.q.copy() if self.goal is None else self.goal
         self.trajectory = time_scaled(self.q.copy(), goal, t, self.v_max, self.a_max, v,
                                       min_duration=self.move_duration)
@@ -256,11 +259,21 @@ class Supervisor:
                 self._replan(t, v)
                 self._enter(t, 'tracking', 'joint_states_estimated fresh again')
         qd, vd, ad = self._desired_state(t)
-        tau, ff = self.controller.compute(q, v, qd, vd, ad)
+        ctrl = self.controller
+        if self.mode in HOLD_MODES and self.s.hold_gain_scale != 1.0:
+            ctrl = self._hold_controller()
+        tau, ff = ctrl.compute(q, v, qd, vd, ad)
         tau = self._rate_limited(t, tau, q)
         self._v_used = v
         self.tau_prev, self.t_prev = tau, t
         return Command(tau, qd, vd, ff)
+
+    def _hold_controller(self) -> ComputedTorqueController:
+        c = self.controller
+        if getattr(self, '_hold', (None,))[0] is not c:
+            scale = self.s.hold_gain_scale
+            self._hold = (c, ComputedTorqueController(self.arm, c.kp * scale, c.kd * scale))
+        return self._hold[1]
 
     def _stop_at_arm(self, t: float, v: np.ndarray) -> None:
         self.trajectory = stopping(self.q.copy(), v, np.zeros_like(v), t, self.a_max,

@@ -1,0 +1,426 @@
+"""
+Faults injected into the running nodes: each would hurt the arm without its handling.
+
+Process-level tests start the three nodes as separate processes on the package's parameter
+file (as launch.sh does) and SIGKILL one mid-move; in-process tests run the nodes in one
+executor and feed them the fault through their topics or their own callbacks.
+"""
+
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from manip_observer.controller_node import ControllerNode
+from manip_observer.observer_node import ObserverNode
+from manip_observer.ros_common import joint_state, ParamError
+from manip_observer.safety import SafetyError
+from manip_observer.sim_arm_node import SimArmNode
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
+from ros_helpers import Harness
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+pytestmark = pytest.mark.timeout(150)
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+PARAMS = str(ROOT / 'config' / 'manip_observer.yaml')
+NAMES = ['shoulder', 'elbow']
+MID_MOVE_SPEED = 0.8   # rad/s of the elbow's q_d': its peak is 1.875 x 1.5 rad / 3 s = 0.94
+EXTRA = {}
+START_TIMEOUT = 40.0   # s for three processes to start and close the loop
+SETTLE = 3.0           # s after the kill in which the arm must come to rest
+
+
+@pytest.fixture
+def ros():
+    harness = Harness()
+    try:
+        yield harness
+    finally:
+        harness.close()
+
+
+def params(**values):
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+class Loop:
+    """
+    The three nodes as processes, and a monitor of what they publish.
+
+    The monitor takes 650 messages a second in one Python executor beside three nodes on two
+    cores: it keeps them raw (no deserialisation in the callback) in deep queues, and decodes
+    them when asked.
+    """
+
+    DEPTH = 2000  # messages each subscription may queue while the monitor is busy
+
+    def __init__(self, ros, tmp_path):
+        self.ros = ros
+        self._raw = {}
+        for topic, kind in (('joint_states_true', JointState),
+                            ('desired_joint_states', JointState),
+                            ('effort_controller/commands', Float64MultiArray)):
+            self._raw[topic] = (kind, [], [])
+            ros.tester.create_subscription(kind, topic, self._keeper(topic), self.DEPTH,
+                                           raw=True)
+        self.procs = {}
+        self.logs = {}
+        for exe in ('sim_arm_node', 'observer_node', 'controller_node'):
+            self.logs[exe] = open(tmp_path / f'{exe}.log', 'w+')
+            self.procs[exe] = subprocess.Popen(
+                [str(BIN / exe), '--ros-args', '--params-file', PARAMS] + EXTRA.get(exe, []),
+                stdout=self.logs[exe], stderr=subprocess.STDOUT, start_new_session=True)
+
+    def _keeper(self, topic):
+        _, times, data = self._raw[topic]
+
+        def keep(raw: bytes) -> None:
+            times.append(time.monotonic())
+            data.append(raw)
+        return keep
+
+    def _decoded(self, topic):
+        kind, _, data = self._raw[topic]
+        cache = self.__dict__.setdefault('_cache_' + topic, [])
+        cache.extend(deserialize_message(raw, kind) for raw in data[len(cache):])
+        return cache
+
+    @property
+    def true(self) -> list:
+        """Return the joint_states_true messages received so far."""
+        return self._decoded('joint_states_true')
+
+    @property
+    def desired(self) -> list:
+        """Return the desired_joint_states messages received so far."""
+        return self._decoded('desired_joint_states')
+
+    @property
+    def cmds(self) -> list:
+        """Return (receipt time, effort) of the commands received so far."""
+        times = self._raw['effort_controller/commands'][1]
+        msgs = self._decoded('effort_controller/commands')
+        return [(t, list(m.data)) for t, m in zip(times, msgs)]
+
+    def wait_moving(self) -> None:
+        """Wait until the move is at full speed (mid-move: the elbow's q_d' near its peak)."""
+        assert self.ros.spin_until(lambda: self.cmds and self.desired, START_TIMEOUT), \
+            self.log_text()
+        assert self.ros.spin_until(lambda: self.desired[-1].velocity[1] > MID_MOVE_SPEED,
+                                   10.0), self.log_text()
+
+    def kill(self, exe: str) -> None:
+        self.procs[exe].send_signal(signal.SIGKILL)
+        self.procs[exe].wait(timeout=10)
+
+    def log_text(self) -> str:
+        out = []
+        for exe, f in self.logs.items():
+            f.flush()
+            f.seek(0)
+            out.append(f'--- {exe}\n' + f.read()[-3000:])
+        return '\n'.join(out)
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=10)
+        for f in self.logs.values():
+            f.close()
+
+
+@pytest.fixture
+def loop(ros, tmp_path):
+    running = Loop(ros, tmp_path)
+    try:
+        yield running
+    finally:
+        running.close()
+
+
+def test_observer_killed_mid_move_the_arm_comes_to_rest_near_the_held_position(ros, loop):
+    loop.wait_moving()
+    assert loop.true, {k: len(v[2]) for k, v in loop._raw.items()}
+    loop.kill('observer_node')
+    n_kill = len(loop.true)
+    q_kill = np.array(loop.true[-1].position)
+    ros.spin_for(SETTLE)
+    after = np.array([m.position for m in loop.true[n_kill:]])
+    speeds = np.array([m.velocity for m in loop.true[n_kill:]])
+    held = np.array(loop.desired[-1].position)       # where the controller holds the arm
+    moved = np.degrees(np.max(np.abs(after - q_kill), axis=0))
+    off = np.degrees(np.abs(after[-1] - held))
+    print(f'observer killed: moved {moved} deg, rests {off} deg from the held position')
+    assert len(after) > 100, loop.log_text()
+    assert np.all(moved < 15.0), (moved, loop.log_text())
+    assert np.all(off < 0.5), (off, loop.log_text())
+    # at rest: what moves is the noise of the fallback velocity through K_d (~1 N m)
+    assert np.all(np.sqrt(np.mean(speeds[-75:] ** 2, axis=0)) < 0.1)
+    assert np.all(np.degrees(np.ptp(after[-75:], axis=0)) < 0.3)
+    # without the watchdog the shoulder settles 19-21 deg off, here it is held: the desired
+    # state stopped (q_d' = 0) instead of running on to the goal
+    np.testing.assert_allclose(loop.desired[-1].velocity, 0.0, atol=1e-9)
+    assert np.degrees(abs(held[0] - 1.0)) > 5.0
+
+
+def test_sim_arm_killed_the_controller_stops_commanding_without_saturating(ros, loop):
+    loop.wait_moving()
+    loop.kill('sim_arm_node')
+    t_kill = time.monotonic()
+    ros.spin_for(1.5)
+    after = [(t, tau) for t, tau in loop.cmds if t >= t_kill]
+    last = max(t for t, _ in loop.cmds)
+    limit = np.array([186.4, 89.4])
+    print(f'sim arm killed: last command {last - t_kill:.3f} s after the kill, '
+          f'{len(after)} commands after it')
+    # input_timeout 0.05 + hold_timeout 0.2, plus scheduling on a loaded machine
+    assert last - t_kill < 0.05 + 0.2 + 0.25, loop.log_text()
+    assert all(np.all(np.abs(tau) < 0.99 * limit) for _, tau in after), after
+    ros.spin_for(0.5)
+    assert max(t for t, _ in loop.cmds) == last          # and it stays silent (latched)
+
+
+# -- in-process: absurd values into the running loop ---------------------------------------
+def three_nodes(ros, **controller):
+    from_file = ['--ros-args', '--params-file', PARAMS]
+    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
+        '-p', 'sim_arm:command_timeout:=0.5']))
+    obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file))
+    extra = [a for k, v in controller.items() for a in ('-p', f'controller:{k}:={v}')]
+    ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
+        '-p', 'controller:move_start:=0.2'] + extra))
+    return sim, obs, ctl
+
+
+def test_absurd_effort_into_the_observer_is_clamped(ros):
+    sim, obs, ctl = three_nodes(ros)
+    est = ros.collect(JointState, 'joint_states_estimated')
+    true = ros.collect(JointState, 'joint_states_true')
+    assert ros.spin_until(lambda: ctl.trajectory is not None and len(est) > 60, 20.0)
+    n = len(est)
+    obs._on_command(Float64MultiArray(data=[1e6, 1e6]))   # as if the controller had sent it
+    assert ros.spin_until(lambda: len(est) > n + 75, 10.0)
+    v = np.array([m.velocity for m in est[n:]])
+    v_true = np.array([m.velocity for m in true[-75:]])
+    print(f'1e6 N m effort: largest estimate {np.max(np.abs(v), axis=0)} rad/s')
+    # before: estimates of 1e207 rad/s; now the effort is clamped to the URDF limit for the
+    # one command interval and the estimate stays within the velocity limit
+    assert obs.pipeline.events['effort_clamped'] == 1
+    assert np.all(np.abs(v) <= 4.0)
+    assert np.all(np.abs(v[-10:] - v_true[-10:]) < 0.3)   # and comes back to the truth
+
+
+def test_position_glitches_are_rejected_as_outliers_and_out_of_limits(ros):
+    sim, obs, ctl = three_nodes(ros)
+    est = ros.collect(JointState, 'joint_states_estimated')
+    assert ros.spin_until(lambda: ctl.trajectory is not None and len(est) > 60, 20.0)
+    pub = ros.tester.create_publisher(JointState, 'joint_states', 10)
+    assert ros.spin_until(lambda: pub.get_subscription_count() >= 2, 5.0)
+    q = np.array(est[-1].position)
+    n = len(est)
+    for bad in ([1e10, q[1]], [q[0] + 0.3, q[1]]):
+        stamp = ros.tester.get_clock().now().to_msg()
+        pub.publish(joint_state(NAMES, stamp, bad))
+        assert ros.spin_until(lambda: sum(obs.pipeline.rejected.values()) >= 1, 5.0)
+        ros.spin_for(0.05)
+    assert ros.spin_until(lambda: len(est) > n + 30, 5.0)
+    assert obs.pipeline.rejected['out_of_limits'] == 1
+    assert obs.pipeline.rejected['outlier'] == 1
+    assert all(np.all(np.abs(m.velocity) < 4.0) for m in est[n:])
+    assert ctl.supervisor.mode == 'tracking'
+
+
+def test_zero_stamp_is_rejected_with_a_hint(ros):
+    obs = ros.add(ObserverNode(context=ros.context))
+    pub = ros.publisher(JointState, 'joint_states')
+    pub.publish(joint_state(NAMES, ros.tester.get_clock().now().to_msg(), [0.0, 0.0]))
+    assert ros.spin_until(lambda: obs.published == 1, 5.0)
+    from builtin_interfaces.msg import Time
+    pub.publish(joint_state(NAMES, Time(sec=0, nanosec=0), [0.0, 0.0]))
+    old = ros.tester.get_clock().now().nanoseconds - 5 * 10**9
+    pub.publish(joint_state(NAMES, Time(sec=old // 10**9, nanosec=old % 10**9), [0.0, 0.0]))
+    assert ros.spin_until(lambda: sum(obs.pipeline.rejected.values()) == 2, 5.0)
+    assert obs.pipeline.rejected == {'zero_stamp': 1, 'clock_skew': 1}
+    assert obs._hinted == {'zero_stamp', 'clock_skew'}
+
+
+def test_two_controllers_on_one_arm_hold_it(ros):
+    sim, obs, ctl = three_nodes(ros)
+    assert ros.spin_until(lambda: ctl.trajectory is not None, 20.0)
+    second = ros.add(ControllerNode(context=ros.context, cli_args=[
+        '--ros-args', '--params-file', PARAMS]))
+    assert ros.spin_until(lambda: sim.locked and ctl.supervisor.external_hold
+                          and second.supervisor.external_hold, 10.0)
+    assert 'publishers' in sim.locked
+    true = ros.collect(JointState, 'joint_states_true')
+    assert ros.spin_until(lambda: len(true) > 30, 5.0)
+    # locked: the arm does not move whatever the two controllers send
+    assert np.all(np.abs([m.velocity for m in true[-20:]]) == 0.0)
+    ros.executor.remove_node(second)
+    ros.nodes.remove(second)
+    second.destroy_node()
+    assert ros.spin_until(lambda: not ctl.supervisor.external_hold, 10.0)
+
+
+def test_stuck_sensor_makes_the_controller_brake_and_latch(ros):
+    ros.add(ObserverNode(context=ros.context))
+    ctl = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        move_start=0.1)))
+    pub = ros.publisher(JointState, 'joint_states', subscribers=2)
+    diags = ros.collect(DiagnosticArray, '/diagnostics')
+    frozen = [0.0, 0.0]
+
+    def publish_frozen():
+        pub.publish(joint_state(NAMES, ros.tester.get_clock().now().to_msg(), frozen))
+
+    timer = ros.tester.create_timer(1.0 / 150.0, publish_frozen)
+    try:
+        assert ros.spin_until(lambda: ctl.supervisor.mode == 'fault', 10.0), \
+            ctl.supervisor.log
+    finally:
+        ros.tester.destroy_timer(timer)
+    whys = [why for *_, why in ctl.supervisor.log]
+    assert any('stuck sensor' in why for why in whys), whys
+    assert ros.spin_until(lambda: any(
+        s.level == b'\x02' and 'controller' in s.name for d in diags for s in d.status), 3.0)
+    # the latched fault is cleared by ~/reset only once the inputs are fresh
+    client = ros.tester.create_client(Trigger, '/controller/reset')
+    assert client.wait_for_service(timeout_sec=5.0)
+    future = client.call_async(Trigger.Request())
+    ros.executor.spin_until_future_complete(future, timeout_sec=5.0)
+    assert future.done() and not future.result().success
+
+
+def test_sim_arm_locks_when_commands_stop(ros):
+    sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        noise_stddev_deg=0.0, initial_position=[0.3, 0.2])))
+    true = ros.collect(JointState, 'joint_states_true')
+    cmd = ros.publisher(Float64MultiArray, 'effort_controller/commands')
+    assert ros.spin_until(lambda: len(true) >= 5, 5.0)
+    cmd.publish(Float64MultiArray(data=[0.0, 0.0]))    # one command: the arm starts to fall
+    assert ros.spin_until(lambda: sim.locked, 5.0)
+    n = len(true)
+    assert ros.spin_until(lambda: len(true) >= n + 20, 5.0)
+    q = np.array([m.position for m in true[n + 1:]])
+    np.testing.assert_array_equal(q, q[:1].repeat(len(q), axis=0))   # locked where it was
+    assert all(np.all(np.array(m.velocity) == 0.0) for m in true[n + 1:])
+    np.testing.assert_allclose(true[-1].effort, sim.arm.gravity(q[-1]))  # what holds it
+    assert abs(q[-1][0] - 0.3) > 1e-3                # it had started to fall before the lock
+    with pytest.raises(ParamError, match='on_timeout'):
+        SimArmNode(context=ros.context, parameter_overrides=params(on_timeout='drop'))
+
+
+@pytest.mark.parametrize('node, overrides, words', [
+    (ObserverNode, {'gains': [296.0, 30.0]}, 'keep the rate below'),
+    (ObserverNode, {'gains': [120.0, 30.0], 'kd': [200.0, 48.0]}, 'noise torque'),
+    (ControllerNode, {'kp': [1e12, 500.0]}, 'unstable'),
+    (ControllerNode, {'kd': [1e308, 48.0]}, 'unstable'),
+    (ControllerNode, {'goal_position': [5.0, 4.0]}, 'outside its URDF limits'),
+    (ControllerNode, {'input_timeout': 0.005}, 'not longer than one sample_period'),
+])
+def test_unsafe_settings_refused_at_start(ros, node, overrides, words):
+    with pytest.raises((SafetyError, ParamError, ValueError), match=words):
+        node(context=ros.context, parameter_overrides=params(**overrides))
+
+
+def test_unsafe_gains_refused_at_run_time_nothing_half_applied(ros):
+    ctl = ros.add(ControllerNode(context=ros.context))
+    result = ctl.set_parameters_atomically([Parameter('kp', value=[200.0, 600.0]),
+                                            Parameter('kd', value=[1e6, 48.0])])
+    assert not result.successful and 'unstable' in result.reason
+    np.testing.assert_array_equal(ctl.controller.kp, [100.0, 500.0])
+    obs = ros.add(ObserverNode(context=ros.context))
+    for bad in ([float('nan'), 30.0], [0.0, 30.0], [296.0, 30.0]):
+        result = obs.set_parameters([Parameter('gains', value=bad)])[0]
+        assert not result.successful and len(result.reason.splitlines()) == 1
+    np.testing.assert_array_equal(obs.pipeline.estimator.gains, [20.0, 30.0])
+
+
+def test_every_node_reports_on_diagnostics(ros):
+    sim, obs, ctl = three_nodes(ros)
+    diags = ros.collect(DiagnosticArray, '/diagnostics')
+    names = {'/sim_arm', '/observer', '/controller'}
+    assert ros.spin_until(lambda: names <= {s.name for d in diags for s in d.status}, 10.0)
+    keys = {s.name: {kv.key for kv in s.values} for d in diags for s in d.status}
+    assert {'rate_hz', 'mode', 'joint_states_age_s', 'estimate_age_s'} <= keys['/controller']
+    assert {'rate_hz', 'rejected', 'events'} <= keys['/observer']
+
+
+def test_sighup_stops_a_node_and_it_dies_with_its_parent(tmp_path):
+    env = dict(os.environ)
+    proc = subprocess.Popen([str(BIN / 'observer_node')], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        time.sleep(0.5)  # let it install its handlers (a SIGHUP before that kills it anyway)
+        _wait_for_line(proc, 'estimator', 30.0)
+        proc.send_signal(signal.SIGHUP)
+        code = proc.wait(timeout=15)
+        assert code == 0, proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # a parent that is SIGKILLed takes its node with it (launch.sh sets the variable)
+    script = (f'{BIN / "observer_node"} & echo $! > {tmp_path / "pid"}; wait')
+    parent = subprocess.Popen(['bash', '-c', f'export MANIP_OBSERVER_PARENT_PID=$$; {script}'],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not (tmp_path / 'pid').exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        child = int((tmp_path / 'pid').read_text())
+        time.sleep(3.0)  # the node is up (the variable is read at start)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 15.0
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(child), 'the node outlived its SIGKILLed parent'
+    finally:
+        if _group_alive(parent.pid):
+            os.killpg(parent.pid, signal.SIGKILL)
+
+
+def _wait_for_line(proc, text, timeout):
+    deadline = time.monotonic() + timeout
+    seen = ''
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        seen += line
+        if text in line:
+            return
+        if not line and proc.poll() is not None:
+            break
+    pytest.fail(f'no line with {text!r}: {seen[-2000:]}')
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().split(')')[-1].split()[0] != 'Z'
+    except OSError:
+        return False
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except OSError:
+        return False
