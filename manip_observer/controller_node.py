@@ -34,7 +34,8 @@ from .controller import ComputedTorqueController, NonFiniteEffort
 from .estimators import FilteredDifferentiator
 from .model import per_joint
 from .monitors import SourceTracker
-from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
+from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_PARAMS,
+                         Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp,
                          OK, ParamError, ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS,
                          stamp_to_seconds, WARN)
@@ -50,7 +51,7 @@ joint_states_estimated (velocity estimate) in; effort_controller/commands
 desired_joint_states (q_d, q_d', feed-forward effort) out, at control_rate. Starts on the first
 estimate with a rest-to-rest quintic move from the measured position to goal_position."""
 
-PARAMS = SHARED_PARAMS + (
+PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
     ParamSpec('kp', Parameter.Type.DOUBLE_ARRAY,
               'N m/rad per joint (or one for all), K_p of eq. (6), > 0', read_only=False,
               default_doc='[100.0, 500.0] (the paper) on the shipped PUMA URDF, 100 per joint '
@@ -152,10 +153,10 @@ class ControllerNode(Node):
         if self.goal is not None:
             check_within_limits('goal_position', arm, self.goal)
         self._check_gains(self.controller)
+        guards = declare_guards(self, sigma)
         self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
-                                     self.move_duration, settings, self.fallback_gains)
-
-        self._meas = JointStateValidator(arm.joint_names, MAX_BACKWARD)
+                                     self.move_duration, settings, self.fallback_gains,
+                                     guards, self.sample_period)
         self._est = JointStateValidator(arm.joint_names, MAX_BACKWARD)
         self.sources = SourceTracker(arm.joint_names)
         self.rejected: Counter = Counter()
@@ -219,11 +220,11 @@ class ControllerNode(Node):
         if doubled:
             self._reject('joint_states_two_sources',
                          f'joint {", ".join(doubled)} published by more than one source')
-        verdict = self._meas.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.position)
-        if verdict.ok:
-            self.supervisor.on_measurement(t, stamp_to_seconds(msg.header.stamp), verdict.q)
-        else:
-            self._reject('joint_states_' + verdict.reason, verdict.detail)
+        sup = self.supervisor
+        if not sup.on_measurement(t, stamp_to_seconds(msg.header.stamp), msg.name,
+                                  msg.position, t):
+            reason, _, detail = sup.measure.last_rejection.partition(' ')
+            self._reject('joint_states_' + reason, detail.strip('()'))
 
     def _on_estimate(self, msg: JointState) -> None:
         verdict = self._est.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.velocity)

@@ -27,8 +27,9 @@ from .config import controller_defaults, per_joint_or_default, PUMA_GAINS, PUMA_
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
 from .model import ModelError, per_joint
 from .monitors import SourceTracker
-from .pipeline import EFFORT_TIMEOUT, EstimationPipeline, Guards
-from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
+from .pipeline import EFFORT_TIMEOUT, EstimationPipeline
+from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_PARAMS,
+                         Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, ParamError,
                          ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, stamp_to_seconds, WARN)
 from .safety import check_noise_torque
@@ -41,7 +42,7 @@ positions) and effort_controller/commands (std_msgs/Float64MultiArray, joints or
 joint_states_estimated (position = the measured position used, velocity = the estimate, same
 stamp as the measurement). Works with any serial-chain URDF; joints are matched by name."""
 
-PARAMS = SHARED_PARAMS + (
+PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
     ParamSpec('estimator', Parameter.Type.STRING,
               f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer'),
     ParamSpec('gains', Parameter.Type.DOUBLE_ARRAY,
@@ -57,25 +58,9 @@ PARAMS = SHARED_PARAMS + (
               's: an effort command older than this is no longer taken as applied (the '
               'kinematic fallback estimates, flagged); 0 = never', EFFORT_TIMEOUT,
               low=0.0, high=3600.0),
-    ParamSpec('max_velocity', Parameter.Type.DOUBLE_ARRAY,
-              'rad/s per joint (or one for all): a larger estimate restarts the estimator '
-              "from a least-squares slope; also the outlier gate's speed",
-              default_doc='the URDF velocity limits'),
-    ParamSpec('max_clock_skew', Parameter.Type.DOUBLE,
-              's: a joint_states stamp farther than this from its receipt time is rejected; '
-              '0 = not checked', 1.0, low=0.0, high=3600.0),
     ParamSpec('stuck_timeout', Parameter.Type.DOUBLE,
               's: a joint driven to move whose measurement stays still this long is a stuck '
               'sensor (ERROR); 0 = off', 0.5, low=0.0, high=60.0),
-    ParamSpec('position_margin', Parameter.Type.DOUBLE,
-              'rad: a position farther outside the URDF limits is rejected', 0.05,
-              low=0.0, high=100.0),
-    ParamSpec('outlier_sigmas', Parameter.Type.DOUBLE,
-              'k: a sample farther from the prediction than max_velocity x Delta + k sigma is '
-              'an outlier; 0 = no gate', 6.0, low=0.0, high=1e6),
-    ParamSpec('reacquire_samples', Parameter.Type.INTEGER,
-              'consecutive, mutually consistent outliers after which the estimator restarts '
-              'on them (the arm really moved)', 5, low=1, high=10000),
     ParamSpec('kd', Parameter.Type.DOUBLE_ARRAY,
               "N m s/rad per joint: the controller's K_d, for refusing gains whose noise "
               'torque 3 K_d sigma_v exceeds half the effort limit',
@@ -107,14 +92,9 @@ class ObserverNode(Node):
         gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
         max_gap = declare(self, spec['max_gap'])
         self.sigma = math.radians(declare_shared(self, 'position_noise_stddev_deg'))  # rad
-        guards = Guards(
-            noise_stddev=self.sigma, effort_timeout=declare(self, spec['effort_timeout']),
-            max_velocity=declare(self, spec['max_velocity']),
-            max_clock_skew=declare(self, spec['max_clock_skew']),
-            stuck_timeout=declare(self, spec['stuck_timeout']),
-            position_margin=declare(self, spec['position_margin']),
-            outlier_sigmas=declare(self, spec['outlier_sigmas']),
-            reacquire_samples=declare(self, spec['reacquire_samples']))
+        guards = declare_guards(self, self.sigma,
+                                effort_timeout=declare(self, spec['effort_timeout']),
+                                stuck_timeout=declare(self, spec['stuck_timeout']))
         kd_default = controller_defaults(self.arm)[1]
         kd = per_joint_or_default(declare(self, spec['kd'], list(kd_default)), self.arm.nv,
                                   PUMA_KD)

@@ -29,6 +29,7 @@ from sensor_msgs.msg import JointState
 from .cli import BadInput, EXIT_BAD_INPUT, EXIT_OK, run
 from .config import ConfigError, load_arm
 from .model import ArmModel, ModelError
+from .pipeline import Guards
 
 #: depth of every publisher and subscription (the ros2/examples default)
 QOS_DEPTH = 10
@@ -117,6 +118,41 @@ SHARED_PARAMS = (
               "it; the sim arm's noise_stddev_deg follows it unless set)", 0.0818,
               low=0.0, high=90.0),
 )
+
+
+#: the measurement checks of :class:`~manip_observer.pipeline.Guards` that every node that
+#: takes joint_states declares (the observer and the controller)
+GUARD_PARAMS = (
+    ParamSpec('max_velocity', Parameter.Type.DOUBLE_ARRAY,
+              'rad/s per joint (or one for all): a larger estimate restarts the estimator '
+              "from a least-squares slope; also the outlier gate's speed",
+              default_doc='the URDF velocity limits'),
+    ParamSpec('max_clock_skew', Parameter.Type.DOUBLE,
+              's: a joint_states stamp farther than this from its receipt time is rejected; '
+              '0 = not checked', 1.0, low=0.0, high=3600.0),
+    ParamSpec('position_margin', Parameter.Type.DOUBLE,
+              'rad: a position farther outside the URDF limits is rejected', 0.05,
+              low=0.0, high=100.0),
+    ParamSpec('outlier_sigmas', Parameter.Type.DOUBLE,
+              'k: a sample farther from the prediction than max_velocity x Delta + k sigma is '
+              'an outlier; 0 = no gate', 6.0, low=0.0, high=1e6),
+    ParamSpec('reacquire_samples', Parameter.Type.INTEGER,
+              'consecutive, mutually consistent outliers after which the estimator restarts '
+              'on them (the arm really moved)', 5, low=1, high=10000),
+)
+
+
+def declare_guards(node: Node, noise_stddev: float, **extra: Any) -> Guards:
+    """
+    Declare :data:`GUARD_PARAMS` and return the pipeline's guards made from them.
+
+    :param node: the node
+    :param noise_stddev: rad, the sensor's sigma
+    :param extra: further :class:`~manip_observer.pipeline.Guards` fields (e.g. time-outs)
+    """
+    spec = {s.name: s for s in GUARD_PARAMS}
+    return Guards(noise_stddev=noise_stddev, **{name: declare(node, spec[name])
+                                                for name in spec}, **extra)
 
 
 def declare(node: Node, spec: ParamSpec, default: Any = None) -> Any:
@@ -394,6 +430,9 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
                 rclpy.spin(node)
             except (KeyboardInterrupt, ExternalShutdownException):
                 pass
+            except Exception:  # noqa: B902 - a stop signal before spin leaves a dead context
+                if rclpy.ok():
+                    raise
         finally:
             if node is not None:
                 node.destroy_node()
@@ -409,7 +448,7 @@ def _first_line(exc: BaseException) -> str:
 
 
 __all__ = ['ERROR', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 'ParamError', 'ParamSpec',
-           'SHARED_PARAMS', 'WARN', 'die_with_parent',
+           'SHARED_PARAMS', 'WARN', 'die_with_parent', 'GUARD_PARAMS', 'declare_guards',
            'declare', 'declare_shared', 'load_arm_from_params', 'log_final', 'ns_to_seconds',
            'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns', 'joint_state', 'usage',
            'run_node']

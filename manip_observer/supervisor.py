@@ -23,15 +23,16 @@ is limited to ``max_effort_rate``.
 """
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .controller import ComputedTorqueController, limit_effort
-from .estimators import FilteredDifferentiator
+from .estimators import NOMINAL_PERIOD
 from .model import ArmModel, per_joint
 from .monitors import StuckDetector
+from .pipeline import EstimationPipeline, Guards
 from .safety import acceleration_limit
 from .trajectory import QuinticTrajectory, stopping, time_scaled
 
@@ -39,6 +40,8 @@ MODES = ('waiting', 'tracking', 'degraded', 'holding', 'braking', 'fault')
 #: modes in which the controller is holding the arm rather than following the user's move
 HOLD_MODES = ('holding', 'braking', 'fault')
 ON_STALE = ('hold', 'continue')
+#: s, a longer gap between measurements restarts the fallback filter
+FALLBACK_MAX_GAP = 0.25
 #: the model's state is propagated in steps no longer than this while braking (s)
 _PROPAGATION_STEP = 1e-3
 
@@ -73,7 +76,8 @@ class Supervisor:
     def __init__(self, arm: ArmModel, controller: ComputedTorqueController,
                  goal: Optional[np.ndarray], move_start: float, move_duration: float,
                  settings: Optional[WatchdogSettings] = None,
-                 fallback_gains: Optional[Sequence[float]] = None):
+                 fallback_gains: Optional[Sequence[float]] = None,
+                 guards: Optional[Guards] = None, period: float = NOMINAL_PERIOD):
         """
         Create the watchdog.
 
@@ -84,6 +88,9 @@ class Supervisor:
         :param move_duration: s, the move's duration (also the shortest re-plan)
         :param settings: the watchdog's parameters
         :param fallback_gains: 1/s, a of the controller's own filtered differentiation
+        :param guards: the measurement checks (limits, outlier gate, stamps) of the
+            controller's own estimation pipeline; its stuck-sensor check is the watchdog's
+        :param period: s, the sample interval the fallback gains are checked at
         """
         self.arm = arm.fork()
         self.controller = controller
@@ -101,7 +108,13 @@ class Supervisor:
         self.v_max = np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0),
                               arm.velocity_limit, 2.0)
         self.a_max = acceleration_limit(arm)
-        self.fallback = FilteredDifferentiator(arm, fallback_gains)
+        # the measurements go through the package's one validation path, whose kinematic
+        # estimate is the fallback velocity
+        guards = replace(guards or Guards(noise_stddev=s.noise_stddev), stuck_timeout=0.0)
+        self.measure = EstimationPipeline(arm, 'filtered_diff', fallback_gains,
+                                          max_gap=FALLBACK_MAX_GAP, period=period,
+                                          guards=guards)
+        self.v_fallback = np.zeros(arm.nv)
         self.stuck = StuckDetector(arm, s.stuck_timeout, still_band=max(6 * s.noise_stddev,
                                                                         2e-3))
         self.mode = 'waiting'
@@ -121,22 +134,27 @@ class Supervisor:
         self._v_used: Optional[np.ndarray] = None
 
     # -- inputs --------------------------------------------------------------------------------
-    def on_measurement(self, t: float, stamp: float, q: np.ndarray) -> None:
+    def on_measurement(self, t: float, stamp: float, names: Sequence[str],
+                       positions: Sequence[float], received: Optional[float] = None) -> bool:
         """
-        Take a validated measurement.
+        Take a joint-state sample through the validation path; return whether it was accepted.
 
         :param t: s, its receipt time on the controller's clock
-        :param stamp: s, its sample time (the fallback filter's Delta)
-        :param q: rad per joint
+        :param stamp: s, its sample time
+        :param names: the message's joint names
+        :param positions: rad, the message's positions
+        :param received: s, the receipt time for the stamp checks (None: not checked)
         """
-        self.q = np.asarray(q, dtype=float)
+        est = self.measure.add_joint_state(stamp, names, positions, received)
+        if est is None:
+            return False
+        self.q = est.q
+        self.v_fallback = est.v
         self.t_meas = t
-        if self.fallback.initialised and stamp - self.fallback.t_prev > 0.25:
-            self.fallback.reset()
-        v = self.fallback.update(stamp, self.q)
         tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(self.q)
-        v_used = self.v_est if self._fresh(self.t_est, t) else v
+        v_used = self.v_est if self._fresh(self.t_est, t) else est.v
         self.stuck.update(stamp, self.q, v_used, tau)
+        return True
 
     def on_estimate(self, t: float, v: np.ndarray) -> None:
         """
@@ -236,7 +254,7 @@ class Supervisor:
             q, v = self._propagate(t)
         else:
             q = self.q
-            v = self.v_est if est_ok else self.fallback.estimate
+            v = self.v_est if est_ok else self.v_fallback
             if self.mode == 'braking':
                 # fresh data before the fault latched: re-plan from where the arm is
                 if est_ok:

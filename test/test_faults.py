@@ -114,8 +114,8 @@ class Loop:
 
     def wait_moving(self) -> None:
         """Wait until the move is at full speed (mid-move: the elbow's q_d' near its peak)."""
-        assert self.ros.spin_until(lambda: self.cmds and self.desired, START_TIMEOUT), \
-            self.log_text()
+        assert self.ros.spin_until(lambda: self.cmds and self.desired and self.true,
+                                   START_TIMEOUT), self.log_text()
         assert self.ros.spin_until(lambda: self.desired[-1].velocity[1] > MID_MOVE_SPEED,
                                    10.0), self.log_text()
 

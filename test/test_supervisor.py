@@ -37,7 +37,7 @@ def closed_loop(arm, *, est_until=None, meas_until=None, stuck_at=None, duration
             if stuck_at is not None and t >= stuck_at:
                 frozen = qm if frozen is None else frozen
                 qm = frozen
-            sup.on_measurement(t, t, qm)
+            sup.on_measurement(t, t, arm.joint_names, qm)
             est = pipe.add_joint_state(t, arm.joint_names, qm)
             if est is not None and (est_until is None or t < est_until):
                 sup.on_estimate(t, est.v)
