@@ -28,6 +28,8 @@ setup(
             'controller_node = manip_observer.controller_node:main',
             'record_bag = manip_observer.record_bag:main',
             'replay_bag = manip_observer.replay_bag:main',
+            'reindex_bag = manip_observer.reindex_bag:main',
+            'play_bag = manip_observer.play_bag:main',
             'run_experiment = manip_observer.experiment:main',
         ],
     },

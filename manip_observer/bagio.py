@@ -10,6 +10,7 @@ so no half-written bag ever sits under the name asked for.
 
 from collections import Counter
 from functools import lru_cache
+import heapq
 import os
 from pathlib import Path
 import shutil
@@ -171,8 +172,9 @@ class BagReader:
                 return
             storage = [p.name for p in path.iterdir() if p.suffix in ('.db3', '.mcap')]
             if storage:
-                raise self._fail(f'metadata.yaml is missing (found {", ".join(sorted(storage))};'
-                                 ' not a complete rosbag2 bag)')
+                raise self._fail(f'metadata.yaml is missing: an incomplete bag (found '
+                                 f'{", ".join(sorted(storage))}; its recorder did not close '
+                                 f'it); recover it with `reindex_bag {path}`')
             raise self._fail('directory holds no bag (no metadata.yaml, no .db3/.mcap file)')
         if path.suffix not in ('.db3', '.mcap'):
             raise self._fail('not a rosbag2 bag (expected a bag directory, .db3 or .mcap file)')
@@ -261,7 +263,7 @@ class BagReader:
         if not conns:
             return
         try:
-            for conn, timestamp, rawdata in reader.messages(connections=conns):
+            for conn, timestamp, rawdata in self._merged(reader, conns):
                 yield BagMessage(conn, conn.topic, conn.msgtype, int(timestamp), bytes(rawdata))
         except BagError:
             raise
@@ -269,6 +271,33 @@ class BagReader:
             raise self._fail(f'corrupt or truncated storage ({_first_line(exc)})') from None
         except Exception as exc:  # noqa: B902 - ReaderError, struct.error, EOFError, ...
             raise self._fail(f'corrupt or truncated storage ({_first_line(exc)})') from None
+
+    @staticmethod
+    def _merged(reader: Reader, conns: list) -> Iterator[tuple]:
+        """
+        Yield ``(connection, log time, data)`` of every storage file merged by log time.
+
+        rosbags reads a multi-file (split) bag file by file; each file is in log-time order,
+        so a heap merge of the files gives the whole bag in order (ties: the earlier file).
+        """
+        storages = getattr(reader.storage, 'storages', None)
+        if not storages or len(storages) < 2 or reader.compression_mode == 'message':
+            yield from reader.messages(connections=conns)
+            return
+        wanted = {(c.topic, c.msgtype): c for c in conns}
+
+        def one_file(index: int, storage) -> Iterator[tuple]:
+            mine = {x.id: wanted[(x.topic, x.msgtype)] for x in storage.connections
+                    if (x.topic, x.msgtype) in wanted}
+            own = [x for x in storage.connections if x.id in mine]
+            if not own:
+                return
+            for seq, (conn, timestamp, data) in enumerate(storage.messages(own, None, None)):
+                yield int(timestamp), index, seq, mine[conn.id], data
+
+        merged = heapq.merge(*(one_file(i, s) for i, s in enumerate(storages)))
+        for timestamp, _, _, conn, data in merged:
+            yield conn, timestamp, data
 
     def deserialize(self, rawdata: bytes, msgtype: str) -> object:
         """
