@@ -1,11 +1,16 @@
 """
 record_bag: record ROS 2 topics to a rosbag2 bag (sqlite3 or mcap) without deserializing them.
 
-There is no ``ros2 bag`` in a pip install of ROS 2; this is the package's own recorder. Each
-topic's type is discovered from its publishers (polled on a timer, so topics that appear late
-are picked up), the subscription is raw (the CDR bytes go to the bag untouched) and the log time
-of a message is its receive time on the node's clock (ns). The bag is closed, and its
-``metadata.yaml`` written, on SIGINT, on SIGTERM and at ``--duration``.
+There is no ``ros2 bag`` in a pip install of ROS 2; this is the package's own recorder. A topic
+given as ``TOPIC:TYPE`` is subscribed at once, before any publisher exists, so that nothing it
+publishes is missed; the type of any other topic is discovered from its publishers (polled on
+a timer, so topics that appear late are picked up). Subscriptions are raw (the CDR bytes go to
+the bag untouched) and the log time of a message is its receive time on the node's clock (ns).
+
+The bag is written in place under BAG and committed every ``--commit-period`` seconds
+(:class:`manip_observer.bagrec.RecordingBag`), so a SIGKILL loses at most that last period;
+``metadata.yaml`` is written when the bag is closed, on SIGINT, SIGTERM, SIGHUP and at
+``--duration``. ``reindex_bag BAG`` recovers a bag whose recorder was killed.
 """
 
 import importlib
@@ -13,23 +18,34 @@ from pathlib import Path
 import signal
 import sys
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
+from .bagrec import DEFAULT_COMMIT_PERIOD
 from .cli import BadInput, EXIT_FAILURE, EXIT_OK, Parser, run
 
 PROG = 'record_bag'
 STORAGES = ('sqlite3', 'mcap')
-QOS_DEPTH = 10  # messages; the callback writes straight to the bag, so it keeps up
+# messages per topic: reliable KEEP_LAST drops the oldest beyond the depth, so the queue must
+# hold every message while a commit (fsync) or a busy CPU stalls the writer (10 s at 100 Hz)
+QOS_DEPTH = 1000
 DISCOVERY_PERIOD = 0.1  # seconds between polls of the ROS graph for the requested topics
+READY_LINE = 'record_bag: ready'  # printed (stdout) once every topic to wait for is subscribed
 DISCOVERY_WARN_AFTER = 5.0  # seconds: warn once about a topic that has no publisher yet
 SPIN_PERIOD = 0.05  # seconds: longest wait before a stop request or the deadline is seen
 
 USAGE = """\
-record_bag -o BAG [--storage sqlite3|mcap] [--duration S] TOPIC... [--ros-args ...]"""
+record_bag -o BAG [--storage sqlite3|mcap] [--duration S] [--commit-period S]
+                  [--split-seconds S] [--split-size MB] [--wait-for TOPIC...]
+                  [--ready-file PATH] TOPIC[:TYPE]... [--ros-args ...]"""
 
 DESCRIPTION = """\
-Record TOPICs (types discovered from their publishers; relative names are resolved against the
-node's namespace) to the rosbag2 bag folder BAG. Stops on SIGINT, SIGTERM or after --duration
+Record TOPICs (relative names are resolved against the node's namespace) to the rosbag2 bag
+folder BAG, written in place and committed every --commit-period seconds, so that a killed
+recorder loses at most that period (recover such a bag with reindex_bag BAG). A topic given as
+TOPIC:TYPE (e.g. /joint_states:sensor_msgs/msg/JointState) is subscribed at once, before its
+publishers exist; the others' types are discovered from their publishers. Prints
+'record_bag: ready' (and creates --ready-file) once every typed topic is subscribed and every
+--wait-for topic has a matched publisher. Stops on SIGINT, SIGTERM, SIGHUP or after --duration
 seconds, always closing the bag with its metadata.yaml, and prints the messages received and
 written per topic. Refuses an existing BAG. Exit 0 on success, 2 on bad usage, 1 on failure."""
 
@@ -43,8 +59,35 @@ def build_parser() -> Parser:
                         help='storage plugin (default: sqlite3)')
     parser.add_argument('--duration', type=float, default=None, metavar='S',
                         help='stop after S seconds (default: run until SIGINT or SIGTERM)')
-    parser.add_argument('topics', nargs='+', metavar='TOPIC', help='topics to record')
+    parser.add_argument('--commit-period', type=float, default=DEFAULT_COMMIT_PERIOD,
+                        metavar='S', help='seconds between commits to disk: a SIGKILL loses at '
+                        'most this (default: %(default)s)')
+    parser.add_argument('--split-seconds', type=float, default=None, metavar='S',
+                        help='start a new storage file every S seconds of log time')
+    parser.add_argument('--split-size', type=float, default=None, metavar='MB',
+                        help='start a new storage file once one holds MB megabytes (checked at '
+                        'each commit)')
+    parser.add_argument('--wait-for', nargs='+', default=[], metavar='TOPIC',
+                        help='report ready only once these topics (recorded too) have a '
+                        'publisher matched to the recorder')
+    parser.add_argument('--ready-file', default=None, metavar='PATH',
+                        help='create PATH when ready (see above)')
+    parser.add_argument('topics', nargs='*', metavar='TOPIC[:TYPE]', help='topics to record')
     return parser
+
+
+def split_topic(arg: str) -> Tuple[str, Optional[str]]:
+    """
+    Split a ``TOPIC[:TYPE]`` argument.
+
+    :raises BadInput: on an invalid topic name or a type that is not ``pkg/msg/Name``
+    """
+    topic, sep, msgtype = arg.partition(':')
+    if not topic or topic.endswith('/') or ' ' in topic:
+        raise BadInput(f'{arg!r}: not a valid topic name')
+    if sep and len(msgtype.split('/')) != 3:
+        raise BadInput(f'{arg!r}: the type must be pkg/msg/Name')
+    return topic, (msgtype or None)
 
 
 def message_class(msgtype: str):
@@ -65,24 +108,28 @@ def message_class(msgtype: str):
 
 class BagSink:
     """
-    The bag being recorded (a :class:`manip_observer.bagio.BagWriter`), topics added on demand.
+    The bag being recorded, a :class:`~manip_observer.bagrec.RecordingBag`.
 
+    Topics are added on demand.
     Types outside the Jazzy typestore are defined from their ``.msg`` file under
     ``share/<pkg>/msg`` of ``sys.prefix`` or of the ament prefixes.
     """
 
-    def __init__(self, path: Path, storage: str):
+    def __init__(self, path: Path, storage: str, **options):
         """
-        Open the bag (in a temporary sibling folder until :meth:`close` renames it into place).
+        Create the bag in place; it is committed every ``commit_period`` seconds.
 
         :param path: the bag folder (must not exist)
         :param storage: ``'sqlite3'`` or ``'mcap'``
+        :param options: ``commit_period``, ``split_seconds``, ``split_size_mb`` of
+            :class:`~manip_observer.bagrec.RecordingBag`
         :raises manip_observer.bagio.BagError: when the bag cannot be created
         """
-        from .bagio import BagWriter
+        from .bagrec import RecordingBag
 
         self.path = path
-        self.writer = BagWriter(path, storage=storage).open()
+        self.writer = RecordingBag(path, storage, custom_data={'recorder': PROG},
+                                   **options).open()
         self._store = None  # a typestore of our own for types outside the Jazzy one
 
     def _definition(self, msgtype: str):
@@ -124,12 +171,16 @@ class BagSink:
         except BagError as exc:
             raise KeyError(str(exc)) from None
 
-    def write(self, connection, stamp_ns: int, data: bytes):
+    def write(self, connection: int, stamp_ns: int, data: bytes):
         """Write one serialized message with its log time in ns."""
         self.writer.write(connection, stamp_ns, data)
 
+    def tick(self):
+        """Commit what was written if the commit period is over."""
+        self.writer.tick()
+
     def close(self):
-        """Finish the bag: write ``metadata.yaml`` and rename the bag into place."""
+        """Finish the bag: commit, close the storage file, write ``metadata.yaml``."""
         self.writer.close()
 
 
@@ -140,20 +191,29 @@ def _make_node_class():
     class RecordBag(Node):
         """Raw subscriptions to the requested topics, each message written to the bag."""
 
-        def __init__(self, topics: Sequence[str], sink: BagSink, *, context=None):
+        def __init__(self, topics: Sequence[Tuple[str, Optional[str]]], sink: BagSink, *,
+                     wait_for: Sequence[str] = (), context=None):
             """
-            Resolve the topic names and start polling the graph for their publishers.
+            Subscribe to the typed topics, start polling the graph for the others' publishers.
 
-            :param topics: topic names, relative ones resolved against the node's namespace
+            :param topics: ``(name, type or None)``; relative names are resolved against the
+                node's namespace
             :param sink: the open bag
+            :param wait_for: topics whose publisher must be matched before :attr:`ready`
+            :raises KeyError: when a given type is not installed or has no definition
             """
             super().__init__('record_bag', context=context)
             self.sink = sink
             self.topics: List[str] = []
-            for name in topics:
+            given: Dict[str, str] = {}
+            for name, msgtype in topics:
                 resolved = self.resolve_topic_name(name)
                 if resolved not in self.topics:
                     self.topics.append(resolved)
+                if msgtype is not None:
+                    given.setdefault(resolved, msgtype)
+            self.wait_for = [self.resolve_topic_name(t) for t in wait_for]
+            self.given = given
             self.types: Dict[str, str] = {}
             self.received: Dict[str, int] = dict.fromkeys(self.topics, 0)
             self.written: Dict[str, int] = dict.fromkeys(self.topics, 0)
@@ -163,13 +223,16 @@ def _make_node_class():
             self._warned = set()
             self._started = time.monotonic()
             self.closed = False
+            self.ready = False
+            for topic, msgtype in given.items():
+                self._subscribe(topic, msgtype, QoSProfile(depth=QOS_DEPTH), strict=True)
             self.discover()
             self.discovery_timer = self.create_timer(DISCOVERY_PERIOD, self.discover)
 
         def _qos(self, infos) -> QoSProfile:
-            # Depth 10, reliable and volatile, as ros2/examples do; best effort only when every
-            # publisher offers only that (a reliable subscription would get nothing from them),
-            # transient local when every publisher keeps its latest messages for late joiners.
+            # Reliable and volatile, as ros2/examples do (depth: QOS_DEPTH); best effort only when
+            # every publisher offers only that (a reliable subscription would get nothing from
+            # them), transient local when every publisher keeps its latest messages for late joiners.
             qos = QoSProfile(depth=QOS_DEPTH)
             offered = [i.qos_profile for i in infos]
             if offered and all(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered):
@@ -199,18 +262,43 @@ def _make_node_class():
                 if len(types) > 1:
                     self.get_logger().warning(
                         f'{topic}: publishers of several types {types}; recording {msgtype}')
-                try:
-                    cls = message_class(msgtype)
-                    connection = self.sink.add(topic, msgtype)
-                except KeyError as exc:
-                    self.failed[topic] = str(exc.args[0]) if exc.args else msgtype
-                    self.get_logger().error(f'{topic}: not recorded: {self.failed[topic]}')
-                    continue
-                self.types[topic] = msgtype
-                self._bag_connections[topic] = connection
-                self._raw_subs[topic] = self.create_subscription(
-                    cls, topic, self._callback(topic), self._qos(infos), raw=True)
-                self.get_logger().info(f'recording {topic} [{msgtype}]')
+                self._subscribe(topic, msgtype, self._qos(infos))
+            for topic, msgtype in self.given.items():
+                others = sorted({i.topic_type for i in self.get_publishers_info_by_topic(topic)}
+                                - {msgtype})
+                if others and topic not in self._warned:
+                    self._warned.add(topic)
+                    self.get_logger().warning(f'{topic}: publishers of type {others}; only '
+                                              f'{msgtype} is recorded')
+            self._check_ready()
+
+        def _subscribe(self, topic: str, msgtype: str, qos: QoSProfile, strict=False):
+            try:
+                cls = message_class(msgtype)
+                connection = self.sink.add(topic, msgtype)
+            except KeyError as exc:
+                problem = str(exc.args[0]) if exc.args else msgtype
+                if strict:
+                    raise KeyError(f'{topic}:{msgtype}: {problem}') from None
+                self.failed[topic] = problem
+                self.get_logger().error(f'{topic}: not recorded: {problem}')
+                return
+            self.types[topic] = msgtype
+            self._bag_connections[topic] = connection
+            self._raw_subs[topic] = self.create_subscription(
+                cls, topic, self._callback(topic), qos, raw=True)
+            self.get_logger().info(f'recording {topic} [{msgtype}]')
+
+        def _check_ready(self):
+            if self.ready:
+                return
+            if any(t not in self._raw_subs for t in self.given):
+                return
+            for topic in self.wait_for:
+                sub = self._raw_subs.get(topic)
+                if sub is None or sub.get_publisher_count() == 0:
+                    return
+            self.ready = True
 
         def _callback(self, topic: str):
             def on_message(data: bytes):
@@ -248,6 +336,20 @@ def _make_node_class():
     return RecordBag
 
 
+def _announce_ready(ready_file: Optional[str]) -> None:
+    """Print the ready line and create ``ready_file`` (atomically) if one is given."""
+    sys.stdout.write(READY_LINE + '\n')
+    sys.stdout.flush()
+    if ready_file:
+        path = Path(ready_file)
+        tmp = path.with_name(f'.{path.name}.tmp')
+        try:
+            tmp.write_text('ready\n')
+            tmp.replace(path)
+        except OSError as exc:
+            sys.stderr.write(f'{PROG}: warning: --ready-file {path}: {exc.strerror}\n')
+
+
 def _main(argv: Optional[Sequence[str]]) -> int:
     from rclpy.utilities import remove_ros_args
 
@@ -258,9 +360,21 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     bag = Path(args.output)
     if bag.exists() or bag.is_symlink():
         raise BadInput(f'{bag}: already exists; record_bag writes new bags only')
-    for topic in args.topics:
-        if not topic or topic.endswith('/') or ' ' in topic:
-            raise BadInput(f'{topic!r}: not a valid topic name')
+    for name, value in (('--commit-period', args.commit_period),
+                        ('--split-seconds', args.split_seconds),
+                        ('--split-size', args.split_size)):
+        if value is not None and not value > 0:
+            raise BadInput(f'{name} {value}: must be a positive number')
+    topics = [split_topic(arg) for arg in args.topics + args.wait_for]
+    if not topics:
+        raise BadInput('no TOPIC given (nothing to record)')
+    for topic, msgtype in topics:
+        if msgtype is not None:
+            try:
+                message_class(msgtype)
+            except KeyError as exc:
+                raise BadInput(f'{topic}:{exc.args[0]}') from None
+    wait_for = [split_topic(arg)[0] for arg in args.wait_for]
 
     stop = {'signal': None}
 
@@ -271,6 +385,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     # stop; the bag is then closed in order rather than from inside a signal handler.
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGHUP, request_stop)  # a closed terminal: close the bag as well
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -284,18 +399,27 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     try:
         from .bagio import BagError
         try:
-            sink = BagSink(bag, args.storage)
+            sink = BagSink(bag, args.storage, commit_period=args.commit_period,
+                           split_seconds=args.split_seconds, split_size_mb=args.split_size)
         except BagError as exc:  # the message names the bag and the problem
             raise BadInput(str(exc)) from None
-        node = _make_node_class()(args.topics, sink, context=context)
+        try:
+            node = _make_node_class()(topics, sink, wait_for=wait_for, context=context)
+        except KeyError as exc:  # a given type without a definition
+            raise BadInput(str(exc.args[0])) from None
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         start = time.monotonic()
         deadline = None if args.duration is None else start + args.duration
+        announced = False
         while stop['signal'] is None and context.ok():
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            if node.ready and not announced:
+                announced = True
+                _announce_ready(args.ready_file)
             executor.spin_once(timeout_sec=SPIN_PERIOD)
+            sink.tick()
         elapsed = time.monotonic() - start
         node.close()
         reason = ('duration' if stop['signal'] is None
@@ -315,7 +439,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             except Exception:  # noqa: B902 - already failing; report the first error
                 pass
         elif node is None and sink is not None:
-            sink.writer.abort()
+            sink.writer.abort()  # nothing recorded: no bag is left behind
         raise
     finally:
         if node is not None:

@@ -9,11 +9,12 @@ import threading
 import time
 import uuid
 
-from manip_observer.bagio import BagReader
+from manip_observer.bagio import BagError, BagReader, typestore
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -36,8 +37,9 @@ def wait_for(condition, timeout: float, what: str):
 class Talker:
     """A JointState publisher (and, once asked, a Float64MultiArray one) spun in a thread."""
 
-    def __init__(self, prefix: str):
-        """Start publishing ``<prefix>_js`` at 100 Hz in a fresh Context."""
+    def __init__(self, prefix: str, paused: bool = False):
+        """Start publishing ``<prefix>_js`` at 100 Hz in a fresh Context (or on :meth:`go`)."""
+        self.paused = paused
         self.context = rclpy.context.Context()
         rclpy.init(context=self.context)
         self.node = Node(f'talker_{uuid.uuid4().hex[:8]}', context=self.context)
@@ -57,7 +59,17 @@ class Talker:
         while not self._stop.is_set() and self.context.ok():
             self.executor.spin_once(timeout_sec=0.05)
 
+    def go(self):
+        """Start publishing (a talker made with ``paused=True``)."""
+        self.paused = False
+
+    def pause(self):
+        """Stop publishing; ``sent`` holds what was published."""
+        self.paused = True
+
     def _tick(self):
+        if self.paused:
+            return
         msg = JointState()
         msg.header.stamp = self.node.get_clock().now().to_msg()
         msg.name = ['a', 'b']
@@ -83,6 +95,16 @@ class Talker:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def paused_talker():
+    """Yield a :class:`Talker` that publishes only once told to (:meth:`Talker.go`)."""
+    t = Talker(f'rb_{uuid.uuid4().hex[:8]}', paused=True)
+    try:
+        yield t
+    finally:
+        t.close()
 
 
 @pytest.fixture
@@ -259,4 +281,154 @@ def test_bad_usage_is_one_line_exit_2(tmp_path, args):
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert 'Traceback' not in proc.stderr
+    assert not (tmp_path / 'x').exists()
+
+
+JS_TYPE = 'sensor_msgs/msg/JointState'
+RATE = 100.0  # Hz, the talker's rate
+
+
+def wait_ready(proc: subprocess.Popen, ready_file: Path):
+    """Wait (bounded) for record_bag's --ready-file; fail if it exits first."""
+    def ready():
+        if proc.poll() is not None:
+            pytest.fail(f'record_bag exited early ({proc.returncode}): {proc.communicate()[1]}')
+        return ready_file.is_file()
+    wait_for(ready, WAIT_TIMEOUT, 'record_bag to report ready')
+
+
+def sequence(bag: Path, topic: str) -> list:
+    """Return the talker's sequence numbers recorded on ``topic``, in log-time order."""
+    _, _, msgs, _ = read_back(bag)
+    return [int(m.position[0]) for _, m in msgs.get(topic, [])]
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_sigkill_loses_at_most_the_last_second(paused_talker, tmp_path, storage):
+    talker = paused_talker
+    bag, ready = tmp_path / 'bag', tmp_path / 'ready'
+    # typed: subscribed at once; --wait-for: ready once the talker's publisher is matched
+    proc = start_recorder('-o', str(bag), '--storage', storage, '--ready-file', str(ready),
+                          '--wait-for', f'{talker.js_topic}:{JS_TYPE}')
+    try:
+        wait_ready(proc, ready)
+        wait_for(lambda: talker.js_pub.get_subscription_count() > 0, WAIT_TIMEOUT, 'matching')
+        talker.go()
+        wait_for(lambda: talker.sent['js'] >= 3 * RATE, WAIT_TIMEOUT, '3 s of messages')
+        sent = talker.sent['js']
+        t_kill = time.time_ns()
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=STOP_TIMEOUT)
+        talker.pause()
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+    # in place, incomplete: no metadata.yaml, nothing hidden beside it, refused with a hint
+    assert not (bag / 'metadata.yaml').exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['bag', 'ready']
+    with pytest.raises(BagError, match='reindex_bag'):
+        BagReader(bag).open()
+    res = subprocess.run([str(BIN / 'reindex_bag'), str(bag)], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    seq = sequence(bag, talker.js_topic)
+    # from the first message published, no gap, and at most the last second lost
+    assert seq == list(range(len(seq))), 'a gap in the recovered messages'
+    lost = sent - len(seq)
+    assert 0 <= lost <= RATE, f'sent {sent}, recovered {len(seq)}'
+    _, _, msgs, count = read_back(bag)
+    assert count == len(seq)
+    assert msgs[talker.js_topic][-1][0] >= t_kill - 1_000_000_000
+    with AnyReader([bag], default_typestore=typestore()) as reader:  # rosbags, at BAG's path
+        assert reader.message_count == len(seq)
+    meta = (bag / 'metadata.yaml').read_text()
+    assert "recovered: 'true'" in meta
+
+
+def test_sighup_closes_the_bag(talker, tmp_path):
+    bag = tmp_path / 'bag'
+    proc = start_recorder('-o', str(bag), talker.js_topic)
+    try:
+        wait_for(lambda: talker.subscribers(talker.js_topic) > 0, WAIT_TIMEOUT,
+                 'record_bag to subscribe')
+        start = talker.sent['js']
+        wait_for(lambda: talker.sent['js'] - start >= 30, WAIT_TIMEOUT, 'messages')
+        rc, out, err = finish(proc, signal.SIGHUP)
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+    assert rc == 0, err
+    assert 'stopped by SIGHUP' in out
+    _, _, msgs, count = read_back(bag)
+    assert count == len(msgs[talker.js_topic]) >= 25
+    assert written_counts(out)[talker.js_topic] == (count, count)
+
+
+@pytest.mark.parametrize('storage, option', [('sqlite3', ['--split-seconds', '1']),
+                                             ('mcap', ['--split-size', '0.01'])])
+def test_split_bag_reads_back_merged(paused_talker, tmp_path, storage, option):
+    talker = paused_talker
+    bag, ready = tmp_path / 'bag', tmp_path / 'ready'
+    proc = start_recorder('-o', str(bag), '--storage', storage, '--ready-file', str(ready),
+                          *option, '--wait-for', f'{talker.js_topic}:{JS_TYPE}')
+    try:
+        wait_ready(proc, ready)
+        wait_for(lambda: talker.js_pub.get_subscription_count() > 0, WAIT_TIMEOUT, 'matching')
+        talker.go()
+        wait_for(lambda: talker.sent['js'] >= 3.5 * RATE, WAIT_TIMEOUT, '3.5 s of messages')
+        talker.pause()
+        sent = talker.sent['js']
+        rc, out, err = finish(proc, signal.SIGINT)
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+    assert rc == 0, err
+    files = sorted(p.name for p in bag.iterdir() if p.name != 'metadata.yaml')
+    assert len(files) >= 3, files
+    seq = sequence(bag, talker.js_topic)
+    assert seq == list(range(sent))  # every message, in order across the files
+    # a killed split bag recovers all its files
+    (bag / 'metadata.yaml').unlink()
+    res = subprocess.run([str(BIN / 'reindex_bag'), str(bag)], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert sequence(bag, talker.js_topic) == seq
+
+
+def test_wait_for_reports_ready_once_the_publisher_is_matched(tmp_path):
+    bag, ready = tmp_path / 'bag', tmp_path / 'ready'
+    prefix = f'rb_{uuid.uuid4().hex[:8]}'
+    proc = start_recorder('-o', str(bag), '--ready-file', str(ready), '--wait-for',
+                          f'/{prefix}_js')
+    late = None
+    try:
+        # no publisher: the recorder runs, subscribed to nothing, and is not ready
+        deadline = time.monotonic() + 2.0  # seconds of looking for a wrong 'ready'
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()[1]
+            assert not ready.exists()
+            time.sleep(0.05)
+        late = Talker(prefix)
+        wait_ready(proc, ready)
+        rc, out, err = finish(proc, signal.SIGINT)
+    finally:
+        if proc.poll() is None:
+            kill_group(proc)
+        if late is not None:
+            late.close()
+    assert rc == 0, err
+    assert 'record_bag: ready' in out
+
+
+@pytest.mark.parametrize('args', [
+    ['-o', 'x', '--commit-period', '0', '/t'],
+    ['-o', 'x', '--split-size', '-2', '/t'],
+    ['-o', 'x', '/t:NotAType'],
+    ['-o', 'x', '/t:no_such_pkg/msg/Thing'],
+])
+def test_bad_new_options_are_one_line_exit_2(tmp_path, args):
+    proc = subprocess.run([str(BIN / 'record_bag'), *args], capture_output=True, text=True,
+                          timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / 'x').exists()
