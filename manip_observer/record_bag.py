@@ -232,7 +232,8 @@ def _make_node_class():
         def _qos(self, infos) -> QoSProfile:
             # Reliable and volatile, as ros2/examples do (depth: QOS_DEPTH); best effort only when
             # every publisher offers only that (a reliable subscription would get nothing from
-            # them), transient local when every publisher keeps its latest messages for late joiners.
+            # them), transient local when every publisher keeps its latest messages for late
+            # joiners.
             qos = QoSProfile(depth=QOS_DEPTH)
             offered = [i.qos_profile for i in infos]
             if offered and all(q.reliability == ReliabilityPolicy.BEST_EFFORT for q in offered):

@@ -14,6 +14,7 @@ SETTLE=4          # seconds after the end of the move before the default stop
 NODE_STOP_WAIT=5  # seconds a node gets to stop on SIGINT before SIGTERM
 BAG_STOP_WAIT=15  # seconds the recorder gets to close the bag on SIGINT before SIGTERM
 KILL_WAIT=2       # seconds between SIGTERM and SIGKILL
+READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 
 usage() {
   cat <<EOF
@@ -201,7 +202,26 @@ OBSERVER_ARGS=("${ROS_ARGS[@]}")
 # Node-qualified: a plain -p is a /** override, which the file's observer: section outranks.
 if [ -n "$ESTIMATOR" ]; then OBSERVER_ARGS+=(-p "observer:estimator:=$ESTIMATOR"); fi
 
-start record_bag "$BIN/record_bag" -o "$BAG" "${TOPICS[@]}" "${ROS_ARGS[@]}"
+# The recorder first, subscribed to every topic by type before any publisher exists; the arm
+# and the other nodes only once it is ready, so that the bag holds the run from its first sample.
+TYPED=()
+for t in "${TOPICS[@]}"; do
+  case "$t" in
+    /effort_controller/commands) TYPED+=("$t:std_msgs/msg/Float64MultiArray") ;;
+    *) TYPED+=("$t:sensor_msgs/msg/JointState") ;;
+  esac
+done
+start record_bag "$BIN/record_bag" -o "$BAG" --ready-file "$LOG_DIR/record_bag.ready" \
+  "${TYPED[@]}" "${ROS_ARGS[@]}"
+ready_by=$(( $(now_us) + READY_WAIT * 1000000 ))
+while [ ! -f "$LOG_DIR/record_bag.ready" ] && alive 0 && [ "$(now_us)" -lt "$ready_by" ]; do
+  sleep 0.05
+done
+if [ ! -f "$LOG_DIR/record_bag.ready" ]; then
+  echo "$PROG: record_bag not ready within $READY_WAIT s; its log:" >&2
+  tail -n 20 "$LOG_DIR/record_bag.log" >&2
+  exit 1
+fi
 start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
 start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
 start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}"
