@@ -4,6 +4,7 @@ import math
 import os
 from pathlib import Path
 import signal
+import sqlite3
 import subprocess
 import time
 import uuid
@@ -147,6 +148,23 @@ def test_existing_bag_is_refused(tmp_path):
     assert 'already exists' in err
 
 
+def committed_joint_states(bag: Path) -> int:
+    """Return the joint states committed so far to the bag being recorded (0 if none)."""
+    for db in bag.glob('*.db3'):
+        try:
+            conn = sqlite3.connect(f'file:{db}?mode=ro', uri=True, timeout=1.0)
+            try:
+                (count,) = conn.execute(
+                    'SELECT count(*) FROM messages JOIN topics ON topics.id = topic_id '
+                    "WHERE topics.name = '/joint_states'").fetchone()
+                return count
+            finally:
+                conn.close()
+        except sqlite3.Error:
+            return 0
+    return 0
+
+
 def test_ctrl_c_stops_everything_and_still_summarises(tmp_path):
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
@@ -155,13 +173,13 @@ def test_ctrl_c_stops_everything_and_still_summarises(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True)
     try:
-        # the recorder has its bag open (in a partial folder beside BAG) and is recording
+        # the recorder writes its bag in place and commits as it goes: wait until it holds a
+        # second of joint states (the nodes start only once the recorder is ready)
         deadline = time.monotonic() + 30.0
-        while not list(tmp_path.glob('.bag.partial-*/bag/*.db3')):
+        while committed_joint_states(bag) < 150:
             assert proc.poll() is None, proc.communicate()[1][-3000:]
-            assert time.monotonic() < deadline, 'record_bag did not open its bag within 30 s'
+            assert time.monotonic() < deadline, 'record_bag recorded nothing within 30 s'
             time.sleep(0.05)
-        time.sleep(1.0)  # seconds of recording, so that the summary has messages to show
         proc.send_signal(signal.SIGINT)  # what Ctrl-C sends the script
         out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
     finally:

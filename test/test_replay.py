@@ -393,3 +393,28 @@ def test_installed_executable(tmp_path):
     assert res.stderr.count('\n') == 1 and str(tmp_path / 'nothere') in res.stderr
     assert 'Traceback' not in res.stderr
     assert not (tmp_path / 'out').exists()
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_incomplete_bag_is_refused_naming_reindex_bag(tmp_path, capsys, storage):
+    from manip_observer.bagio import serialize
+    from manip_observer.bagrec import RecordingBag, reindex
+
+    bag = tmp_path / 'killed'
+    rec = RecordingBag(bag, storage).open()
+    js = rec.add_topic('/joint_states', JS)
+    for i in range(30):
+        t = 1_000_000_000 + i * 6_666_667
+        rec.write(js, t, serialize(joint_state(t, ['shoulder', 'elbow'], [0.0, 0.0]), JS))
+    rec.commit()  # as a recorder killed after a commit leaves it: no metadata.yaml
+    code, out, err = run([bag, '-o', tmp_path / 'out', '--estimator', 'filtered_diff'], capsys)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert 'incomplete bag' in err and f'reindex_bag {bag}' in err
+    assert not (tmp_path / 'out').exists()
+    rec.close()
+    (bag / 'metadata.yaml').unlink()
+    reindex(bag)
+    code, out, err = run([bag, '-o', tmp_path / 'out', '--estimator', 'filtered_diff'], capsys)
+    assert code == 0, err
+    assert 'estimated: 30 of 30' in out
