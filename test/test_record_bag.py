@@ -335,6 +335,7 @@ def test_sigkill_loses_at_most_the_last_second(paused_talker, tmp_path, storage)
     # from the first message published, no gap, and at most the last second lost
     assert seq == list(range(len(seq))), 'a gap in the recovered messages'
     lost = sent - len(seq)
+    sys.stderr.write(f'SIGKILL ({storage}): sent {sent}, recovered {len(seq)}, lost {lost}\n')
     assert 0 <= lost <= RATE, f'sent {sent}, recovered {len(seq)}'
     _, _, msgs, count = read_back(bag)
     assert count == len(seq)
