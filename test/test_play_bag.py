@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 
 from manip_observer.bagio import BagReader, stamp_to_ns
 import numpy as np
@@ -19,6 +20,7 @@ BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / 'bags' / 'puma_paper_sqlite3'
 PARAMS = ROOT / 'config' / 'manip_observer.yaml'
+PLAYED = ('/joint_states', '/effort_controller/commands')
 START_TIMEOUT = 30.0  # seconds for the observer to come up
 PLAY_TIMEOUT = 60.0  # seconds for play_bag to play the 11 s sample at its recorded pace
 # The live estimates may differ from replay_bag's only through the effort timing: offline a
@@ -104,10 +106,14 @@ def test_live_observer_on_played_bag_equals_replay(tmp_path):
     def on_estimate(msg):
         live[stamp_to_ns(msg.header.stamp)] = np.asarray(msg.velocity)
 
-    sub = node.create_subscription(JointState, '/joint_states_estimated', on_estimate, 1000)
+    # a namespace of this test's own: the observer's topics and the played ones, remapped
+    ns = f'/pb{uuid.uuid4().hex[:8]}'
+    remaps = [a for t in PLAYED for a in ('-r', f'{t}:={ns}{t}')]
+    sub = node.create_subscription(JointState, f'{ns}/joint_states_estimated', on_estimate,
+                                   1000)
     observer = subprocess.Popen(
         [str(BIN / 'observer_node'), '--ros-args', '--params-file', str(PARAMS), '-p',
-         'use_sim_time:=true'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+         'use_sim_time:=true', '-r', f'__ns:={ns}'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True)
     player = None
     try:
@@ -119,7 +125,7 @@ def test_live_observer_on_played_bag_equals_replay(tmp_path):
         player = subprocess.Popen(
             [str(BIN / 'play_bag'), str(SAMPLE), '--clock', '--rate', '1', '--topics',
              '/joint_states', '/effort_controller/commands', '--wait-for', '/joint_states',
-             '/effort_controller/commands', '--delay', '1'], stdout=subprocess.PIPE,
+             '/effort_controller/commands', '--delay', '1', '--ros-args', *remaps], stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True, start_new_session=True)
         deadline = time.monotonic() + PLAY_TIMEOUT
         while player.poll() is None:
