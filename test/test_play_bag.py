@@ -113,8 +113,8 @@ def test_live_observer_on_played_bag_equals_replay(tmp_path):
                                    1000)
     observer = subprocess.Popen(
         [str(BIN / 'observer_node'), '--ros-args', '--params-file', str(PARAMS), '-p',
-         'use_sim_time:=true', '-r', f'__ns:={ns}'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        start_new_session=True)
+         'use_sim_time:=true', '-r', f'__ns:={ns}'], stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, start_new_session=True)
     player = None
     try:
         deadline = time.monotonic() + START_TIMEOUT
@@ -123,10 +123,9 @@ def test_live_observer_on_played_bag_equals_replay(tmp_path):
             assert time.monotonic() < deadline, 'observer_node did not come up'
             executor.spin_once(timeout_sec=0.05)
         player = subprocess.Popen(
-            [str(BIN / 'play_bag'), str(SAMPLE), '--clock', '--rate', '1', '--topics',
-             '/joint_states', '/effort_controller/commands', '--wait-for', '/joint_states',
-             '/effort_controller/commands', '--delay', '1', '--ros-args', *remaps], stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE, text=True, start_new_session=True)
+            [str(BIN / 'play_bag'), str(SAMPLE), '--clock', '--rate', '1', '--topics', *PLAYED,
+             '--wait-for', *PLAYED, '--delay', '1', '--ros-args', *remaps],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         deadline = time.monotonic() + PLAY_TIMEOUT
         while player.poll() is None:
             assert time.monotonic() < deadline, 'play_bag did not finish'
