@@ -25,11 +25,15 @@ START_TIMEOUT = 30.0  # seconds for the observer to come up
 PLAY_TIMEOUT = 60.0  # seconds for play_bag to play the 11 s sample at its recorded pace
 # The live estimates may differ from replay_bag's only through the effort timing: offline a
 # command holds from its log time; live, from the observer's /clock value when it takes the
-# command, which is the log time or, when the command overtakes its /clock message (another
-# topic, so no order between them), the time of the message played before it. The bound is the
-# difference made by taking every command that early (computed offline), twice over: live,
-# some commands are early and some are not, which can add up differently.
-TOLERANCE_FACTOR = 2.0
+# command. That is the log time, or the time of the message played before it when the command
+# overtakes its /clock message (two topics, no order between them), or a later time when the
+# observer lags: its /clock queue is depth 1, best effort, so a lagging observer reads the newest
+# clock for an older command. Unloaded, the difference measured 0.04 rad/s at most, 0.003 RMS
+# (every command one message early offline: 0.035 at most); a loaded machine doubles the max.
+# Tolerance: RMS below a third of the observer's own RMS error on this bag (0.030, 0.046 rad/s
+# against the truth), max below 0.15 rad/s.
+TOLERANCE_RMS = 0.01  # rad/s
+TOLERANCE_MAX = 0.15  # rad/s
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -162,8 +166,8 @@ def test_live_observer_on_played_bag_equals_replay(tmp_path):
                      f'{len(dropped)} dropped live, max |diff| {np.max(diff):.3g} rad/s '
                      f'(RMS {np.sqrt(np.mean(diff ** 2)):.3g}), {exact:.1%} identical; every '
                      f'command one message early: max {np.max(scale):.3g} rad/s\n')
-    assert np.max(diff) <= TOLERANCE_FACTOR * np.max(scale), \
-        f'max difference {np.max(diff):.3g} rad/s'
+    assert np.sqrt(np.mean(diff ** 2)) <= TOLERANCE_RMS
+    assert np.max(diff) <= TOLERANCE_MAX, f'max difference {np.max(diff):.3g} rad/s'
 
 
 def test_play_bag_refuses_an_incomplete_bag(tmp_path):
