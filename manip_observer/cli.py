@@ -1,12 +1,17 @@
 """Exit-code discipline shared by every executable: 0 ok, 2 bad usage or input, 1 failure."""
 
 import argparse
+import ctypes
+import os
+import signal
 import sys
 from typing import Callable, Optional, Sequence
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
+#: the environment variable that makes a process die with the one that started it
+PARENT_PID_ENV = 'MANIP_OBSERVER_PARENT_PID'
 
 
 class BadInput(Exception):
@@ -45,3 +50,23 @@ def run(prog: str, main: Callable[[Optional[Sequence[str]]], int],
     except Exception as exc:  # noqa: B902 - the last line of defence: no traceback
         sys.stderr.write(f'{prog}: error: {type(exc).__name__}: {exc}\n')
         return EXIT_FAILURE
+
+
+def die_with_parent() -> None:
+    """
+    Make this process get SIGTERM when the process named by MANIP_OBSERVER_PARENT_PID dies.
+
+    ``launch.sh`` sets the variable: its nodes then stop even when it is SIGKILLed (Linux's
+    parent-death signal; elsewhere nothing happens). When that parent is already gone, this
+    process stops at once.
+    """
+    parent = os.environ.get(PARENT_PID_ENV, '')
+    if not parent.isdigit() or not sys.platform.startswith('linux'):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):
+        os.kill(os.getpid(), signal.SIGTERM)

@@ -4,8 +4,11 @@ The tracking and estimation summary of a recorded run, read back from its bag.
 ``python -m manip_observer.launch_summary BAG [--json FILE]`` prints, per joint, the RMS
 tracking error (true position minus the desired one, the desired trajectory interpolated
 linearly at the true samples' stamps) and the RMS estimation error (estimated minus true
-velocity, matched by stamp), and per topic the messages recorded and the achieved rate. It is
-what ``scripts/launch.sh`` prints at the end of a run.
+velocity, matched by stamp), per topic the messages recorded and the achieved rate, and per
+node what its ``/diagnostics`` said: the worst level, the lowest rate, and every ERROR.
+``--max-error DEG`` fails the run (exit 1) when a joint's largest tracking error exceeds it;
+a watchdog that held (an ERROR status) or a node whose mean rate over the run fell below 90 %
+of its nominal one fails it too. It is what ``scripts/launch.sh`` prints at the end of a run.
 """
 
 import json
@@ -23,6 +26,10 @@ PROG = 'launch_summary'
 TRUE_TOPIC = '/joint_states_true'
 DESIRED_TOPIC = '/desired_joint_states'
 ESTIMATED_TOPIC = '/joint_states_estimated'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+LEVELS = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
+#: a node whose lowest rate over a full second falls below this share of its nominal one fails
+RATE_SHARE = 0.9
 
 
 def _rms(values: np.ndarray) -> List[float]:
@@ -63,12 +70,15 @@ def summarize(bag: Path) -> Dict:
     wanted = (TRUE_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC)
     series: Dict[str, Dict[str, list]] = {t: {'stamp': [], 'name': [], 'position': [],
                                               'velocity': []} for t in wanted}
+    nodes: Dict[str, Dict] = {}
     with BagReader(bag) as reader:
         types = dict(reader.topics)
         for topic in types:
             log_times[topic] = []
         for message in reader.messages():
             log_times[message.topic].append(message.timestamp)
+            if message.topic == DIAGNOSTICS_TOPIC:
+                _diagnostics(reader.deserialize(message.rawdata, message.msgtype), nodes)
             if message.topic in wanted and message.msgtype == 'sensor_msgs/msg/JointState':
                 msg = reader.deserialize(message.rawdata, message.msgtype)
                 entry = series[message.topic]
@@ -125,8 +135,65 @@ def summarize(bag: Path) -> Dict:
                           'est_err_max': [float(v) for v in np.max(np.abs(err), axis=0)],
                           'matched': len(pairs)}
 
+    for node in nodes.values():
+        node.pop('_first', None)
     return {'bag': str(bag), 'duration_s': duration, 'topics': topics, 'joints': list(joints),
-            'tracking': tracking, 'estimation': estimation}
+            'tracking': tracking, 'estimation': estimation, 'nodes': nodes}
+
+
+def _diagnostics(msg, nodes: Dict[str, Dict]) -> None:
+    """Fold one DiagnosticArray into ``nodes``: worst level, lowest rate, ERROR messages."""
+    for status in msg.status:
+        level = status.level if isinstance(status.level, int) else ord(status.level)
+        node = nodes.setdefault(status.name, {'worst': 'OK', 'lowest_rate_hz': math.nan,
+                                              'mean_rate_hz': math.nan,
+                                              'nominal_rate_hz': math.nan, 'errors': [],
+                                              'last': {}, '_first': None})
+        if level > {v: k for k, v in LEVELS.items()}[node['worst']]:
+            node['worst'] = LEVELS.get(level, str(level))
+        values = {kv.key: kv.value for kv in status.values}
+        node['last'] = values
+        try:
+            rate, nominal = float(values.get('rate_hz', 'nan')), \
+                float(values.get('nominal_rate_hz', 'nan'))
+        except ValueError:
+            rate = nominal = math.nan
+        if math.isfinite(rate) and not rate >= node['lowest_rate_hz']:
+            node['lowest_rate_hz'] = rate
+        node['nominal_rate_hz'] = nominal
+        try:
+            point = (stamp_to_ns(msg.header.stamp), int(values.get('outputs', '')))
+        except ValueError:
+            point = None
+        if point is not None and point[1] > 0:
+            first = node['_first'] = node['_first'] or point
+            if point[0] > first[0]:
+                node['mean_rate_hz'] = (point[1] - first[1]) / ((point[0] - first[0]) * 1e-9)
+        if level >= 2 and status.message not in node['errors']:
+            node['errors'].append(status.message)
+
+
+def failures(summary: Dict, max_error_deg: Optional[float] = None) -> List[str]:
+    """
+    Return why a run failed, one line each (empty when it did not).
+
+    :param summary: from :func:`summarize`
+    :param max_error_deg: the largest tracking error allowed per joint (None: not checked)
+    """
+    out = []
+    for name, node in summary.get('nodes', {}).items():
+        if node['worst'] == 'ERROR':
+            out.append(f'{name}: ERROR ({"; ".join(node["errors"])})')
+        mean, nominal = node['mean_rate_hz'], node['nominal_rate_hz']
+        if math.isfinite(mean) and math.isfinite(nominal) and mean < RATE_SHARE * nominal:
+            out.append(f'{name}: ran at {mean:.1f} Hz, below 90 % of {nominal:g} Hz')
+    if max_error_deg is not None:
+        worst = summary['tracking']['pos_err_max_deg']
+        for joint, err in zip(summary['joints'], worst):
+            if not err <= max_error_deg:
+                out.append(f'tracking error on {joint}: {err:.3f} deg > --max-error '
+                           f'{max_error_deg:g} deg')
+    return out
 
 
 def format_summary(summary: Dict) -> str:
@@ -144,6 +211,16 @@ def format_summary(summary: Dict) -> str:
     lines.append(f'  {"estimation error RMS, v^ - v (rad/s)":<38}'
                  f'{row(estimation["est_err_rms"])}   ({estimation["matched"]} matched)')
     lines.append(f'  {"estimation error max (rad/s)":<38}{row(estimation["est_err_max"])}')
+    if summary.get('nodes'):
+        lines.append('  nodes (/diagnostics):')
+        for name, node in sorted(summary['nodes'].items()):
+            last = node['last']
+            counters = ', '.join(f'{k} {last[k]}' for k in ('mode', 'commands', 'estimates',
+                                                            'rejected', 'events', 'transitions',
+                                                            'locked') if k in last)
+            lines.append(f'    {name:<12} worst {node["worst"]:<5} rate {node["mean_rate_hz"]:.1f} '
+                         f'Hz of {node["nominal_rate_hz"]:g} (lowest second '
+                         f'{node["lowest_rate_hz"]:.1f}); {counters}')
     lines.append('  topics:')
     for topic, info in summary['topics'].items():
         lines.append(f'    {topic:<30} {info["count"]:>7} messages  {info["rate_hz"]:8.1f} Hz'
@@ -156,6 +233,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                     'bag recorded by scripts/launch.sh.')
     parser.add_argument('bag', metavar='BAG', help='the bag folder')
     parser.add_argument('--json', metavar='FILE', help='also write the summary as JSON')
+    parser.add_argument('--max-error', type=float, metavar='DEG', default=None,
+                        help="fail when a joint's largest tracking error exceeds DEG")
     args = parser.parse_args(argv)
     try:
         summary = summarize(Path(args.bag))
@@ -164,11 +243,14 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     print(format_summary(summary))
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2) + '\n')
-    return 0
+    failed = failures(summary, args.max_error)
+    for line in failed:
+        print(f'{PROG}: FAILED: {line}', file=sys.stderr)
+    return 1 if failed else 0
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Print the summary of a bag; exit 2 when it cannot be read."""
+    """Print the summary of a bag; exit 1 when the run failed, 2 when it cannot be read."""
     return run(PROG, _main, argv)
 
 

@@ -21,7 +21,7 @@ import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from .bagrec import DEFAULT_COMMIT_PERIOD
-from .cli import BadInput, EXIT_FAILURE, EXIT_OK, Parser, run
+from .cli import BadInput, die_with_parent, EXIT_FAILURE, EXIT_OK, Parser, run
 
 PROG = 'record_bag'
 STORAGES = ('sqlite3', 'mcap')
@@ -387,6 +387,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
     signal.signal(signal.SIGHUP, request_stop)  # a closed terminal: close the bag as well
+    die_with_parent()  # under launch.sh: SIGTERM (close the bag) when launch.sh dies
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

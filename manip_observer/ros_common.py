@@ -8,7 +8,6 @@ stamps as float seconds, and the common ``main()`` of every node.
 """
 
 import array
-import ctypes
 from dataclasses import dataclass
 import os
 import signal
@@ -26,7 +25,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from .cli import BadInput, EXIT_BAD_INPUT, EXIT_OK, run
+from .cli import BadInput, die_with_parent, EXIT_BAD_INPUT, EXIT_OK, run
 from .config import ConfigError, load_arm
 from .model import ArmModel, ModelError
 from .pipeline import Guards
@@ -37,8 +36,6 @@ QOS_DEPTH = 10
 DIAGNOSTICS_PERIOD = 1.0
 #: an achieved rate below this share of the nominal one is a WARN
 RATE_WARN_SHARE = 0.9
-#: the environment variable that makes a node die with the process that started it
-PARENT_PID_ENV = 'MANIP_OBSERVER_PARENT_PID'
 #: diagnostic levels as ints (the message field is a byte)
 OK, WARN, ERROR = (ord(x) for x in (DiagnosticStatus.OK, DiagnosticStatus.WARN,
                                     DiagnosticStatus.ERROR))
@@ -342,26 +339,6 @@ class Health:
         low = f'{self.min_rate:.1f}' if self.min_rate != float('inf') else 'n/a'
         level = names.get(self.worst_level, self.worst_level)
         return f'worst status {level}, lowest rate {low} Hz'
-
-
-def die_with_parent() -> None:
-    """
-    Make this process get SIGTERM when the process named by MANIP_OBSERVER_PARENT_PID dies.
-
-    ``launch.sh`` sets the variable: its nodes then stop even when it is SIGKILLed (Linux's
-    parent-death signal; elsewhere nothing happens). When that parent is already gone, this
-    process stops at once.
-    """
-    parent = os.environ.get(PARENT_PID_ENV, '')
-    if not parent.isdigit() or not sys.platform.startswith('linux'):
-        return
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != int(parent):
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _sighup_stops(_signum, _frame) -> None:

@@ -9,7 +9,7 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PROG=launch.sh
 TOPICS=(/joint_states /joint_states_true /joint_states_estimated /effort_controller/commands
-        /desired_joint_states)
+        /desired_joint_states /diagnostics)
 SETTLE=4          # seconds after the end of the move before the default stop
 NODE_STOP_WAIT=5  # seconds a node gets to stop on SIGINT before SIGTERM
 BAG_STOP_WAIT=15  # seconds the recorder gets to close the bag on SIGINT before SIGTERM
@@ -19,15 +19,18 @@ READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 usage() {
   cat <<EOF
 usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
+                         [--max-error DEG]
 
 Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
 each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
-tracking and estimation summary of the bag.
+tracking and estimation summary of the bag and each node's final counters. The nodes die with
+this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
 
   --duration S    seconds to run (default: move_start + move_duration of FILE + $SETTLE s)
   --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
   --params FILE   parameter file (default: config/manip_observer.yaml)
   --estimator E   the observer's estimator: observer | filtered_diff (default: from FILE)
+  --max-error DEG fail (exit 1) when a joint's largest tracking error exceeds DEG
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
@@ -43,21 +46,26 @@ DURATION=''
 BAG=''
 PARAMS="$ROOT/config/manip_observer.yaml"
 ESTIMATOR=''
+MAX_ERROR=''
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
-    --duration|--record|--params|--estimator)
+    --duration|--record|--params|--estimator|--max-error)
       [ $# -ge 2 ] || bad_usage "$1: expects a value"
       case "$1" in
         --duration) DURATION="$2" ;;
         --record) BAG="$2" ;;
         --params) PARAMS="$2" ;;
         --estimator) ESTIMATOR="$2" ;;
+        --max-error) MAX_ERROR="$2" ;;
       esac
       shift 2 ;;
     *) bad_usage "unknown argument '$1' (see --help)" ;;
   esac
 done
+if [ -n "$MAX_ERROR" ] && ! [[ "$MAX_ERROR" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)$ ]]; then
+  bad_usage "--max-error $MAX_ERROR: not a number of degrees"
+fi
 if [ -n "$DURATION" ] && ! [[ "$DURATION" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)$ ]]; then
   bad_usage "--duration $DURATION: not a number of seconds"
 fi
@@ -83,6 +91,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 102))}"
 # Every process of this run inherits the mark, so a caller can check none is left behind.
 export MANIP_OBSERVER_LAUNCH_ID="${MANIP_OBSERVER_LAUNCH_ID:-$$-$(date +%s%N)}"
+# Every node started here gets SIGTERM when this shell dies, even by SIGKILL (PR_SET_PDEATHSIG).
+export MANIP_OBSERVER_PARENT_PID=$$
 
 if [ -z "$DURATION" ]; then
   if ! DURATION="$("$VENV_PY" - "$PARAMS" "$SETTLE" <<'EOF'
@@ -192,7 +202,7 @@ on_signal() {
   STOP_REQUESTED=1
 }
 
-trap on_signal INT TERM
+trap on_signal INT TERM HUP
 trap cleanup EXIT
 
 echo "$PROG: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE," \
@@ -208,6 +218,7 @@ TYPED=()
 for t in "${TOPICS[@]}"; do
   case "$t" in
     /effort_controller/commands) TYPED+=("$t:std_msgs/msg/Float64MultiArray") ;;
+    /diagnostics) TYPED+=("$t:diagnostic_msgs/msg/DiagnosticArray") ;;
     *) TYPED+=("$t:sensor_msgs/msg/JointState") ;;
   esac
 done
@@ -243,7 +254,7 @@ done
 if [ "$STOP_REQUESTED" = 1 ]; then echo "$PROG: interrupted; stopping" >&2; fi
 
 # The recorder first, so that the bag ends while the loop is still closed, then the nodes.
-trap '' INT TERM  # a second Ctrl-C must not cut the orderly stop short
+trap '' INT TERM HUP  # a second Ctrl-C must not cut the orderly stop short
 stop "$BAG_STOP_WAIT" "$REC"
 stop "$NODE_STOP_WAIT" 1 2 3
 CLEANED=1
@@ -260,7 +271,13 @@ if [ ! -f "$BAG/metadata.yaml" ]; then
   echo "$PROG: no bag at $BAG (record_bag exited ${STATUS[$REC]}); logs in $LOG_DIR" >&2
   exit 1
 fi
-if ! "$VENV_PY" -m manip_observer.launch_summary "$BAG"; then
+echo "$PROG: final counters:" >&2
+for name in sim_arm_node observer_node controller_node; do
+  grep -h -E '\]: (published|sent) ' "$LOG_DIR/$name.log" | sed 's/^/  /' >&2 || true
+done
+SUMMARY_ARGS=("$BAG")
+if [ -n "$MAX_ERROR" ]; then SUMMARY_ARGS+=(--max-error "$MAX_ERROR"); fi
+if ! "$VENV_PY" -m manip_observer.launch_summary "${SUMMARY_ARGS[@]}"; then
   FAILED=1
 fi
 if [ "$FAILED" != 0 ]; then

@@ -78,7 +78,12 @@ def test_launch_runs_records_and_summarises(tmp_path):
     summary = summarize(bag)
     topics = summary['topics']
     assert set(topics) == {'/joint_states', '/joint_states_true', '/joint_states_estimated',
-                           '/effort_controller/commands', '/desired_joint_states'}
+                           '/effort_controller/commands', '/desired_joint_states',
+                           '/diagnostics'}
+    # every node reported its health, none held, and launch.sh printed their counters
+    assert set(summary['nodes']) == {'/sim_arm', '/observer', '/controller'}
+    assert all(node['worst'] != 'ERROR' for node in summary['nodes'].values())
+    assert 'final counters' in err and 'sent ' in err and 'published ' in err
     assert 135.0 <= topics['/joint_states']['rate_hz'] <= 165.0
     assert 135.0 <= topics['/joint_states_true']['rate_hz'] <= 165.0
     assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
@@ -197,4 +202,61 @@ def test_ctrl_c_stops_everything_and_still_summarises(tmp_path):
     assert left == []
     assert (bag / 'metadata.yaml').is_file()
     assert summarize(bag)['topics']['/joint_states']['count'] > 0
+    assert f'Summary of {bag}' in out
+
+
+def test_max_error_fails_the_run(tmp_path):
+    mark = uuid.uuid4().hex
+    rc, out, err = launch('--duration', '5', '--record', str(tmp_path / 'bag'),
+                          '--max-error', '0.0001', mark=mark)
+    assert rc == 1, err[-3000:]
+    assert 'FAILED: tracking error on shoulder' in err
+    assert processes_marked(mark) == []
+
+
+def wait_recording(proc, bag: Path, rows: int = 150) -> None:
+    deadline = time.monotonic() + 30.0
+    while committed_joint_states(bag) < rows:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, 'record_bag recorded nothing within 30 s'
+        time.sleep(0.05)
+
+
+def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
+    mark = uuid.uuid4().hex
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
+    proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record',
+                             str(tmp_path / 'killed')], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        wait_recording(proc, tmp_path / 'killed')
+        assert len(processes_marked(mark)) >= 4
+        proc.send_signal(signal.SIGKILL)   # the script alone: its nodes are in other sessions
+        proc.communicate(timeout=10)
+        deadline = time.monotonic() + 15.0
+        while processes_marked(mark) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = processes_marked(mark)
+    finally:
+        for pid in processes_marked(mark):
+            os.kill(pid, signal.SIGKILL)
+    assert left == [], 'nodes outlived the SIGKILLed launch.sh'
+    # SIGHUP (a closed terminal) stops a run like Ctrl-C: summary, exit 0
+    mark = uuid.uuid4().hex
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
+    bag = tmp_path / 'hup'
+    proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        wait_recording(proc, bag)
+        proc.send_signal(signal.SIGHUP)
+        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+        for pid in processes_marked(mark):
+            os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == 0, err[-3000:]
     assert f'Summary of {bag}' in out
