@@ -202,8 +202,9 @@ OBSERVER_ARGS=("${ROS_ARGS[@]}")
 # Node-qualified: a plain -p is a /** override, which the file's observer: section outranks.
 if [ -n "$ESTIMATOR" ]; then OBSERVER_ARGS+=(-p "observer:estimator:=$ESTIMATOR"); fi
 
-# The recorder first, subscribed to every topic by type before any publisher exists; the arm
-# and the other nodes only once it is ready, so that the bag holds the run from its first sample.
+# The recorder first, subscribed to every topic by type before any publisher exists, with the
+# observer and the controller (they publish nothing before the arm's first sample); the arm
+# only once the recorder is ready, so that the bag holds the run from its first sample.
 TYPED=()
 for t in "${TOPICS[@]}"; do
   case "$t" in
@@ -213,6 +214,8 @@ for t in "${TOPICS[@]}"; do
 done
 start record_bag "$BIN/record_bag" -o "$BAG" --ready-file "$LOG_DIR/record_bag.ready" \
   "${TYPED[@]}" "${ROS_ARGS[@]}"
+start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
+start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}"
 ready_by=$(( $(now_us) + READY_WAIT * 1000000 ))
 while [ ! -f "$LOG_DIR/record_bag.ready" ] && alive 0 && [ "$(now_us)" -lt "$ready_by" ]; do
   sleep 0.05
@@ -223,8 +226,6 @@ if [ ! -f "$LOG_DIR/record_bag.ready" ]; then
   exit 1
 fi
 start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
-start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
-start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}"
 REC=0
 
 deadline=$(( $(now_us) + duration_us ))
