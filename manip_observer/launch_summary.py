@@ -218,9 +218,9 @@ def format_summary(summary: Dict) -> str:
             counters = ', '.join(f'{k} {last[k]}' for k in ('mode', 'commands', 'estimates',
                                                             'rejected', 'events', 'transitions',
                                                             'locked') if k in last)
-            lines.append(f'    {name:<12} worst {node["worst"]:<5} rate {node["mean_rate_hz"]:.1f} '
-                         f'Hz of {node["nominal_rate_hz"]:g} (lowest second '
-                         f'{node["lowest_rate_hz"]:.1f}); {counters}')
+            lines.append(f'    {name:<12} worst {node["worst"]:<5} rate '
+                         f'{node["mean_rate_hz"]:.1f} Hz of {node["nominal_rate_hz"]:g} (lowest '
+                         f'second {node["lowest_rate_hz"]:.1f}); {counters}')
     lines.append('  topics:')
     for topic, info in summary['topics'].items():
         lines.append(f'    {topic:<30} {info["count"]:>7} messages  {info["rate_hz"]:8.1f} Hz'

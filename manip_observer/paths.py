@@ -7,6 +7,7 @@ import sys
 PACKAGE = 'manip_observer'
 PUMA_URDF = 'puma560_links23.urdf'
 PARAMS_YAML = 'manip_observer.yaml'
+FASTDDS_PROFILE = 'fastdds.xml'
 
 
 def _candidates() -> list:
@@ -48,3 +49,20 @@ def default_urdf() -> Path:
 def default_params() -> Path:
     """Return the path of the package's parameter file."""
     return share_file(PARAMS_YAML)
+
+
+def use_package_dds_profile() -> None:
+    """
+    Point FastDDS at the package's profile (config/fastdds.xml) unless a profile is chosen.
+
+    Call before ``rclpy.init``. Nothing changes when ``FASTRTPS_DEFAULT_PROFILES_FILE`` is set
+    or another middleware than FastDDS is selected.
+    """
+    if os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE'):
+        return
+    if os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') != 'rmw_fastrtps_cpp':
+        return
+    try:
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(share_file(FASTDDS_PROFILE))
+    except FileNotFoundError:
+        pass

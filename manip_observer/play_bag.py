@@ -16,6 +16,7 @@ from typing import Dict, Optional, Sequence
 
 from . import cli
 from .bagio import BagError, BagReader, time_msg
+from .paths import use_package_dds_profile
 
 PROG = 'play_bag'
 QOS_DEPTH = 100  # messages: a burst of a bag's messages goes out at once at a high --rate
@@ -108,6 +109,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         if missing:
             raise cli.BadInput(f'--wait-for {", ".join(missing)}: not a topic played')
         context = rclpy.context.Context()
+        use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
         rclpy.init(args=[PROG] + argv, context=context,
                    signal_handler_options=SignalHandlerOptions.NO)
         node = None

@@ -22,6 +22,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from .bagrec import DEFAULT_COMMIT_PERIOD
 from .cli import BadInput, die_with_parent, EXIT_FAILURE, EXIT_OK, Parser, run
+from .paths import use_package_dds_profile
 
 PROG = 'record_bag'
 STORAGES = ('sqlite3', 'mcap')
@@ -394,6 +395,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     context = rclpy.context.Context()
+    use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
     rclpy.init(args=['record_bag'] + argv, context=context,
                signal_handler_options=SignalHandlerOptions.NO)
     node = None

@@ -28,6 +28,7 @@ from sensor_msgs.msg import JointState
 from .cli import BadInput, die_with_parent, EXIT_BAD_INPUT, EXIT_OK, run
 from .config import ConfigError, load_arm
 from .model import ArmModel, ModelError
+from .paths import use_package_dds_profile
 from .pipeline import Guards
 
 #: depth of every publisher and subscription (the ros2/examples default)
@@ -386,6 +387,7 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
         if own:
             raise BadInput(f'unrecognized arguments: {" ".join(own)} (see --help)')
         try:
+            use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
             rclpy.init(args=[prog] + argv)
         except Exception as exc:  # noqa: B902 - rcl raises RCLError on bad --ros-args
             raise BadInput(f'bad ROS arguments ({_first_line(exc)})') from None
