@@ -173,7 +173,7 @@ class ControllerNode(Node):
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         timer_period = 1.0 / self.control_rate  # seconds
         self.timer = self.create_timer(timer_period, self._on_tick)
-        graph_period = 0.5  # seconds between checks of the effort topic's publishers
+        graph_period = 0.1  # seconds between checks of the effort topic's publishers
         self.graph_timer = self.create_timer(graph_period, self._check_publishers)
         self.health = Health(self, self.control_rate, self._health)
         self.add_on_set_parameters_callback(self._check_parameters)

@@ -200,7 +200,7 @@ class SimArmNode(Node):
         self.timing = TimingStats(timer_period)
         self._origin_ns = now_ns(self)  # the physics grid starts with the timer
         self.timer = self.create_timer(timer_period, self._on_tick)
-        graph_period = 0.5  # seconds between checks of the command topic's publishers
+        graph_period = 0.1  # seconds between checks of the command topic's publishers
         self.graph_timer = self.create_timer(graph_period, self._check_publishers)
         self.health = Health(self, publish_rate, self._health)
         self.get_logger().info(

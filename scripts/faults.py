@@ -59,7 +59,7 @@ def kill(exe: str) -> dict:
             speed = np.array([np.max(np.abs(m.velocity)) for m in loop.true[n:]])
             cmds = loop.cmds[n_cmd:]
             out = {'saturated': saturated(cmds), 'commands after': len(cmds),
-                   'peak |tau|/limit': float(np.max(np.abs([c for _, c in cmds]) / LIMIT))
+                   'peak tau / limit': float(np.max(np.abs([c for _, c in cmds]) / LIMIT))
                    if cmds else 0.0}
             if exe == 'observer_node':
                 held = np.array(loop.desired[-1].position)
@@ -89,31 +89,53 @@ def three_nodes(ros):
 
 
 def in_loop(inject) -> dict:
+    """
+    Run the loop, inject the fault mid-move, and measure the 1.5 s after it.
+
+    The tracking error is the true position against the desired one the controller sent
+    (interpolated at the true samples), the estimation error the estimate against the true
+    velocity; ``no_fault`` runs the same window without a fault, for comparison.
+    """
     ros = Harness()
     try:
         sim, obs, ctl = three_nodes(ros)
         true = ros.collect(JointState, 'joint_states_true')
         est = ros.collect(JointState, 'joint_states_estimated')
+        desired = ros.collect(JointState, 'desired_joint_states')
         cmds = []
         ros.tester.create_subscription(Float64MultiArray, 'effort_controller/commands',
                                        lambda m: cmds.append((0.0, list(m.data))), 100)
-        assert ros.spin_until(lambda: ctl.trajectory is not None and len(true) > 150, 30.0)
+        # mid-move: the elbow's q_d' near its peak
+        assert ros.spin_until(lambda: desired and desired[-1].velocity[1] > 0.5, 30.0)
         n_true, n_est, n_cmd = len(true), len(est), len(cmds)
-        q0 = np.array(true[-1].position)
         inject(ros, sim, obs, ctl)
         ros.spin_for(1.5)
-        q = np.array([m.position for m in true[n_true:]])
-        qd = ctl.trajectory
-        v = np.array([m.velocity for m in est[n_est:]])
+        t_des = np.array([_t(m) for m in desired])
+        q_des = np.array([m.position for m in desired])
+        window = true[n_true:]
+        t = np.array([_t(m) for m in window])
+        q = np.array([m.position for m in window])
+        q_d = np.stack([np.interp(t, t_des, q_des[:, j]) for j in range(2)], axis=1)
+        truth = {_t(m): np.array(m.velocity) for m in true}
+        errs = [np.abs(np.array(m.velocity) - truth[_t(m)]) for m in est[n_est:]
+                if _t(m) in truth]
         return {'rejected': dict(obs.pipeline.rejected), 'events': dict(obs.pipeline.events),
-                'largest estimate (rad/s)': float(np.max(np.abs(v))) if v.size else 0.0,
-                'saturated': saturated(cmds[n_cmd:]), 'controller': ctl.supervisor.mode,
-                'moved (deg)': np.degrees(np.max(np.abs(q - q0), axis=0)).round(2).tolist(),
-                'tracking at the end (deg)': np.degrees(
-                    np.abs(q[-1] - qd.sample(qd.t_end + 1)[0])).round(2).tolist()
-                if qd.t_end < time.time() else 'moving'}
+                'largest tracking error (deg)':
+                    np.degrees(np.max(np.abs(q - q_d), axis=0)).round(2).tolist(),
+                'largest estimation error (rad/s)':
+                    np.max(errs, axis=0).round(3).tolist() if errs else 'none',
+                'saturated commands': saturated(cmds[n_cmd:]),
+                'controller': ctl.supervisor.mode}
     finally:
         ros.close()
+
+
+def _t(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def no_fault(ros, sim, obs, ctl):
+    """Inject nothing: the reference for the in-loop rows."""
 
 
 def absurd_effort(ros, sim, obs, ctl):
@@ -224,11 +246,20 @@ def marked(mark: str) -> list:
     return found
 
 
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f'{value:.3g}'
+    return str(value).replace('|', '/')
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument('--out', type=Path, help='also write the table to this markdown file')
+    parser.add_argument('--repeat', type=int, default=3, metavar='N',
+                        help='runs of each row (default 3); the table shows every run')
     args = parser.parse_args()
     rows = [
+        ('none (reference for the in-loop rows)', in_loop, (no_fault,)),
         ('observer SIGKILLed mid-move', kill, ('observer_node',)),
         ('sim arm SIGKILLed mid-move', kill, ('sim_arm_node',)),
         ('one effort command of 1e6 N m into the observer', in_loop, (absurd_effort,)),
@@ -240,14 +271,20 @@ def main() -> int:
         ('launch.sh SIGKILLed', launch_killed, ()),
     ]
     lines = ['| fault | measured outcome |', '|---|---|']
+    once = (refused, launch_killed)   # deterministic, or slow: one run
     for name, fn, fargs in rows:
-        t0 = time.monotonic()
-        result = fn(*fargs)
-        if fn is in_loop and fargs[0] is second_controller:
-            result['time to lock (s)'] = round(second_controller.time_to_lock, 2)
-        text = '; '.join(f'{k}: {v}' for k, v in result.items())
-        lines.append(f'| {name} | {text} |')
-        print(f'{name} ({time.monotonic() - t0:.1f} s): {text}', file=sys.stderr)
+        texts = []
+        for _ in range(1 if fn in once else args.repeat):
+            # a ROS domain per run: nothing of one run's nodes can reach the next one's
+            os.environ['ROS_DOMAIN_ID'] = str(random.randint(0, 101))
+            t0 = time.monotonic()
+            result = fn(*fargs)
+            if fn is in_loop and fargs[0] is second_controller:
+                result['time to lock (s)'] = round(second_controller.time_to_lock, 2)
+            text = '; '.join(f'{k}: {_fmt(v)}' for k, v in result.items())
+            texts.append(text)
+            print(f'{name} ({time.monotonic() - t0:.1f} s): {text}', file=sys.stderr)
+        lines.append(f'| {name} | {"<br>".join(texts)} |')
     table = '\n'.join(lines) + '\n'
     print(table)
     if args.out:
