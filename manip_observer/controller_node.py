@@ -40,7 +40,8 @@ from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_P
                          OK, ParamError, ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS,
                          stamp_to_seconds, WARN)
 from .safety import check_noise_torque, check_pd_gains, check_within_limits
-from .supervisor import HOLD_MODES, ON_STALE, Supervisor, WatchdogSettings
+from .supervisor import DEFAULT_EFFORT_RATE, HOLD_MODES, ON_STALE, Supervisor
+from .supervisor import WatchdogSettings
 from .validation import JointStateValidator
 
 PROG = 'controller_node'
@@ -138,7 +139,8 @@ class ControllerNode(Node):
             input_timeout=declare(self, spec['input_timeout']),
             on_stale_estimate=declare(self, spec['on_stale_estimate']),
             hold_timeout=declare(self, spec['hold_timeout']),
-            max_effort_rate=declare(self, spec['max_effort_rate']),
+            max_effort_rate=declare(self, spec['max_effort_rate'],
+                                    (DEFAULT_EFFORT_RATE * arm.effort_limit).tolist()),
             stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma,
             hold_gain_scale=declare(self, spec['hold_gain_scale']))
         if settings.input_timeout <= self.sample_period:
@@ -147,7 +149,9 @@ class ControllerNode(Node):
         if settings.on_stale_estimate not in ON_STALE:
             raise ParamError(f'parameter on_stale_estimate: {settings.on_stale_estimate!r} is '
                              f'not one of {", ".join(ON_STALE)}')
-        fallback = per_joint_or_default(declare(self, spec['fallback_gains']), n, PUMA_GAINS)
+        fallback = per_joint_or_default(declare(
+            self, spec['fallback_gains'], FilteredDifferentiator(arm).default_gains().tolist()),
+            n, PUMA_GAINS)
         self.fallback_gains = FilteredDifferentiator(arm, fallback,
                                                      period=self.sample_period).gains
         if self.goal is not None:

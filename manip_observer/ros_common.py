@@ -149,7 +149,10 @@ def declare_guards(node: Node, noise_stddev: float, **extra: Any) -> Guards:
     :param extra: further :class:`~manip_observer.pipeline.Guards` fields (e.g. time-outs)
     """
     spec = {s.name: s for s in GUARD_PARAMS}
-    return Guards(noise_stddev=noise_stddev, **{name: declare(node, spec[name])
+    arm = getattr(node, 'arm', None)
+    defaults = {'max_velocity': arm.velocity_limit.tolist() if arm is not None else None}
+    return Guards(noise_stddev=noise_stddev, **{name: declare(node, spec[name],
+                                                              defaults.get(name))
                                                 for name in spec}, **extra)
 
 

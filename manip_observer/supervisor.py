@@ -40,6 +40,8 @@ MODES = ('waiting', 'tracking', 'degraded', 'holding', 'braking', 'fault')
 #: modes in which the controller is holding the arm rather than following the user's move
 HOLD_MODES = ('holding', 'braking', 'fault')
 ON_STALE = ('hold', 'continue')
+#: 1/s: the default max_effort_rate is this many effort limits per second
+DEFAULT_EFFORT_RATE = 50.0
 #: s, a longer gap between measurements restarts the fallback filter
 FALLBACK_MAX_GAP = 0.25
 #: the model's state is propagated in steps no longer than this while braking (s)
@@ -102,7 +104,7 @@ class Supervisor:
         self.move_start = float(move_start)
         self.move_duration = float(move_duration)
         limit = np.where(arm.effort_limit > 0, arm.effort_limit, np.inf)
-        rate = 50.0 * limit if s.max_effort_rate is None else \
+        rate = DEFAULT_EFFORT_RATE * limit if s.max_effort_rate is None else \
             per_joint(s.max_effort_rate, arm.joint_names, 'max_effort_rate')
         self.max_effort_rate = np.where(np.isfinite(rate) & (rate > 0), rate, np.inf)
         self.v_max = np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0),
