@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 PARAMS = str(ROOT / 'config' / 'manip_observer.yaml')
 NAMES = ['shoulder', 'elbow']
-MID_MOVE_SPEED = 0.5   # rad/s of the elbow's q_d' (peak 1.875 x 1.5 / 3 = 0.94; less if re-planned)
+MID_MOVE_SPEED = 0.5   # rad/s of the elbow's q_d' (peak 1.875 x 1.5 / 3 = 0.94; less re-planned)
 EXTRA = {}
 START_TIMEOUT = 40.0   # s for three processes to start and close the loop
 SETTLE = 3.0           # s after the kill in which the arm must come to rest
