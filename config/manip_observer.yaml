@@ -17,14 +17,24 @@ sim_arm:
     # noise_stddev_deg: degrees, sigma of the potentiometer noise; unset = follows
     #   position_noise_stddev_deg above
     quantization_bits: 0         # 0 = none; 12 = the paper's A/D converter
+    noise_model: gaussian        # gaussian | student_t | spikes | coloured (each of sigma above)
+    student_t_dof: 3.0           # student_t: degrees of freedom (> 2)
+    spike_probability: 0.001     # spikes: per sample and joint
+    spike_amplitude_sigma: 20.0  # spikes: size in sigmas
+    coloured_cutoff_hz: 5.0      # Hz, coloured: corner of the noise's first-order low-pass
     seed: 0
     initial_position: [0.0, 0.0]   # rad: both links horizontal
     initial_velocity: [0.0, 0.0]   # rad/s
 
 observer:
   ros__parameters:
-    estimator: observer          # observer | filtered_diff
+    estimator: observer          # observer | filtered_diff | kalman | levant | full_order
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
+    # The other estimators' gains, one per joint or one for all (each its own unit):
+    kalman_gains: [100.0]        # rad^2/s^5: spectral density S of the white jerk (process noise)
+    kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
+    levant_gains: [300.0]        # rad/s^3: Lipschitz constant L of the acceleration
+    full_order_gains: [10.0]     # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
     max_gap: 0.05                # s: a longer gap or backward jump restarts the estimator
 
 controller:

@@ -29,6 +29,41 @@ class ConfigError(ValueError):
     """A parameter file or value that cannot be used; the message is one line."""
 
 
+#: the parameter holding each estimator's gains (observer section); the paper's two share one
+GAINS_KEY = {'observer': 'gains', 'filtered_diff': 'gains', 'kalman': 'kalman_gains',
+             'levant': 'levant_gains', 'full_order': 'full_order_gains'}
+
+
+def gains_key(estimator: str) -> str:
+    """Return the observer-section key of ``estimator``'s gains (``gains`` for the paper's)."""
+    return GAINS_KEY.get(estimator, 'gains')
+
+
+def estimator_options(estimator: str, params: dict) -> dict:
+    """
+    Return the estimator's own settings from a node's parameters (shared keys merged in).
+
+    :param estimator: the estimator's name
+    :param params: the parameters, e.g. :func:`node_params` of ``observer``
+    :raises ConfigError: on a value of the wrong type
+    """
+    if estimator != 'kalman':
+        return {}
+    out = {}
+    if params.get('position_noise_stddev_deg') is not None:
+        try:
+            out['position_noise_stddev_deg'] = float(params['position_noise_stddev_deg'])
+        except (TypeError, ValueError):
+            raise ConfigError('position_noise_stddev_deg: not a number '
+                              f'({params["position_noise_stddev_deg"]!r})') from None
+    if params.get('kalman_steady_state') is not None:
+        value = params['kalman_steady_state']
+        if not isinstance(value, bool):
+            raise ConfigError(f'kalman_steady_state: expected true or false, got {value!r}')
+        out['steady_state'] = value
+    return out
+
+
 def load_params(path: Optional['str | Path'] = None) -> dict:
     """
     Read a parameter file into ``{node_name: {parameter: value}}``, shared keys merged in.
@@ -122,4 +157,5 @@ def per_joint_or_default(values: Optional[Sequence[float]], n: int,
 
 
 __all__ = ['ConfigError', 'ModelError', 'load_params', 'node_params', 'load_arm',
-           'per_joint_or_default', 'is_shipped_urdf']
+           'per_joint_or_default', 'is_shipped_urdf', 'gains_key', 'estimator_options',
+           'GAINS_KEY']

@@ -21,8 +21,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from . import cli
-from .config import (ConfigError, load_arm, load_params, node_params, per_joint_or_default,
-                     PUMA_GAINS, PUMA_KD, PUMA_KP)
+from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
+                     node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
 from .controller import ComputedTorqueController, NonFiniteEffort
 from .model import ArmModel, ModelError, per_joint
 from .pipeline import EstimationPipeline
@@ -55,6 +55,15 @@ class Setup:
     initial_position: List[float] = field(default_factory=lambda: [0.0, 0.0])   # rad
     initial_velocity: List[float] = field(default_factory=lambda: [0.0, 0.0])   # rad/s
     gains: Optional[List[float]] = None  # 1/s, K of the observer and a of the filter
+    kalman_gains: Optional[List[float]] = None      # rad^2/s^5, jerk spectral density S
+    kalman_steady_state: bool = False
+    levant_gains: Optional[List[float]] = None      # rad/s^3, Lipschitz constant L
+    full_order_gains: Optional[List[float]] = None  # 1/s, bandwidth w
+    noise_model: str = 'gaussian'       # gaussian | student_t | spikes | coloured
+    student_t_dof: float = 3.0
+    spike_probability: float = 1.0e-3  # per sample and joint
+    spike_amplitude_sigma: float = 20.0
+    coloured_cutoff_hz: float = 5.0     # Hz
     max_gap: float = 0.05               # s
     kp: List[float] = field(default_factory=lambda: [100.0, 500.0])  # N m/rad
     kd: List[float] = field(default_factory=lambda: [55.0, 48.0])    # N m s/rad
@@ -96,6 +105,30 @@ class Setup:
                               'must be numbers') from None
         return setup
 
+    def gains_for(self, estimator: str) -> Optional[List[float]]:
+        """Return the configured gains of ``estimator`` (None: the estimator's default)."""
+        key = gains_key(estimator)
+        values = getattr(self, key, None)
+        return [float(v) for v in values] if values else None
+
+    def options_for(self, estimator: str) -> dict:
+        """Return the estimator's own settings (the Kalman filter's sigma and gain mode)."""
+        return estimator_options(estimator, {
+            'position_noise_stddev_deg': self.position_noise_stddev_deg,
+            'kalman_steady_state': bool(self.kalman_steady_state)})
+
+    def sensor(self, n: int, seed: int, low, high) -> Potentiometer:
+        """Return the simulated potentiometer of ``n`` joints (range [low, high], rad)."""
+        try:
+            return Potentiometer(n, self.noise_stddev_deg, seed, self.quantization_bits, low, high,
+                                 noise_model=self.noise_model, sample_rate=self.publish_rate,
+                                 student_t_dof=self.student_t_dof,
+                                 spike_probability=self.spike_probability,
+                                 spike_amplitude_sigma=self.spike_amplitude_sigma,
+                                 coloured_cutoff_hz=self.coloured_cutoff_hz)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
     def steps_per(self, rate: float, name: str) -> int:
         """Return the physics steps per period of ``rate``; it must divide physics_rate."""
         ratio = self.physics_rate / rate
@@ -125,6 +158,10 @@ class Run:
     tau: np.ndarray          # N m, the command sent
     diverged: bool = False
     saturated: float = 0.0   # fraction of commands at an effort limit
+    gains: List[float] = field(default_factory=list)     # the estimator's gains used
+    spikes: List[int] = field(default_factory=list)      # spikes drawn, per joint
+    spikes_reached: List[int] = field(default_factory=list)  # of those, accepted by validation
+    rejected: Dict[str, int] = field(default_factory=dict)   # pipeline rejections by reason
 
     def metrics(self) -> dict:
         """Return the per-joint figures of this run (lists, in joint order)."""
@@ -141,6 +178,10 @@ class Run:
             'tau_rms': rms(self.tau),
             'saturated_fraction': float(self.saturated),
             'diverged': bool(self.diverged),
+            'gains': list(self.gains),
+            'spikes': list(self.spikes),
+            'spikes_reaching_estimator': list(self.spikes_reached),
+            'rejected': dict(self.rejected),
         }
 
 
@@ -167,11 +208,14 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     q0 = per_joint(setup.initial_position, names, 'initial_position')
     v0 = per_joint(setup.initial_velocity, names, 'initial_velocity')
     plant = Plant(plant_arm, q0, v0, setup.physics_rate)
-    sensor = Potentiometer(n, setup.noise_stddev_deg, seed, setup.quantization_bits,
-                           plant_arm.lower_limit, plant_arm.upper_limit)
-    gains = per_joint_or_default(setup.gains, n, PUMA_GAINS)
+    sensor = setup.sensor(n, seed, plant_arm.lower_limit, plant_arm.upper_limit)
+    gains = setup.gains_for(estimator)
+    if gains_key(estimator) == 'gains':
+        gains = per_joint_or_default(gains, n, PUMA_GAINS)
     pipe = EstimationPipeline(arm, estimator, gains, setup.max_gap,
-                              unsafe=setup.allow_unsafe_gains, period=setup.sample_period)
+                              unsafe=setup.allow_unsafe_gains, period=setup.sample_period,
+                              options=setup.options_for(estimator))
+    spikes_reached = np.zeros(n, dtype=int)
     kp = per_joint_or_default(setup.kp, n, PUMA_KP) or [100.0]
     kd = per_joint_or_default(setup.kd, n, PUMA_KD) or [20.0]
     ctrl = ComputedTorqueController(arm, kp, kd)
@@ -190,6 +234,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
             qm = sensor.measure(plant.q)
             est = pipe.add_joint_state(t, names, qm)
             if est is not None:
+                spikes_reached += sensor.last_spikes   # a spike the validation let through
                 q_meas, v_hat = est.q, est.v
                 if traj is None:
                     traj = QuinticTrajectory(q_meas, goal, t + setup.move_start,
@@ -222,7 +267,9 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
                np.array(rec_s['v']), np.array(rec_s['ve']),
                np.array(rec_c['t']), np.array(rec_c['q']), np.array(rec_c['v']),
                np.array(rec_c['qd']), np.array(rec_c['vd']), np.array(rec_c['tau']),
-               diverged=diverged, saturated=saturated / max(len(rec_c['t']), 1))
+               diverged=diverged, saturated=saturated / max(len(rec_c['t']), 1),
+               gains=pipe.estimator.gains.tolist(), spikes=sensor.spikes.tolist(),
+               spikes_reached=spikes_reached.tolist(), rejected=dict(pipe.rejected))
 
 
 def _aggregate(per_seed: List[dict]) -> dict:

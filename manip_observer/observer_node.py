@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .config import per_joint_or_default, PUMA_GAINS
+from .config import estimator_options, GAINS_KEY, gains_key, per_joint_or_default, PUMA_GAINS
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
 from .model import ModelError
 from .pipeline import EstimationPipeline
@@ -39,6 +39,20 @@ PARAMS = SHARED_PARAMS + (
               f'{NOMINAL_PERIOD * 1e3:.3f} ms)',
               read_only=False, default_doc='[20.0, 30.0] on a two-joint arm, 20 per joint '
               'otherwise'),
+    ParamSpec('kalman_gains', Parameter.Type.DOUBLE_ARRAY,
+              'rad^2/s^5 per joint (or one for all): kalman, spectral density S of the white '
+              'jerk (process noise); larger is a higher bandwidth', read_only=False,
+              default_doc='[100.0]'),
+    ParamSpec('kalman_steady_state', Parameter.Type.BOOL,
+              'kalman: use the fixed steady-state gain (discrete Riccati solution at '
+              'sample_period) instead of propagating the covariance', False),
+    ParamSpec('levant_gains', Parameter.Type.DOUBLE_ARRAY,
+              'rad/s^3 per joint (or one for all): levant, Lipschitz constant L of the '
+              'acceleration', read_only=False, default_doc='[300.0]'),
+    ParamSpec('full_order_gains', Parameter.Type.DOUBLE_ARRAY,
+              '1/s per joint (or one for all): full_order (Nicosia-Tomei), bandwidth w; '
+              'L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',
+              read_only=False, default_doc='[10.0]'),
     ParamSpec('max_gap', Parameter.Type.DOUBLE,
               's: a longer gap between samples, or a longer backward jump, restarts the '
               'estimator', 0.05, low=1e-4, high=3600.0),
@@ -64,16 +78,29 @@ class ObserverNode(Node):
             raise ParamError(f'parameter estimator: unknown name {name!r} '
                              f'(known: {", ".join(ESTIMATORS)})')
         self.sample_period = declare_shared(self, 'sample_period')  # s
-        defaults = make_estimator(name, self.arm, period=self.sample_period).default_gains()
-        gains = declare(self, spec['gains'], defaults.tolist())
-        gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
+        sigma_deg = declare_shared(self, 'position_noise_stddev_deg')  # degrees
+        steady_state = declare(self, spec['kalman_steady_state'])
+        options = {'position_noise_stddev_deg': sigma_deg, 'kalman_steady_state': steady_state}
+        options = estimator_options(name, options)
+        self.gains_key = gains_key(name)
+        defaults = make_estimator(name, self.arm, period=self.sample_period,
+                                  **options).default_gains()
+        gains = None
+        for key in sorted(set(GAINS_KEY.values())):
+            if key == self.gains_key:
+                gains = declare(self, spec[key], defaults.tolist())
+            else:
+                declare(self, spec[key])
+        if self.gains_key == 'gains':
+            gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
         max_gap = declare(self, spec['max_gap'])
         self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap,
-                                           period=self.sample_period)
+                                           period=self.sample_period, options=options)
         effective = self.pipeline.estimator.gains.tolist()
         if gains is None or list(gains) != effective:
             # make the parameter say what is used (e.g. the PUMA's values on another arm)
-            self.set_parameters([Parameter('gains', Parameter.Type.DOUBLE_ARRAY, effective)])
+            self.set_parameters([Parameter(self.gains_key, Parameter.Type.DOUBLE_ARRAY,
+                                           effective)])
         self.published = 0
 
         self.pub = self.create_publisher(JointState, 'joint_states_estimated', QOS_DEPTH)
@@ -92,7 +119,7 @@ class ObserverNode(Node):
     # -- parameters ----------------------------------------------------------------------------
     def _check_parameters(self, params) -> SetParametersResult:
         for p in params:
-            if p.name == 'gains':
+            if p.name == self.gains_key:
                 try:
                     self.pipeline.estimator.check_gains(list(p.value or []), self.sample_period)
                 except ModelError as exc:
@@ -101,7 +128,7 @@ class ObserverNode(Node):
 
     def _apply_parameters(self, params) -> None:
         for p in params:
-            if p.name == 'gains':
+            if p.name == self.gains_key:
                 self.pipeline.estimator.set_gains(list(p.value or []), self.sample_period)
                 self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
 

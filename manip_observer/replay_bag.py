@@ -21,9 +21,9 @@ import numpy as np
 from . import cli
 from .bagio import (BagError, BagReader, BagWriter, joint_state, ns_to_sec, stamp_to_ns,
                     typestore)
-from .config import (ConfigError, load_arm, load_params, node_params, per_joint_or_default,
-                     PUMA_GAINS)
-from .estimators import NOMINAL_PERIOD
+from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
+                     node_params, per_joint_or_default, PUMA_GAINS)
+from .estimators import ESTIMATORS, NOMINAL_PERIOD
 from .model import ModelError
 from .pipeline import EstimationPipeline
 
@@ -50,10 +50,12 @@ def build_parser() -> cli.Parser:
     p.add_argument('-o', '--output', metavar='OUTPUT_BAG', required=True,
                    help='the bag to write (sqlite3); must not exist')
     p.add_argument('--estimator', metavar='NAME',
-                   help="observer | filtered_diff (default: the parameter file's)")
+                   help=f"{' | '.join(ESTIMATORS)} (default: the parameter file's)")
     p.add_argument('--gains', metavar='G', nargs='+', type=float,
-                   help="1/s, one per joint or one for all (default: the estimator's; the "
-                        "paper's 20 30 on the PUMA)")
+                   help="the estimator's gains, one per joint or one for all: 1/s for observer, "
+                        'filtered_diff and full_order, rad^2/s^5 for kalman, rad/s^3 for levant '
+                        "(default: the parameter file's gains / kalman_gains / levant_gains / "
+                        "full_order_gains; the paper's 20 30 on the PUMA)")
     p.add_argument('--params', metavar='YAML',
                    help="ROS 2 parameter file (default: the package's manip_observer.yaml)")
     p.add_argument('--urdf', metavar='PATH',
@@ -101,11 +103,15 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
                           f'({observer.get("max_gap")!r}, '
                           f'{observer.get("sample_period")!r})') from None
     arm = load_arm(urdf, joints, rotor)
+    key = gains_key(estimator)
     if args.gains is not None:
         gains = list(args.gains)
+    elif key == 'gains':
+        gains = per_joint_or_default(observer.get(key), arm.nv, PUMA_GAINS)
     else:
-        gains = per_joint_or_default(observer.get('gains'), arm.nv, PUMA_GAINS)
-    return EstimationPipeline(arm, estimator, gains, max_gap, period=period)
+        gains = observer.get(key) or None
+    return EstimationPipeline(arm, estimator, gains, max_gap, period=period,
+                              options=estimator_options(estimator, observer))
 
 
 def _check_type(reader: BagReader, topic: str, expected: str) -> bool:

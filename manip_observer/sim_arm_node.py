@@ -26,7 +26,7 @@ from .plant import Plant
 from .ros_common import (declare, declare_shared, joint_state, load_arm_from_params, log_final,
                          now_ns, ns_to_stamp, ParamError, ParamSpec, QOS_DEPTH, run_node,
                          SHARED_PARAMS)
-from .sensor import Potentiometer
+from .sensor import NOISE_DEFAULTS, NOISE_MODELS, Potentiometer
 from .validation import check_effort
 
 PROG = 'sim_arm_node'
@@ -48,6 +48,22 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('quantization_bits', Parameter.Type.INTEGER,
               'A/D bits over the URDF joint range, applied after the noise; 0 = none', 0,
               low=0, high=32),
+    # the noise model and its own keys (sensor.Potentiometer)
+    ParamSpec('noise_model', Parameter.Type.STRING,
+              f'position noise: {" | ".join(NOISE_MODELS)}, each of sigma noise_stddev_deg',
+              'gaussian'),
+    ParamSpec('student_t_dof', Parameter.Type.DOUBLE,
+              'student_t: degrees of freedom (> 2), heavier tails when lower',
+              NOISE_DEFAULTS['student_t_dof'], low=2.001, high=1.0e6),
+    ParamSpec('spike_probability', Parameter.Type.DOUBLE,
+              'spikes: chance of a spike per sample and joint',
+              NOISE_DEFAULTS['spike_probability'], low=0.0, high=1.0),
+    ParamSpec('spike_amplitude_sigma', Parameter.Type.DOUBLE,
+              'spikes: the size of a spike (sign random), in sigmas',
+              NOISE_DEFAULTS['spike_amplitude_sigma'], low=0.0, high=1.0e6),
+    ParamSpec('coloured_cutoff_hz', Parameter.Type.DOUBLE,
+              'coloured: Hz, corner of the first-order low-pass that shapes the noise',
+              NOISE_DEFAULTS['coloured_cutoff_hz'], low=1e-3, high=1.0e5),
     ParamSpec('seed', Parameter.Type.INTEGER, 'random seed of the noise', 0,
               low=0, high=2**31 - 1),
     ParamSpec('initial_position', Parameter.Type.DOUBLE_ARRAY,
@@ -159,7 +175,12 @@ class SimArmNode(Node):
                     and np.all(high > low)):
                 raise ParamError('parameter quantization_bits: needs finite URDF joint limits '
                                  'as the potentiometer range')
-        self.sensor = Potentiometer(n, noise, seed=seed, bits=bits, low=low, high=high)
+        noise_keys = {k: declare(self, spec[k]) for k in ('noise_model', *NOISE_DEFAULTS)}
+        try:
+            self.sensor = Potentiometer(n, noise, seed=seed, bits=bits, low=low, high=high,
+                                        sample_rate=publish_rate, **noise_keys)
+        except ValueError as exc:
+            raise ParamError(f'parameter {exc}') from None
         self.plant = Plant(arm, q0, v0, physics_rate)
 
         self.rejected: Counter = Counter()

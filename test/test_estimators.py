@@ -146,7 +146,7 @@ def test_gains_one_for_all(arm):
 
 def test_unknown_estimator_refused(arm):
     with pytest.raises(ModelError, match='unknown name'):
-        make_estimator('kalman', arm)
+        make_estimator('particle', arm)
 
 
 @pytest.mark.parametrize('a', [20.0, 30.0, 5.0])

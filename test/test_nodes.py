@@ -192,7 +192,8 @@ def puma_script(n_samples=40):
     return script
 
 
-@pytest.mark.parametrize('estimator', ['observer', 'filtered_diff'])
+@pytest.mark.parametrize('estimator', ['observer', 'filtered_diff', 'kalman', 'levant',
+                                       'full_order'])
 def test_observer_node_equals_the_pipeline_fed_the_same_messages(ros, estimator):
     node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
         estimator=estimator)))
@@ -229,6 +230,23 @@ def test_observer_node_gains_callback_refuses_bad_gains(ros):
     np.testing.assert_array_equal(node.pipeline.estimator.gains, [10.0, 15.0])
     ro = node.set_parameters([Parameter('estimator', value='filtered_diff')])[0]
     assert not ro.successful and node.pipeline.estimator.name == 'observer'
+
+
+def test_observer_node_tunes_the_active_estimators_own_gains_key(ros):
+    node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        estimator='full_order', sample_period=0.02)))
+    assert list(node.get_parameter('full_order_gains').value) == [10.0, 10.0]
+    # checked at sample_period = 20 ms: w = 90 1/s is unstable there (stable at 150 Hz)
+    result = node.set_parameters([Parameter('full_order_gains', value=[90.0])])[0]
+    assert not result.successful and 'unstable' in result.reason
+    assert node.set_parameters([Parameter('full_order_gains', value=[15.0])])[0].successful
+    np.testing.assert_array_equal(node.pipeline.estimator.gains, [15.0, 15.0])
+    kf = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        estimator='kalman', kalman_steady_state=True, kalman_gains=[50.0],
+        position_noise_stddev_deg=0.2)))
+    est = kf.pipeline.estimator
+    assert est.steady_state and est.sigma == pytest.approx(np.deg2rad(0.2))
+    np.testing.assert_array_equal(est.gains, [50.0, 50.0])
 
 
 @pytest.mark.skipif(UR5 is None, reason='example-robot-data is not installed')

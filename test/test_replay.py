@@ -291,6 +291,24 @@ def test_options_override_the_parameter_file(tmp_path, capsys):
     assert 'est_err_rms' not in rep
 
 
+@pytest.mark.parametrize('estimator', ['kalman', 'levant', 'full_order'])
+def test_new_estimators_replay_with_their_own_gains_keys(tmp_path, capsys, estimator):
+    js, eff, truth = moving_puma()
+    bag = make_bag(tmp_path / 'bag', js, eff, truth=truth)
+    params = tmp_path / 'p.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    position_noise_stddev_deg: 0.1\n'
+                      'observer:\n  ros__parameters:\n'
+                      f'    estimator: {estimator}\n    {estimator}_gains: [7.0]\n'
+                      '    kalman_steady_state: true\n')
+    report = tmp_path / 'r.json'
+    code, text, err = run([bag, '-o', tmp_path / 'out', '--params', params, '--report', report],
+                          capsys)
+    assert code == 0, err
+    rep = json.loads(report.read_text())
+    assert rep['estimator'] == estimator and rep['gains'] == [7.0, 7.0]
+    assert rep['estimated'] == 60 and all(np.isfinite(rep['est_err_rms']))
+
+
 # -- bad usage and broken input ----------------------------------------------------------------
 def _good(tmp_path, storage='sqlite3'):
     js, eff, _ = moving_puma(20)
@@ -354,7 +372,7 @@ BAD = {
     'wrong gain count': (lambda p: [_good(p), '--gains', '1', '2', '3'], '3 values'),
     'missing URDF': (lambda p: [_good(p), '--urdf', p / 'arm.urdf'], 'arm.urdf'),
     'bad joints': (lambda p: [_good(p), '--joints', 'wrist'], 'wrist'),
-    'unknown estimator': (lambda p: [_good(p), '--estimator', 'kalman'], 'kalman'),
+    'unknown estimator': (lambda p: [_good(p), '--estimator', 'particle'], 'particle'),
     'bad parameter file': (
         lambda p: [_good(p), '--params', (p / 'x.yaml').write_text('a: [') and p / 'x.yaml'],
         'x.yaml'),

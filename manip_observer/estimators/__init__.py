@@ -11,12 +11,16 @@ from typing import Any, Dict, Optional, Sequence, Type
 from .base import (NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD, STABILITY_BOUND,
                    VelocityEstimator)
 from .filtered_diff import FilteredDifferentiator
+from .full_order import FullOrderObserver
+from .kalman import KalmanFilter
+from .levant import LevantDifferentiator
 from .observer import ReducedOrderObserver
 from ..model import ArmModel, ModelError
 
 #: the estimators by name (the names of INTERFACES.md)
 ESTIMATORS: Dict[str, Type[VelocityEstimator]] = {
-    cls.name: cls for cls in (ReducedOrderObserver, FilteredDifferentiator)}
+    cls.name: cls for cls in (ReducedOrderObserver, FilteredDifferentiator, KalmanFilter,
+                              LevantDifferentiator, FullOrderObserver)}
 
 
 def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] = None, *,
@@ -41,5 +45,6 @@ def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] 
     return cls(model, gains, unsafe=unsafe, period=period, **options)
 
 
-__all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'make_estimator', 'NOMINAL_NOISE_STDDEV_DEG',
-           'NOMINAL_PERIOD', 'ReducedOrderObserver', 'STABILITY_BOUND', 'VelocityEstimator']
+__all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'FullOrderObserver', 'KalmanFilter',
+           'LevantDifferentiator', 'make_estimator', 'NOMINAL_NOISE_STDDEV_DEG', 'NOMINAL_PERIOD',
+           'ReducedOrderObserver', 'STABILITY_BOUND', 'VelocityEstimator']

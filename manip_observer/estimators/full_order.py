@@ -1,0 +1,76 @@
+"""
+The Nicosia-Tomei full-order (position and velocity) observer, on the same ArmModel.
+
+Nicosia and Tomei (IEEE TAC 1990), the smooth full-order observer the paper cites as prior
+work ([9], [6]): with z1 the position estimate, z2 an auxiliary velocity state and the
+position error e = q - z1,
+
+    v = z2 + L_D e                                          (the velocity estimate)
+    z1' = v
+    z2' = H^-1(q) [tau - C(q, v) v - F v - g(q) + k_P e]
+
+Its error dynamics are second order. The gain here is a bandwidth w (1/s) per joint, placed
+as L_D = 2 w and k_P = H(q) w^2, so that the linearised error of an exact model at rest has
+both poles at -w (critically damped); then H^-1 k_P e = w^2 e and one ``psi`` (``pin.aba``)
+call per step does the model part. Discretised by explicit Euler over the measured Delta
+from the previous sample; the estimate at t(i) is v(i) = z2(i) + L_D [q(i) - z1(i)].
+"""
+
+from typing import Optional
+
+import numpy as np
+
+from .base import VelocityEstimator
+from ..model import ModelError
+
+
+class FullOrderObserver(VelocityEstimator):
+    """Nicosia-Tomei full-order observer; gains: bandwidth w (1/s) per joint."""
+
+    name = 'full_order'
+    needs_effort = True
+    gain_doc = '1/s, bandwidth w (L_D = 2 w, k_P = H w^2)'
+
+    def default_gains(self) -> np.ndarray:
+        """Return w = 10 1/s per joint: about the observer's noise gain at 150 Hz."""
+        return np.full(self.n, 10.0)
+
+    def error_matrix(self, k: np.ndarray, period: float) -> np.ndarray:
+        """
+        Return the one-step matrix of the linearised error [e1, e2] at rest, neutral q.
+
+        e1' = e2 - L_D e1 and e2' = -H^-1 F (e2 - L_D e1) - w^2 e1 (exact model), by explicit
+        Euler over ``period``.
+
+        :param k: the bandwidth w per joint (1/s)
+        :param period: the sample interval (s)
+        """
+        n = self.n
+        q0 = np.clip(np.zeros(n), self.model.lower_limit, self.model.upper_limit)
+        hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.F))
+        ld, lp = np.diag(2.0 * k), np.diag(k**2)
+        a = np.block([[-ld, np.eye(n)], [hinv_f @ ld - lp, -hinv_f]])
+        return np.eye(2 * n) + period * a
+
+    def _check_stability(self, k: np.ndarray, period: float) -> None:
+        radius = float(np.max(np.abs(np.linalg.eigvals(self.error_matrix(k, period)))))
+        if radius >= 1.0:
+            raise ModelError(f'full_order gains: the discrete error dynamics at Delta = '
+                             f'{period:.4g} s have spectral radius {radius:.3g} >= 1 (unstable); '
+                             'lower the bandwidth')
+
+    def _start(self, q: np.ndarray) -> None:
+        self.z1 = q.copy()
+        self.z2 = self.estimate.copy()           # e = 0 at start: v = z2
+
+    def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
+        q_prev = self.q_prev
+        w = self.gains
+        e = q_prev - self.z1
+        v = self.estimate                         # z2 + 2 w e at the previous sample
+        if tau is None:
+            tau = self.model.gravity(q_prev)
+        psi = self.model.psi(q_prev, v, tau)
+        self.z1 = self.z1 + delta * v
+        self.z2 = self.z2 + delta * (psi + w**2 * e)
+        self.estimate = self.z2 + 2.0 * w * (q - self.z1)
