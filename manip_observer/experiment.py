@@ -166,7 +166,8 @@ class Run:
     def metrics(self) -> dict:
         """Return the per-joint figures of this run (lists, in joint order)."""
         def rms(x):
-            return np.sqrt(np.mean(np.square(x), axis=0)).tolist()
+            with np.errstate(over='ignore', invalid='ignore'):   # a diverged run is inf
+                return np.sqrt(np.mean(np.square(x), axis=0)).tolist()
         dtau = np.diff(self.tau, axis=0) if len(self.tau) > 1 else np.zeros((1, len(self.tau[0])))
         return {
             'pos_err_rms_deg': rms(np.rad2deg(self.q_true - self.q_des)),
@@ -316,40 +317,44 @@ class _Progress:
 
 
 def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
-                   quiet: bool = False) -> dict:
+                   quiet: bool = False, estimators: Sequence[str] = ESTIMATOR_NAMES,
+                   jobs: int = 1) -> dict:
     """
-    Run both estimators over seeds ``seed .. seed + seeds - 1`` and return the metrics.
+    Run the estimators over seeds ``seed .. seed + seeds - 1`` and return the metrics.
 
     :param setup: the experiment's parameters
     :param seed: the first noise seed
     :param seeds: how many seeds (default ``setup.seeds``)
     :param quiet: no progress output
+    :param estimators: which estimators (default the paper's two)
+    :param jobs: parallel processes
     :returns: ``{estimator: aggregated metrics, 'claims': ..., 'setup': ...}`` and the runs of the
-        first seed under ``'_runs'`` (not serialised)
+        first seed under ``'_runs'`` (not serialised); ``claims`` needs both paper estimators
     """
+    from .study import run_many
     seeds = setup.seeds if seeds is None else seeds
     if seeds < 1:
         raise ConfigError(f'seeds: must be >= 1, got {seeds}')
     arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
-    progress = _Progress(seeds * len(ESTIMATOR_NAMES), quiet)
-    per: Dict[str, List[dict]] = {name: [] for name in ESTIMATOR_NAMES}
+    names = list(estimators)
+    tasks = [(name, setup, name, s, s == seed) for s in range(seed, seed + seeds)
+             for name in names]
+    per: Dict[str, List[dict]] = {name: [] for name in names}
     first_runs: Dict[str, Run] = {}
-    try:
-        for s in range(seed, seed + seeds):
-            for name in ESTIMATOR_NAMES:
-                run = simulate(setup, name, s, arm)
-                m = run.metrics()
-                m['seed'] = s
-                per[name].append(m)
-                if s == seed:
-                    first_runs[name] = run
-                progress.step(f'seed {s} {name}')
-    finally:
-        progress.close()
-    result: Dict[str, object] = {name: _aggregate(per[name]) for name in ESTIMATOR_NAMES}
+    seconds = []
+    for name, m, run in run_many(tasks, jobs, quiet, 'seed'):
+        seconds.append(m.pop('run_seconds'))   # timing is not a result: kept apart
+        per[name].append(m)
+        if run is not None:
+            first_runs[name] = run
+    result: Dict[str, object] = {name: _aggregate(per[name]) for name in names}
     result['joints'] = arm.joint_names
     result['seeds'] = list(range(seed, seed + seeds))
-    result['claims'] = claims(per['observer'], per['filtered_diff'], arm.joint_names)
+    if 'observer' in per and 'filtered_diff' in per:
+        result['claims'] = claims(per['observer'], per['filtered_diff'], arm.joint_names)
+    result['run_seconds'] = {'runs': len(seconds), 'mean': float(np.mean(seconds)),
+                             'max': float(np.max(seconds)),
+                             'over_one_second': int(np.sum(np.array(seconds) > 1.0))}
     result['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
     result['_runs'] = first_runs
     return result
@@ -383,30 +388,35 @@ def claims(obs: List[dict], fd: List[dict], joints: Sequence[str]) -> dict:
 def summary_markdown(result: dict) -> str:
     """Return the result table and the per-claim verdicts as Markdown."""
     joints = result['joints']
-    lines = ['| metric | joint | observer | filtered_diff | observer / filtered_diff |',
-             '|---|---|---|---|---|']
+    names = [k for k in result if isinstance(result[k], dict) and 'per_seed' in result[k]]
+    pair = 'observer' in names and 'filtered_diff' in names
+    head = '| metric | joint | ' + ' | '.join(names) + ' |'
+    if pair:
+        head += ' observer / filtered_diff |'
+    lines = [head, '|---|---|' + '---|' * (len(names) + pair)]
     units = {'pos_err_rms_deg': 'deg', 'vel_err_rms': 'rad/s', 'est_err_rms': 'rad/s',
              'dtau_rms': 'N m'}
     for key in METRIC_KEYS:
         for j, name in enumerate(joints):
-            o = result['observer'][key][j]
-            os_ = result['observer'][key + '_std'][j]
-            f = result['filtered_diff'][key][j]
-            fs = result['filtered_diff'][key + '_std'][j]
-            lines.append(f'| {key} ({units[key]}) | {name} | {o:.4g} ± {os_:.2g} | '
-                         f'{f:.4g} ± {fs:.2g} | {o / f:.3f} |')
+            cells = [f'{result[e][key][j]:.4g} ± {result[e][key + "_std"][j]:.2g}'
+                     for e in names]
+            row = f'| {key} ({units[key]}) | {name} | ' + ' | '.join(cells) + ' |'
+            if pair:
+                ratio = result['observer'][key][j] / result['filtered_diff'][key][j]
+                row += f' {ratio:.3f} |'
+            lines.append(row)
     n = len(result['seeds'])
     lines += ['', f'Mean ± standard deviation over {n} seeds '
-              f'({result["seeds"][0]}..{result["seeds"][-1]}).', '',
-              '| paper claim | joint | seeds where the observer is better | holds on the mean |',
-              '|---|---|---|---|']
-    for c in result['claims'].values():
-        for j, name in enumerate(joints):
-            lines.append(f'| {c["claim"]} | {name} | {c["seeds_observer_better"][j]} / '
-                         f'{c["seeds"]} | {"yes" if c["holds_on_mean"][j] else "no"} |')
-    div = {k: result[k]['diverged_runs'] for k in ESTIMATOR_NAMES}
-    lines += ['', f'Diverged runs: observer {div["observer"]}, filtered_diff '
-              f'{div["filtered_diff"]}.']
+              f'({result["seeds"][0]}..{result["seeds"][-1]}).']
+    if 'claims' in result:
+        lines += ['', '| paper claim | joint | seeds where the observer is better | '
+                  'holds on the mean |', '|---|---|---|---|']
+        for c in result['claims'].values():
+            for j, name in enumerate(joints):
+                lines.append(f'| {c["claim"]} | {name} | {c["seeds_observer_better"][j]} / '
+                             f'{c["seeds"]} | {"yes" if c["holds_on_mean"][j] else "no"} |')
+    div = ', '.join(f'{e} {result[e]["diverged_runs"]}' for e in names)
+    lines += ['', f'Diverged runs: {div}.']
     return '\n'.join(lines) + '\n'
 
 
@@ -481,39 +491,121 @@ def write_results(result: dict, out: Path, with_figures: bool = True) -> List[Pa
     runs = result.get('_runs', {})
     serial = {k: v for k, v in result.items() if not k.startswith('_')}
     paths = [out / 'metrics.json', out / 'summary.md']
-    paths[0].write_text(json.dumps(serial, indent=1, sort_keys=False) + '\n')
+    paths[0].write_text(json.dumps(finite_json(serial), indent=1, sort_keys=False) + '\n')
     paths[1].write_text(summary_markdown(result))
-    if with_figures and runs:
+    if with_figures and 'observer' in runs and 'filtered_diff' in runs:
         paths += figures(runs, out)
     return paths
 
 
+def finite_json(value):
+    """Return ``value`` with every non-finite float as None (JSON has no inf or NaN)."""
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def write_study(result: dict, out: Path, with_figures: bool = True) -> List[Path]:
+    """Write a sweep's or noise study's metrics.json, summary.md and figures into ``out``."""
+    from . import study
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / 'metrics.json', out / 'summary.md']
+    paths[0].write_text(json.dumps(finite_json(result), indent=1) + '\n')
+    if result['study'] == 'sweep':
+        paths[1].write_text(study.sweep_markdown(result))
+        if with_figures:
+            paths += study.sweep_figures(result, out)
+    else:
+        paths[1].write_text(study.noise_markdown(result))
+        if with_figures:
+            paths += study.noise_figures(result, out)
+    return paths
+
+
+def _best_gains(path: Path) -> Dict[str, Optional[float]]:
+    try:
+        data = json.loads(path.read_text())
+        return {name: (d['best'] or {}).get('gain') for name, d in data['estimators'].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise cli.BadInput(f'--best-from {path}: not a readable sweep metrics.json') from None
+
+
 def _main(argv: Optional[Sequence[str]]) -> int:
+    from . import study
     parser = cli.Parser(
         prog='run_experiment',
-        description='Offline closed-loop comparison of the reduced-order observer and filtered '
-                    'numerical differentiation (the paper, section V), both on the same noise. '
-                    'Writes DIR/metrics.json, DIR/summary.md and PNG figures.')
+        description='Offline closed loop of the paper (section V), every estimator on the same '
+                    "noise. --study paper (default): the paper's comparison, DIR/metrics.json, "
+                    "DIR/summary.md and PNG figures. --study sweep: each estimator's gain swept "
+                    'over a decade or more, Pareto figures. --study noise: each estimator at its '
+                    'best gain under Student-t, spike, 12-bit and coloured noise. --study all: '
+                    "sweep into DIR/sweep, then noise at the sweep's best into DIR/noise.")
     parser.add_argument('--out', required=True, metavar='DIR', help='output folder')
+    parser.add_argument('--study', choices=('paper', 'sweep', 'noise', 'all'), default='paper',
+                        help='what to run (default: paper)')
     parser.add_argument('--seed', type=int, default=0, help='first noise seed (default 0)')
     parser.add_argument('--seeds', type=int, default=None,
-                        help="number of seeds (default: the YAML's, 10)")
+                        help="number of seeds (default: the YAML's, 10, for paper; "
+                             f'{study.STUDY_SEEDS} for the studies)')
     parser.add_argument('--params', default=None, metavar='YAML',
                         help="parameter file (default: the package's manip_observer.yaml)")
+    parser.add_argument('--estimators', nargs='+', metavar='NAME', default=None,
+                        help='estimators to run (default: observer filtered_diff for paper, '
+                             f'all of {" ".join(study.SWEEPS)} for the studies)')
+    parser.add_argument('--points', type=int, default=10,
+                        help='sweep: gains per estimator (default 10)')
+    parser.add_argument('--best-from', metavar='METRICS.json', default=None,
+                        help="noise: take each estimator's gain from a sweep's metrics.json "
+                             "(default: the parameter file's gains)")
+    parser.add_argument('--allow-unsafe-gains', action='store_true',
+                        help='run gains the stability check refuses (studies of unstable '
+                             'settings; recorded in metrics.json; the nodes refuse them)')
+    parser.add_argument('--jobs', type=int, default=study.default_jobs(),
+                        help='parallel processes (default: %(default)s)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
     parser.add_argument('--quiet', action='store_true', help='no progress output')
     args = parser.parse_args(argv)
     setup = Setup.from_params(args.params)
+    setup.allow_unsafe_gains = bool(args.allow_unsafe_gains)
     if args.seeds is not None and args.seeds < 1:
         raise cli.BadInput(f'--seeds: must be >= 1, got {args.seeds}')
+    if args.jobs < 1 or args.points < 2:
+        raise cli.BadInput(f'--jobs must be >= 1 and --points >= 2, got {args.jobs}, '
+                           f'{args.points}')
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise cli.BadInput(f'--out {out}: exists and is not a folder')
     t0 = time.monotonic()
-    result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet)
-    paths = write_results(result, out, with_figures=not args.no_figures)
+    if args.study == 'paper':
+        names = study.check_estimators(args.estimators or ESTIMATOR_NAMES)
+        result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,
+                                estimators=names, jobs=args.jobs)
+        paths = write_results(result, out, with_figures=not args.no_figures)
+        text = summary_markdown(result)
+    else:
+        names = study.check_estimators(args.estimators or list(study.SWEEPS))
+        seeds = args.seeds or study.STUDY_SEEDS
+        paths, text = [], ''
+        best: Dict[str, Optional[float]] = {}
+        if args.best_from:
+            best = _best_gains(Path(args.best_from))
+        if args.study in ('sweep', 'all'):
+            res = study.sweep(setup, names, args.seed, seeds, args.points, args.jobs, args.quiet)
+            where = out / 'sweep' if args.study == 'all' else out
+            paths += write_study(res, where, not args.no_figures)
+            text += study.sweep_markdown(res)
+            best = {n: (d['best'] or {}).get('gain') for n, d in res['estimators'].items()}
+        if args.study in ('noise', 'all'):
+            res = study.noise_study(setup, names, best, args.seed, seeds, args.jobs, args.quiet)
+            where = out / 'noise' if args.study == 'all' else out
+            paths += write_study(res, where, not args.no_figures)
+            text += study.noise_markdown(res)
     if not args.quiet:
-        sys.stdout.write(summary_markdown(result))
+        sys.stdout.write(text)
         sys.stdout.write(f'\nwrote {", ".join(str(p) for p in paths)} '
                          f'in {time.monotonic() - t0:.1f} s\n')
     return 0

@@ -1,0 +1,406 @@
+"""
+Gain sweeps and noise studies on the paper's closed loop, in parallel processes.
+
+Every point is :func:`manip_observer.experiment.simulate` over the same seeds (the same noise
+for every estimator at a seed). ``run_experiment --study sweep`` sweeps each estimator's
+bandwidth-like gain over :data:`SWEEPS` (at least a decade of bandwidth each) and draws the
+Pareto figures; ``--study noise`` runs each estimator at its best setting under the noise
+models of :mod:`manip_observer.sensor` and 12-bit quantization. Both write ``metrics.json``.
+"""
+
+from dataclasses import replace
+import multiprocessing
+import os
+from pathlib import Path
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .config import ConfigError, load_arm
+from .estimators import ESTIMATORS, make_estimator
+from .model import ModelError
+
+#: the swept gain per estimator: (values, unit); one value for all joints
+SWEEPS = {
+    'observer': (np.geomspace(3.0, 320.0, 10), '1/s, K'),
+    'filtered_diff': (np.geomspace(3.0, 320.0, 10), '1/s, a'),
+    'kalman': (np.geomspace(0.1, 1.0e7, 10), 'rad^2/s^5, S (bandwidth ~ S^(1/6))'),
+    'levant': (np.geomspace(10.0, 1.0e5, 10), 'rad/s^3, L (bandwidth ~ L^(1/3))'),
+    'full_order': (np.geomspace(2.0, 320.0, 10), '1/s, w'),
+}
+#: the noise conditions of the noise study: (label, Setup overrides)
+NOISE_CASES = (
+    ('gaussian', {'noise_model': 'gaussian'}),
+    ('student_t', {'noise_model': 'student_t'}),
+    ('spikes', {'noise_model': 'spikes'}),
+    ('quantized_12bit', {'noise_model': 'gaussian', 'quantization_bits': 12}),
+    ('coloured', {'noise_model': 'coloured'}),
+)
+#: a run with more of its commands at an effort limit than this is marked saturating
+SATURATION_MARK = 0.01
+#: default number of seeds of a study
+STUDY_SEEDS = 5
+
+_ARMS: Dict[tuple, object] = {}
+
+
+def _arm(setup):
+    key = (setup.urdf_path, tuple(setup.joints or ()), tuple(setup.rotor_inertia or ()))
+    if key not in _ARMS:
+        _ARMS[key] = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    return _ARMS[key]
+
+
+def run_one(task: tuple) -> Tuple[tuple, dict, object]:
+    """
+    Run one closed loop: ``task`` = (key, Setup, estimator, seed, keep_run).
+
+    :returns: (key, the run's metrics with ``seed`` and ``run_seconds``, the Run or None)
+    """
+    from .experiment import simulate
+    key, setup, estimator, seed, keep = task
+    t0 = time.perf_counter()
+    run = simulate(setup, estimator, seed, _arm(setup))
+    m = run.metrics()
+    m['seed'] = seed
+    m['run_seconds'] = time.perf_counter() - t0
+    return key, m, (run if keep else None)
+
+
+def run_many(tasks: Sequence[tuple], jobs: int = 2, quiet: bool = False,
+             label: str = 'run') -> List[Tuple[tuple, dict, object]]:
+    """
+    Run the tasks of :func:`run_one`, in ``jobs`` processes, with a progress bar on a terminal.
+
+    :param tasks: (key, Setup, estimator, seed, keep_run) each
+    :param jobs: processes (1: in this process)
+    :param quiet: no progress output
+    :param label: what the progress lines call a task
+    :returns: the results in the order of ``tasks``
+    """
+    from .experiment import _Progress
+    progress = _Progress(len(tasks), quiet)
+    out: List[Tuple[tuple, dict, object]] = []
+    try:
+        if jobs <= 1 or len(tasks) <= 1:
+            for task in tasks:
+                out.append(run_one(task))
+                progress.step(f'{label} {task[2]} seed {task[3]}')
+        else:
+            ctx = multiprocessing.get_context('fork')
+            with ctx.Pool(min(jobs, len(tasks))) as pool:
+                for result in pool.imap(run_one, tasks, chunksize=1):
+                    out.append(result)
+                    progress.step(f'{label} {result[0]}')
+    finally:
+        progress.close()
+    return out
+
+
+def default_jobs() -> int:
+    """Return the default process count: 2, or fewer on a smaller machine."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _mean_over_seeds(per_seed: List[dict]) -> dict:
+    keys = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms', 'tau_rms')
+    out: Dict[str, object] = {}
+    for key in keys:
+        arr = np.array([m[key] for m in per_seed], dtype=float)
+        out[key] = arr.mean(axis=0).tolist()
+        out[key + '_std'] = (arr.std(axis=0, ddof=1) if len(arr) > 1
+                             else np.zeros(arr.shape[1])).tolist()
+    out['diverged_runs'] = int(sum(m['diverged'] for m in per_seed))
+    out['saturated_fraction'] = float(np.mean([m['saturated_fraction'] for m in per_seed]))
+    out['spikes'] = np.sum([m['spikes'] for m in per_seed], axis=0).tolist()
+    out['spikes_reaching_estimator'] = np.sum(
+        [m['spikes_reaching_estimator'] for m in per_seed], axis=0).tolist()
+    rejected: Dict[str, int] = {}
+    for m in per_seed:
+        for reason, count in m['rejected'].items():
+            rejected[reason] = rejected.get(reason, 0) + int(count)
+    out['rejected'] = rejected
+    out['run_seconds_mean'] = float(np.mean([m['run_seconds'] for m in per_seed]))
+    out['run_seconds_max'] = float(np.max([m['run_seconds'] for m in per_seed]))
+    out['per_seed'] = per_seed
+    return out
+
+
+def refused_reason(setup, estimator: str, gain: float) -> str:
+    """Return why the stability check refuses ``gain`` for ``estimator`` ('' if it does not)."""
+    try:
+        make_estimator(estimator, _arm(setup), [gain], period=setup.sample_period,
+                       **setup.options_for(estimator))
+    except ModelError as exc:
+        return str(exc)
+    return ''
+
+
+def _set_gain(setup, estimator: str, gain: float):
+    from .config import gains_key
+    return replace(setup, **{gains_key(estimator): [float(gain)]})
+
+
+def _timing(results) -> dict:
+    seconds = np.array([m['run_seconds'] for _, m, _ in results])
+    if seconds.size == 0:
+        return {}
+    return {'runs': int(seconds.size), 'mean': float(seconds.mean()),
+            'max': float(seconds.max()), 'over_one_second': int(np.sum(seconds > 1.0))}
+
+
+def sweep(setup, estimators: Sequence[str], seed: int = 0, seeds: int = STUDY_SEEDS,
+          points: int = 10, jobs: int = 2, quiet: bool = False) -> dict:
+    """
+    Sweep each estimator's gain over :data:`SWEEPS` and return the metrics per point.
+
+    Settings the stability check refuses run only with ``setup.allow_unsafe_gains``; they are
+    marked ``refused`` (and skipped without the flag). A point is ``unstable`` when a run
+    diverged or the check refuses it, ``saturating`` when more than :data:`SATURATION_MARK`
+    of its commands hit an effort limit.
+
+    :param setup: the experiment (its gains of the swept estimator are replaced)
+    :param estimators: the estimators to sweep
+    :param seed: the first seed
+    :param seeds: seeds per point
+    :param points: gains per estimator, spread log-evenly over the sweep's range
+    :param jobs: processes
+    :param quiet: no progress output
+    """
+    tasks = []
+    plan: Dict[str, List[dict]] = {}
+    for name in estimators:
+        values, unit = SWEEPS[name]
+        grid = np.geomspace(values[0], values[-1], points) if points != len(values) else values
+        plan[name] = []
+        for gain in grid:
+            reason = refused_reason(setup, name, float(gain))
+            point = {'gain': float(gain), 'refused': reason, 'ran': False}
+            plan[name].append(point)
+            if reason and not setup.allow_unsafe_gains:
+                continue
+            point['ran'] = True
+            s = _set_gain(replace(setup, allow_unsafe_gains=bool(reason)), name, gain)
+            for k in range(seed, seed + seeds):
+                tasks.append(((name, float(gain)), s, name, k, False))
+    results = run_many(tasks, jobs, quiet, 'sweep')
+    per: Dict[tuple, List[dict]] = {}
+    for key, m, _ in results:
+        per.setdefault(key, []).append(m)
+    out: Dict[str, object] = {'study': 'sweep', 'seeds': list(range(seed, seed + seeds)),
+                              'allow_unsafe_gains': bool(setup.allow_unsafe_gains),
+                              'joints': _arm(setup).joint_names, 'estimators': {}}
+    for name in estimators:
+        pts = []
+        for point in plan[name]:
+            if point['ran']:
+                point.update(_mean_over_seeds(per[(name, point['gain'])]))
+                point['unstable'] = bool(point['refused']) or point['diverged_runs'] > 0
+                point['saturating'] = point['saturated_fraction'] > SATURATION_MARK
+            pts.append(point)
+        out['estimators'][name] = {'gain_unit': SWEEPS[name][1], 'points': pts,
+                                   'best': best_point(pts)}
+    out['run_seconds'] = _timing(results)
+    out['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
+    return out
+
+
+def best_point(points: List[dict]) -> Optional[dict]:
+    """
+    Return the point of least tracking error among the stable, non-saturating ones.
+
+    Tracking error: the mean over joints of ``pos_err_rms_deg``.
+    """
+    ok = [p for p in points if p['ran'] and not p['unstable'] and not p['saturating']]
+    if not ok:
+        return None
+    best = min(ok, key=lambda p: float(np.mean(p['pos_err_rms_deg'])))
+    return {'gain': best['gain'], 'pos_err_rms_deg': best['pos_err_rms_deg'],
+            'est_err_rms': best['est_err_rms'], 'dtau_rms': best['dtau_rms']}
+
+
+def noise_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float]],
+                seed: int = 0, seeds: int = STUDY_SEEDS, jobs: int = 2,
+                quiet: bool = False) -> dict:
+    """
+    Run each estimator at its ``best`` gain under every noise case of :data:`NOISE_CASES`.
+
+    :param setup: the experiment
+    :param estimators: the estimators
+    :param best: gain per estimator (one for all joints); None: the setup's own gains
+    :param seed: the first seed
+    :param seeds: seeds per case
+    :param jobs: processes
+    :param quiet: no progress output
+    """
+    tasks = []
+    for name in estimators:
+        base = setup if best.get(name) is None else _set_gain(setup, name, best[name])
+        for label, overrides in NOISE_CASES:
+            s = replace(base, **overrides)
+            for k in range(seed, seed + seeds):
+                tasks.append(((name, label), s, name, k, False))
+    results = run_many(tasks, jobs, quiet, 'noise')
+    per: Dict[tuple, List[dict]] = {}
+    for key, m, _ in results:
+        per.setdefault(key, []).append(m)
+    out: Dict[str, object] = {'study': 'noise', 'seeds': list(range(seed, seed + seeds)),
+                              'joints': _arm(setup).joint_names,
+                              'cases': dict(NOISE_CASES),
+                              'estimators': {}}
+    for name in estimators:
+        cases = {label: _mean_over_seeds(per[(name, label)]) for label, _ in NOISE_CASES}
+        gains = per[(name, NOISE_CASES[0][0])][0]['gains']
+        out['estimators'][name] = {'gains': gains, 'cases': cases}
+    out['run_seconds'] = _timing(results)
+    out['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
+    return out
+
+
+def check_estimators(names: Sequence[str]) -> List[str]:
+    """Return ``names`` after checking each is a known estimator with a sweep."""
+    for name in names:
+        if name not in ESTIMATORS or name not in SWEEPS:
+            raise ConfigError(f'--estimators: unknown {name!r} (known: {", ".join(SWEEPS)})')
+    return list(names)
+
+
+# -- figures ---------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def sweep_figures(result: dict, out: Path) -> List[Path]:
+    """
+    Draw the Pareto figures of a sweep: tracking error and estimation error against chatter.
+
+    Each estimator is a line through its gains (mean over joints and seeds); a cross marks an
+    unstable point (refused by the check or diverged), a hollow marker a saturating one.
+    """
+    plt = _plt()
+    paths = []
+    for metric, ylabel, fname in (
+            ('pos_err_rms_deg', 'RMS position tracking error, mean of joints (deg)',
+             'pareto_tracking.png'),
+            ('est_err_rms', 'RMS velocity estimation error, mean of joints (rad/s)',
+             'pareto_estimation.png')):
+        fig, ax = plt.subplots(figsize=(8, 6))
+        for k, (name, data) in enumerate(result['estimators'].items()):
+            pts = [p for p in data['points'] if p['ran']]
+            if not pts:
+                continue
+            color = f'C{k}'
+            x = np.array([np.mean(p['dtau_rms']) for p in pts])
+            y = np.array([np.mean(p[metric]) for p in pts])
+            ax.plot(x, y, '-', color=color, lw=1, alpha=0.7, label=f'{name} ({data["gain_unit"]})')
+            for p, xi, yi in zip(pts, x, y):
+                if p['unstable']:
+                    ax.plot(xi, yi, 'x', color=color, ms=9, mew=2)
+                elif p['saturating']:
+                    ax.plot(xi, yi, 'o', mfc='none', color=color, ms=7)
+                else:
+                    ax.plot(xi, yi, 'o', color=color, ms=5)
+            for p, xi, yi in zip(pts[::3], x[::3], y[::3]):
+                ax.annotate(f'{p["gain"]:.3g}', (xi, yi), fontsize=7, color=color,
+                            xytext=(3, 3), textcoords='offset points')
+            best = data.get('best')
+            if best:
+                ax.plot(np.mean(best['dtau_rms']), np.mean(best[metric]), '*', color=color,
+                        ms=14, mec='k')
+        ax.set_xscale('log')
+        ax.set_yscale('log')
+        ax.set_xlabel('torque chatter dtau_rms, mean of joints (N m)')
+        ax.set_ylabel(ylabel)
+        ax.set_title(f'Gain sweeps, mean over {len(result["seeds"])} seeds '
+                     '(x: unstable, hollow: saturating, star: best)')
+        ax.grid(True, which='both', lw=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / fname
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def noise_figures(result: dict, out: Path) -> List[Path]:
+    """Draw the noise study: tracking and estimation error per estimator and noise case."""
+    plt = _plt()
+    names = list(result['estimators'])
+    labels = list(result['cases'])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    width = 0.8 / len(labels)
+    for ax, metric, ylabel in ((axes[0], 'pos_err_rms_deg', 'RMS tracking error (deg)'),
+                               (axes[1], 'est_err_rms', 'RMS estimation error (rad/s)')):
+        for k, label in enumerate(labels):
+            vals = [np.mean(result['estimators'][n]['cases'][label][metric]) for n in names]
+            ax.bar(np.arange(len(names)) + (k - (len(labels) - 1) / 2) * width, vals, width,
+                   label=label)
+        ax.set_xticks(np.arange(len(names)))
+        ax.set_xticklabels(names, fontsize=8)
+        ax.set_yscale('log')
+        ax.set_ylabel(ylabel + ', mean of joints')
+        ax.grid(True, axis='y', which='both', lw=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f'Noise beyond Gaussian, each estimator at its best gain '
+                 f'({len(result["seeds"])} seeds)')
+    fig.tight_layout()
+    p = out / 'noise_study.png'
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return [p]
+
+
+def sweep_markdown(result: dict) -> str:
+    """Return the sweep as Markdown tables, one per estimator."""
+    lines = []
+    joints = result['joints']
+    for name, data in result['estimators'].items():
+        lines += [f'### {name} ({data["gain_unit"]})', '',
+                  f'| gain | pos err (deg) {"/".join(joints)} | est err (rad/s) | '
+                  'dtau_rms (N m) | marks |', '|---|---|---|---|---|']
+        for p in data['points']:
+            if not p['ran']:
+                lines.append(f'| {p["gain"]:.3g} | — | — | — | refused, not run |')
+                continue
+            marks = ', '.join(m for m, on in (('refused by the check', bool(p['refused'])),
+                                              (f'{p["diverged_runs"]} diverged',
+                                               p['diverged_runs'] > 0),
+                                              ('saturating', p['saturating'])) if on)
+            fmt = '{:.3g} / {:.3g}'.format
+            lines.append(f'| {p["gain"]:.3g} | {fmt(*p["pos_err_rms_deg"])} | '
+                         f'{fmt(*p["est_err_rms"])} | {fmt(*p["dtau_rms"])} | {marks} |')
+        best = data['best']
+        lines += ['', f'Best (least tracking error, stable, not saturating): '
+                  f'{best["gain"]:.3g}' if best else 'Best: none stable', '']
+    t = result.get('run_seconds', {})
+    if t:
+        lines.append(f'{t["runs"]} runs, {t["mean"]:.2f} s each on average, {t["max"]:.2f} s at '
+                     f'most, {t["over_one_second"]} over one second.')
+    return '\n'.join(lines) + '\n'
+
+
+def noise_markdown(result: dict) -> str:
+    """Return the noise study as a Markdown table."""
+    joints = result['joints']
+    lines = [f'| estimator (gains) | noise | pos err (deg) {"/".join(joints)} | est err (rad/s) | '
+             'dtau_rms (N m) | spikes / reaching the estimator | diverged |',
+             '|---|---|---|---|---|---|---|']
+    fmt = '{:.3g} / {:.3g}'.format
+    for name, data in result['estimators'].items():
+        g = ', '.join(f'{x:.3g}' for x in data['gains'])
+        for label, m in data['cases'].items():
+            spikes = (f'{fmt(*m["spikes"])} / {fmt(*m["spikes_reaching_estimator"])}'
+                      if label == 'spikes' else '')
+            lines.append(f'| {name} ({g}) | {label} | {fmt(*m["pos_err_rms_deg"])} | '
+                         f'{fmt(*m["est_err_rms"])} | {fmt(*m["dtau_rms"])} | {spikes} | '
+                         f'{m["diverged_runs"]} |')
+    t = result.get('run_seconds', {})
+    if t:
+        lines += ['', f'{t["runs"]} runs, {t["mean"]:.2f} s each on average, {t["max"]:.2f} s '
+                  f'at most, {t["over_one_second"]} over one second.']
+    return '\n'.join(lines) + '\n'
