@@ -86,16 +86,21 @@ def run_many(tasks: Sequence[tuple], jobs: int = 2, quiet: bool = False,
         if jobs <= 1 or len(tasks) <= 1:
             for task in tasks:
                 out.append(run_one(task))
-                progress.step(f'{label} {task[2]} seed {task[3]}')
+                progress.step(f'{label} {_key_text(task[0])} seed {task[3]}')
         else:
             ctx = multiprocessing.get_context('fork')
             with ctx.Pool(min(jobs, len(tasks))) as pool:
                 for result in pool.imap(run_one, tasks, chunksize=1):
                     out.append(result)
-                    progress.step(f'{label} {result[0]}')
+                    progress.step(f'{label} {_key_text(result[0])}')
     finally:
         progress.close()
     return out
+
+
+def _key_text(key) -> str:
+    parts = key if isinstance(key, tuple) else (key,)
+    return ' '.join(f'{p:.3g}' if isinstance(p, float) else str(p) for p in parts)
 
 
 def default_jobs() -> int:

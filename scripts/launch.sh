@@ -26,7 +26,8 @@ tracking and estimation summary of the bag.
   --duration S    seconds to run (default: move_start + move_duration of FILE + $SETTLE s)
   --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
   --params FILE   parameter file (default: config/manip_observer.yaml)
-  --estimator E   the observer's estimator: observer | filtered_diff (default: from FILE)
+  --estimator E   the observer's estimator: observer | filtered_diff | kalman | levant |
+                  full_order (default: from FILE)
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
