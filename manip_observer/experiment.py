@@ -64,6 +64,7 @@ class Setup:
     spike_probability: float = 1.0e-3  # per sample and joint
     spike_amplitude_sigma: float = 20.0
     coloured_cutoff_hz: float = 5.0     # Hz
+    plant_mass_scale: float = 1.0       # the simulated forearm's mass and inertia (model error)
     max_gap: float = 0.05               # s
     kp: List[float] = field(default_factory=lambda: [100.0, 500.0])  # N m/rad
     kd: List[float] = field(default_factory=lambda: [55.0, 48.0])    # N m s/rad
@@ -96,6 +97,7 @@ class Setup:
             setup.noise_stddev_deg = float(setup.noise_stddev_deg)
             setup.position_noise_stddev_deg = float(setup.position_noise_stddev_deg)
             setup.sample_period = float(setup.sample_period)
+            setup.plant_mass_scale = float(setup.plant_mass_scale)
             setup.duration = float(setup.duration)
             setup.seeds = int(setup.seeds)
             setup.quantization_bits = int(setup.quantization_bits)
@@ -186,6 +188,31 @@ class Run:
         }
 
 
+def scaled_last_link(arm: ArmModel, mass_scale: float) -> ArmModel:
+    """
+    Return a copy of ``arm`` whose last link (the PUMA's forearm) is ``mass_scale`` times heavier.
+
+    Mass and rotational inertia are scaled, the centre of mass kept: a payload the estimator's
+    and controller's model do not know about. Friction and rotor inertia are unchanged.
+
+    :param arm: the nominal model
+    :param mass_scale: > 0
+    :raises ConfigError: on a non-positive scale
+    """
+    import pinocchio as pin
+    if not mass_scale > 0.0:
+        raise ConfigError(f'plant_mass_scale: must be > 0, got {mass_scale}')
+    model = pin.Model(arm.model)
+    jid = model.njoints - 1
+    inert = model.inertias[jid]
+    model.inertias[jid] = pin.Inertia(inert.mass * mass_scale, inert.lever,
+                                      inert.inertia * mass_scale)
+    out = ArmModel(model, arm.joint_names, f'{arm.source} (last link x{mass_scale:g})')
+    out.F = arm.F.copy()
+    out.rotor_inertia = arm.rotor_inertia
+    return out
+
+
 def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = None,
              plant_arm: Optional[ArmModel] = None) -> Run:
     """
@@ -199,7 +226,9 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     """
     if arm is None:
         arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
-    plant_arm = arm if plant_arm is None else plant_arm
+    if plant_arm is None:
+        plant_arm = arm if setup.plant_mass_scale == 1.0 else \
+            scaled_last_link(arm, setup.plant_mass_scale)
     n = arm.nv
     names = arm.joint_names
     every_sample = setup.steps_per(setup.publish_rate, 'publish_rate')
@@ -564,6 +593,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--allow-unsafe-gains', action='store_true',
                         help='run gains the stability check refuses (studies of unstable '
                              'settings; recorded in metrics.json; the nodes refuse them)')
+    parser.add_argument('--plant-mass-scale', type=float, default=None, metavar='F',
+                        help="the simulated arm's last link is F times heavier than the model "
+                             'the estimators and the controller use (a model error; default 1)')
     parser.add_argument('--jobs', type=int, default=study.default_jobs(),
                         help='parallel processes (default: %(default)s)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
@@ -571,6 +603,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     args = parser.parse_args(argv)
     setup = Setup.from_params(args.params)
     setup.allow_unsafe_gains = bool(args.allow_unsafe_gains)
+    if args.plant_mass_scale is not None:
+        if not args.plant_mass_scale > 0.0:
+            raise cli.BadInput(f'--plant-mass-scale: must be > 0, got {args.plant_mass_scale}')
+        setup.plant_mass_scale = float(args.plant_mass_scale)
     if args.seeds is not None and args.seeds < 1:
         raise cli.BadInput(f'--seeds: must be >= 1, got {args.seeds}')
     if args.jobs < 1 or args.points < 2:

@@ -88,3 +88,16 @@ def test_paper_run_takes_any_estimators(tmp_path, short):
     m = json.loads((out / 'metrics.json').read_text())
     assert set(m) >= {'kalman', 'full_order', 'run_seconds'} and 'claims' not in m
     assert '| pos_err_rms_deg (deg) | shoulder |' in (out / 'summary.md').read_text()
+
+
+def test_plant_mass_scale_is_a_model_error_the_observer_feels():
+    from manip_observer.experiment import simulate
+    setup = Setup.from_params()
+    setup.duration = 2.0
+    setup.noise_stddev_deg = 0.0
+    exact = simulate(setup, 'observer', 0).metrics()
+    setup.plant_mass_scale = 1.3
+    heavy = simulate(setup, 'observer', 0).metrics()
+    # a payload the model does not know: the observer's estimate is biased
+    assert heavy['est_err_rms'][1] > 3 * exact['est_err_rms'][1]
+    assert main(['--out', '/dev/null/x', '--plant-mass-scale', '0']) == 2
