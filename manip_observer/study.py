@@ -393,14 +393,16 @@ def noise_markdown(result: dict) -> str:
     """Return the noise study as a Markdown table."""
     joints = result['joints']
     lines = [f'| estimator (gains) | noise | pos err (deg) {"/".join(joints)} | est err (rad/s) | '
-             'dtau_rms (N m) | spikes / reaching the estimator | diverged |',
+             'dtau_rms (N m) | spikes drawn / reaching the estimator | diverged |',
              '|---|---|---|---|---|---|---|']
     fmt = '{:.3g} / {:.3g}'.format
     for name, data in result['estimators'].items():
         g = ', '.join(f'{x:.3g}' for x in data['gains'])
         for label, m in data['cases'].items():
-            spikes = (f'{fmt(*m["spikes"])} / {fmt(*m["spikes_reaching_estimator"])}'
-                      if label == 'spikes' else '')
+            spikes = ''
+            if label == 'spikes':
+                spikes = ', '.join(f'{j} {a} / {b}' for j, a, b in zip(
+                    joints, m['spikes'], m['spikes_reaching_estimator']))
             lines.append(f'| {name} ({g}) | {label} | {fmt(*m["pos_err_rms_deg"])} | '
                          f'{fmt(*m["est_err_rms"])} | {fmt(*m["dtau_rms"])} | {spikes} | '
                          f'{m["diverged_runs"]} |')

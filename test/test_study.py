@@ -33,7 +33,7 @@ def test_sweep_cli_marks_refused_gains_and_runs_them_only_when_allowed(tmp_path,
     assert m['allow_unsafe_gains'] is False
     assert [p['gain'] for p in pts] == [3.0, 320.0]
     assert not pts[0]['refused'] and pts[0]['ran']
-    assert 'unstable' in pts[1]['refused'] and not pts[1]['ran']          # refused: not run
+    assert 'sample_period' in pts[1]['refused'] and not pts[1]['ran']     # refused: not run
     assert main(args + ['--allow-unsafe-gains', '--no-figures']) == 0
     m = json.loads((out / 'metrics.json').read_text())
     pts = m['estimators']['filtered_diff']['points']
