@@ -289,7 +289,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
                 rec_c[key].append(val)
         if k < n_steps:
             plant.step(tau_applied)
-            if not np.all(np.abs(plant.v) < DIVERGED_SPEED):
+            if not np.abs(plant.v).max() < DIVERGED_SPEED:   # NaN fails too
                 diverged = True
                 break
     return Run(estimator, seed, names,

@@ -3,6 +3,7 @@
 from typing import Optional
 
 import numpy as np
+import pinocchio as pin
 
 from .model import ArmModel
 
@@ -41,10 +42,23 @@ class Plant:
         """Advance one physics step under the effort ``tau`` (N m), held over the step."""
         h = self.dt
         q, v = self.q, self.v
-        k1q, k1v = self._f(q, v, tau)
-        k2q, k2v = self._f(q + 0.5 * h * k1q, v + 0.5 * h * k1v, tau)
-        k3q, k3v = self._f(q + 0.5 * h * k2q, v + 0.5 * h * k2v, tau)
-        k4q, k4v = self._f(q + h * k3q, v + h * k3v, tau)
+        if self.model._identity:
+            # the same arithmetic as forward_dynamics without its order conversions (the
+            # offline experiment spends most of its time here)
+            model, data, F = self.model.model, self.model.data, self.model.F
+            aba = pin.aba
+            k1q, k1v = v, aba(model, data, q, v, tau - F * v)
+            k2q = v + 0.5 * h * k1v
+            k2v = aba(model, data, q + 0.5 * h * k1q, k2q, tau - F * k2q)
+            k3q = v + 0.5 * h * k2v
+            k3v = aba(model, data, q + 0.5 * h * k2q, k3q, tau - F * k3q)
+            k4q = v + h * k3v
+            k4v = aba(model, data, q + h * k3q, k4q, tau - F * k4q)
+        else:
+            k1q, k1v = self._f(q, v, tau)
+            k2q, k2v = self._f(q + 0.5 * h * k1q, v + 0.5 * h * k1v, tau)
+            k3q, k3v = self._f(q + 0.5 * h * k2q, v + 0.5 * h * k2v, tau)
+            k4q, k4v = self._f(q + h * k3q, v + h * k3v, tau)
         self.q = q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
         self.v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
         self.steps += 1
