@@ -136,8 +136,10 @@ def test_full_order_at_rest_stays_at_rest_and_refuses_unstable_bandwidth(arm):
     for i in range(300):
         v = est.update(i * DELTA, q, arm.gravity(q))
     assert np.max(np.abs(v)) < 1e-12
-    with pytest.raises(ModelError, match='unstable'):
+    with pytest.raises(ModelError, match='sample_period'):
         make_estimator('full_order', arm, [400.0])
+    with pytest.raises(ModelError, match='sample_period'):
+        make_estimator('full_order', arm, [160.0])      # (w + H^-1 F) Delta > 1
     make_estimator('full_order', arm, [400.0], unsafe=True)
 
 

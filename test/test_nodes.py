@@ -240,7 +240,7 @@ def test_observer_node_tunes_the_active_estimators_own_gains_key(ros):
     assert list(node.get_parameter('full_order_gains').value) == [10.0, 10.0]
     # checked at sample_period = 20 ms: w = 90 1/s is unstable there (stable at 150 Hz)
     result = node.set_parameters([Parameter('full_order_gains', value=[90.0])])[0]
-    assert not result.successful and 'unstable' in result.reason
+    assert not result.successful and 'sample_period' in result.reason
     assert node.set_parameters([Parameter('full_order_gains', value=[15.0])])[0].successful
     np.testing.assert_array_equal(node.pipeline.estimator.gains, [15.0, 15.0])
     kf = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(

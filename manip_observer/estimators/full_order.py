@@ -22,6 +22,7 @@ import numpy as np
 
 from .base import VelocityEstimator
 from ..model import ModelError
+from ..safety import check_rate, worst_damping_rate
 
 
 class FullOrderObserver(VelocityEstimator):
@@ -53,6 +54,11 @@ class FullOrderObserver(VelocityEstimator):
         return np.eye(2 * n) + period * a
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
+        # as the observer's: (w + worst H^-1 F) Delta <= 1, the error decays without
+        # alternating sign; then the Euler step's spectral radius at rest must be below 1
+        if getattr(self, '_worst_damping', None) is None:
+            self._worst_damping = worst_damping_rate(self.model)
+        check_rate('full_order gains (w + H^-1 F)', self.model, k + self._worst_damping, period)
         radius = float(np.max(np.abs(np.linalg.eigvals(self.error_matrix(k, period)))))
         if radius >= 1.0:
             raise ModelError(f'full_order gains: the discrete error dynamics at Delta = '
