@@ -279,6 +279,11 @@ def _plt():
     return plt
 
 
+def _finite(point: dict, metric: str) -> bool:
+    values = list(point.get(metric) or []) + list(point.get('dtau_rms') or [])
+    return bool(values) and all(v is not None and np.isfinite(v) for v in values)
+
+
 def sweep_figures(result: dict, out: Path) -> List[Path]:
     """
     Draw the Pareto figures of a sweep: tracking error and estimation error against chatter.
@@ -288,6 +293,8 @@ def sweep_figures(result: dict, out: Path) -> List[Path]:
     """
     plt = _plt()
     paths = []
+    mass = result.get('setup', {}).get('plant_mass_scale', 1.0)
+    scale = f', simulated forearm x{mass:g} (model error)' if mass != 1.0 else ''
     for metric, ylabel, fname in (
             ('pos_err_rms_deg', 'RMS position tracking error, mean of joints (deg)',
              'pareto_tracking.png'),
@@ -295,7 +302,7 @@ def sweep_figures(result: dict, out: Path) -> List[Path]:
              'pareto_estimation.png')):
         fig, ax = plt.subplots(figsize=(8, 6))
         for k, (name, data) in enumerate(result['estimators'].items()):
-            pts = [p for p in data['points'] if p['ran']]
+            pts = [p for p in data['points'] if p['ran'] and _finite(p, metric)]
             if not pts:
                 continue
             color = f'C{k}'
@@ -303,7 +310,9 @@ def sweep_figures(result: dict, out: Path) -> List[Path]:
             y = np.array([np.mean(p[metric]) for p in pts])
             ax.plot(x, y, '-', color=color, lw=1, alpha=0.7, label=f'{name} ({data["gain_unit"]})')
             for p, xi, yi in zip(pts, x, y):
-                if p['unstable']:
+                if p['diverged_runs']:
+                    ax.plot(xi, yi, 's', color=color, ms=9, mec='k')
+                elif p['refused']:
                     ax.plot(xi, yi, 'x', color=color, ms=9, mew=2)
                 elif p['saturating']:
                     ax.plot(xi, yi, 'o', mfc='none', color=color, ms=7)
@@ -320,8 +329,9 @@ def sweep_figures(result: dict, out: Path) -> List[Path]:
         ax.set_yscale('log')
         ax.set_xlabel('torque chatter dtau_rms, mean of joints (N m)')
         ax.set_ylabel(ylabel)
-        ax.set_title(f'Gain sweeps, mean over {len(result["seeds"])} seeds '
-                     '(x: unstable, hollow: saturating, star: best)')
+        ax.set_title(f'Gain sweeps, mean over {len(result["seeds"])} seeds{scale}\n'
+                     'x: refused by the stability check, square: diverged, hollow: saturating '
+                     '(> 1 % at an effort limit), star: best', fontsize=9)
         ax.grid(True, which='both', lw=0.3)
         ax.legend(fontsize=7)
         fig.tight_layout()
