@@ -164,6 +164,7 @@ class Run:
     spikes: List[int] = field(default_factory=list)      # spikes drawn, per joint
     spikes_reached: List[int] = field(default_factory=list)  # of those, accepted by validation
     rejected: Dict[str, int] = field(default_factory=dict)   # pipeline rejections by reason
+    events: Dict[str, int] = field(default_factory=dict)     # what the pipeline's guards did
 
     def metrics(self) -> dict:
         """Return the per-joint figures of this run (lists, in joint order)."""
@@ -185,6 +186,7 @@ class Run:
             'spikes': list(self.spikes),
             'spikes_reaching_estimator': list(self.spikes_reached),
             'rejected': dict(self.rejected),
+            'events': dict(self.events),
         }
 
 
@@ -299,7 +301,8 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
                np.array(rec_c['qd']), np.array(rec_c['vd']), np.array(rec_c['tau']),
                diverged=diverged, saturated=saturated / max(len(rec_c['t']), 1),
                gains=pipe.estimator.gains.tolist(), spikes=sensor.spikes.tolist(),
-               spikes_reached=spikes_reached.tolist(), rejected=dict(pipe.rejected))
+               spikes_reached=spikes_reached.tolist(), rejected=dict(pipe.rejected),
+               events=dict(getattr(pipe, 'events', {})))
 
 
 def _aggregate(per_seed: List[dict]) -> dict:

@@ -126,6 +126,11 @@ def _mean_over_seeds(per_seed: List[dict]) -> dict:
         for reason, count in m['rejected'].items():
             rejected[reason] = rejected.get(reason, 0) + int(count)
     out['rejected'] = rejected
+    events: Dict[str, int] = {}
+    for m in per_seed:
+        for what, count in m.get('events', {}).items():
+            events[what] = events.get(what, 0) + int(count)
+    out['events'] = events
     out['run_seconds_mean'] = float(np.mean([m['run_seconds'] for m in per_seed]))
     out['run_seconds_max'] = float(np.max([m['run_seconds'] for m in per_seed]))
     out['per_seed'] = per_seed
