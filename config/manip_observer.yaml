@@ -31,10 +31,10 @@ observer:
     estimator: observer          # observer | filtered_diff | kalman | levant | full_order
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
     # The other estimators' gains, one per joint or one for all (each its own unit):
-    kalman_gains: [100.0]        # rad^2/s^5: spectral density S of the white jerk (process noise)
+    kalman_gains: [3000.0]       # rad^2/s^5: spectral density S of the white jerk (process noise)
     kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
-    levant_gains: [300.0]        # rad/s^3: Lipschitz constant L of the acceleration
-    full_order_gains: [10.0]     # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
+    levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
+    full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
     max_gap: 0.05                # s: a longer gap or backward jump restarts the estimator
 
 controller:

@@ -54,17 +54,17 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('kalman_gains', Parameter.Type.DOUBLE_ARRAY,
               'rad^2/s^5 per joint (or one for all): kalman, spectral density S of the white '
               'jerk (process noise); larger is a higher bandwidth', read_only=False,
-              default_doc='[100.0]'),
+              default_doc='[3000.0]'),
     ParamSpec('kalman_steady_state', Parameter.Type.BOOL,
               'kalman: use the fixed steady-state gain (discrete Riccati solution at '
               'sample_period) instead of propagating the covariance', False),
     ParamSpec('levant_gains', Parameter.Type.DOUBLE_ARRAY,
               'rad/s^3 per joint (or one for all): levant, Lipschitz constant L of the '
-              'acceleration', read_only=False, default_doc='[300.0]'),
+              'acceleration', read_only=False, default_doc='[600.0]'),
     ParamSpec('full_order_gains', Parameter.Type.DOUBLE_ARRAY,
               '1/s per joint (or one for all): full_order (Nicosia-Tomei), bandwidth w; '
               'L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',
-              read_only=False, default_doc='[10.0]'),
+              read_only=False, default_doc='[5.0]'),
     ParamSpec('max_gap', Parameter.Type.DOUBLE,
               's: a longer gap between samples, or a longer backward jump, restarts the '
               'estimator', 0.05, low=1e-4, high=3600.0),

@@ -237,7 +237,7 @@ def test_observer_node_gains_callback_refuses_bad_gains(ros):
 def test_observer_node_tunes_the_active_estimators_own_gains_key(ros):
     node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
         estimator='full_order', sample_period=0.02)))
-    assert list(node.get_parameter('full_order_gains').value) == [10.0, 10.0]
+    assert list(node.get_parameter('full_order_gains').value) == [5.0, 5.0]
     # checked at sample_period = 20 ms: w = 90 1/s is unstable there (stable at 150 Hz)
     result = node.set_parameters([Parameter('full_order_gains', value=[90.0])])[0]
     assert not result.successful and 'sample_period' in result.reason

@@ -33,8 +33,8 @@ class FullOrderObserver(VelocityEstimator):
     gain_doc = '1/s, bandwidth w (L_D = 2 w, k_P = H w^2)'
 
     def default_gains(self) -> np.ndarray:
-        """Return w = 10 1/s per joint: about the observer's noise gain at 150 Hz."""
-        return np.full(self.n, 10.0)
+        """Return w = 5 1/s per joint: good in the sweeps with and without a model error."""
+        return np.full(self.n, 5.0)
 
     def error_matrix(self, k: np.ndarray, period: float) -> np.ndarray:
         """

@@ -89,8 +89,8 @@ class KalmanFilter(VelocityEstimator):
         self.steady_state = bool(self.settings['steady_state'])
 
     def default_gains(self) -> np.ndarray:
-        """Return S = 100 rad^2/s^5 per joint: about the observer's noise gain at 150 Hz."""
-        return np.full(self.n, 100.0)
+        """Return S = 3000 rad^2/s^5 per joint, near the best of the paper-loop sweep."""
+        return np.full(self.n, 3000.0)
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
         # a Kalman filter of an observable model with R > 0 and S > 0 is stable for any Delta

@@ -34,8 +34,8 @@ class LevantDifferentiator(VelocityEstimator):
     gain_doc = 'rad/s^3, Lipschitz constant L of the acceleration'
 
     def default_gains(self) -> np.ndarray:
-        """Return L = 300 rad/s^3 per joint."""
-        return np.full(self.n, 300.0)
+        """Return L = 600 rad/s^3 per joint, near the best of the paper-loop sweep."""
+        return np.full(self.n, 600.0)
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
         # homogeneous: the discrete differentiator converges for every L > 0 and Delta > 0
