@@ -96,9 +96,6 @@ class KalmanFilter(VelocityEstimator):
         # a Kalman filter of an observable model with R > 0 and S > 0 is stable for any Delta
         pass
 
-    def _gains_changed(self) -> None:
-        self._k_ss = None
-
     def steady_state_gains(self, period: Optional[float] = None) -> np.ndarray:
         """
         Return the steady-state gain per joint, shape (n, 3), at ``period`` (s).
@@ -139,8 +136,21 @@ class KalmanFilter(VelocityEstimator):
         if self.steady_state and getattr(self, '_k_ss', None) is None:
             self._k_ss = self.steady_state_gains()
 
+    def _matrices(self, delta: float):
+        # A and Q (per joint) over ``delta``; the stamps repeat the same Delta: keep the last
+        cached = getattr(self, '_cache', None)
+        if cached is None or cached[0] != delta:
+            unit = process_noise(delta, 1.0)
+            cached = (delta, transition(delta), self.gains[:, None, None] * unit)
+            self._cache = cached
+        return cached[1], cached[2]
+
+    def _gains_changed(self) -> None:
+        self._k_ss = None
+        self._cache = None
+
     def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
-        a = transition(delta)
+        a, q_noise = self._matrices(delta)
         x = self.x @ a.T                       # predicted state, per joint
         innovation = q - x[:, 0]
         if self.steady_state:
@@ -149,8 +159,7 @@ class KalmanFilter(VelocityEstimator):
             k = self._k_ss
         else:
             r = self.sigma**2
-            p = np.einsum('ij,njk,lk->nil', a, self.P, a)
-            p += np.stack([process_noise(delta, s) for s in self.gains])
+            p = a @ self.P @ a.T + q_noise
             k = p[:, :, 0] / (p[:, 0, 0] + r)[:, None]
             # Joseph-free form is fine here: (I - k h) p keeps symmetry to rounding
             p = p - k[:, :, None] * p[:, None, 0, :]
