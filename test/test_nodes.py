@@ -123,6 +123,18 @@ def test_sim_arm_refuses_rates_that_are_not_multiples(ros):
         SimArmNode(context=ros.context, parameter_overrides=params(physics_rate=1000.0))
 
 
+def test_sim_arm_noise_model_parameters(ros):
+    node = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        noise_model='spikes', spike_probability=1.0, spike_amplitude_sigma=20.0,
+        position_noise_stddev_deg=0.1)))
+    sensor = node.sensor
+    assert sensor.noise_model == 'spikes' and sensor.sigma == pytest.approx(np.deg2rad(0.1))
+    q = sensor.measure(np.zeros(2))          # every sample spikes: 20 sigma, give or take noise
+    assert np.all(np.abs(q) > 15 * sensor.sigma) and list(sensor.spikes) == [1, 1]
+    with pytest.raises(ParamError, match='noise_model'):
+        SimArmNode(context=ros.context, parameter_overrides=params(noise_model='pink'))
+
+
 # -- observer ----------------------------------------------------------------------------------
 def drive_observer(ros, node, script, timeout=5.0):
     """
