@@ -29,7 +29,8 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
   --duration S    seconds to run (default: move_start + move_duration of FILE + $SETTLE s)
   --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
   --params FILE   parameter file (default: config/manip_observer.yaml)
-  --estimator E   the observer's estimator: observer | filtered_diff (default: from FILE)
+  --estimator E   the observer's estimator: observer | filtered_diff | kalman | levant |
+                  full_order (default: from FILE)
   --max-error DEG fail (exit 1) when a joint's largest tracking error exceeds DEG
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random

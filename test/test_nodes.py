@@ -124,6 +124,18 @@ def test_sim_arm_refuses_rates_that_are_not_multiples(ros):
         SimArmNode(context=ros.context, parameter_overrides=params(physics_rate=1000.0))
 
 
+def test_sim_arm_noise_model_parameters(ros):
+    node = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        noise_model='spikes', spike_probability=1.0, spike_amplitude_sigma=20.0,
+        position_noise_stddev_deg=0.1)))
+    sensor = node.sensor
+    assert sensor.noise_model == 'spikes' and sensor.sigma == pytest.approx(np.deg2rad(0.1))
+    q = sensor.measure(np.zeros(2))          # every sample spikes: 20 sigma, give or take noise
+    assert np.all(np.abs(q) > 15 * sensor.sigma) and list(sensor.spikes) == [1, 1]
+    with pytest.raises(ParamError, match='noise_model'):
+        SimArmNode(context=ros.context, parameter_overrides=params(noise_model='pink'))
+
+
 # -- observer ----------------------------------------------------------------------------------
 def drive_observer(ros, node, script, timeout=5.0):
     """
@@ -194,7 +206,8 @@ def puma_script(n_samples=40):
     return script
 
 
-@pytest.mark.parametrize('estimator', ['observer', 'filtered_diff'])
+@pytest.mark.parametrize('estimator', ['observer', 'filtered_diff', 'kalman', 'levant',
+                                       'full_order'])
 def test_observer_node_equals_the_pipeline_fed_the_same_messages(ros, estimator):
     node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
         estimator=estimator)))
@@ -232,6 +245,23 @@ def test_observer_node_gains_callback_refuses_bad_gains(ros):
     np.testing.assert_array_equal(node.pipeline.estimator.gains, [10.0, 15.0])
     ro = node.set_parameters([Parameter('estimator', value='filtered_diff')])[0]
     assert not ro.successful and node.pipeline.estimator.name == 'observer'
+
+
+def test_observer_node_tunes_the_active_estimators_own_gains_key(ros):
+    node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        estimator='full_order', sample_period=0.02)))
+    assert list(node.get_parameter('full_order_gains').value) == [5.0, 5.0]
+    # checked at sample_period = 20 ms: w = 90 1/s is unstable there (stable at 150 Hz)
+    result = node.set_parameters([Parameter('full_order_gains', value=[90.0])])[0]
+    assert not result.successful and 'sample_period' in result.reason
+    assert node.set_parameters([Parameter('full_order_gains', value=[15.0])])[0].successful
+    np.testing.assert_array_equal(node.pipeline.estimator.gains, [15.0, 15.0])
+    kf = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        estimator='kalman', kalman_steady_state=True, kalman_gains=[50.0],
+        position_noise_stddev_deg=0.2)))
+    est = kf.pipeline.estimator
+    assert est.steady_state and est.sigma == pytest.approx(np.deg2rad(0.2))
+    np.testing.assert_array_equal(est.gains, [50.0, 50.0])
 
 
 @pytest.mark.skipif(UR5 is None, reason='example-robot-data is not installed')
