@@ -13,6 +13,7 @@ physics steps. Both estimators see the same noise sequence for a given seed.
 
 from dataclasses import dataclass, field
 import json
+import math
 from pathlib import Path
 import sys
 import time
@@ -27,6 +28,7 @@ from .controller import ComputedTorqueController, NonFiniteEffort
 from .model import ArmModel, ModelError, per_joint
 from .pipeline import EstimationPipeline
 from .plant import Plant
+from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .sensor import Potentiometer
 from .trajectory import QuinticTrajectory
 
@@ -252,6 +254,12 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     kd = per_joint_or_default(setup.kd, n, PUMA_KD) or [20.0]
     ctrl = ComputedTorqueController(arm, kp, kd)
     goal = per_joint(setup.goal_position, names, 'goal_position')
+    if not setup.allow_unsafe_gains:
+        # the nodes' checks: a study that runs unsafe settings says so (--allow-unsafe-gains)
+        check_pd_gains(arm, ctrl.kp, ctrl.kd, setup.control_rate)
+        check_estimate_noise(arm, pipe.estimator, ctrl.kd,
+                             math.radians(setup.position_noise_stddev_deg), setup.sample_period)
+        check_within_limits('goal_position', arm, goal)
 
     rec_s: Dict[str, list] = {k: [] for k in ('t', 'qm', 'q', 'v', 've')}
     rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}

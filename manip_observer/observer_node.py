@@ -33,7 +33,7 @@ from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_P
                          Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, ParamError,
                          ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, stamp_to_seconds, WARN)
-from .safety import check_noise_torque
+from .safety import check_estimate_noise
 from .validation import HINTS
 
 PROG = 'observer_node'
@@ -173,9 +173,7 @@ class ObserverNode(Node):
                 self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
 
     def _check_noise(self, est) -> None:
-        sigma_v = est.noise_gain(self.sample_period) * self.sigma
-        check_noise_torque(f'{est.name} gains {est.gains.tolist()} with kd', self.arm, self.kd,
-                           sigma_v)
+        check_estimate_noise(self.arm, est, self.kd, self.sigma, self.sample_period)
 
     # -- messages ------------------------------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:

@@ -96,6 +96,24 @@ def check_noise_torque(what: str, arm: ArmModel, kd: np.ndarray, sigma_v: np.nda
             f'its effort limit ({limit[j]:.3g} N m); lower the gain or K_d')
 
 
+def check_estimate_noise(arm: ArmModel, estimator, kd: np.ndarray, noise_stddev: float,
+                         period: float) -> None:
+    """
+    Refuse an estimator whose noise, through K_d, exceeds half the effort limit.
+
+    :param arm: the model
+    :param estimator: a :class:`~manip_observer.estimators.VelocityEstimator` (its gains and
+        ``noise_gain``)
+    :param kd: N m s/rad per joint
+    :param noise_stddev: rad, the sensor's sigma
+    :param period: s, the sample interval
+    :raises SafetyError: see :func:`check_noise_torque`
+    """
+    sigma_v = estimator.noise_gain(period) * noise_stddev
+    check_noise_torque(f'{estimator.name} gains {estimator.gains.tolist()} with kd', arm,
+                       np.asarray(kd, dtype=float), sigma_v)
+
+
 def closed_loop_radius(arm: ArmModel, kp: np.ndarray, kd: np.ndarray, control_rate: float,
                        q: np.ndarray) -> float:
     """

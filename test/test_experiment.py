@@ -84,3 +84,17 @@ def test_shared_sensor_keys_are_read_and_the_sim_noise_follows(tmp_path):
     p.write_text('/**:\n  ros__parameters:\n    position_noise_stddev_deg: 0.2\n'
                  'sim_arm:\n  ros__parameters:\n    noise_stddev_deg: 0.05\n')
     assert Setup.from_params(str(p)).noise_stddev_deg == 0.05    # set: it no longer follows
+
+
+@pytest.mark.parametrize('change, words', [
+    ({'kp': [1e12, 500.0]}, 'unstable'),
+    ({'kd': [55.0, 400.0], 'gains': [140.0, 140.0]}, 'noise torque'),
+    ({'goal_position': [5.0, 4.0]}, 'outside its URDF limits'),
+])
+def test_unsafe_settings_need_the_explicit_flag(change, words):
+    from manip_observer.safety import SafetyError
+    setup = Setup(duration=0.2, **change)
+    with pytest.raises(SafetyError, match=words):
+        simulate(setup, 'observer', 0)
+    setup.allow_unsafe_gains = True              # a study that runs it on purpose says so
+    simulate(setup, 'observer', 0)
