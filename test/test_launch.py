@@ -241,9 +241,11 @@ def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
         for pid in processes_marked(mark):
             os.kill(pid, signal.SIGKILL)
     assert left == [], 'nodes outlived the SIGKILLed launch.sh'
-    # SIGHUP (a closed terminal) stops a run like Ctrl-C: summary, exit 0
+    # SIGHUP (a closed terminal) stops a run like Ctrl-C: summary, exit 0 (in a domain of its
+    # own: the killed run's participants linger in the graph for their lease time)
     mark = uuid.uuid4().hex
-    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
+    domain = (int(os.environ['ROS_DOMAIN_ID']) + 1) % 102
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark, ROS_DOMAIN_ID=str(domain))
     bag = tmp_path / 'hup'
     proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
