@@ -3,8 +3,6 @@
 import os
 import random
 
-import pytest
-
 # Before any rclpy import: a random domain (0-101, FastDDS's safe range on Linux) and
 # localhost-only discovery, unless the caller chose a domain already (scripts/test.sh does).
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(0, 101)))
@@ -13,6 +11,8 @@ os.environ.setdefault('MPLBACKEND', 'Agg')
 # the package's FastDDS profile, as every executable uses it (here for in-process nodes too)
 from manip_observer.paths import use_package_dds_profile  # noqa: E402
 use_package_dds_profile()
+
+import pytest  # noqa: E402, I202
 
 _SESSION_DOMAIN = int(os.environ['ROS_DOMAIN_ID'])
 _rng = random.Random(_SESSION_DOMAIN)
