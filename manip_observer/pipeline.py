@@ -167,6 +167,13 @@ class EstimationPipeline:
         if np.all(np.abs(q - predicted) <= self.max_velocity * dt + noise):
             self._pending.clear()
             return ''
+        if len(self._history) >= 2 and not self._pending:
+            # the sample before may have been the outlier (a spike inside the gate): a sample
+            # that agrees with the one before that is good, and is taken
+            t_2, q_2 = self._history[-2]
+            if np.all(np.abs(q - q_2) <= self.max_velocity * (stamp - t_2) + noise):
+                self.events['accepted_after_spike'] += 1
+                return ''
         if self._pending:
             t_p, q_p = self._pending[-1]
             if not np.all(np.abs(q - q_p) <= self.max_velocity * (stamp - t_p) + noise):

@@ -232,3 +232,17 @@ def test_stamp_checks_need_the_receipt_time(arm):
     assert pipe.add_joint_state(50.0, NAMES, [0.0, 0.0], received=100.0) is None
     assert pipe.rejected['clock_skew'] == 1
     assert pipe.add_joint_state(99.99, NAMES, [0.0, 0.0], received=100.0) is not None
+
+
+def test_a_spike_inside_the_gate_does_not_reject_the_good_samples_after_it(arm):
+    # a = 67, the sweep's best filter: the spike throws its prediction 2.4 deg off
+    pipe = EstimationPipeline(arm, 'filtered_diff', [67.0])
+    sigma = np.radians(0.0818)
+    for k in range(20):
+        assert pipe.add_joint_state(k / 150.0, NAMES, [0.1, 0.2]) is not None
+    # a 20 sigma spike (1.6 deg) is inside the gate (4 rad/s x Delta + 6 sigma = 2.0 deg) ...
+    assert pipe.add_joint_state(20 / 150.0, NAMES, [0.1 + 20 * sigma, 0.2]) is not None
+    # ... and the good samples after it, which disagree with the prediction it made, are taken
+    outs = [pipe.add_joint_state((21 + k) / 150.0, NAMES, [0.1, 0.2]) for k in range(5)]
+    assert all(e is not None for e in outs)
+    assert pipe.rejected['outlier'] == 0 and pipe.events['accepted_after_spike'] >= 1
