@@ -217,6 +217,33 @@ def scaled_last_link(arm: ArmModel, mass_scale: float) -> ArmModel:
     return out
 
 
+def controller_for(setup: 'Setup', arm: ArmModel) -> ComputedTorqueController:
+    """Return eq. (6) with the run's K_p and K_d (the PUMA's on the shipped URDF)."""
+    n = arm.nv
+    kp = per_joint_or_default(setup.kp, n, PUMA_KP) or [100.0]
+    kd = per_joint_or_default(setup.kd, n, PUMA_KD) or [20.0]
+    return ComputedTorqueController(arm, kp, kd)
+
+
+def check_setup(setup: 'Setup', arm: ArmModel, estimator, ctrl: ComputedTorqueController,
+                goal: np.ndarray) -> None:
+    """
+    Apply the nodes' safety checks to a run's settings.
+
+    :param setup: the run (control rate, sensor sigma and sample period)
+    :param arm: the model
+    :param estimator: the run's estimator (its gains and noise gain)
+    :param ctrl: the run's eq. (6)
+    :param goal: rad, the move's goal
+    :raises manip_observer.safety.SafetyError: sampled-loop instability, noise torque above half
+        the effort limit, or a goal outside the URDF limits
+    """
+    check_pd_gains(arm, ctrl.kp, ctrl.kd, setup.control_rate)
+    check_estimate_noise(arm, estimator, ctrl.kd, math.radians(setup.position_noise_stddev_deg),
+                         setup.sample_period)
+    check_within_limits('goal_position', arm, goal)
+
+
 def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = None,
              plant_arm: Optional[ArmModel] = None) -> Run:
     """
@@ -250,16 +277,11 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
                               unsafe=setup.allow_unsafe_gains, period=setup.sample_period,
                               options=setup.options_for(estimator))
     spikes_reached = np.zeros(n, dtype=int)
-    kp = per_joint_or_default(setup.kp, n, PUMA_KP) or [100.0]
-    kd = per_joint_or_default(setup.kd, n, PUMA_KD) or [20.0]
-    ctrl = ComputedTorqueController(arm, kp, kd)
+    ctrl = controller_for(setup, arm)
     goal = per_joint(setup.goal_position, names, 'goal_position')
     if not setup.allow_unsafe_gains:
         # the nodes' checks: a study that runs unsafe settings says so (--allow-unsafe-gains)
-        check_pd_gains(arm, ctrl.kp, ctrl.kd, setup.control_rate)
-        check_estimate_noise(arm, pipe.estimator, ctrl.kd,
-                             math.radians(setup.position_noise_stddev_deg), setup.sample_period)
-        check_within_limits('goal_position', arm, goal)
+        check_setup(setup, arm, pipe.estimator, ctrl, goal)
 
     rec_s: Dict[str, list] = {k: [] for k in ('t', 'qm', 'q', 'v', 've')}
     rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}

@@ -138,11 +138,16 @@ def _mean_over_seeds(per_seed: List[dict]) -> dict:
 
 
 def refused_reason(setup, estimator: str, gain: float) -> str:
-    """Return why the stability check refuses ``gain`` for ``estimator`` ('' if it does not)."""
+    """Return why the nodes' checks refuse ``gain`` for ``estimator`` ('' if they do not)."""
+    from .experiment import check_setup, controller_for
+    from .model import per_joint
+    arm = _arm(setup)
     try:
-        make_estimator(estimator, _arm(setup), [gain], period=setup.sample_period,
-                       **setup.options_for(estimator))
-    except ModelError as exc:
+        est = make_estimator(estimator, arm, [gain], period=setup.sample_period,
+                             **setup.options_for(estimator))
+        check_setup(setup, arm, est, controller_for(setup, arm),
+                    per_joint(setup.goal_position, arm.joint_names, 'goal_position'))
+    except ModelError as exc:  # SafetyError is a ModelError
         return str(exc)
     return ''
 
