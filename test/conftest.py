@@ -31,3 +31,14 @@ def ros_domain_per_test(monkeypatch):
     domain = _rng.choice([d for d in range(102) if d != previous])
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     yield domain
+
+
+@pytest.fixture
+def ros():
+    """Yield a :class:`ros_helpers.Harness` (a fresh context and executor), closed afterwards."""
+    from ros_helpers import Harness
+    harness = Harness()
+    try:
+        yield harness
+    finally:
+        harness.close()

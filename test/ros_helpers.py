@@ -7,6 +7,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 
 class Harness:
@@ -66,3 +67,8 @@ class Harness:
             node.destroy_node()
         self.executor.shutdown()
         rclpy.try_shutdown(context=self.context)
+
+
+def params(**values) -> list:
+    """Return parameter overrides from keyword arguments."""
+    return [Parameter(name, value=value) for name, value in values.items()]

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
-from ros_helpers import Harness
+from ros_helpers import params
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -38,19 +38,6 @@ MID_MOVE_SPEED = 0.5   # rad/s of the elbow's q_d' (peak 1.875 x 1.5 / 3 = 0.94;
 EXTRA = {}
 START_TIMEOUT = 40.0   # s for three processes to start and close the loop
 SETTLE = 3.0           # s after the kill in which the arm must come to rest
-
-
-@pytest.fixture
-def ros():
-    harness = Harness()
-    try:
-        yield harness
-    finally:
-        harness.close()
-
-
-def params(**values):
-    return [Parameter(name, value=value) for name, value in values.items()]
 
 
 class Loop:

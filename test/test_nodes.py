@@ -15,7 +15,7 @@ from manip_observer.sim_arm_node import SimArmNode
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from ros_helpers import Harness
+from ros_helpers import params
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -25,20 +25,6 @@ ROOT = Path(__file__).resolve().parent.parent
 UR5 = next(Path(sys.prefix).glob('lib/python3*/site-packages/cmeel.prefix/share/'
                                  'example-robot-data/robots/ur_description/urdf/ur5_robot.urdf'),
            None)
-
-
-@pytest.fixture
-def ros():
-    harness = Harness()
-    try:
-        yield harness
-    finally:
-        harness.close()
-
-
-def params(**values):
-    """Return parameter overrides from keyword arguments."""
-    return [Parameter(name, value=value) for name, value in values.items()]
 
 
 def finite(msgs, field):
