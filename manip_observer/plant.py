@@ -1,10 +1,11 @@
-"""The simulated arm: eq. (1) integrated by RK4 under a zero-order-hold effort."""
+"""The simulated arm: eq. (1) integrated by RK4 under a zero-order-hold effort, in air or water."""
 
 from typing import Optional
 
 import numpy as np
 import pinocchio as pin
 
+from .hydro import hydrodynamics, HydroParams
 from .model import ArmModel
 
 
@@ -14,20 +15,31 @@ class Plant:
 
     The effort is held constant over each step (zero-order hold); the acceleration is
     ``ArmModel.forward_dynamics`` (one ``pin.aba`` call, friction F q' included).
+
+    In water (``hydro`` with a term that acts) the plant integrates a copy of the arm whose
+    links carry their added mass, and the water's buoyancy and drag
+    (:class:`~manip_observer.hydro.Hydrodynamics`) enter every ``pin.aba`` call: buoyancy as a
+    joint torque at every RK4 stage, drag as external forces evaluated once per step at the
+    step's start and held over it like the effort.
     """
 
     def __init__(self, model: ArmModel, q0: np.ndarray, v0: Optional[np.ndarray] = None,
-                 physics_rate: float = 1500.0):
+                 physics_rate: float = 1500.0, hydro: Optional[HydroParams] = None):
         """
         Create the plant.
 
-        :param model: the arm
+        :param model: the arm (in air)
         :param q0: initial positions (rad)
         :param v0: initial velocities (rad/s), default 0
         :param physics_rate: integration rate (Hz)
+        :param hydro: the water around the arm; None, or no term acting: in air
+        :raises ModelError: on unusable hydrodynamic parameters
         """
         if not physics_rate > 0.0:
             raise ValueError(f'physics_rate: must be > 0 Hz, got {physics_rate}')
+        self.water = hydrodynamics(model, hydro)
+        if self.water is not None:
+            model = self.water.arm
         self.model = model.fork()
         self.dt = 1.0 / physics_rate  # s
         self.q = np.array(q0, dtype=float)
@@ -42,6 +54,9 @@ class Plant:
         """Advance one physics step under the effort ``tau`` (N m), held over the step."""
         h = self.dt
         q, v = self.q, self.v
+        if self.water is not None:
+            self._step_in_water(tau)
+            return
         if self.model._identity:
             # the same arithmetic as forward_dynamics without its order conversions (the
             # offline experiment spends most of its time here)
@@ -64,6 +79,47 @@ class Plant:
         self.steps += 1
         self.t = self.steps * h
 
+    def _step_in_water(self, tau: np.ndarray) -> None:
+        h = self.dt
+        arm = self.model
+        model, data, F, aba = arm.model, arm.data, arm.F, pin.aba
+        q, v = arm._to_pin(self.q), arm._to_pin(self.v)
+        tau, F = arm._to_pin(tau), arm._to_pin(F)
+        # buoyancy at every stage (one generalized-gravity call, it keeps RK4's order and the
+        # energy); the drag once per step, held over it like the effort
+        lift = self.water.lift_torque
+        fext = self.water.drag_forces(q, v)
+        k1q, k1v = v, aba(model, data, q, v, tau - F * v + lift(q), fext)
+        k2q = v + 0.5 * h * k1v
+        q2 = q + 0.5 * h * k1q
+        k2v = aba(model, data, q2, k2q, tau - F * k2q + lift(q2), fext)
+        k3q = v + 0.5 * h * k2v
+        q3 = q + 0.5 * h * k2q
+        k3v = aba(model, data, q3, k3q, tau - F * k3q + lift(q3), fext)
+        k4q = v + h * k3v
+        q4 = q + h * k3q
+        k4v = aba(model, data, q4, k4q, tau - F * k4q + lift(q4), fext)
+        self.q = arm._from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
+        self.v = arm._from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
+        self.steps += 1
+        self.t = self.steps * h
+
     def acceleration(self, tau: np.ndarray) -> np.ndarray:
-        """Return q'' (rad/s^2) at the current state under ``tau``."""
-        return self.model.forward_dynamics(self.q, self.v, tau)
+        """Return q'' (rad/s^2) at the current state under ``tau`` (the water's forces too)."""
+        if self.water is None:
+            return self.model.forward_dynamics(self.q, self.v, tau)
+        arm = self.model
+        qp, vp = arm._to_pin(self.q), arm._to_pin(self.v)
+        fext = self.water.drag_forces(qp, vp)
+        tau_net = arm._to_pin(tau - arm.F * self.v) + self.water.lift_torque(qp)
+        return arm._from_pin(np.array(pin.aba(arm.model, arm.data, qp, vp, tau_net, fext)))
+
+    def holding_torque(self) -> np.ndarray:
+        """
+        Return the effort (N m) that holds the arm at rest where it is: g(q), less buoyancy.
+
+        In air this is the model's g(q); in water, g(q) minus the buoyancy's torque.
+        """
+        if self.water is None:
+            return self.model.gravity(self.q)
+        return self.water.gravity(self.q)
