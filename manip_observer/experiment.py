@@ -25,6 +25,7 @@ from . import cli
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
                      node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
 from .controller import ComputedTorqueController, NonFiniteEffort
+from .hydro import HydroParams, SEA_WATER_DENSITY
 from .model import ArmModel, ModelError, per_joint
 from .pipeline import EstimationPipeline
 from .plant import Plant
@@ -67,6 +68,14 @@ class Setup:
     spike_amplitude_sigma: float = 20.0
     coloured_cutoff_hz: float = 5.0     # Hz
     plant_mass_scale: float = 1.0       # the simulated forearm's mass and inertia (model error)
+    # the water around the simulated arm (hydro.HydroParams; per link, all off when unset)
+    water_density: float = SEA_WATER_DENSITY   # kg/m^3
+    buoyancy_volume: Optional[List[float]] = None   # m^3 per link
+    buoyancy_center: Optional[List[float]] = None   # m, x y z per link in its joint frame
+    added_mass: Optional[List[float]] = None        # kg per link
+    drag_linear: Optional[List[float]] = None       # N s/m per link
+    drag_quadratic: Optional[List[float]] = None    # N s^2/m^2 per link
+    drag_point: Optional[List[float]] = None        # m, x y z per link in its joint frame
     max_gap: float = 0.05               # s
     kp: List[float] = field(default_factory=lambda: [100.0, 500.0])  # N m/rad
     kd: List[float] = field(default_factory=lambda: [55.0, 48.0])    # N m s/rad
@@ -108,6 +117,11 @@ class Setup:
                               'noise_stddev_deg, position_noise_stddev_deg and sample_period '
                               'must be numbers') from None
         return setup
+
+    def hydro(self) -> HydroParams:
+        """Return the water around the simulated arm (no term acting when none is set)."""
+        keys = HydroParams.__dataclass_fields__
+        return HydroParams.from_mapping({k: getattr(self, k) for k in keys})
 
     def gains_for(self, estimator: str) -> Optional[List[float]]:
         """Return the configured gains of ``estimator`` (None: the estimator's default)."""
@@ -226,7 +240,8 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     :param estimator: ``observer`` or ``filtered_diff``
     :param seed: the noise seed (same seed, same noise sequence for every estimator)
     :param arm: the model the estimator and controller use (default from ``setup``)
-    :param plant_arm: the model the plant integrates (default ``arm``: an exact model)
+    :param plant_arm: the model the plant integrates (default ``arm``: an exact model), in
+        the water of ``setup``'s hydrodynamic keys when any is set
     """
     if arm is None:
         arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
@@ -241,7 +256,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
 
     q0 = per_joint(setup.initial_position, names, 'initial_position')
     v0 = per_joint(setup.initial_velocity, names, 'initial_velocity')
-    plant = Plant(plant_arm, q0, v0, setup.physics_rate)
+    plant = Plant(plant_arm, q0, v0, setup.physics_rate, hydro=setup.hydro())
     sensor = setup.sensor(n, seed, plant_arm.lower_limit, plant_arm.upper_limit)
     gains = setup.gains_for(estimator)
     if gains_key(estimator) == 'gains':
@@ -263,7 +278,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
 
     rec_s: Dict[str, list] = {k: [] for k in ('t', 'qm', 'q', 'v', 've')}
     rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}
-    tau_applied = plant_arm.gravity(plant.q)   # the arm is held until the first command
+    tau_applied = plant.holding_torque()   # the arm is held until the first command
     q_meas = v_hat = None
     traj = None
     diverged = False

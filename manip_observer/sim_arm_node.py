@@ -6,7 +6,7 @@ Time runs on the node's ROS clock. Physics steps lie on a fixed grid t_k = t_ori
 form an exact 150 Hz grid. On each timer tick at clock time T every sample due by T is
 integrated to and published, stamped with its sample time. An effort command received at time
 t holds (zero-order) from the first physics step starting at or after t; before the first
-command the arm is held by gravity compensation g(q).
+command the arm is held by gravity compensation g(q) (in water: g(q) less the buoyancy).
 
 It fails like a hydraulic arm whose valves close: when no command has arrived for
 ``command_timeout`` s (or while a second publisher sends commands) the joints are locked where
@@ -27,7 +27,8 @@ from std_msgs.msg import Float64MultiArray
 
 from .config import per_joint_or_default, PUMA_INITIAL
 from .controller import limit_effort
-from .model import per_joint
+from .hydro import HYDRO_KEYS, HydroParams, SEA_WATER_DENSITY
+from .model import ModelError, per_joint
 from .plant import Plant
 from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_stamp, OK, ParamError,
@@ -83,6 +84,29 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('on_timeout', Parameter.Type.STRING,
               'hold | zero: lock the joints where they are (valves closed) or apply zero '
               'effort, when commands time out or a second controller publishes', 'hold'),
+    # the water around the arm (hydro.Hydrodynamics): per link = per joint of `joints`, points
+    # in that joint's frame; all off when unset (config/underwater.yaml sets them)
+    ParamSpec('water_density', Parameter.Type.DOUBLE,
+              'kg/m^3, density of the surrounding water', SEA_WATER_DENSITY,
+              low=0.0, high=2000.0),
+    ParamSpec('buoyancy_volume', Parameter.Type.DOUBLE_ARRAY,
+              'm^3 per link (or one for all), displaced volume V: buoyancy rho g V upward at '
+              'buoyancy_center', default_doc='none (no buoyancy)'),
+    ParamSpec('buoyancy_center', Parameter.Type.DOUBLE_ARRAY,
+              'm, x y z per link flattened (or one x y z for all), centre of buoyancy in the '
+              "link's joint frame; the added mass sits there too", default_doc='the joint'),
+    ParamSpec('added_mass', Parameter.Type.DOUBLE_ARRAY,
+              'kg per link (or one for all), water moving with the link: adds inertia at '
+              'buoyancy_center, no weight', default_doc='none'),
+    ParamSpec('drag_linear', Parameter.Type.DOUBLE_ARRAY,
+              'N s/m per link (or one for all), d_l of the drag F = -(d_l + d_q |v|) v at '
+              'drag_point', default_doc='none'),
+    ParamSpec('drag_quadratic', Parameter.Type.DOUBLE_ARRAY,
+              'N s^2/m^2 per link (or one for all), d_q of the drag at drag_point',
+              default_doc='none'),
+    ParamSpec('drag_point', Parameter.Type.DOUBLE_ARRAY,
+              'm, x y z per link flattened (or one x y z for all), where the drag acts, in the '
+              "link's joint frame", default_doc='the joint'),
 )
 
 ON_TIMEOUT = ('hold', 'zero')
@@ -200,12 +224,16 @@ class SimArmNode(Node):
                                         sample_rate=publish_rate, **noise_keys)
         except ValueError as exc:
             raise ParamError(f'parameter {exc}') from None
-        self.plant = Plant(arm, q0, v0, physics_rate)
+        hydro = HydroParams.from_mapping({k: declare(self, spec[k]) for k in HYDRO_KEYS})
+        try:
+            self.plant = Plant(arm, q0, v0, physics_rate, hydro=hydro)
+        except ModelError as exc:
+            raise ParamError(f'parameter {exc}') from None
 
         self.rejected: Counter = Counter()
         self._commands: deque = deque()   # (receipt ns, tau) not yet applied
         self._tau: Optional[np.ndarray] = None  # the command in force, None before the first
-        self.applied = arm.gravity(self.plant.q)  # N m, over the last step
+        self.applied = self.plant.holding_torque()  # N m, over the last step
         self._step = 0                     # physics steps done
         self._sample = 0                   # samples published (sample i is step i*m)
         self.last_command = None           # (receipt ns, first step it was applied to)
@@ -226,7 +254,8 @@ class SimArmNode(Node):
         self.health = Health(self, publish_rate, self._health)
         self.get_logger().info(
             f'{arm.source}: joints {", ".join(arm.joint_names)}; physics {physics_rate:g} Hz, '
-            f'joint_states {publish_rate:g} Hz, noise {noise:g} deg, q0 {q0.tolist()}')
+            f'joint_states {publish_rate:g} Hz, noise {noise:g} deg, q0 {q0.tolist()}; '
+            f'{"in water" if self.plant.water is not None else "in air"}')
 
     # -- time grid -----------------------------------------------------------------------------
     def step_time_ns(self, k: int) -> int:
@@ -273,7 +302,7 @@ class SimArmNode(Node):
                 t_cmd, self._tau = self._commands.popleft()
                 self.last_command = (t_cmd, self._step)
                 fresh = True
-            tau = self._tau if self._tau is not None else self.arm.gravity(plant.q)
+            tau = self._tau if self._tau is not None else plant.holding_torque()
             why = self._why_not_commanded(t_k)
             if why and why != self.locked:
                 self._lock(why)
@@ -282,7 +311,7 @@ class SimArmNode(Node):
             if self.locked and self.on_timeout == 'hold':
                 # valves closed: the joints stay where they are, the actuators hold g(q)
                 plant.v = np.zeros_like(plant.v)
-                self.applied = self.arm.gravity(plant.q)
+                self.applied = plant.holding_torque()
             else:
                 if self.locked:
                     tau = np.zeros_like(tau)
