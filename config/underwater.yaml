@@ -36,6 +36,10 @@
 #   validated by T. W. McLain and S. M. Rock (IJRR 1998).
 sim_arm:
   ros__parameters:
+    # Hz: half the dry 1500 (still a common multiple of 150 and 250) to keep an 11 s offline
+    # run under a second with the water's forces; measured: every metric of the paper's study
+    # within 1e-9 of the seed spread dry, within 0.03 of it in water (README, the arm in water)
+    physics_rate: 750.0
     water_density: 1025.0                         # kg/m^3
     buoyancy_volume: [0.00849, 0.00234]           # m^3 per link: half the dry weight
     buoyancy_center: [0.216, 0.0, 0.0, 0.215, 0.0, 0.0]   # m, x y z per link
