@@ -157,7 +157,7 @@ class ControllerNode(Node):
         if self.goal is not None:
             check_within_limits('goal_position', arm, self.goal)
         self._check_gains(self.controller)
-        guards = declare_guards(self, sigma)
+        guards = declare_guards(self, arm, sigma)
         self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
                                      self.move_duration, settings, self.fallback_gains,
                                      guards, self.sample_period)

@@ -119,7 +119,7 @@ class ObserverNode(Node):
             gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
         max_gap = declare(self, spec['max_gap'])
         self.sigma = math.radians(sigma_deg)  # rad
-        guards = declare_guards(self, self.sigma,
+        guards = declare_guards(self, self.arm, self.sigma,
                                 effort_timeout=declare(self, spec['effort_timeout']),
                                 stuck_timeout=declare(self, spec['stuck_timeout']))
         kd_default = controller_defaults(self.arm)[1]

@@ -140,17 +140,17 @@ GUARD_PARAMS = (
 )
 
 
-def declare_guards(node: Node, noise_stddev: float, **extra: Any) -> Guards:
+def declare_guards(node: Node, arm: ArmModel, noise_stddev: float, **extra: Any) -> Guards:
     """
     Declare :data:`GUARD_PARAMS` and return the pipeline's guards made from them.
 
     :param node: the node
+    :param arm: the model (``max_velocity`` defaults to its URDF velocity limits)
     :param noise_stddev: rad, the sensor's sigma
     :param extra: further :class:`~manip_observer.pipeline.Guards` fields (e.g. time-outs)
     """
     spec = {s.name: s for s in GUARD_PARAMS}
-    arm = getattr(node, 'arm', None)
-    defaults = {'max_velocity': arm.velocity_limit.tolist() if arm is not None else None}
+    defaults = {'max_velocity': arm.velocity_limit.tolist()}
     return Guards(noise_stddev=noise_stddev, **{name: declare(node, spec[name],
                                                               defaults.get(name))
                                                 for name in spec}, **extra)

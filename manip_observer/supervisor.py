@@ -134,6 +134,7 @@ class Supervisor:
         self._brake_start = 0.0
         self._shadow: Optional[Tuple[np.ndarray, np.ndarray]] = None
         self._v_used: Optional[np.ndarray] = None
+        self._hold: tuple = (None, None)   # (controller, its scaled copy for the hold modes)
 
     # -- inputs --------------------------------------------------------------------------------
     def on_measurement(self, t: float, stamp: float, names: Sequence[str],
@@ -290,7 +291,7 @@ class Supervisor:
 
     def _hold_controller(self) -> ComputedTorqueController:
         c = self.controller
-        if getattr(self, '_hold', (None,))[0] is not c:
+        if self._hold[0] is not c:
             scale = self.s.hold_gain_scale
             self._hold = (c, ComputedTorqueController(self.arm, c.kp * scale, c.kd * scale))
         return self._hold[1]
