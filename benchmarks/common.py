@@ -86,7 +86,7 @@ def machine_line() -> str:
 
 
 def table(header: Sequence[str], rows: List[Sequence[str]]) -> str:
-    """Return a Markdown table (it goes into the README as printed)."""
+    """Return header and rows as Markdown (the README quotes them as printed)."""
     widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) if rows else len(str(h))
               for i, h in enumerate(header)]
     line = '| ' + ' | '.join(str(h).ljust(w) for h, w in zip(header, widths)) + ' |'
@@ -100,14 +100,14 @@ def profile_top(fn: Callable[[], None], top: int = 15) -> Tuple[str, float]:
     Run ``fn`` under pyinstrument and return its top functions by own time, and the total.
 
     Own ("self") time per function, summed over the call tree: where the time goes, not who
-    calls whom. Sampling profiler, 0.1 ms interval.
+    calls whom. Sampling profiler, 0.5 ms interval.
 
     :param fn: the profiled body
     :param top: how many entries
     :returns: the printed lines and the total sampled time (s)
     """
     from pyinstrument import Profiler
-    profiler = Profiler(interval=0.0001)
+    profiler = Profiler(interval=0.0005)
     profiler.start()
     fn()
     session = profiler.stop()

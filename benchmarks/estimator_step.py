@@ -13,11 +13,13 @@ with white position noise and the exact inverse-dynamics effort, commanded at 25
   :meth:`~EstimationPipeline.add_effort` calls that fall between two samples (5 per 3 samples),
   i.e. what a 150 Hz observer pays per sample; ``add_joint_state`` alone is its own column.
 
-Each figure is the best of ``--repeat`` runs of ``--samples`` samples (best = least disturbed
-by the other load of a shared machine), all in this one process. Then the top entries of a
-pyinstrument profile of the pipeline running the observer on the Panda.
+Each figure is the fastest chunk of ``--chunk`` consecutive samples (or aba calls) over
+``--repeat`` passes of ``--samples`` samples, all in this one process: on a shared, loaded
+machine a short chunk is the one measure that some chunks escape the other load (timeit's
+"best of" idea); the ratios compare figures taken the same way, minutes apart at most. Then the
+top entries of a pyinstrument profile of the pipeline running the observer on the Panda.
 
-Usage: ``benchmarks/estimator_step.py [--samples N] [--repeat R] [--quick]``
+Usage: ``benchmarks/estimator_step.py [--samples N] [--repeat R] [--chunk C] [--quick]``
 """
 
 import argparse
@@ -25,16 +27,14 @@ import sys
 import time
 from typing import List, Optional, Sequence
 
-import numpy as np
-import pinocchio as pin
-
-from common import (arms, best_of, CONTROL_PERIOD, machine_line, profile_top,  # noqa: I100
-                    SAMPLE_PERIOD, table)
-
-from manip_observer.bagio import ns_to_sec  # noqa: I100
+from common import (arms, best_of, CONTROL_PERIOD, machine_line, profile_top, SAMPLE_PERIOD,
+                    table)
+from manip_observer.bagio import ns_to_sec
 from manip_observer.estimators import ESTIMATORS, make_estimator
 from manip_observer.model import ArmModel
 from manip_observer.pipeline import EstimationPipeline
+import numpy as np
+import pinocchio as pin
 
 #: the rows: (label, estimator name, options)
 VARIANTS = [(name, name, {}) for name in ESTIMATORS]
@@ -85,44 +85,51 @@ class Motion:
         self.events = sorted(events)
 
 
-def time_aba(arm: ArmModel, motion: Motion, calls: int, repeat: int) -> float:
-    """Return µs per ``pin.aba`` call on the motion's state, best of ``repeat``."""
+def time_aba(arm: ArmModel, motion: Motion, chunk: int, repeat: int) -> float:
+    """Return µs per ``pin.aba`` call on the motion's state: the best of ``repeat`` chunks."""
     model, data = arm.model, arm.model.createData()
     q, v, tau = (np.ascontiguousarray(x) for x in motion.aba_state)
     assert arm._identity, 'the benchmark arms are in Pinocchio order'
     aba = pin.aba
 
     def body() -> None:
-        for _ in range(calls):
+        for _ in range(chunk):
             aba(model, data, q, v, tau)
-    return best_of(body, repeat) / calls * 1e6
+    return best_of(body, repeat) / chunk * 1e6
 
 
-def time_update(arm: ArmModel, motion: Motion, name: str, options: dict,
+def time_update(arm: ArmModel, motion: Motion, name: str, options: dict, chunk: int,
                 repeat: int) -> float:
-    """Return µs per :meth:`VelocityEstimator.update`, best of ``repeat`` fresh estimators."""
+    """Return µs per :meth:`VelocityEstimator.update`: the best chunk of ``repeat`` passes."""
     best = float('inf')
     t, q, tau = motion.t, motion.q, motion.tau_at_sample
-    count = len(t) - 1
+    clock = time.perf_counter
     for _ in range(max(1, repeat)):
         est = make_estimator(name, arm, unsafe=True, **options)
         est.update(t[0], q[0], None)   # the start, not timed
         update = est.update
-        t0 = time.perf_counter()
-        for i in range(1, count + 1):
-            update(t[i], q[i], tau[i - 1])
-        best = min(best, time.perf_counter() - t0)
-    return best / count * 1e6
+        for first in range(1, len(t) - chunk + 1, chunk):
+            t0 = clock()
+            for i in range(first, first + chunk):
+                update(t[i], q[i], tau[i - 1])
+            best = min(best, clock() - t0)
+    return best / chunk * 1e6
 
 
-def run_pipeline(pipe: EstimationPipeline, motion: Motion) -> tuple:
-    """Feed ``motion`` through ``pipe``; return (s in add_joint_state, estimates returned)."""
+def run_pipeline(pipe: EstimationPipeline, motion: Motion, chunk: int = 0) -> tuple:
+    """
+    Feed ``motion`` through ``pipe``, timing it in chunks of ``chunk`` samples (0: whole).
+
+    :returns: (best chunk s, best chunk's s in add_joint_state, estimates returned)
+    """
     names, t, q = motion.names, motion.t, motion.q
     t_ctrl, tau_ctrl = motion.t_ctrl, motion.tau_ctrl
     add_js, add_effort = pipe.add_joint_state, pipe.add_effort
     clock = time.perf_counter
-    in_js = 0.0
+    best_total = best_js = float('inf')
     accepted = 0
+    samples = in_js = 0.0
+    start = clock()
     for _, kind, i in motion.events:
         if kind:
             add_effort(t_ctrl[i], tau_ctrl[i])
@@ -131,57 +138,71 @@ def run_pipeline(pipe: EstimationPipeline, motion: Motion) -> tuple:
             est = add_js(t[i], names, q[i])
             in_js += clock() - t0
             accepted += est is not None
-    return in_js, accepted
+            samples += 1
+            if samples == chunk:
+                now = clock()
+                best_total, best_js = min(best_total, now - start), min(best_js, in_js)
+                samples, in_js, start = 0, 0.0, now
+    if not chunk:
+        best_total, best_js = clock() - start, in_js
+    return best_total, best_js, accepted
 
 
-def time_pipeline(arm: ArmModel, motion: Motion, name: str, options: dict,
+def time_pipeline(arm: ArmModel, motion: Motion, name: str, options: dict, chunk: int,
                   repeat: int) -> tuple:
     """
     Return µs per sample (efforts included), µs per add_joint_state, and the pipeline's counts.
 
-    Best of ``repeat`` fresh pipelines over the whole motion.
+    The best chunk of ``chunk`` samples over ``repeat`` fresh pipelines each fed the motion.
     """
     best_total = best_js = float('inf')
     pipe = None
     for _ in range(max(1, repeat)):
         pipe = EstimationPipeline(arm, name, unsafe=True, options=options)
-        t0 = time.perf_counter()
-        in_js, accepted = run_pipeline(pipe, motion)
-        total = time.perf_counter() - t0
+        total, in_js, accepted = run_pipeline(pipe, motion, chunk)
         best_total, best_js = min(best_total, total), min(best_js, in_js)
-    n = len(motion.t)
     notes = dict(pipe.rejected)
     notes.update({k: v for k, v in pipe.events.items() if v})
-    return best_total / n * 1e6, best_js / n * 1e6, accepted, notes
+    return best_total / chunk * 1e6, best_js / chunk * 1e6, accepted, notes
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Print the table and the profile; return 0."""
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     p.add_argument('--samples', type=int, default=3000, help='samples per run (%(default)s)')
-    p.add_argument('--repeat', type=int, default=7, help='runs; the best counts (%(default)s)')
+    p.add_argument('--repeat', type=int, default=3, help='passes (%(default)s)')
+    p.add_argument('--chunk', type=int, default=50,
+                   help='samples (or aba calls) per timed chunk; the best chunk counts '
+                        '(%(default)s)')
     p.add_argument('--profile-samples', type=int, default=30000,
                    help='samples of the profiled Panda pipeline run (%(default)s)')
+    p.add_argument('--arms', nargs='+', choices=('puma', 'ur5', 'panda'),
+                   help='only these arms (default: all)')
+    p.add_argument('--estimators', nargs='+', choices=[v[0] for v in VARIANTS],
+                   metavar='NAME', help='only these rows (default: all)')
     p.add_argument('--quick', action='store_true', help='tiny sizes (smoke test only)')
     args = p.parse_args(argv)
     if args.quick:
-        args.samples, args.repeat, args.profile_samples = 60, 1, 300
+        args.samples, args.repeat, args.chunk, args.profile_samples = 60, 1, 20, 300
     period_us = SAMPLE_PERIOD * 1e6
-    print(f'# estimator_step: {args.samples} samples, best of {args.repeat}; {machine_line()}')
+    print(f'# estimator_step: {args.repeat} passes of {args.samples} samples, best chunk of '
+          f'{args.chunk}; {machine_line()}')
     header = ['arm (joints)', 'estimator', 'aba µs', 'update µs', 'update/aba',
               'pipeline µs', 'pipeline/aba', 'add_joint_state µs', '% of 6.7 ms',
               'accepted']
     rows: List[List[str]] = []
     notes: List[str] = []
     motions = {}
-    for arm_name, arm in arms().items():
+    for arm_name, arm in arms(args.arms).items():
         motion = motions[arm_name] = Motion(arm, args.samples)
-        aba_calls = max(200, args.samples)
         for label, name, options in VARIANTS:
-            aba_us = time_aba(arm, motion, aba_calls, args.repeat)  # beside each row: same load
-            up_us = time_update(arm, motion, name, options, args.repeat)
+            if args.estimators and label not in args.estimators:
+                continue
+            # aba beside each row, the same number of chunks: under the same load
+            aba_us = time_aba(arm, motion, args.chunk, args.repeat * args.samples // args.chunk)
+            up_us = time_update(arm, motion, name, options, args.chunk, args.repeat)
             pipe_us, js_us, accepted, counts = time_pipeline(arm, motion, name, options,
-                                                             args.repeat)
+                                                             args.chunk, args.repeat)
             rows.append([f'{arm_name} ({arm.nv})', label, f'{aba_us:.2f}', f'{up_us:.2f}',
                          f'{up_us / aba_us:.1f}x', f'{pipe_us:.2f}',
                          f'{pipe_us / aba_us:.1f}x', f'{js_us:.2f}',
