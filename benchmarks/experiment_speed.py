@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""
+Experiment speed: the closed-loop ``simulate`` run as a multiple of real time.
+
+The paper's 11 s run (the package's parameters: PUMA, RK4 plant, 150 Hz sensor, 250 Hz
+controller) timed
+
+* per run: one :func:`~manip_observer.experiment.simulate` in this process, best of
+  ``--repeat``, for the observer and the filtered differentiator;
+* per batch: ``--seeds`` seeds of each estimator through
+  :func:`manip_observer.study.run_many` on ``--jobs`` processes (what ``run_experiment`` does),
+  wall time, as (runs x 11 s) / wall;
+
+at ``physics_rate`` 1500 Hz (the default) and 750 Hz (a common multiple of 150 and 250). Then
+whether the paper metrics at 750 Hz stay within their seed spread at 1500 Hz: per metric and
+joint, the difference of the seed means in units of the 1500 Hz seed standard deviation
+(``within`` when it is at most 1). Then the top entries of a pyinstrument profile of one run.
+
+Usage: ``benchmarks/experiment_speed.py [--seeds N] [--jobs J] [--repeat R] [--quick]``
+"""
+
+import argparse
+from dataclasses import replace
+import sys
+import time
+from typing import Dict, List, Optional, Sequence
+
+from common import machine_line, profile_top, table
+from manip_observer import study
+from manip_observer.config import load_arm
+from manip_observer.experiment import ESTIMATOR_NAMES, METRIC_KEYS, Setup, simulate
+import numpy as np
+
+RATES = (1500.0, 750.0)  # Hz
+
+
+def per_run(setup: Setup, estimator: str, repeat: int) -> float:
+    """Return the best wall time (s) of one run, seed 0, in this process."""
+    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    best = float('inf')
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        simulate(setup, estimator, 0, arm)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def batch(setup: Setup, seeds: int, jobs: int) -> tuple:
+    """Run ``seeds`` seeds of each estimator on ``jobs`` processes; return (wall s, metrics)."""
+    tasks = [(name, setup, name, seed, False) for name in ESTIMATOR_NAMES
+             for seed in range(seeds)]
+    t0 = time.perf_counter()
+    results = study.run_many(tasks, jobs, quiet=True)
+    wall = time.perf_counter() - t0
+    metrics: Dict[str, List[dict]] = {name: [] for name in ESTIMATOR_NAMES}
+    for key, m, _ in results:
+        metrics[key].append(m)
+    return wall, metrics
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Print the tables and the profile; return 0."""
+    p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    p.add_argument('--seeds', type=int, default=10, help='seeds per batch (%(default)s)')
+    p.add_argument('--jobs', type=int, default=2, help='batch processes (%(default)s)')
+    p.add_argument('--repeat', type=int, default=2, help='single runs; best counts (%(default)s)')
+    p.add_argument('--quick', action='store_true', help='tiny sizes (smoke test only)')
+    args = p.parse_args(argv)
+    base = Setup.from_params()
+    if args.quick:
+        base = replace(base, duration=0.5, move_start=0.1, move_duration=0.3)
+        args.seeds, args.repeat = 2, 1
+    print(f'# experiment_speed: {base.duration:g} s runs, {args.seeds} seeds x '
+          f'{len(ESTIMATOR_NAMES)} estimators per batch on {args.jobs} processes; '
+          f'{machine_line()}')
+    rows = []
+    metrics = {}
+    for rate in RATES:
+        setup = replace(base, physics_rate=rate)
+        for name in ESTIMATOR_NAMES:
+            secs = per_run(setup, name, args.repeat)
+            rows.append([f'{rate:g}', f'one run, {name}', f'{secs:.2f}',
+                         f'{base.duration / secs:.1f}x'])
+        wall, metrics[rate] = batch(setup, args.seeds, args.jobs)
+        runs = args.seeds * len(ESTIMATOR_NAMES)
+        rows.append([f'{rate:g}', f'batch: {runs} runs on {args.jobs} processes',
+                     f'{wall:.2f}', f'{runs * base.duration / wall:.1f}x'])
+    print(table(['physics Hz', 'what', 'wall s', 'x real time'], rows))
+
+    ref, low = RATES
+    print(f'\n## paper metrics: {low:g} Hz against the seed spread at {ref:g} Hz '
+          f'({args.seeds} seeds; |mean {low:g} - mean {ref:g}| / std {ref:g})')
+    spread_rows = []
+    worst = 0.0
+    for name in ESTIMATOR_NAMES:
+        for key in METRIC_KEYS:
+            a = np.array([m[key] for m in metrics[ref][name]], dtype=float)
+            b = np.array([m[key] for m in metrics[low][name]], dtype=float)
+            std = a.std(axis=0, ddof=1) if len(a) > 1 else np.full(a.shape[1], np.nan)
+            diff = np.abs(b.mean(axis=0) - a.mean(axis=0))
+            ratio = diff / std
+            worst = max(worst, float(np.nanmax(ratio)))
+            for j in range(a.shape[1]):
+                spread_rows.append([name, key, str(j + 1), f'{a[:, j].mean():.5g}',
+                                    f'{std[j]:.3g}', f'{b[:, j].mean():.5g}',
+                                    f'{ratio[j]:.2f}', 'yes' if ratio[j] <= 1.0 else 'NO'])
+    print(table(['estimator', 'metric', 'joint', f'mean {ref:g}', f'std {ref:g}',
+                 f'mean {low:g}', 'diff/std', 'within'], spread_rows))
+    print(f'worst diff/std: {worst:.2f}')
+
+    arm = load_arm(base.urdf_path, base.joints, base.rotor_inertia)
+    text, total = profile_top(lambda: simulate(base, 'observer', 0, arm), top=16)
+    print(f'\n## profile: one run, observer, {base.physics_rate:g} Hz ({total:.2f} s under the '
+          'profiler), top functions by own time')
+    print(text)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,23 @@
+"""Smoke test of benchmarks/: each script runs with ``--quick``, exits 0 and prints its table."""
+
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+
+BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize('script, expected', [
+    ('estimator_step.py', ['| arm (joints) | estimator', '| panda (7)', '## profile:']),
+    ('replay_throughput.py', ['| run ', '| replay ', '| floor ', '## profile:']),
+    ('experiment_speed.py', ['| physics Hz', '| 750 ', 'diff/std', '## profile:']),
+])
+def test_benchmark_runs(script, expected, tmp_path):
+    proc = subprocess.run([sys.executable, str(BENCH / script), '--quick'], cwd=BENCH,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for text in expected:
+        assert text in proc.stdout, f'{script}: {text!r} missing from\n{proc.stdout}'
