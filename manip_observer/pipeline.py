@@ -129,7 +129,9 @@ class EstimationPipeline:
             self.last_rejection = verdict.detail
             return False
         tau = verdict.q
-        if np.any(np.abs(tau) > self.effort_limit):
+        # ndarray.any()/.all() on the per-sample path: np.any/np.all give the same result
+        # through a Python wrapper that costs about 1 µs a call (benchmarks/estimator_step.py)
+        if (np.abs(tau) > self.effort_limit).any():
             self.events['effort_clamped'] += 1  # the arm applies no more than its limit
             tau = np.clip(tau, -self.effort_limit, self.effort_limit)
         self.effort.add(t, tau)
@@ -164,19 +166,19 @@ class EstimationPipeline:
         noise = g.outlier_sigmas * g.noise_stddev
         dt = stamp - est.t_prev
         predicted = est.q_prev + est.estimate * dt
-        if np.all(np.abs(q - predicted) <= self.max_velocity * dt + noise):
+        if (np.abs(q - predicted) <= self.max_velocity * dt + noise).all():
             self._pending.clear()
             return ''
         if len(self._history) >= 2 and not self._pending:
             # the sample before may have been the outlier (a spike inside the gate): a sample
             # that agrees with the one before that is good, and is taken
             t_2, q_2 = self._history[-2]
-            if np.all(np.abs(q - q_2) <= self.max_velocity * (stamp - t_2) + noise):
+            if (np.abs(q - q_2) <= self.max_velocity * (stamp - t_2) + noise).all():
                 self.events['accepted_after_spike'] += 1
                 return ''
         if self._pending:
             t_p, q_p = self._pending[-1]
-            if not np.all(np.abs(q - q_p) <= self.max_velocity * (stamp - t_p) + noise):
+            if not (np.abs(q - q_p) <= self.max_velocity * (stamp - t_p) + noise).all():
                 self._pending.clear()
         self._pending.append((stamp, q))
         if len(self._pending) < max(1, g.reacquire_samples):
@@ -239,7 +241,7 @@ class EstimationPipeline:
                 self.events['effort_resumed'] += 1
             self.effort_stale = False
             v = est.update(stamp, q, tau)
-        if not (np.all(np.isfinite(v)) and np.all(np.abs(v) <= self.max_velocity)):
+        if not (np.isfinite(v).all() and (np.abs(v) <= self.max_velocity).all()):
             # an absurd estimate is never handed out: start again from the measurements
             why = 'non_finite_estimate' if not np.all(np.isfinite(v)) else 'overspeed'
             self.events[f'restart_{why}'] += 1

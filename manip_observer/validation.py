@@ -57,7 +57,8 @@ def check_effort(values: Sequence[float], n: int) -> Verdict:
     if tau.size != n:
         return Verdict(reason='effort_length',
                        detail=f'effort command with {tau.size} values for {n} joints')
-    if not np.all(np.isfinite(tau)):
+    # ndarray.all()/.any(): np.all/np.any's result without its Python wrapper (per sample)
+    if not np.isfinite(tau).all():
         return Verdict(reason='effort_non_finite', detail='effort command with non-finite values')
     return Verdict(q=tau)
 
@@ -141,11 +142,11 @@ class JointStateValidator:
             reason, _, which = problem.partition(':')
             return self._reject(reason, which)
         q = np.asarray(positions, dtype=float)[idx]
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             bad = [self.joint_names[k] for k in np.flatnonzero(~np.isfinite(q))]
             return self._reject('non_finite', ','.join(bad))
         outside = (q < self.lower) | (q > self.upper)
-        if np.any(outside):
+        if outside.any():
             j = int(np.flatnonzero(outside)[0])
             return self._reject('out_of_limits', f'{self.joint_names[j]} at {q[j]:.6g} rad')
         if not math.isfinite(stamp):
