@@ -127,7 +127,14 @@ def profile_top(fn: Callable[[], None], top: int = 15) -> Tuple[str, float]:
     if root is not None:
         walk(root)
     ranked = sorted(own.items(), key=lambda kv: -kv[1])[:top]
-    lines = [f'  {"own %":>6}  function (file:line)']
+    groups: Dict[str, float] = {}
+    for (_, path, _), secs in own.items():
+        group = path.split('/')[0] if '/' in path else path or '?'
+        groups[group] = groups.get(group, 0.0) + secs
+    by_group = sorted(groups.items(), key=lambda kv: -kv[1])[:6]
+    lines = ['  own time by package: ' + ', '.join(
+        f'{g} {100.0 * secs / total:.0f} %' if total else g for g, secs in by_group)]
+    lines.append(f'  {"own %":>6}  function (file:line)')
     for (func, path, line), secs in ranked:
         share = 100.0 * secs / total if total else 0.0
         lines.append(f'  {share:6.1f}  {func} ({path}:{line})')
