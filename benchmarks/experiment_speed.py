@@ -9,7 +9,7 @@ controller) timed
   ``--repeat``, for the observer and the filtered differentiator;
 * per batch: ``--seeds`` seeds of each estimator through
   :func:`manip_observer.study.run_many` on ``--jobs`` processes (what ``run_experiment`` does),
-  wall time, as (runs x 11 s) / wall;
+  wall time (best of ``--repeat // 2`` batches), as (runs x 11 s) / wall;
 
 at ``physics_rate`` 1500 Hz (the default) and 750 Hz (a common multiple of 150 and 250). Then
 whether the paper metrics at 750 Hz stay within their seed spread at 1500 Hz: per metric and
@@ -63,7 +63,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     p.add_argument('--seeds', type=int, default=10, help='seeds per batch (%(default)s)')
     p.add_argument('--jobs', type=int, default=2, help='batch processes (%(default)s)')
-    p.add_argument('--repeat', type=int, default=2, help='single runs; best counts (%(default)s)')
+    p.add_argument('--repeat', type=int, default=5,
+                   help='single runs (batches: half as many, at least 1); the best counts '
+                        '(%(default)s)')
     p.add_argument('--quick', action='store_true', help='tiny sizes (smoke test only)')
     args = p.parse_args(argv)
     base = Setup.from_params()
@@ -81,7 +83,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             secs = per_run(setup, name, args.repeat)
             rows.append([f'{rate:g}', f'one run, {name}', f'{secs:.2f}',
                          f'{base.duration / secs:.1f}x'])
-        wall, metrics[rate] = batch(setup, args.seeds, args.jobs)
+        wall = float('inf')
+        for _ in range(max(1, args.repeat // 2)):
+            secs, metrics[rate] = batch(setup, args.seeds, args.jobs)
+            wall = min(wall, secs)
         runs = args.seeds * len(ESTIMATOR_NAMES)
         rows.append([f'{rate:g}', f'batch: {runs} runs on {args.jobs} processes',
                      f'{wall:.2f}', f'{runs * base.duration / wall:.1f}x'])
@@ -102,11 +107,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             worst = max(worst, float(np.nanmax(ratio)))
             for j in range(a.shape[1]):
                 spread_rows.append([name, key, str(j + 1), f'{a[:, j].mean():.5g}',
-                                    f'{std[j]:.3g}', f'{b[:, j].mean():.5g}',
-                                    f'{ratio[j]:.2f}', 'yes' if ratio[j] <= 1.0 else 'NO'])
+                                    f'{std[j]:.3g}', f'{b[:, j].mean():.5g}', f'{diff[j]:.1e}',
+                                    f'{ratio[j]:.1e}', 'yes' if ratio[j] <= 1.0 else 'NO'])
     print(table(['estimator', 'metric', 'joint', f'mean {ref:g}', f'std {ref:g}',
-                 f'mean {low:g}', 'diff/std', 'within'], spread_rows))
-    print(f'worst diff/std: {worst:.2f}')
+                 f'mean {low:g}', 'abs diff', 'diff/std', 'within'], spread_rows))
+    print(f'worst diff/std: {worst:.1e}')
 
     arm = load_arm(base.urdf_path, base.joints, base.rotor_inertia)
     text, total = profile_top(lambda: simulate(base, 'observer', 0, arm), top=16)
