@@ -51,5 +51,9 @@ controller:
 
 run_experiment:
   ros__parameters:
+    # Hz: the offline plant at half the live sim arm's rate (still a common multiple of 150 and
+    # 250): every paper metric within 5e-11 of the 1500 Hz run (benchmarks/experiment_speed.py),
+    # and a run takes about two thirds of the time
+    physics_rate: 750.0
     duration: 11.0               # s, the paper's run length
     seeds: 10
