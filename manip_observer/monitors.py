@@ -14,6 +14,12 @@ import numpy as np
 from .model import ArmModel
 
 
+#: s: a longer gap between two samples restarts the stuck detector's window
+MAX_SAMPLE_GAP = 0.1
+#: samples a window needs before it can find a joint stuck
+MIN_WINDOW_SAMPLES = 10
+
+
 def slope(samples: Sequence[Tuple[float, np.ndarray]]) -> Optional[np.ndarray]:
     """
     Return the least-squares velocity (rad/s) of the samples; None with fewer than 2.
@@ -71,6 +77,7 @@ class StuckDetector:
         self._t0 = self._t = t
         self._q0 = q.copy()
         self._qs = q.copy()
+        self._samples = 0
         self._still = np.ones(q.size, dtype=bool)
         self._saturated = np.ones(q.size, dtype=bool)
 
@@ -93,14 +100,19 @@ class StuckDetector:
             self._open(t, q, v)
             return self.stuck
         dt = t - self._t
+        if dt > MAX_SAMPLE_GAP:
+            # a gap in the measurements is no evidence either way: start the window again
+            self._open(t, q, v)
+            return self.stuck
         self._t = t
+        self._samples += 1
         with np.errstate(all='ignore'):
             # the motion the model predicts from the estimate and the applied effort
             acc = self.model.forward_dynamics(q, v, tau)
             self._qs = self._qs + v * dt + 0.5 * acc * dt * dt
         self._still &= np.abs(q - self._q0) <= self.still_band
         self._saturated &= np.abs(tau) >= self.saturated_at
-        if t - self._t0 >= self.timeout:
+        if t - self._t0 >= self.timeout and self._samples >= MIN_WINDOW_SAMPLES:
             moved = np.abs(self._qs - self._q0)
             moved = np.where(np.isfinite(moved), moved, np.inf)
             driven = (moved > self.moved_band) | self._saturated

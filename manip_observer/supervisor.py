@@ -155,8 +155,10 @@ class Supervisor:
         self.v_fallback = est.v
         self.t_meas = t
         tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(self.q)
-        v_used = self.v_est if self._fresh(self.t_est, t) else est.v
-        self.stuck.update(stamp, self.q, v_used, tau)
+        if self.mode in ('tracking', 'degraded', 'holding', 'braking'):
+            # only while this controller commands the arm: its commands are what drives it
+            v_used = self.v_est if self._fresh(self.t_est, t) else est.v
+            self.stuck.update(stamp, self.q, v_used, tau)
         return True
 
     def on_estimate(self, t: float, v: np.ndarray) -> None:
