@@ -400,11 +400,15 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
         try:
             try:
                 node = node_factory()
+            except KeyboardInterrupt:
+                return EXIT_OK  # Ctrl-C while starting: a clean stop
             except (ModelError, ConfigError, ParamError, BadInput):
                 raise
             except ValueError as exc:
                 raise BadInput(str(exc)) from None
             except Exception as exc:  # noqa: B902 - e.g. RCLError on an unreadable params file
+                if not rclpy.ok():
+                    return EXIT_OK  # SIGTERM/SIGHUP while starting shut the context down
                 if type(exc).__name__ == 'RCLError':
                     raise BadInput(_first_line(exc)) from None
                 raise
