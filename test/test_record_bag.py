@@ -228,7 +228,9 @@ def test_duration_stops_by_itself(talker, tmp_path):
     assert 50 <= len(msgs[talker.js_topic]) <= 205
 
 
-def test_sigterm_leaves_a_complete_bag(talker, tmp_path):
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGHUP], ids=['SIGTERM', 'SIGHUP'])
+def test_a_stop_signal_leaves_a_complete_bag(talker, tmp_path, sig):
+    # SIGHUP (a closed terminal) closes the bag as SIGTERM does
     bag = tmp_path / 'bag'
     proc = start_recorder('-o', str(bag), talker.js_topic)
     try:
@@ -236,14 +238,15 @@ def test_sigterm_leaves_a_complete_bag(talker, tmp_path):
                  'record_bag to subscribe')
         start = talker.sent['js']
         wait_for(lambda: talker.sent['js'] - start >= 30, WAIT_TIMEOUT, 'messages')
-        rc, out, err = finish(proc, signal.SIGTERM)
+        rc, out, err = finish(proc, sig)
     finally:
         if proc.poll() is None:
             kill_group(proc)
     assert rc == 0, err
-    assert 'stopped by SIGTERM' in out
+    assert f'stopped by {signal.Signals(sig).name}' in out
     _, _, msgs, count = read_back(bag)
     assert count == len(msgs[talker.js_topic]) >= 25
+    assert written_counts(out)[talker.js_topic] == (count, count)
 
 
 def test_no_publisher_still_closes_the_bag(tmp_path):
@@ -344,25 +347,6 @@ def test_sigkill_loses_at_most_the_last_second(paused_talker, tmp_path, storage)
         assert reader.message_count == len(seq)
     meta = (bag / 'metadata.yaml').read_text()
     assert "recovered: 'true'" in meta
-
-
-def test_sighup_closes_the_bag(talker, tmp_path):
-    bag = tmp_path / 'bag'
-    proc = start_recorder('-o', str(bag), talker.js_topic)
-    try:
-        wait_for(lambda: talker.subscribers(talker.js_topic) > 0, WAIT_TIMEOUT,
-                 'record_bag to subscribe')
-        start = talker.sent['js']
-        wait_for(lambda: talker.sent['js'] - start >= 30, WAIT_TIMEOUT, 'messages')
-        rc, out, err = finish(proc, signal.SIGHUP)
-    finally:
-        if proc.poll() is None:
-            kill_group(proc)
-    assert rc == 0, err
-    assert 'stopped by SIGHUP' in out
-    _, _, msgs, count = read_back(bag)
-    assert count == len(msgs[talker.js_topic]) >= 25
-    assert written_counts(out)[talker.js_topic] == (count, count)
 
 
 @pytest.mark.parametrize('storage, option', [('sqlite3', ['--split-seconds', '1']),
