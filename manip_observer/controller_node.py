@@ -39,7 +39,7 @@ from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_P
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp,
                          OK, ParamError, ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS,
                          stamp_to_seconds, WARN)
-from .safety import check_noise_torque, check_pd_gains, check_within_limits
+from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .supervisor import DEFAULT_EFFORT_RATE, HOLD_MODES, ON_STALE, Supervisor
 from .supervisor import WatchdogSettings
 from .validation import JointStateValidator
@@ -152,8 +152,9 @@ class ControllerNode(Node):
         fallback = per_joint_or_default(declare(
             self, spec['fallback_gains'], FilteredDifferentiator(arm).default_gains().tolist()),
             n, PUMA_GAINS)
-        self.fallback_gains = FilteredDifferentiator(arm, fallback,
-                                                     period=self.sample_period).gains
+        # the fallback filter's gains, checked once; its noise is what K_d sees on a stale estimate
+        self._fallback = FilteredDifferentiator(arm, fallback, period=self.sample_period)
+        self.fallback_gains = self._fallback.gains
         if self.goal is not None:
             check_within_limits('goal_position', arm, self.goal)
         self._check_gains(self.controller)
@@ -198,9 +199,8 @@ class ControllerNode(Node):
 
     def _check_gains(self, controller: ComputedTorqueController) -> None:
         check_pd_gains(self.arm, controller.kp, controller.kd, self.control_rate)
-        noise = FilteredDifferentiator(self.arm, self.fallback_gains, period=self.sample_period)
-        check_noise_torque('kd with the fallback filter', self.arm, controller.kd,
-                           noise.noise_gain(self.sample_period) * self.sigma)
+        check_estimate_noise(self.arm, self._fallback, controller.kd, self.sigma,
+                             self.sample_period)
 
     def _check_parameters(self, params) -> SetParametersResult:
         try:
