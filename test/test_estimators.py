@@ -1,6 +1,7 @@
 """The observer against eq. (5) by hand, the theorem discretised, the baseline's ramp lag."""
 
 import closed_forms as cf
+from estimator_runs import wrong_start_errors
 from manip_observer.config import load_arm
 from manip_observer.estimators import (FilteredDifferentiator, make_estimator,
                                        ReducedOrderObserver)
@@ -109,17 +110,7 @@ def test_moving_arm_error_floor_is_of_order_delta(arm):
 
 
 def test_wrong_start_on_moving_arm_decays_to_the_floor(arm):
-    plant = Plant(arm, np.zeros(2), np.array([0.8, -0.6]), 1500.0)
-    pipe = EstimationPipeline(arm, 'observer', [20.0, 30.0])
-    errs = []
-    for k in range(int(1.5 * 1500) + 1):
-        t = k / 1500.0
-        if k % 10 == 0:
-            errs.append(np.abs(pipe.add_joint_state(t, arm.joint_names, plant.q).v - plant.v))
-        tau = arm.gravity(plant.q) + np.array([10.0 * np.sin(2 * t), 3.0 * np.sin(4 * t)])
-        pipe.add_effort(t, tau)
-        plant.step(tau)
-    errs = np.array(errs)
+    errs = wrong_start_errors(arm, 'observer', [20.0, 30.0], 1.5)
     assert np.all(errs[0] > 0.5)                 # starts at x = 0: the error is the speed
     assert np.all(errs[-30:].max(axis=0) < 0.01 * errs[0])
 

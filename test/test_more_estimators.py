@@ -1,13 +1,12 @@
 """The kalman, levant and full_order estimators: each one's defining property, and the registry."""
 
+from estimator_runs import wrong_start_errors
 from manip_observer.config import load_arm
 from manip_observer.estimators import ESTIMATORS, make_estimator
 from manip_observer.estimators.base import measured_noise_gain
 from manip_observer.estimators.kalman import (H_ROW, process_noise, steady_state_gain,
                                               transition)
 from manip_observer.model import ModelError
-from manip_observer.pipeline import EstimationPipeline
-from manip_observer.plant import Plant
 import numpy as np
 import pytest
 
@@ -115,17 +114,7 @@ def test_levant_converges_at_every_rate(arm):
 
 
 def test_full_order_with_an_exact_model_converges_from_a_wrong_start(arm):
-    plant = Plant(arm, np.zeros(2), np.array([0.8, -0.6]), 1500.0)
-    pipe = EstimationPipeline(arm, 'full_order', [20.0])
-    errs = []
-    for k in range(int(3.0 * 1500) + 1):
-        t = k / 1500.0
-        if k % 10 == 0:
-            errs.append(np.abs(pipe.add_joint_state(t, arm.joint_names, plant.q).v - plant.v))
-        tau = arm.gravity(plant.q) + np.array([10.0 * np.sin(2 * t), 3.0 * np.sin(4 * t)])
-        pipe.add_effort(t, tau)
-        plant.step(tau)
-    errs = np.array(errs)
+    errs = wrong_start_errors(arm, 'full_order', [20.0], 3.0)
     assert np.all(errs[0] > 0.5)                 # starts with v = 0: the error is the speed
     assert np.all(errs[-30:].max(axis=0) < 0.01 * errs[0])
 
