@@ -252,8 +252,8 @@ class EstimationPipeline:
             restart = restart or why
         else:
             self._history.append((stamp, q))
-        applied = tau if tau is not None else self.model.gravity(q)
-        self.stuck.update(stamp, q, v, applied)
+        if self.stuck.timeout > 0.0:  # off in the controller's pipeline: no g(q) per sample
+            self.stuck.update(stamp, q, v, tau if tau is not None else self.model.gravity(q))
         return Estimate(stamp, q, v, restart, 'stale_effort' if stale else '')
 
     def _restart_all(self, velocity: Optional[np.ndarray]) -> None:

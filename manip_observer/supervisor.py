@@ -154,10 +154,10 @@ class Supervisor:
         self.q = est.q
         self.v_fallback = est.v
         self.t_meas = t
-        tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(self.q)
         if self.mode in ('tracking', 'degraded', 'holding', 'braking'):
             # only while this controller commands the arm: its commands are what drives it
             v_used = self.v_est if self._fresh(self.t_est, t) else est.v
+            tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(self.q)
             self.stuck.update(stamp, self.q, v_used, tau)
         return True
 
