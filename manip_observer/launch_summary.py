@@ -54,18 +54,30 @@ def _joint_series(stamps: List[int], names: List[List[str]], values: List[Sequen
             np.asarray(v_out, dtype=np.float64).reshape(-1, len(joints)))
 
 
+def _rate(times_ns: List[int]) -> float:
+    """Mean rate of a sorted series of nanosecond times: (n − 1) over their span; NaN if none."""
+    span = (times_ns[-1] - times_ns[0]) * 1e-9 if len(times_ns) > 1 else 0.0
+    return (len(times_ns) - 1) / span if span > 0 else math.nan
+
+
 def summarize(bag: Path) -> Dict:
     """
     Compute the summary of a run from its bag.
 
     :param bag: the bag recorded by ``scripts/launch.sh`` (sqlite3 or mcap)
-    :returns: ``{'bag', 'duration_s', 'topics': {topic: {'type', 'count', 'rate_hz'}},
+    :returns: ``{'bag', 'duration_s', 'topics': {topic: {'type', 'count', 'rate_hz',
+        'receipt_rate_hz'}},
         'joints', 'tracking': {'pos_err_rms_deg', 'pos_err_max_deg', 'samples'},
         'estimation': {'est_err_rms', 'est_err_max', 'matched'}}``; errors are per joint
-        (degrees for positions, rad/s for velocities), NaN where the bag lacks the topics
+        (degrees for positions, rad/s for velocities), NaN where the bag lacks the topics.
+        ``rate_hz`` is the publisher's rate, from the header stamps where the messages have them
+        (JointState), else from the recorder's receipt times, which is ``receipt_rate_hz``: a
+        recorder that stalls gets the queued messages in a burst, so its receipt rate over a
+        short run can read 10 % above what was published
     :raises BagError: when the bag cannot be read
     """
     log_times: Dict[str, List[int]] = {}
+    header_times: Dict[str, List[int]] = {}
     types: Dict[str, str] = {}
     wanted = (TRUE_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC)
     series: Dict[str, Dict[str, list]] = {t: {'stamp': [], 'name': [], 'position': [],
@@ -79,8 +91,10 @@ def summarize(bag: Path) -> Dict:
             log_times[message.topic].append(message.timestamp)
             if message.topic == DIAGNOSTICS_TOPIC:
                 _diagnostics(reader.deserialize(message.rawdata, message.msgtype), nodes)
-            if message.topic in wanted and message.msgtype == 'sensor_msgs/msg/JointState':
+            if message.msgtype == 'sensor_msgs/msg/JointState':
                 msg = reader.deserialize(message.rawdata, message.msgtype)
+                header_times.setdefault(message.topic, []).append(stamp_to_ns(msg.header.stamp))
+            if message.topic in wanted and message.msgtype == 'sensor_msgs/msg/JointState':
                 entry = series[message.topic]
                 entry['stamp'].append(stamp_to_ns(msg.header.stamp))
                 entry['name'].append(list(msg.name))
@@ -90,9 +104,11 @@ def summarize(bag: Path) -> Dict:
     topics = {}
     all_times = [t for times in log_times.values() for t in times]
     for topic, times in sorted(log_times.items()):
-        span = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
-        rate = (len(times) - 1) / span if span > 0 else math.nan
-        topics[topic] = {'type': types[topic], 'count': len(times), 'rate_hz': rate}
+        receipt = _rate(times)
+        stamped = _rate(sorted(header_times.get(topic, [])))
+        rate = stamped if math.isfinite(stamped) else receipt
+        topics[topic] = {'type': types[topic], 'count': len(times), 'rate_hz': rate,
+                         'receipt_rate_hz': receipt}
     duration = (max(all_times) - min(all_times)) * 1e-9 if all_times else 0.0
 
     true = series[TRUE_TOPIC]

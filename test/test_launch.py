@@ -87,7 +87,10 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert 135.0 <= topics['/joint_states']['rate_hz'] <= 165.0
     assert 135.0 <= topics['/joint_states_true']['rate_hz'] <= 165.0
     assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
-    assert 235.0 <= topics['/effort_controller/commands']['rate_hz'] <= 265.0
+    # the commands carry no stamp: their rate is the controller's own count over time, from
+    # its diagnostics (the recorder's receipt times run fast after a stall, see summarize)
+    assert 235.0 <= summary['nodes']['/controller']['mean_rate_hz'] <= 265.0
+    assert topics['/effort_controller/commands']['count'] >= 4 * 250
     assert 235.0 <= topics['/desired_joint_states']['rate_hz'] <= 265.0
     # 6 s minus start-up: at least 4 s of measurements
     assert topics['/joint_states']['count'] >= 4 * 150
@@ -262,3 +265,20 @@ def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
             os.kill(pid, signal.SIGKILL)
     assert proc.returncode == 0, err[-3000:]
     assert f'Summary of {bag}' in out
+
+
+def test_summary_rate_is_the_publishers_not_the_recorders(tmp_path):
+    """A recorder that stalled 0.5 s gets the queued samples in one burst: 150 Hz is published."""
+    from manip_observer.bagio import BagWriter, joint_state
+    period = 1_000_000_000 // 150
+    stamps = [k * period for k in range(601)]  # 4 s at 150 Hz
+    stall = 75  # the first 0.5 s arrive together at the end of the stall
+    logs = [stamps[stall] + k for k in range(stall)] + stamps[stall:]
+    with BagWriter(tmp_path / 'bag') as bag:
+        bag.add_topic('/joint_states', 'sensor_msgs/msg/JointState')
+        for log, stamp in zip(logs, stamps):
+            bag.write_message('/joint_states', log, joint_state(stamp, ['a'], [0.0]))
+    info = summarize(tmp_path / 'bag')['topics']['/joint_states']
+    assert info['count'] == 601
+    assert info['rate_hz'] == pytest.approx(150.0, rel=1e-3)
+    assert info['receipt_rate_hz'] == pytest.approx(600 / 3.5, rel=1e-3)  # 171 Hz
