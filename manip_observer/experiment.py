@@ -259,7 +259,8 @@ def check_setup(setup: 'Setup', arm: ArmModel, estimator, ctrl: ComputedTorqueCo
 
 
 def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = None,
-             plant_arm: Optional[ArmModel] = None) -> Run:
+             plant_arm: Optional[ArmModel] = None, plant_hydro: Optional[HydroParams] = None,
+             plant_torque=None) -> Run:
     """
     Run the closed loop once.
 
@@ -269,6 +270,9 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     :param arm: the model the estimator and controller use (default from ``setup``)
     :param plant_arm: the model the plant integrates (default ``arm``: an exact model), in
         the water of ``setup``'s hydrodynamic keys when any is set
+    :param plant_hydro: the plant's water instead of ``setup``'s (a mismatch case's)
+    :param plant_torque: ``f(q, v) -> N m`` the plant adds to the effort (e.g. unmodelled
+        Coulomb friction, :mod:`manip_observer.mismatch`); None: none
     """
     if arm is None:
         arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
@@ -283,7 +287,9 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
 
     q0 = per_joint(setup.initial_position, names, 'initial_position')
     v0 = per_joint(setup.initial_velocity, names, 'initial_velocity')
-    plant = Plant(plant_arm, q0, v0, setup.physics_rate, hydro=setup.hydro())
+    plant = Plant(plant_arm, q0, v0, setup.physics_rate,
+                  hydro=setup.hydro() if plant_hydro is None else plant_hydro,
+                  extra_torque=plant_torque)
     sensor = setup.sensor(n, seed, plant_arm.lower_limit, plant_arm.upper_limit)
     gains = setup.gains_for(estimator)
     if gains_key(estimator) == 'gains':
@@ -596,6 +602,10 @@ def write_study(result: dict, out: Path, with_figures: bool = True) -> List[Path
         paths[1].write_text(study.sweep_markdown(result))
         if with_figures:
             paths += study.sweep_figures(result, out)
+    elif result['study'] == 'mismatch':
+        paths[1].write_text(study.mismatch_markdown(result))
+        if with_figures:
+            paths += study.mismatch_figures(result, out)
     else:
         paths[1].write_text(study.noise_markdown(result))
         if with_figures:
@@ -612,7 +622,7 @@ def _best_gains(path: Path) -> Dict[str, Optional[float]]:
 
 
 def _main(argv: Optional[Sequence[str]]) -> int:
-    from . import study
+    from . import arms, mismatch, study
     parser = cli.Parser(
         prog='run_experiment',
         description='Offline closed loop of the paper (section V), every estimator on the same '
@@ -620,9 +630,12 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                     "DIR/summary.md and PNG figures. --study sweep: each estimator's gain swept "
                     'over a decade or more, Pareto figures. --study noise: each estimator at its '
                     'best gain under Student-t, spike, 12-bit and coloured noise. --study all: '
-                    "sweep into DIR/sweep, then noise at the sweep's best into DIR/noise.")
+                    "sweep into DIR/sweep, then noise at the sweep's best into DIR/noise. --study "
+                    'mismatch: each estimator at its best gain on plants that differ from the '
+                    'model (link masses, payload, friction, Coulomb friction, rotor inertia, '
+                    'water). --urdf: the comparison on another arm, gains by a stated rule.')
     parser.add_argument('--out', required=True, metavar='DIR', help='output folder')
-    parser.add_argument('--study', choices=('paper', 'sweep', 'noise', 'all'), default='paper',
+    parser.add_argument('--study', choices=('paper', 'sweep', 'noise', 'all', 'mismatch'), default='paper',
                         help='what to run (default: paper)')
     parser.add_argument('--seed', type=int, default=0, help='first noise seed (default 0)')
     parser.add_argument('--seeds', type=int, default=None,
@@ -644,6 +657,20 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--plant-mass-scale', type=float, default=None, metavar='F',
                         help="the simulated arm's last link is F times heavier than the model "
                              'the estimators and the controller use (a model error; default 1)')
+    parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
+                        help='mismatch: the plants to run (default all: '
+                             f'{" ".join(mismatch.CASES)})')
+    parser.add_argument('--urdf', metavar='PATH', default=None,
+                        help='paper study on this arm instead of the PUMA: K_p, K_d, estimator '
+                             'gains, start, goal and move by the rule of manip_observer.arms')
+    parser.add_argument('--joints', nargs='+', metavar='J', default=None,
+                        help='with --urdf: the estimated joints (default every movable joint; '
+                             'the others are locked at neutral)')
+    parser.add_argument('--bandwidth', type=float, default=None, metavar='W',
+                        help='with --urdf: the loop bandwidth omega of the rule, rad/s '
+                             f'(default {arms.PUMA_LOOP_BANDWIDTH:.3g}, the PUMA loop\'s)')
+    parser.add_argument('--duration', type=float, default=None, metavar='S',
+                        help="length of each run, s (default: the YAML's, 11)")
     parser.add_argument('--jobs', type=int, default=study.default_jobs(),
                         help='parallel processes (default: %(default)s)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
@@ -660,11 +687,44 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     if args.jobs < 1 or args.points < 2:
         raise cli.BadInput(f'--jobs must be >= 1 and --points >= 2, got {args.jobs}, '
                            f'{args.points}')
+    if args.duration is not None:
+        if not args.duration > 0.0:
+            raise cli.BadInput(f'--duration: must be > 0 s, got {args.duration}')
+        setup.duration = float(args.duration)
+    if (args.joints or args.bandwidth is not None) and not args.urdf:
+        raise cli.BadInput('--joints and --bandwidth: only with --urdf')
+    if args.urdf is not None and args.study != 'paper':
+        raise cli.BadInput(f'--urdf: only with --study paper, got --study {args.study}')
+    if args.bandwidth is not None and not args.bandwidth > 0.0:
+        raise cli.BadInput(f'--bandwidth: must be > 0 rad/s, got {args.bandwidth}')
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise cli.BadInput(f'--out {out}: exists and is not a folder')
     t0 = time.monotonic()
-    if args.study == 'paper':
+    if args.urdf is not None:
+        if not args.urdf:
+            raise cli.BadInput('--urdf: empty path')
+        setup.urdf_path = args.urdf
+        setup.joints = list(args.joints) if args.joints else None
+        setup.rotor_inertia = None
+        names = study.check_estimators(args.estimators or list(study.SWEEPS))
+        load_arm(setup.urdf_path, setup.joints)   # a bad URDF or joint list: one line, exit 2
+        result = arms.compare(setup, names, args.seed, args.seeds or study.STUDY_SEEDS,
+                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH, args.jobs, args.quiet)
+        paths = write_results(result, out, with_figures=not args.no_figures)
+        text = arms.rule_markdown(result) + '\n' + summary_markdown(result)
+        paths[1].write_text(text)
+    elif args.study == 'mismatch':
+        names = study.check_estimators(args.estimators or list(study.SWEEPS))
+        best = study.documented_best()
+        if args.best_from:
+            best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
+                         if g is not None})
+        res = study.mismatch_study(setup, names, best, args.cases, args.seed,
+                                   args.seeds or study.STUDY_SEEDS, args.jobs, args.quiet)
+        paths = write_study(res, out, not args.no_figures)
+        text = study.mismatch_markdown(res)
+    elif args.study == 'paper':
         names = study.check_estimators(args.estimators or ESTIMATOR_NAMES)
         result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,
                                 estimators=names, jobs=args.jobs)

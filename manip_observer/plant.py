@@ -1,6 +1,6 @@
 """The simulated arm: eq. (1) integrated by RK4 under a zero-order-hold effort, in air or water."""
 
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import pinocchio as pin
@@ -24,7 +24,8 @@ class Plant:
     """
 
     def __init__(self, model: ArmModel, q0: np.ndarray, v0: Optional[np.ndarray] = None,
-                 physics_rate: float = 1500.0, hydro: Optional[HydroParams] = None):
+                 physics_rate: float = 1500.0, hydro: Optional[HydroParams] = None,
+                 extra_torque: Optional[Callable[[np.ndarray, np.ndarray], np.ndarray]] = None):
         """
         Create the plant.
 
@@ -33,14 +34,20 @@ class Plant:
         :param v0: initial velocities (rad/s), default 0
         :param physics_rate: integration rate (Hz)
         :param hydro: the water around the arm; None, or no term acting: in air
+        :param extra_torque: ``f(q, v) -> N m`` (joint order) added to the effort at every RK4
+            stage, a torque of the plant that the model lacks (e.g. Coulomb friction,
+            :class:`~manip_observer.mismatch.CoulombFriction`); None: none. Not in water.
         :raises ModelError: on unusable hydrodynamic parameters
         """
         if not physics_rate > 0.0:
             raise ValueError(f'physics_rate: must be > 0 Hz, got {physics_rate}')
+        if extra_torque is not None and hydro is not None and hydro.enabled():
+            raise ValueError('extra_torque: not supported in water (hydro) yet')
         self.water = hydrodynamics(model, hydro)
         if self.water is not None:
             model = self.water.arm
         self.model = model.fork()
+        self.extra_torque = extra_torque
         self.dt = 1.0 / physics_rate  # s
         self.q = np.array(q0, dtype=float)
         self.v = np.zeros(model.nv) if v0 is None else np.array(v0, dtype=float)
@@ -48,6 +55,8 @@ class Plant:
         self.steps = 0
 
     def _f(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray):
+        if self.extra_torque is not None:
+            tau = tau + self.extra_torque(q, v)
         return v, self.model.forward_dynamics(q, v, tau)
 
     def step(self, tau: np.ndarray) -> None:
@@ -57,7 +66,7 @@ class Plant:
         if self.water is not None:
             self._step_in_water(tau)
             return
-        if self.model._identity:
+        if self.model._identity and self.extra_torque is None:
             # the same arithmetic as forward_dynamics without its order conversions (the
             # offline experiment spends most of its time here)
             model, data, F = self.model.model, self.model.data, self.model.F
@@ -107,6 +116,8 @@ class Plant:
     def acceleration(self, tau: np.ndarray) -> np.ndarray:
         """Return q'' (rad/s^2) at the current state under ``tau`` (the water's forces too)."""
         if self.water is None:
+            if self.extra_torque is not None:
+                tau = tau + self.extra_torque(self.q, self.v)
             return self.model.forward_dynamics(self.q, self.v, tau)
         arm = self.model
         qp, vp = arm._to_pin(self.q), arm._to_pin(self.v)

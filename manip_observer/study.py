@@ -43,6 +43,7 @@ SATURATION_MARK = 0.01
 STUDY_SEEDS = 5
 
 _ARMS: Dict[tuple, object] = {}
+_PLANTS: Dict[tuple, object] = {}
 
 
 def _arm(setup):
@@ -52,16 +53,31 @@ def _arm(setup):
     return _ARMS[key]
 
 
+def _plant(setup, case: str):
+    """Return the plant of a :data:`manip_observer.mismatch.CASES` case (cached per process)."""
+    from .mismatch import plant_for
+    key = (setup.urdf_path, tuple(setup.joints or ()), tuple(setup.rotor_inertia or ()), case)
+    if key not in _PLANTS:
+        _PLANTS[key] = plant_for(case, _arm(setup))
+    return _PLANTS[key]
+
+
 def run_one(task: tuple) -> Tuple[tuple, dict, object]:
     """
-    Run one closed loop: ``task`` = (key, Setup, estimator, seed, keep_run).
+    Run one closed loop: ``task`` = (key, Setup, estimator, seed, keep_run[, mismatch case]).
 
     :returns: (key, the run's metrics with ``seed`` and ``run_seconds``, the Run or None)
     """
     from .experiment import simulate
-    key, setup, estimator, seed, keep = task
+    key, setup, estimator, seed, keep = task[:5]
+    case = task[5] if len(task) > 5 else None
     t0 = time.perf_counter()
-    run = simulate(setup, estimator, seed, _arm(setup))
+    if case is None:
+        run = simulate(setup, estimator, seed, _arm(setup))
+    else:
+        plant = _plant(setup, case)
+        run = simulate(setup, estimator, seed, _arm(setup), plant.arm, plant.hydro,
+                       plant.extra_torque)
     m = run.metrics()
     m['seed'] = seed
     m['run_seconds'] = time.perf_counter() - t0
@@ -431,3 +447,190 @@ def noise_markdown(result: dict) -> str:
         lines += ['', f'{t["runs"]} runs, {t["mean"]:.2f} s each on average, {t["max"]:.2f} s '
                   f'at most, {t["over_one_second"]} over one second.']
     return '\n'.join(lines) + '\n'
+
+
+# -- model mismatch ----------------------------------------------------------------------------
+#: each estimator's best gain of the package's sweep (docs/results/sweep.md, from
+#: ``run_experiment --study all --allow-unsafe-gains --seed 0``: the least tracking error among
+#: the stable, non-saturating points), as an index into its grid of :data:`SWEEPS`
+SWEEP_BEST_INDEX = {'observer': 2, 'filtered_diff': 6, 'kalman': 5, 'levant': 4,
+                    'full_order': 1}
+#: the estimator every other one is compared with (the paper's baseline)
+BASELINE = 'filtered_diff'
+
+
+def documented_best() -> Dict[str, float]:
+    """Return the sweep's best gain per estimator (:data:`SWEEP_BEST_INDEX`), one for all joints."""
+    return {name: float(SWEEPS[name][0][k]) for name, k in SWEEP_BEST_INDEX.items()}
+
+
+def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float]],
+                   cases: Optional[Sequence[str]] = None, seed: int = 0,
+                   seeds: int = STUDY_SEEDS, jobs: int = 2, quiet: bool = False) -> dict:
+    """
+    Run each estimator at its ``best`` gain on every plant of :data:`~.mismatch.CASES`.
+
+    The estimators and the controller keep ``setup``'s nominal model; only the plant changes.
+    Per estimator and case, ``beats_baseline`` tells whether its tracking error (mean over
+    joints and seeds) is below :data:`BASELINE`'s on the same plant and noise.
+
+    :param setup: the experiment (dry: its hydrodynamic keys unset)
+    :param estimators: the estimators
+    :param best: gain per estimator (one for all joints); None or missing: the setup's own
+    :param cases: case names (default all, in :data:`~.mismatch.CASES` order)
+    :param seed: the first seed
+    :param seeds: seeds per case
+    :param jobs: processes
+    :param quiet: no progress output
+    :raises ConfigError: on an unknown case or a setup already in water
+    """
+    from .mismatch import CASES
+    cases = list(cases or CASES)
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        raise ConfigError(f'--cases: unknown {", ".join(unknown)} (known: {", ".join(CASES)})')
+    if setup.hydro().enabled():
+        raise ConfigError('parameters: the mismatch study needs a dry plant (its water case '
+                          'adds the water); drop the hydrodynamic keys')
+    tasks = []
+    for name in estimators:
+        base = setup if best.get(name) is None else _set_gain(setup, name, best[name])
+        for case in cases:
+            for k in range(seed, seed + seeds):
+                tasks.append(((name, case), base, name, k, False, case))
+    results = run_many(tasks, jobs, quiet, 'mismatch')
+    per: Dict[tuple, List[dict]] = {}
+    for key, m, _ in results:
+        per.setdefault(key, []).append(m)
+    out: Dict[str, object] = {'study': 'mismatch', 'seeds': list(range(seed, seed + seeds)),
+                              'joints': _arm(setup).joint_names, 'baseline': BASELINE,
+                              'cases': {c: CASES[c].description for c in cases},
+                              'estimators': {}}
+    for name in estimators:
+        data = {c: _mean_over_seeds(per[(name, c)]) for c in cases}
+        out['estimators'][name] = {'gains': per[(name, cases[0])][0]['gains'], 'cases': data}
+    if BASELINE in estimators:
+        for name in estimators:
+            for c in cases:
+                m = out['estimators'][name]['cases'][c]
+                b = out['estimators'][BASELINE]['cases'][c]
+                ratio = float(np.mean(m['pos_err_rms_deg']) / np.mean(b['pos_err_rms_deg']))
+                m['tracking_ratio_to_baseline'] = ratio
+                m['beats_baseline'] = bool(ratio < 1.0 and m['diverged_runs'] == 0)
+        out['survives'] = {name: mass_margin(out['estimators'][name]['cases'])
+                           for name in estimators if name != BASELINE}
+    out['run_seconds'] = _timing(results)
+    out['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
+    return out
+
+
+def mass_margin(cases: Dict[str, dict]) -> dict:
+    """
+    Return the largest link-mass errors, lighter and heavier, up to which an estimator still wins.
+
+    :param cases: one estimator's cases of :func:`mismatch_study` (with ``beats_baseline``)
+    :returns: ``{'lighter': f, 'heavier': f}``, the fractional error (0.2: 20 %) of the
+        ``mass_x`` cases beaten in a row from the nominal outward (0: not even the first; None
+        when the nominal case itself is lost or absent)
+    """
+    if not cases.get('nominal', {}).get('beats_baseline'):
+        return {'lighter': None, 'heavier': None}
+    scales = sorted(float(c[len('mass_x'):]) for c in cases if c.startswith('mass_x'))
+    out = {}
+    for side, ordered in (('lighter', sorted((s for s in scales if s < 1.0), reverse=True)),
+                          ('heavier', [s for s in scales if s > 1.0])):
+        margin = 0.0
+        for s in ordered:
+            if not cases[f'mass_x{s:g}']['beats_baseline']:
+                break
+            margin = abs(s - 1.0)
+        out[side] = round(margin, 6)
+    return out
+
+
+def mismatch_markdown(result: dict) -> str:
+    """Return the mismatch study as Markdown: tracking and estimation error per case."""
+    joints = result['joints']
+    names = list(result['estimators'])
+    base = result.get('baseline') if result.get('baseline') in names else None
+    gains = ', '.join(f'{n} {", ".join(f"{g:.3g}" for g in sorted(set(d["gains"])))}'
+                      for n, d in result['estimators'].items())
+    lines = [f'Each estimator at its gain ({gains}); mean over seeds {result["seeds"][0]}..'
+             f'{result["seeds"][-1]}; each cell {" / ".join(joints)}.', '']
+    fmt = ' / '.join(['{:.3g}'] * len(joints)).format
+    for metric, title in (('pos_err_rms_deg', 'RMS position tracking error (deg)'),
+                          ('est_err_rms', 'RMS velocity estimation error (rad/s)')):
+        lines += [f'### {title}', '']
+        if base:
+            lines += [f'In brackets: the mean over joints relative to {base} on the same plant; '
+                      '**bold**: below it. A dagger: runs that diverged.', '']
+        lines += ['| case | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
+        for case in result['cases']:
+            cells = []
+            for n in names:
+                m = result['estimators'][n]['cases'][case]
+                cell = fmt(*m[metric])
+                if base:
+                    ratio = np.mean(m[metric]) / np.mean(
+                        result['estimators'][base]['cases'][case][metric])
+                    cell += f' ({ratio:.2f})'
+                    if n != base and ratio < 1.0:
+                        cell = f'**{cell}**'
+                if m['diverged_runs']:
+                    cell += f' †{m["diverged_runs"]}'
+                cells.append(cell)
+            lines.append(f'| {case} | ' + ' | '.join(cells) + ' |')
+        lines.append('')
+    lines += ['| case | what the plant has that the model lacks |', '|---|---|']
+    lines += [f'| {c} | {d} |' for c, d in result['cases'].items()]
+    if result.get('survives'):
+        def pct(x):
+            return '—' if x is None else f'{100 * x:.0f} %'
+        lines += ['', f'### Tracking better than {base}: in which cases', '',
+                  '| estimator | link mass error it survives (lighter / heavier) | cases won | '
+                  'cases lost |', '|---|---|---|---|']
+        for n, margin in result['survives'].items():
+            cases = result['estimators'][n]['cases']
+            won = [c for c, m in cases.items() if m['beats_baseline']]
+            lost = [c for c, m in cases.items() if not m['beats_baseline']]
+            lines.append(f'| {n} | {pct(margin["lighter"])} / {pct(margin["heavier"])} | '
+                         f'{", ".join(won) or "none"} | {", ".join(lost) or "none"} |')
+    t = result.get('run_seconds', {})
+    if t:
+        lines += ['', f'{t["runs"]} runs, {t["mean"]:.2f} s each on average, {t["max"]:.2f} s '
+                  f'at most, {t["over_one_second"]} over one second.']
+    return '\n'.join(lines) + '\n'
+
+
+def mismatch_figures(result: dict, out: Path) -> List[Path]:
+    """Draw the mismatch study: tracking and estimation error per estimator and case."""
+    plt = _plt()
+    names = list(result['estimators'])
+    cases = list(result['cases'])
+    fig, axes = plt.subplots(2, 1, figsize=(13, 8), sharex=True)
+    width = 0.8 / len(names)
+    x = np.arange(len(cases))
+    for ax, metric, ylabel in ((axes[0], 'pos_err_rms_deg', 'RMS tracking error (deg)'),
+                               (axes[1], 'est_err_rms', 'RMS estimation error (rad/s)')):
+        for k, name in enumerate(names):
+            data = result['estimators'][name]['cases']
+            vals = [np.mean(data[c][metric]) if _finite(data[c], metric) else np.nan
+                    for c in cases]
+            bars = ax.bar(x + (k - (len(names) - 1) / 2) * width, vals, width, label=name,
+                          color=f'C{k}')
+            for bar, c in zip(bars, cases):
+                if data[c]['diverged_runs']:
+                    bar.set_hatch('xx')
+        ax.set_yscale('log')
+        ax.set_ylabel(ylabel + ',\nmean of joints and seeds')
+        ax.grid(True, axis='y', which='both', lw=0.3)
+    axes[1].set_xticks(x)
+    axes[1].set_xticklabels(cases, rotation=30, ha='right', fontsize=8)
+    axes[0].legend(fontsize=8, ncol=len(names))
+    fig.suptitle('Model mismatch: the plant differs from the model of the estimators and the '
+                 f'controller ({len(result["seeds"])} seeds; hatched: a run diverged)')
+    fig.tight_layout()
+    p = out / 'mismatch_study.png'
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return [p]

@@ -1,0 +1,201 @@
+"""
+The estimator comparison on any serial arm: gains, start, goal and move from one stated rule.
+
+On an arm other than the shipped PUMA (``run_experiment --urdf PATH [--joints J...]``) the
+paper's per-joint values do not apply. Everything is set from the URDF and one loop bandwidth
+omega (rad/s) with damping ratio zeta:
+
+- H_jj = the largest diagonal of H(q) over the joint range (:meth:`ArmModel.configurations`);
+  K_p,j = H_jj omega^2 (N m/rad) and K_d,j = 2 zeta H_jj omega (N m s/rad): each joint, taken
+  alone with its heaviest inertia, is a critically damped second-order loop at omega (lighter
+  configurations are faster and more damped).
+- omega defaults to :data:`PUMA_LOOP_BANDWIDTH`, the paper's PUMA loop by the same measure,
+  and each estimator's gain is its best one on the PUMA (the package's sweep,
+  :func:`manip_observer.study.documented_best`) times (omega / PUMA_LOOP_BANDWIDTH)^p, p the
+  exponent by which the gain sets its bandwidth (1 for K, a and w; 6 for the Kalman filter's
+  S; 3 for Levant's L): every estimator keeps the ratio of its bandwidth to the loop's that was
+  best on the PUMA.
+- The start is the middle of each joint's range (0 where the range passes +-pi), the goal
+  :data:`MOVE` rad further (clipped :data:`LIMIT_MARGIN` inside the limits), the move the
+  shortest quintic within half the URDF velocity limit and a quarter of the effort limit over
+  H_jj (:func:`manip_observer.trajectory.time_scaled`), at least :data:`MIN_MOVE` s.
+
+The package's own checks (:func:`manip_observer.experiment.check_setup`) then accept or refuse
+the result, as the nodes would.
+"""
+
+from dataclasses import replace
+import math
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .model import ArmModel
+
+#: rad/s, the paper's PUMA loop by the rule's measure: the geometric mean over its two joints
+#: of sqrt(K_p,j / H_jj) with K_p = (100, 500) N m/rad and H_jj = (7.538, 1.166) kg m^2
+PUMA_LOOP_BANDWIDTH = math.sqrt(math.sqrt(100.0 / 7.538) * math.sqrt(500.0 / 1.166))
+#: the closed loop's damping ratio (the PUMA's K_d is the critically damped value at q = 0)
+ZETA = 1.0
+#: bandwidth ~ gain^(1/p): the exponent p per estimator
+GAIN_EXPONENT = {'observer': 1.0, 'filtered_diff': 1.0, 'full_order': 1.0, 'kalman': 6.0,
+                 'levant': 3.0}
+#: rad, the move of each joint
+MOVE = 0.5
+#: rad, how far inside the URDF limits the start and goal stay
+LIMIT_MARGIN = 0.1
+#: s, the shortest move
+MIN_MOVE = 1.0
+#: the shares of the velocity limit and of the effort limit (over H_jj) the move may use
+VELOCITY_SHARE = 0.5
+EFFORT_SHARE = 0.25
+
+
+def heaviest_inertia(arm: ArmModel) -> np.ndarray:
+    """Return each joint's largest H_jj over the joint range (kg m^2)."""
+    return np.max([np.diag(arm.inertia(q)) for q in arm.configurations()], axis=0)
+
+
+def pd_gains(arm: ArmModel, omega: float, zeta: float = ZETA) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Return K_p = H_jj omega^2 (N m/rad) and K_d = 2 zeta H_jj omega (N m s/rad) per joint.
+
+    :param arm: the model
+    :param omega: rad/s, > 0
+    :param zeta: damping ratio, > 0
+    """
+    h = heaviest_inertia(arm)
+    return h * omega ** 2, 2.0 * zeta * h * omega
+
+
+def estimator_gains(omega: float, estimators: Sequence[str],
+                    best: Optional[Dict[str, float]] = None) -> Dict[str, float]:
+    """
+    Return each estimator's gain at loop bandwidth ``omega`` (one value for all joints).
+
+    :param omega: rad/s
+    :param estimators: the estimators
+    :param best: the gains at :data:`PUMA_LOOP_BANDWIDTH` (default the sweep's best)
+    """
+    from .study import documented_best
+    best = best or documented_best()
+    ratio = omega / PUMA_LOOP_BANDWIDTH
+    return {n: float(best[n] * ratio ** GAIN_EXPONENT[n]) for n in estimators}
+
+
+def start_and_goal(arm: ArmModel, move: float = MOVE) -> Tuple[np.ndarray, np.ndarray]:
+    """Return the start (middle of the range) and the goal (``move`` rad on), rad per joint."""
+    low = arm.lower_limit + LIMIT_MARGIN
+    high = arm.upper_limit - LIMIT_MARGIN
+    finite = np.isfinite(low) & np.isfinite(high)
+    mid = np.where(finite, 0.5 * (low + high), 0.0)
+    mid = np.where(finite & ((high - low) >= 2.0 * np.pi), 0.0, mid)
+    goal = np.clip(mid + move, low, high)
+    return mid, goal
+
+
+def move_duration(arm: ArmModel, start: np.ndarray, goal: np.ndarray) -> float:
+    """Return the quintic's duration (s) within the velocity and effort shares of the limits."""
+    from .safety import acceleration_limit
+    from .trajectory import time_scaled
+    v_lim = np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0),
+                     arm.velocity_limit, 1.0)
+    traj = time_scaled(start, goal, 0.0, VELOCITY_SHARE * v_lim,
+                       acceleration_limit(arm, start, share=EFFORT_SHARE),
+                       min_duration=MIN_MOVE)
+    return float(traj.duration)
+
+
+def arm_setups(setup, arm: ArmModel, estimators: Sequence[str],
+               omega: float = PUMA_LOOP_BANDWIDTH) -> Tuple[Dict[str, object], dict]:
+    """
+    Return a Setup per estimator for ``arm`` by the module's rule, and the rule's values.
+
+    :param setup: the experiment (its URDF, joints, rates, noise and duration are kept)
+    :param arm: the model of ``setup``'s URDF and joints
+    :param estimators: the estimators
+    :param omega: rad/s, the loop bandwidth
+    :returns: ``({estimator: Setup}, {'omega', 'zeta', 'heaviest_inertia', 'kp', 'kd',
+        'estimator_gains', 'initial_position', 'goal_position', 'move_duration'})``
+    """
+    from .study import _set_gain
+    kp, kd = pd_gains(arm, omega)
+    start, goal = start_and_goal(arm)
+    duration = move_duration(arm, start, goal)
+    gains = estimator_gains(omega, estimators)
+    base = replace(setup, kp=kp.tolist(), kd=kd.tolist(), initial_position=start.tolist(),
+                   initial_velocity=[0.0] * arm.nv, goal_position=goal.tolist(),
+                   move_duration=duration)
+    setups = {n: _set_gain(base, n, gains[n]) for n in estimators}
+    rule = {'omega': float(omega), 'zeta': ZETA,
+            'heaviest_inertia': heaviest_inertia(arm).tolist(), 'kp': kp.tolist(),
+            'kd': kd.tolist(), 'estimator_gains': gains, 'initial_position': start.tolist(),
+            'goal_position': goal.tolist(), 'move_duration': duration}
+    return setups, rule
+
+
+def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,
+            omega: float = PUMA_LOOP_BANDWIDTH, jobs: int = 1, quiet: bool = False) -> dict:
+    """
+    Run the estimator comparison on ``setup``'s arm with the rule's gains.
+
+    :param setup: the experiment; its ``urdf_path`` and ``joints`` name the arm
+    :param estimators: the estimators
+    :param seed: the first seed
+    :param seeds: how many seeds
+    :param omega: rad/s, the loop bandwidth
+    :param jobs: processes
+    :param quiet: no progress output
+    :returns: the form of :func:`manip_observer.experiment.run_experiment` (its summary table
+        applies), with ``rule`` beside it
+    :raises ModelError: when the package's checks refuse the rule's settings (SafetyError)
+    """
+    from .estimators import make_estimator
+    from .experiment import _aggregate, check_setup, claims, controller_for
+    from .model import per_joint
+    from .study import _arm, run_many
+    arm = _arm(setup)
+    setups, rule = arm_setups(setup, arm, estimators, omega)
+    for name, s in setups.items():   # refuse before running, as the nodes would
+        est = make_estimator(name, arm, s.gains_for(name), period=s.sample_period,
+                             **s.options_for(name))
+        check_setup(s, arm, est, controller_for(s, arm),
+                    per_joint(s.goal_position, arm.joint_names, 'goal_position'))
+    tasks = [(name, setups[name], name, k, k == seed) for k in range(seed, seed + seeds)
+             for name in estimators]
+    per: Dict[str, List[dict]] = {name: [] for name in estimators}
+    first = {}
+    seconds = []
+    for name, m, run in run_many(tasks, jobs, quiet, 'seed'):
+        seconds.append(m.pop('run_seconds'))
+        per[name].append(m)
+        if run is not None:
+            first[name] = run
+    result: Dict[str, object] = {name: _aggregate(per[name]) for name in estimators}
+    result['joints'] = arm.joint_names
+    result['seeds'] = list(range(seed, seed + seeds))
+    if 'observer' in per and 'filtered_diff' in per:
+        result['claims'] = claims(per['observer'], per['filtered_diff'], arm.joint_names)
+    result['rule'] = rule
+    result['run_seconds'] = {'runs': len(seconds), 'mean': float(np.mean(seconds)),
+                             'max': float(np.max(seconds)),
+                             'over_one_second': int(np.sum(np.array(seconds) > 1.0))}
+    s0 = setups[estimators[0]]
+    result['setup'] = {k: getattr(s0, k) for k in s0.__dataclass_fields__}
+    result['_runs'] = first
+    return result
+
+
+def rule_markdown(result: dict) -> str:
+    """Return the rule's values of a :func:`compare` result as Markdown lines."""
+    r = result['rule']
+
+    def vec(x):
+        return ', '.join(f'{v:.3g}' for v in x)
+    gains = ', '.join(f'{n} {g:.3g}' for n, g in r['estimator_gains'].items())
+    return '\n'.join([
+        f'Rule: omega = {r["omega"]:.3g} rad/s, zeta = {r["zeta"]:g}; heaviest H_jj '
+        f'(kg m^2) {vec(r["heaviest_inertia"])}; K_p = H_jj omega^2: {vec(r["kp"])} N m/rad; '
+        f'K_d = 2 zeta H_jj omega: {vec(r["kd"])} N m s/rad; estimator gains: {gains}; '
+        f'start {vec(r["initial_position"])} rad, goal {vec(r["goal_position"])} rad, move '
+        f'{r["move_duration"]:.3g} s.', ''])
