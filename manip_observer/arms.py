@@ -5,10 +5,15 @@ On an arm other than the shipped PUMA (``run_experiment --urdf PATH [--joints J.
 paper's per-joint values do not apply. Everything is set from the URDF and one loop bandwidth
 omega (rad/s) with damping ratio zeta:
 
-- H_jj = the largest diagonal of H(q) over the joint range (:meth:`ArmModel.configurations`);
-  K_p,j = H_jj omega^2 (N m/rad) and K_d,j = 2 zeta H_jj omega (N m s/rad): each joint, taken
-  alone with its heaviest inertia, is a critically damped second-order loop at omega (lighter
-  configurations are faster and more damped).
+- M_j = the smallest effective inertia of joint j over the joint range, 1 / (H^-1(q))_jj (the
+  inertia the joint feels with the other joints free), over :meth:`ArmModel.configurations`;
+  K_p,j = M_j omega^2 (N m/rad) and K_d,j = 2 zeta M_j omega (N m s/rad): each joint, taken
+  alone at its lightest, is a critically damped second-order loop at omega (heavier
+  configurations are slower). Not H_jj: on a coupled arm the diagonal of H is far above the
+  effective inertia (UR5 elbow: H_jj up to 0.86, M_j 0.15 kg m^2), and K_d from H_jj makes
+  H^-1 K_d reach 300 1/s on the UR5 and 2600 1/s on the Panda, beyond what an estimator sampled
+  at 150 Hz can follow (the Kalman and Levant loops diverged); with M_j the largest eigenvalue
+  of H^-1 K_d over the range is 45 and 35 1/s (the paper's PUMA gains: 44 1/s).
 - omega defaults to :data:`PUMA_LOOP_BANDWIDTH`, the paper's PUMA loop by the same measure,
   and each estimator's gain is its best one on the PUMA (the package's sweep,
   :func:`manip_observer.study.documented_best`) times (omega / PUMA_LOOP_BANDWIDTH)^p, p the
@@ -33,8 +38,9 @@ import numpy as np
 from .model import ArmModel
 
 #: rad/s, the paper's PUMA loop by the rule's measure: the geometric mean over its two joints
-#: of sqrt(K_p,j / H_jj) with K_p = (100, 500) N m/rad and H_jj = (7.538, 1.166) kg m^2
-PUMA_LOOP_BANDWIDTH = math.sqrt(math.sqrt(100.0 / 7.538) * math.sqrt(500.0 / 1.166))
+#: of sqrt(K_p,j / M_j) with K_p = (100, 500) N m/rad and M_j = (6.045, 1.099) kg m^2 (the
+#: shipped URDF's, rotor inertia included): 9.31 rad/s
+PUMA_LOOP_BANDWIDTH = math.sqrt(math.sqrt(100.0 / 6.045) * math.sqrt(500.0 / 1.099))
 #: the closed loop's damping ratio (the PUMA's K_d is the critically damped value at q = 0)
 ZETA = 1.0
 #: bandwidth ~ gain^(1/p): the exponent p per estimator
@@ -51,21 +57,22 @@ VELOCITY_SHARE = 0.5
 EFFORT_SHARE = 0.25
 
 
-def heaviest_inertia(arm: ArmModel) -> np.ndarray:
-    """Return each joint's largest H_jj over the joint range (kg m^2)."""
-    return np.max([np.diag(arm.inertia(q)) for q in arm.configurations()], axis=0)
+def effective_inertia(arm: ArmModel) -> np.ndarray:
+    """Return each joint's smallest effective inertia 1 / (H^-1)_jj over the range (kg m^2)."""
+    return np.min([1.0 / np.diag(np.linalg.inv(arm.inertia(q)))
+                   for q in arm.configurations()], axis=0)
 
 
 def pd_gains(arm: ArmModel, omega: float, zeta: float = ZETA) -> Tuple[np.ndarray, np.ndarray]:
     """
-    Return K_p = H_jj omega^2 (N m/rad) and K_d = 2 zeta H_jj omega (N m s/rad) per joint.
+    Return K_p = M_j omega^2 (N m/rad) and K_d = 2 zeta M_j omega (N m s/rad) per joint.
 
     :param arm: the model
     :param omega: rad/s, > 0
     :param zeta: damping ratio, > 0
     """
-    h = heaviest_inertia(arm)
-    return h * omega ** 2, 2.0 * zeta * h * omega
+    m = effective_inertia(arm)
+    return m * omega ** 2, 2.0 * zeta * m * omega
 
 
 def estimator_gains(omega: float, estimators: Sequence[str],
@@ -115,7 +122,7 @@ def arm_setups(setup, arm: ArmModel, estimators: Sequence[str],
     :param arm: the model of ``setup``'s URDF and joints
     :param estimators: the estimators
     :param omega: rad/s, the loop bandwidth
-    :returns: ``({estimator: Setup}, {'omega', 'zeta', 'heaviest_inertia', 'kp', 'kd',
+    :returns: ``({estimator: Setup}, {'omega', 'zeta', 'effective_inertia', 'kp', 'kd',
         'estimator_gains', 'initial_position', 'goal_position', 'move_duration'})``
     """
     from .study import _set_gain
@@ -128,7 +135,7 @@ def arm_setups(setup, arm: ArmModel, estimators: Sequence[str],
                    move_duration=duration)
     setups = {n: _set_gain(base, n, gains[n]) for n in estimators}
     rule = {'omega': float(omega), 'zeta': ZETA,
-            'heaviest_inertia': heaviest_inertia(arm).tolist(), 'kp': kp.tolist(),
+            'effective_inertia': effective_inertia(arm).tolist(), 'kp': kp.tolist(),
             'kd': kd.tolist(), 'estimator_gains': gains, 'initial_position': start.tolist(),
             'goal_position': goal.tolist(), 'move_duration': duration}
     return setups, rule
@@ -194,8 +201,8 @@ def rule_markdown(result: dict) -> str:
         return ', '.join(f'{v:.3g}' for v in x)
     gains = ', '.join(f'{n} {g:.3g}' for n, g in r['estimator_gains'].items())
     return '\n'.join([
-        f'Rule: omega = {r["omega"]:.3g} rad/s, zeta = {r["zeta"]:g}; heaviest H_jj '
-        f'(kg m^2) {vec(r["heaviest_inertia"])}; K_p = H_jj omega^2: {vec(r["kp"])} N m/rad; '
-        f'K_d = 2 zeta H_jj omega: {vec(r["kd"])} N m s/rad; estimator gains: {gains}; '
+        f'Rule: omega = {r["omega"]:.3g} rad/s, zeta = {r["zeta"]:g}; smallest effective inertia '
+        f'M_j (kg m^2) {vec(r["effective_inertia"])}; K_p = M_j omega^2: {vec(r["kp"])} N m/rad; '
+        f'K_d = 2 zeta M_j omega: {vec(r["kd"])} N m s/rad; estimator gains: {gains}; '
         f'start {vec(r["initial_position"])} rad, goal {vec(r["goal_position"])} rad, move '
         f'{r["move_duration"]:.3g} s.', ''])
