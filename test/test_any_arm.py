@@ -1,0 +1,94 @@
+"""run_experiment --urdf on example-robot-data's UR5 and Panda: the gain rule and the CLI."""
+
+import json
+from pathlib import Path
+import sysconfig
+
+import numpy as np
+import pytest
+
+from manip_observer import arms
+from manip_observer.config import load_arm
+from manip_observer.experiment import main
+from manip_observer.safety import check_pd_gains
+
+ROBOTS = Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / \
+    'example-robot-data' / 'robots'
+UR5 = ROBOTS / 'ur_description' / 'urdf' / 'ur5_robot.urdf'
+PANDA = ROBOTS / 'panda_description' / 'urdf' / 'panda.urdf'
+PANDA_ARM = [f'panda_joint{k}' for k in range(1, 8)]
+needs_erd = pytest.mark.skipif(not UR5.is_file(), reason='example-robot-data is not installed')
+#: a short closed loop: 1 s at rest (the move starts 1 s after the first estimate), then 0.5 s
+SHORT = ['--seeds', '1', '--duration', '1.5', '--jobs', '1', '--no-figures', '--quiet']
+
+
+def test_puma_loop_bandwidth_is_the_paper_gains_by_the_rule():
+    arm = load_arm()
+    m = arms.effective_inertia(arm)
+    np.testing.assert_allclose(m, [6.045, 1.099], atol=5e-4)   # the constant's inputs, 4 digits
+    assert arms.PUMA_LOOP_BANDWIDTH == pytest.approx(
+        np.sqrt(np.sqrt(100.0 / m[0]) * np.sqrt(500.0 / m[1])), rel=1e-3)
+    gains = arms.estimator_gains(arms.PUMA_LOOP_BANDWIDTH, ['observer', 'kalman'])
+    assert gains['observer'] == pytest.approx(8.468, rel=1e-3)    # the sweep's best K
+    doubled = arms.estimator_gains(2 * arms.PUMA_LOOP_BANDWIDTH, ['observer', 'kalman'])
+    assert doubled['observer'] == pytest.approx(2 * gains['observer'])
+    assert doubled['kalman'] == pytest.approx(2 ** 6 * gains['kalman'])
+
+
+@needs_erd
+@pytest.mark.parametrize('urdf, joints', [(UR5, None), (PANDA, PANDA_ARM)])
+def test_rule_gains_are_critically_damped_on_the_effective_inertia_and_pass(urdf, joints):
+    arm = load_arm(str(urdf), joints)
+    omega = 9.0
+    kp, kd = arms.pd_gains(arm, omega)
+    m = np.min([1.0 / np.diag(np.linalg.inv(arm.inertia(q))) for q in arm.configurations()],
+               axis=0)
+    np.testing.assert_allclose(kp, m * omega ** 2)
+    np.testing.assert_allclose(kd, 2.0 * m * omega)
+    check_pd_gains(arm, kp, kd, 250.0)          # raises on an unstable sampled loop
+    start, goal = arms.start_and_goal(arm)
+    assert np.all(goal > arm.lower_limit) and np.all(goal < arm.upper_limit)
+    assert np.all(start > arm.lower_limit) and np.all(start < arm.upper_limit)
+    assert arms.move_duration(arm, start, goal) >= arms.MIN_MOVE
+
+
+@needs_erd
+@pytest.mark.parametrize('urdf, joints', [(UR5, []), (PANDA, PANDA_ARM)])
+def test_cli_urdf_runs_every_estimator_closed_loop(tmp_path, capsys, urdf, joints):
+    out = tmp_path / 'arm'
+    argv = ['--out', str(out), '--urdf', str(urdf)] + (['--joints'] + joints if joints else [])
+    assert main(argv + SHORT) == 0, capsys.readouterr().err
+    data = json.loads((out / 'metrics.json').read_text())
+    n = 7 if joints else 6
+    assert len(data['joints']) == n
+    for name in ('observer', 'filtered_diff', 'kalman', 'levant', 'full_order'):
+        m = data[name]
+        assert m['diverged_runs'] == 0
+        assert len(m['pos_err_rms_deg']) == n and all(np.isfinite(m['pos_err_rms_deg']))
+        # the arm holds its start for 1 s and starts moving: tracking within a degree
+        assert max(m['pos_err_rms_deg']) < 1.0
+    assert data['rule']['kp'] == pytest.approx(
+        (np.array(data['rule']['effective_inertia']) * data['rule']['omega'] ** 2).tolist())
+    text = (out / 'summary.md').read_text()
+    assert text.startswith('Rule: omega') and '| pos_err_rms_deg (deg) |' in text
+
+
+@pytest.mark.parametrize('argv, words', [
+    (['--urdf', '/nonexistent/arm.urdf'], 'not found'),
+    (['--urdf', str(UR5), '--joints', 'elbow_joint', 'no_such_joint'], 'no_such_joint'),
+    (['--joints', 'elbow_joint'], 'only with --urdf'),
+    (['--urdf', str(UR5), '--study', 'sweep'], 'only with --study paper'),
+    (['--urdf', str(UR5), '--bandwidth', '-1'], '--bandwidth'),
+])
+def test_cli_bad_urdf_or_joints_exit_2_with_one_line(tmp_path, capsys, argv, words):
+    assert main(['--out', str(tmp_path / 'x'), '--quiet'] + argv) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and words in err, err
+
+
+def test_cli_a_file_that_is_not_a_urdf_exits_2_with_one_line(tmp_path, capsys):
+    bad = tmp_path / 'arm.urdf'
+    bad.write_text('<robot name="x"><link name="a"></robot>\n')
+    assert main(['--out', str(tmp_path / 'x'), '--quiet', '--urdf', str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'not a usable URDF' in err, err
