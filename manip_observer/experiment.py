@@ -635,7 +635,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                     'model (link masses, payload, friction, Coulomb friction, rotor inertia, '
                     'water). --urdf: the comparison on another arm, gains by a stated rule.')
     parser.add_argument('--out', required=True, metavar='DIR', help='output folder')
-    parser.add_argument('--study', choices=('paper', 'sweep', 'noise', 'all', 'mismatch'), default='paper',
+    parser.add_argument('--study', choices=('paper', 'sweep', 'noise', 'all', 'mismatch'),
+                        default='paper',
                         help='what to run (default: paper)')
     parser.add_argument('--seed', type=int, default=0, help='first noise seed (default 0)')
     parser.add_argument('--seeds', type=int, default=None,
@@ -668,7 +669,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              'the others are locked at neutral)')
     parser.add_argument('--bandwidth', type=float, default=None, metavar='W',
                         help='with --urdf: the loop bandwidth omega of the rule, rad/s '
-                             f'(default {arms.PUMA_LOOP_BANDWIDTH:.3g}, the PUMA loop\'s)')
+                             f"(default {arms.PUMA_LOOP_BANDWIDTH:.3g}, the PUMA loop's)")
     parser.add_argument('--duration', type=float, default=None, metavar='S',
                         help="length of each run, s (default: the YAML's, 11)")
     parser.add_argument('--jobs', type=int, default=study.default_jobs(),

@@ -460,7 +460,7 @@ BASELINE = 'filtered_diff'
 
 
 def documented_best() -> Dict[str, float]:
-    """Return the sweep's best gain per estimator (:data:`SWEEP_BEST_INDEX`), one for all joints."""
+    """Return the sweep's best gain per estimator (:data:`SWEEP_BEST_INDEX`), one for all."""
     return {name: float(SWEEPS[name][0][k]) for name, k in SWEEP_BEST_INDEX.items()}
 
 

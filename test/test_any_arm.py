@@ -4,13 +4,12 @@ import json
 from pathlib import Path
 import sysconfig
 
-import numpy as np
-import pytest
-
 from manip_observer import arms
 from manip_observer.config import load_arm
 from manip_observer.experiment import main
 from manip_observer.safety import check_pd_gains
+import numpy as np
+import pytest
 
 ROBOTS = Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / \
     'example-robot-data' / 'robots'

@@ -2,14 +2,13 @@
 
 import json
 
-import numpy as np
-import pytest
-
 from manip_observer import mismatch, study
 from manip_observer.config import load_arm
 from manip_observer.experiment import main, Setup, simulate
 from manip_observer.model import ModelError
 from manip_observer.plant import Plant
+import numpy as np
+import pytest
 
 G0 = 9.81                      # m/s^2, Pinocchio's default gravity
 L1 = 0.43201062573789845       # m, the shipped URDF's upper arm (elbow joint origin)
