@@ -14,33 +14,17 @@ import argparse
 from pathlib import Path
 import sys
 
-import numpy as np
-import pinocchio as pin
-
 from manip_observer.config import load_arm
 from manip_observer.experiment import Setup, simulate
-from manip_observer.model import ArmModel
+from manip_observer.mismatch import plant_for
+import numpy as np
 
 
-def perturbed(arm: ArmModel, mass_scale: float = 1.0, friction_scale: float = 1.0,
-              rotor_scale: float = 1.0) -> ArmModel:
-    """Return a copy of ``arm`` with the forearm's inertia, friction and rotor inertia scaled."""
-    model = pin.Model(arm.model)
-    jid = model.njoints - 1                   # the last link (the forearm of the PUMA)
-    inert = model.inertias[jid]
-    model.inertias[jid] = pin.Inertia(inert.mass * mass_scale, inert.lever,
-                                      inert.inertia * mass_scale)
-    model.damping = np.asarray(model.damping) * friction_scale
-    model.armature = np.asarray(model.armature) * rotor_scale
-    out = ArmModel(model, arm.joint_names, arm.source + ' (perturbed)')
-    out.rotor_inertia = arm.rotor_inertia * rotor_scale
-    return out
-
-
-def row(setup: Setup, seeds: int, plant_arm=None, arm=None) -> str:
+def row(setup: Setup, seeds: int, plant=None, arm=None) -> str:
     vals = {}
+    extra = (plant.arm, plant.hydro, plant.extra_torque) if plant is not None else ()
     for name in ('observer', 'filtered_diff'):
-        ms = [simulate(setup, name, s, arm, plant_arm).metrics() for s in range(seeds)]
+        ms = [simulate(setup, name, s, arm, *extra).metrics() for s in range(seeds)]
         vals[name] = {k: np.mean([m[k] for m in ms], axis=0)
                       for k in ('pos_err_rms_deg', 'dtau_rms')}
         vals[name]['diverged'] = sum(m['diverged'] for m in ms)
@@ -84,14 +68,16 @@ def main() -> int:
     lines += ['', '### Model error: the simulated arm differs from the model both methods use',
               '', '| true arm vs. model | ' + HEAD.split('\n')[0][2:],
               '|---' + HEAD.split('\n')[1]]
-    cases = [('exact', {}),
-             ('forearm mass +30 % (payload)', {'mass_scale': 1.3}),
-             ('forearm mass -30 %', {'mass_scale': 0.7}),
-             ('friction x2', {'friction_scale': 2.0}),
-             ('friction x0.5', {'friction_scale': 0.5}),
-             ('rotor inertia x1.5', {'rotor_scale': 1.5})]
-    for label, kw in cases:
-        plant = perturbed(arm, **kw) if kw else None
+    # the plants of manip_observer.mismatch (run_experiment --study mismatch runs them all)
+    cases = [('exact', 'nominal'),
+             ('every link mass +30 %', 'mass_x1.3'),
+             ('every link mass -30 %', 'mass_x0.7'),
+             ('2 kg payload at the forearm tip', 'payload'),
+             ('friction x2', 'friction_x2'),
+             ('friction x0.5', 'friction_x0.5'),
+             ('rotor inertia x1.5', 'rotor_x1.5')]
+    for label, case in cases:
+        plant = plant_for(case, arm) if case != 'nominal' else None
         lines.append(f'| {label} ' + row(base, args.seeds, plant, arm))
         print(lines[-1], file=sys.stderr)
     text = '\n'.join(lines) + '\n'
