@@ -661,6 +661,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
                         help='mismatch: the plants to run (default all: '
                              f'{" ".join(mismatch.CASES)})')
+    parser.add_argument('--yaml-gains', action='store_true',
+                        help="mismatch: each estimator at the parameter file's gains (e.g. the "
+                             "paper's K = a = 20, 30) instead of the sweep's best")
     parser.add_argument('--urdf', metavar='PATH', default=None,
                         help='paper study on this arm instead of the PUMA: K_p, K_d, estimator '
                              'gains, start, goal and move by the rule of manip_observer.arms')
@@ -717,7 +720,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         paths[1].write_text(text)
     elif args.study == 'mismatch':
         names = study.check_estimators(args.estimators or list(study.SWEEPS))
-        best = study.documented_best()
+        best = {} if args.yaml_gains else study.documented_best()
         if args.best_from:
             best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
                          if g is not None})

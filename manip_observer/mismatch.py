@@ -76,7 +76,8 @@ def _mass_case(scale: float) -> PlantCase:
 #: the study's cases, in table order; ``nominal`` is the exact model
 CASES: Dict[str, PlantCase] = {
     'nominal': PlantCase('the exact model'),
-    **{f'mass_x{s:g}': _mass_case(s) for s in (0.7, 0.8, 0.9, 1.1, 1.2, 1.3)},
+    **{f'mass_x{s:g}': _mass_case(s)
+       for s in (0.7, 0.8, 0.9, 0.95, 0.98, 1.02, 1.05, 1.1, 1.2, 1.3)},
     'payload': PlantCase(f'{PAYLOAD_MASS:g} kg point mass at the tip of the last link '
                          f'({PAYLOAD_POINT[0]:g} m along it)', payload_mass=PAYLOAD_MASS),
     'friction_x0.5': PlantCase('viscous friction x0.5', friction_scale=0.5),

@@ -563,7 +563,8 @@ def mismatch_markdown(result: dict) -> str:
         lines += [f'### {title}', '']
         if base:
             lines += [f'In brackets: the mean over joints relative to {base} on the same plant; '
-                      '**bold**: below it. A dagger: runs that diverged.', '']
+                      '**bold**: below it. †n: n runs diverged; ‡: more than '
+                      f'{100 * SATURATION_MARK:g} % of the commands at an effort limit.', '']
         lines += ['| case | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
         for case in result['cases']:
             cells = []
@@ -578,6 +579,8 @@ def mismatch_markdown(result: dict) -> str:
                         cell = f'**{cell}**'
                 if m['diverged_runs']:
                     cell += f' †{m["diverged_runs"]}'
+                if m['saturated_fraction'] > SATURATION_MARK:
+                    cell += ' ‡'
                 cells.append(cell)
             lines.append(f'| {case} | ' + ' | '.join(cells) + ' |')
         lines.append('')
