@@ -510,18 +510,49 @@ def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[fl
         data = {c: _mean_over_seeds(per[(name, c)]) for c in cases}
         out['estimators'][name] = {'gains': per[(name, cases[0])][0]['gains'], 'cases': data}
     if BASELINE in estimators:
-        for name in estimators:
-            for c in cases:
-                m = out['estimators'][name]['cases'][c]
-                b = out['estimators'][BASELINE]['cases'][c]
-                ratio = float(np.mean(m['pos_err_rms_deg']) / np.mean(b['pos_err_rms_deg']))
-                m['tracking_ratio_to_baseline'] = ratio
-                m['beats_baseline'] = bool(ratio < 1.0 and m['diverged_runs'] == 0)
-        out['survives'] = {name: mass_margin(out['estimators'][name]['cases'])
-                           for name in estimators if name != BASELINE}
+        mismatch_verdicts(out)
     out['run_seconds'] = _timing(results)
     out['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
     return out
+
+
+def _tracking(m: dict) -> float:
+    values = m['pos_err_rms_deg']
+    if any(v is None for v in values):   # a diverged run, stored as null
+        return float('inf')
+    return float(np.mean(values))
+
+
+def mismatch_verdicts(result: dict) -> None:
+    """
+    Compare every estimator with :data:`BASELINE` on each plant, seed by seed, in ``result``.
+
+    Per estimator and case: ``tracking_ratio_to_baseline`` (mean over joints and seeds),
+    ``seeds_better`` (seeds, paired by the same noise, where its tracking error, mean over
+    joints, is below the baseline's), ``verdict``: ``wins`` when better on every seed and on
+    the mean, ``loses`` when worse on every seed, ``tie`` otherwise; ``beats_baseline`` =
+    ``wins``. ``survives`` per estimator: :func:`mass_margin`.
+    """
+    base = result['estimators'][BASELINE]['cases']
+    for name, data in result['estimators'].items():
+        for c, m in data['cases'].items():
+            b = base[c]
+            ratio = _tracking(m) / _tracking(b)
+            ref = {p['seed']: _tracking(p) for p in b['per_seed']}
+            mine = [(_tracking(p), ref[p['seed']]) for p in m['per_seed']]
+            better = sum(x < y for x, y in mine)
+            worse = sum(x > y for x, y in mine)
+            m['tracking_ratio_to_baseline'] = ratio
+            m['seeds_better'] = int(better)
+            if better == len(mine) and ratio < 1.0 and m['diverged_runs'] == 0:
+                m['verdict'] = 'wins'
+            elif worse == len(mine):
+                m['verdict'] = 'loses'
+            else:
+                m['verdict'] = 'tie'
+            m['beats_baseline'] = m['verdict'] == 'wins'
+    result['survives'] = {name: mass_margin(data['cases'])
+                          for name, data in result['estimators'].items() if name != BASELINE}
 
 
 def mass_margin(cases: Dict[str, dict]) -> dict:
@@ -589,15 +620,21 @@ def mismatch_markdown(result: dict) -> str:
     if result.get('survives'):
         def pct(x):
             return '—' if x is None else f'{100 * x:.0f} %'
+        n_seeds = len(result['seeds'])
         lines += ['', f'### Tracking better than {base}: in which cases', '',
+                  f'Won: better on all {n_seeds} seeds (same noise) and on the mean; lost: '
+                  f'worse on all {n_seeds}; tie: otherwise. The link-mass error survived: the '
+                  'largest error of the mass_x cases won in a row from the exact model '
+                  'outward.', '',
                   '| estimator | link mass error it survives (lighter / heavier) | cases won | '
-                  'cases lost |', '|---|---|---|---|']
+                  'ties | cases lost |', '|---|---|---|---|---|']
         for n, margin in result['survives'].items():
             cases = result['estimators'][n]['cases']
-            won = [c for c, m in cases.items() if m['beats_baseline']]
-            lost = [c for c, m in cases.items() if not m['beats_baseline']]
+            sets = {v: [c for c, m in cases.items() if m['verdict'] == v]
+                    for v in ('wins', 'tie', 'loses')}
             lines.append(f'| {n} | {pct(margin["lighter"])} / {pct(margin["heavier"])} | '
-                         f'{", ".join(won) or "none"} | {", ".join(lost) or "none"} |')
+                         + ' | '.join(', '.join(sets[v]) or 'none'
+                                      for v in ('wins', 'tie', 'loses')) + ' |')
     t = result.get('run_seconds', {})
     if t:
         lines += ['', f'{t["runs"]} runs, {t["mean"]:.2f} s each on average, {t["max"]:.2f} s '

@@ -123,6 +123,22 @@ def test_water_case_is_the_underwater_file(arm):
     assert np.all(wet.holding_torque() < arm.gravity(np.zeros(2)))
 
 
+def test_verdicts_pair_the_seeds():
+    def case(errors):
+        return {'pos_err_rms_deg': [float(np.mean(errors))], 'diverged_runs': 0,
+                'per_seed': [{'seed': k, 'pos_err_rms_deg': [e]} for k, e in enumerate(errors)]}
+    res = {'estimators': {
+        'filtered_diff': {'cases': {'nominal': case([1.0, 1.0, 1.0]), 'c': case([1.0, 1.0, 1.0])}},
+        'observer': {'cases': {'nominal': case([0.5, 0.9, 0.99]), 'c': case([0.1, 1.5, 1.2])}},
+    }}
+    study.mismatch_verdicts(res)
+    obs = res['estimators']['observer']['cases']
+    assert obs['nominal']['verdict'] == 'wins' and obs['nominal']['seeds_better'] == 3
+    # better on the mean (0.93) but not on every seed: a tie
+    assert obs['c']['verdict'] == 'tie' and obs['c']['seeds_better'] == 1
+    assert res['survives']['observer'] == {'lighter': 0.0, 'heavier': 0.0}
+
+
 def test_mass_margin_counts_the_cases_won_from_the_nominal_outward():
     def cases(won):
         return {c: {'beats_baseline': c in won} for c in
@@ -154,6 +170,8 @@ def test_study_smoke_nominal_is_the_exact_model_and_cases_change_the_run(tmp_pat
         ratio = np.mean(m['pos_err_rms_deg']) / np.mean(
             res['estimators']['filtered_diff']['cases'][case]['pos_err_rms_deg'])
         assert m['tracking_ratio_to_baseline'] == pytest.approx(ratio)
+        # one seed: better on every seed is better on the mean
+        assert m['verdict'] == ('wins' if ratio < 1.0 else 'loses')
         assert m['beats_baseline'] == (ratio < 1.0)
     text = study.mismatch_markdown(res)
     for case in res['cases']:
