@@ -1,6 +1,7 @@
 """The model-mismatch plants (manip_observer.mismatch) and run_experiment --study mismatch."""
 
 import json
+from pathlib import Path
 
 from manip_observer import mismatch, study
 from manip_observer.config import load_arm
@@ -194,3 +195,9 @@ def test_cli_mismatch_writes_metrics_and_refuses_bad_cases(tmp_path, capsys):
                  '--quiet']) == 2
     err = capsys.readouterr().err
     assert err.count('\n') == 1 and 'bogus' in err
+    # a plant already in water: the water case would not be the only wet one
+    wet = str(Path(mismatch.__file__).resolve().parent.parent / 'config' / 'underwater.yaml')
+    assert main(['--out', str(tmp_path / 'y'), '--study', 'mismatch', '--params', wet,
+                 '--quiet']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'dry plant' in err
