@@ -14,13 +14,15 @@ from .filtered_diff import FilteredDifferentiator
 from .full_order import FullOrderObserver
 from .kalman import KalmanFilter
 from .levant import LevantDifferentiator
+from .model_kf import ModelKalmanFilter
 from .observer import ReducedOrderObserver
 from ..model import ArmModel, ModelError
 
 #: the estimators by name (the names of INTERFACES.md)
 ESTIMATORS: Dict[str, Type[VelocityEstimator]] = {
     cls.name: cls for cls in (ReducedOrderObserver, FilteredDifferentiator, KalmanFilter,
-                              LevantDifferentiator, FullOrderObserver)}
+                              LevantDifferentiator, FullOrderObserver,
+                              ModelKalmanFilter)}
 
 
 def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] = None, *,
@@ -46,5 +48,6 @@ def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] 
 
 
 __all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'FullOrderObserver', 'KalmanFilter',
-           'LevantDifferentiator', 'make_estimator', 'NOMINAL_NOISE_STDDEV_DEG', 'NOMINAL_PERIOD',
-           'ReducedOrderObserver', 'STABILITY_BOUND', 'VelocityEstimator']
+           'LevantDifferentiator', 'make_estimator', 'ModelKalmanFilter',
+           'NOMINAL_NOISE_STDDEV_DEG', 'NOMINAL_PERIOD', 'ReducedOrderObserver',
+           'STABILITY_BOUND', 'VelocityEstimator']

@@ -1,0 +1,149 @@
+"""The model-aided Kalman filter ``model_kf``: its defining properties against its neighbours."""
+
+from estimator_runs import noisy_run_errors, wrong_start_errors
+from manip_observer.config import load_arm
+from manip_observer.estimators import ESTIMATORS, make_estimator
+from manip_observer.estimators.base import measured_noise_gain
+from manip_observer.estimators.model_kf import disturbance_density, DISTURBANCE_RMS
+from manip_observer.experiment import scaled_last_link
+from manip_observer.model import ModelError
+from manip_observer.safety import check_estimate_noise, SafetyError
+import numpy as np
+import pytest
+
+DELTA = 1.0 / 150.0  # s
+SIGMA = np.deg2rad(0.0818)  # rad
+
+
+@pytest.fixture(scope='module')
+def arm():
+    return load_arm()
+
+
+def test_registered_by_name_with_its_default_disturbance(arm):
+    est = make_estimator('model_kf', arm)
+    assert ESTIMATORS['model_kf'] is type(est) and est.needs_effort
+    # no identification residual on the URDF model: DISTURBANCE_RMS on every joint
+    np.testing.assert_allclose(est.gains, 2.0 * DISTURBANCE_RMS**2 / est.correlation_time)
+
+
+def test_default_density_follows_the_models_torque_residual(arm):
+    model = arm.fork()
+    model.torque_residual_rms = np.array([0.5, 0.1])   # N m, as identify_model reports it
+    est = make_estimator('model_kf', model, correlation_time=0.5)
+    np.testing.assert_allclose(est.gains, [2 * 0.25 / 0.5, 2 * 0.01 / 0.5])
+    # the Gauss-Markov torque of that density has the residual as its stationary RMS
+    np.testing.assert_allclose(np.sqrt(est.gains * 0.5 / 2.0), [0.5, 0.1])
+    np.testing.assert_allclose(disturbance_density([1.0], np.inf), [2.0])
+
+
+def test_without_dynamics_it_is_the_constant_acceleration_kalman_filter(arm):
+    # same S, same sigma, same jittered stamps and noisy samples: the same numbers to rounding
+    kalman = make_estimator('kalman', arm, [3000.0, 300.0])
+    kin = make_estimator('model_kf', arm, [3000.0, 300.0], dynamics=False)
+    assert not kin.needs_effort
+    rng = np.random.default_rng(3)
+    t, worst = 0.0, 0.0
+    for _ in range(1500):
+        t += DELTA + rng.normal(0.0, 2e-4)
+        q = np.array([np.sin(t), 0.5 * np.cos(2 * t)]) + SIGMA * rng.standard_normal(2)
+        worst = max(worst, float(np.max(np.abs(kalman.update(t, q) - kin.update(t, q)))))
+    assert worst < 1e-10          # rad/s; the two differ only in the order of floating ops
+    np.testing.assert_allclose(kin.noise_gain(), kalman.noise_gain(), rtol=1e-9)
+
+
+def test_exact_model_converges_from_a_wrong_start_like_the_observer(arm):
+    # the same moving, noise-free run of an exact model, both started at v^ = 0
+    kf = wrong_start_errors(arm, 'model_kf', None, 3.0)
+    obs = wrong_start_errors(arm, 'observer', None, 3.0)
+    start = kf[0]
+    np.testing.assert_allclose(start, [0.8, 0.6])
+    # the observer decays at rate K (20, 30 1/s): below 1 % of the start within 0.5 s (75
+    # samples); the filter must do so too, and end (last second) no worse than the observer
+    assert np.all(obs[75] < 0.01 * start)
+    assert np.all(kf[75] < 0.01 * start)
+    rms_kf = np.sqrt(np.mean(kf[-150:] ** 2, axis=0))
+    rms_obs = np.sqrt(np.mean(obs[-150:] ** 2, axis=0))
+    assert np.all(rms_kf <= rms_obs)
+
+
+def _kinematic_and_observer(arm, plant, extra=(0.0, 0.0)):
+    # kalman at S = 30 rad^2/s^5: the best of 30 / 300 / 3000 on this run (0.027 rad/s elbow)
+    return noisy_run_errors(arm, plant, {
+        'observer': ('observer', None, {}), 'kinematic': ('kalman', [30.0], {}),
+        'model_kf': ('model_kf', None, {})}, 5.0, extra_torque=extra)
+
+
+def test_a_joint_whose_model_is_wrong_stays_near_the_kinematic_filter(arm):
+    # an unmodelled constant 10 N m on the elbow: measured on this run (seed 0, 4 s after the
+    # first second) the observer errs by 0.27 rad/s there, the kinematic filter 0.027 and
+    # model_kf 0.032; the shoulder (model right) stays at model_kf's exact-model level
+    err = _kinematic_and_observer(arm, arm, (0.0, 10.0))
+    assert err['model_kf'][1] < 1.5 * err['kinematic'][1]
+    assert err['model_kf'][1] < 0.25 * err['observer'][1]
+    assert err['model_kf'][0] < 0.5 * min(err['kinematic'][0], err['observer'][0])
+
+
+@pytest.mark.parametrize('case', ['mass x1.3', 'friction x2'])
+def test_a_wrong_plant_leaves_it_no_worse_than_the_kinematic_filter_or_the_observer(arm, case):
+    # measured (rad/s, shoulder/elbow): forearm mass x1.3: observer 0.052/0.065, kinematic
+    # 0.030/0.027, model_kf 0.014/0.013; friction x2: 0.035/0.047, 0.030/0.027, 0.011/0.012
+    if case == 'mass x1.3':
+        plant = scaled_last_link(arm, 1.3)
+    else:
+        plant = arm.fork()
+        plant.F = 2.0 * arm.F
+    err = _kinematic_and_observer(arm, plant)
+    assert np.all(err['model_kf'] < err['kinematic'])
+    assert np.all(err['model_kf'] < err['observer'])
+
+
+def test_noise_gain_from_the_steady_state_gain_matches_a_still_arm(arm):
+    est = make_estimator('model_kf', arm, [100.0, 1.0e4])
+    # 20000 samples: the measured standard deviation is good to about 2 % at these bandwidths
+    # (kalman's test: 3 %); at S = 1 the estimate's correlation leaves too few independent
+    # samples for that
+    np.testing.assert_allclose(est.noise_gain(), measured_noise_gain(est, DELTA), rtol=0.03)
+
+
+def test_safety_checks_cover_it(arm):
+    # the prediction's explicit friction step: (H^-1 F) Delta <= 1 at the worst pose
+    with pytest.raises(ModelError, match='model_kf friction'):
+        make_estimator('model_kf', arm, period=1.0)
+    make_estimator('model_kf', arm, period=1.0, unsafe=True)
+    make_estimator('model_kf', arm, period=1.0, dynamics=False)   # no model, no friction step
+    # the noise torque through K_d: a very large S makes the filter pass the noise through
+    loud = make_estimator('model_kf', arm, [1.0e9])
+    with pytest.raises(SafetyError, match='noise torque'):
+        check_estimate_noise(arm, loud, np.array([55.0, 48.0]), SIGMA, DELTA)
+    check_estimate_noise(arm, make_estimator('model_kf', arm), np.array([55.0, 48.0]), SIGMA,
+                         DELTA)
+
+
+@pytest.mark.parametrize('options, match', [
+    ({'correlation_time': 0.0}, 'correlation_time'),
+    ({'position_noise_stddev_deg': 0.0}, 'position_noise_stddev_deg'),
+    ({'dynamics': 'yes'}, 'dynamics'),
+])
+def test_bad_options_are_refused(arm, options, match):
+    with pytest.raises(ModelError, match=match):
+        make_estimator('model_kf', arm, **options)
+
+
+def test_restart_starts_from_the_given_velocity_and_forgets_the_disturbance(arm):
+    est = make_estimator('model_kf', arm)
+    est.update(0.0, np.zeros(2))
+    est.update(DELTA, np.full(2, 1e-3), arm.gravity(np.zeros(2)) + 5.0)
+    assert np.any(est.disturbance != 0.0)
+    est.reset([0.4, -0.1])
+    np.testing.assert_array_equal(est.update(1.0, np.ones(2)), [0.4, -0.1])
+    np.testing.assert_array_equal(est.disturbance, [0.0, 0.0])
+
+
+def test_a_held_arm_with_the_right_model_stays_at_rest(arm):
+    est = make_estimator('model_kf', arm)
+    q0 = np.array([0.3, -0.2])
+    for i in range(300):
+        v = est.update(i * DELTA, q0, arm.gravity(q0))
+    np.testing.assert_allclose(v, 0.0, atol=1e-12)
+    np.testing.assert_allclose(est.disturbance, 0.0, atol=1e-9)
