@@ -28,13 +28,18 @@ sim_arm:
 
 observer:
   ros__parameters:
-    estimator: observer          # observer | filtered_diff | kalman | levant | full_order
+    estimator: observer          # observer | filtered_diff | kalman | levant | full_order | model_kf
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
     # The other estimators' gains, one per joint or one for all (each its own unit):
     kalman_gains: [3000.0]       # rad^2/s^5: spectral density S of the white jerk (process noise)
     kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
     levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
     full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
+    # model_kf_gains: N^2 m^2/s, spectral density S of model_kf's disturbance torque, per joint
+    #   (a joint of small inertia, a wrist, wants its own). Unset = 2 rms^2 / T from the
+    #   model's identification residual torque_residual_rms, else from 1 N m RMS.
+    model_kf_correlation_time: 1.0  # s: T of model_kf's Gauss-Markov disturbance torque
+    model_kf_dynamics: true      # false: model_kf without the model (= the kalman filter)
     max_gap: 0.05                # s: a longer gap or backward jump restarts the estimator
 
 controller:

@@ -31,7 +31,11 @@ class ConfigError(ValueError):
 
 #: the parameter holding each estimator's gains (observer section); the paper's two share one
 GAINS_KEY = {'observer': 'gains', 'filtered_diff': 'gains', 'kalman': 'kalman_gains',
-             'levant': 'levant_gains', 'full_order': 'full_order_gains'}
+             'levant': 'levant_gains', 'full_order': 'full_order_gains',
+             'model_kf': 'model_kf_gains'}
+#: model_kf's own parameters (observer section) and the options they set
+MODEL_KF_OPTIONS = {'model_kf_correlation_time': 'correlation_time',
+                    'model_kf_dynamics': 'dynamics'}
 
 
 def gains_key(estimator: str) -> str:
@@ -47,7 +51,7 @@ def estimator_options(estimator: str, params: dict) -> dict:
     :param params: the parameters, e.g. :func:`node_params` of ``observer``
     :raises ConfigError: on a value of the wrong type
     """
-    if estimator != 'kalman':
+    if estimator not in ('kalman', 'model_kf'):
         return {}
     out = {}
     if params.get('position_noise_stddev_deg') is not None:
@@ -56,11 +60,29 @@ def estimator_options(estimator: str, params: dict) -> dict:
         except (TypeError, ValueError):
             raise ConfigError('position_noise_stddev_deg: not a number '
                               f'({params["position_noise_stddev_deg"]!r})') from None
+    if estimator == 'model_kf':
+        return {**out, **_model_kf_options(params)}
     if params.get('kalman_steady_state') is not None:
         value = params['kalman_steady_state']
         if not isinstance(value, bool):
             raise ConfigError(f'kalman_steady_state: expected true or false, got {value!r}')
         out['steady_state'] = value
+    return out
+
+
+def _model_kf_options(params: dict) -> dict:
+    out = {}
+    value = params.get('model_kf_correlation_time')
+    if value is not None:
+        try:
+            out['correlation_time'] = float(value)  # s
+        except (TypeError, ValueError):
+            raise ConfigError(f'model_kf_correlation_time: not a number ({value!r})') from None
+    value = params.get('model_kf_dynamics')
+    if value is not None:
+        if not isinstance(value, bool):
+            raise ConfigError(f'model_kf_dynamics: expected true or false, got {value!r}')
+        out['dynamics'] = value
     return out
 
 
@@ -171,4 +193,4 @@ def per_joint_or_default(values: Optional[Sequence[float]], n: int,
 
 __all__ = ['ConfigError', 'ModelError', 'load_params', 'node_params', 'load_arm',
            'per_joint_or_default', 'is_shipped_urdf', 'controller_defaults', 'gains_key',
-           'estimator_options', 'GAINS_KEY']
+           'estimator_options', 'GAINS_KEY', 'MODEL_KF_OPTIONS']

@@ -62,6 +62,9 @@ class Setup:
     kalman_steady_state: bool = False
     levant_gains: Optional[List[float]] = None      # rad/s^3, Lipschitz constant L
     full_order_gains: Optional[List[float]] = None  # 1/s, bandwidth w
+    model_kf_gains: Optional[List[float]] = None    # N^2 m^2/s, disturbance density S
+    model_kf_correlation_time: float = 1.0          # s, T of model_kf's disturbance
+    model_kf_dynamics: bool = True
     noise_model: str = 'gaussian'       # gaussian | student_t | spikes | coloured
     student_t_dof: float = 3.0
     spike_probability: float = 1.0e-3  # per sample and joint
@@ -133,7 +136,9 @@ class Setup:
         """Return the estimator's own settings (the Kalman filter's sigma and gain mode)."""
         return estimator_options(estimator, {
             'position_noise_stddev_deg': self.position_noise_stddev_deg,
-            'kalman_steady_state': bool(self.kalman_steady_state)})
+            'kalman_steady_state': bool(self.kalman_steady_state),
+            'model_kf_correlation_time': self.model_kf_correlation_time,
+            'model_kf_dynamics': bool(self.model_kf_dynamics)})
 
     def sensor(self, n: int, seed: int, low, high) -> Potentiometer:
         """Return the simulated potentiometer of ``n`` joints (range [low, high], rad)."""

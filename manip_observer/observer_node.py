@@ -24,7 +24,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from .config import (controller_defaults, estimator_options, GAINS_KEY, gains_key,
-                     per_joint_or_default, PUMA_GAINS, PUMA_KD)
+                     MODEL_KF_OPTIONS, per_joint_or_default, PUMA_GAINS, PUMA_KD)
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
 from .model import ModelError, per_joint
 from .monitors import SourceTracker
@@ -66,6 +66,17 @@ PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
               '1/s per joint (or one for all): full_order (Nicosia-Tomei), bandwidth w; '
               'L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',
               read_only=False, default_doc='[5.0]'),
+    ParamSpec('model_kf_gains', Parameter.Type.DOUBLE_ARRAY,
+              'N^2 m^2/s per joint (or one for all): model_kf, spectral density S of the '
+              'disturbance torque (stationary RMS sqrt(S T / 2)); a light wrist joint wants '
+              'its own', read_only=False,
+              default_doc="2 rms^2 / T from the model's torque_residual_rms, else rms = 1 N m"),
+    ParamSpec('model_kf_correlation_time', Parameter.Type.DOUBLE,
+              's: model_kf, correlation time T of the Gauss-Markov disturbance torque',
+              1.0, low=1e-3, high=1e6),
+    ParamSpec('model_kf_dynamics', Parameter.Type.BOOL,
+              'model_kf: predict through the model (false: the constant-acceleration kalman '
+              'filter)', True),
     ParamSpec('max_gap', Parameter.Type.DOUBLE,
               's: a longer gap between samples, or a longer backward jump, restarts the '
               'estimator', 0.05, low=1e-4, high=3600.0),
@@ -105,6 +116,8 @@ class ObserverNode(Node):
         sigma_deg = declare_shared(self, 'position_noise_stddev_deg')  # degrees
         steady_state = declare(self, spec['kalman_steady_state'])
         options = {'position_noise_stddev_deg': sigma_deg, 'kalman_steady_state': steady_state}
+        for key in MODEL_KF_OPTIONS:
+            options[key] = declare(self, spec[key])
         options = estimator_options(name, options)
         self.gains_key = gains_key(name)
         defaults = make_estimator(name, self.arm, period=self.sample_period,

@@ -53,9 +53,10 @@ def build_parser() -> cli.Parser:
                    help=f"{' | '.join(ESTIMATORS)} (default: the parameter file's)")
     p.add_argument('--gains', metavar='G', nargs='+', type=float,
                    help="the estimator's gains, one per joint or one for all: 1/s for observer, "
-                        'filtered_diff and full_order, rad^2/s^5 for kalman, rad/s^3 for levant '
+                        'filtered_diff and full_order, rad^2/s^5 for kalman, rad/s^3 for levant, '
+                        'N^2 m^2/s for model_kf '
                         "(default: the parameter file's gains / kalman_gains / levant_gains / "
-                        "full_order_gains; the paper's 20 30 on the PUMA)")
+                        "full_order_gains / model_kf_gains; the paper's 20 30 on the PUMA)")
     p.add_argument('--params', metavar='YAML',
                    help="ROS 2 parameter file (default: the package's manip_observer.yaml)")
     p.add_argument('--urdf', metavar='PATH',

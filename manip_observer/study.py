@@ -28,6 +28,7 @@ SWEEPS = {
     'kalman': (np.geomspace(0.1, 1.0e7, 10), 'rad^2/s^5, S (bandwidth ~ S^(1/6))'),
     'levant': (np.geomspace(10.0, 1.0e5, 10), 'rad/s^3, L (bandwidth ~ L^(1/3))'),
     'full_order': (np.geomspace(2.0, 320.0, 10), '1/s, w'),
+    'model_kf': (np.geomspace(1.0e-3, 1.0e6, 10), 'N^2 m^2/s, S of the disturbance torque'),
 }
 #: the noise conditions of the noise study: (label, Setup overrides)
 NOISE_CASES = (

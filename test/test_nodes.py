@@ -193,7 +193,7 @@ def puma_script(n_samples=40):
 
 
 @pytest.mark.parametrize('estimator', ['observer', 'filtered_diff', 'kalman', 'levant',
-                                       'full_order'])
+                                       'full_order', 'model_kf'])
 def test_observer_node_equals_the_pipeline_fed_the_same_messages(ros, estimator):
     node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
         estimator=estimator)))
@@ -248,6 +248,14 @@ def test_observer_node_tunes_the_active_estimators_own_gains_key(ros):
     est = kf.pipeline.estimator
     assert est.steady_state and est.sigma == pytest.approx(np.deg2rad(0.2))
     np.testing.assert_array_equal(est.gains, [50.0, 50.0])
+    mkf = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
+        estimator='model_kf', model_kf_correlation_time=0.25, position_noise_stddev_deg=0.2)))
+    est = mkf.pipeline.estimator
+    assert est.correlation_time == 0.25 and est.sigma == pytest.approx(np.deg2rad(0.2))
+    # no identification residual: 1 N m RMS, S = 2 rms^2 / T
+    assert list(mkf.get_parameter('model_kf_gains').value) == [8.0, 8.0]
+    assert mkf.set_parameters([Parameter('model_kf_gains', value=[1.0, 40.0])])[0].successful
+    np.testing.assert_array_equal(est.gains, [1.0, 40.0])
 
 
 @pytest.mark.skipif(UR5 is None, reason='example-robot-data is not installed')
