@@ -53,6 +53,13 @@ controller:
     goal_position: [1.0, 1.5]    # rad: the end of the rest-to-rest quintic move
     move_start: 1.0              # s after the first estimate
     move_duration: 3.0           # s
+    trajectory: quintic          # quintic | excitation (identification: Fourier series below)
+    excitation_base_frequency: 0.2  # Hz: the series' period is 1 / f = 5 s
+    excitation_harmonics: 5      # harmonics 1 .. 5 of f (up to 1 Hz)
+    excitation_amplitude: [0.5]  # rad: each joint's peak before scaling into the limits
+    excitation_seed: 0           # seed of the random Fourier coefficients
+    excitation_blend: 2.0        # s: blended in from rest at the start position
+    excitation_limit_share: 0.8  # of the URDF velocity and effort limits (feed-forward)
 
 run_experiment:
   ros__parameters:

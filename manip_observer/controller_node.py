@@ -42,6 +42,8 @@ from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_P
 from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .supervisor import DEFAULT_EFFORT_RATE, HOLD_MODES, ON_STALE, Supervisor
 from .supervisor import WatchdogSettings
+from .trajectory import (excitation, ExcitationError, ExcitationSettings, QuinticTrajectory,
+                         TRAJECTORIES)
 from .validation import JointStateValidator
 
 PROG = 'controller_node'
@@ -71,6 +73,26 @@ PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
               's after the first estimate at which the move starts', 1.0, low=0.0, high=3600.0),
     ParamSpec('move_duration', Parameter.Type.DOUBLE, 's, duration T of the quintic move', 3.0,
               low=1e-3, high=3600.0),
+    ParamSpec('trajectory', Parameter.Type.STRING,
+              f'{" | ".join(TRAJECTORIES)}: the rest-to-rest move to goal_position, or the '
+              'excitation for identification (a Fourier series per joint inside the URDF '
+              'limits, from move_start on; goal_position is not used)', 'quintic'),
+    ParamSpec('excitation_base_frequency', Parameter.Type.DOUBLE,
+              'Hz, excitation: the base frequency f (period 1 / f)', 0.2, low=1e-3, high=50.0),
+    ParamSpec('excitation_harmonics', Parameter.Type.INTEGER,
+              'excitation: the harmonics 1 .. L of f', 5, low=1, high=50),
+    ParamSpec('excitation_amplitude', Parameter.Type.DOUBLE_ARRAY,
+              'rad per joint (or one for all), excitation: the peak of the series before it '
+              'is scaled into the limits', [0.5]),
+    ParamSpec('excitation_seed', Parameter.Type.INTEGER,
+              "excitation: the seed of the series' random coefficients", 0, low=0,
+              high=2**31 - 1),
+    ParamSpec('excitation_blend', Parameter.Type.DOUBLE,
+              's, excitation: the time over which the series is blended in from rest', 2.0,
+              low=1e-3, high=3600.0),
+    ParamSpec('excitation_limit_share', Parameter.Type.DOUBLE,
+              'excitation: the share of the URDF velocity and effort limits (feed-forward) it '
+              'may use', 0.8, low=0.01, high=1.0),
     ParamSpec('input_timeout', Parameter.Type.DOUBLE,
               's: an input older than this is stale (must exceed one sample_period)', 0.05,
               low=1e-4, high=10.0),
@@ -159,9 +181,21 @@ class ControllerNode(Node):
             check_within_limits('goal_position', arm, self.goal)
         self._check_gains(self.controller)
         guards = declare_guards(self, arm, sigma)
+        self.trajectory_kind = declare(self, spec['trajectory'])
+        if self.trajectory_kind not in TRAJECTORIES:
+            raise ParamError(f'parameter trajectory: {self.trajectory_kind!r} is not one of '
+                             f'{", ".join(TRAJECTORIES)}')
+        self.excitation = ExcitationSettings(
+            base_frequency=declare(self, spec['excitation_base_frequency']),
+            harmonics=declare(self, spec['excitation_harmonics']),
+            amplitude=declare(self, spec['excitation_amplitude']),
+            seed=declare(self, spec['excitation_seed']),
+            blend=declare(self, spec['excitation_blend']),
+            limit_share=declare(self, spec['excitation_limit_share']))
+        factory = self._excitation if self.trajectory_kind == 'excitation' else None
         self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
                                      self.move_duration, settings, self.fallback_gains,
-                                     guards, self.sample_period)
+                                     guards, self.sample_period, trajectory_factory=factory)
         self._est = JointStateValidator(arm.joint_names, MAX_BACKWARD)
         self.sources = SourceTracker(arm.joint_names)
         self.rejected: Counter = Counter()
@@ -186,6 +220,17 @@ class ControllerNode(Node):
         self.get_logger().info(
             f'{arm.source}: joints {", ".join(arm.joint_names)}; kp {self.controller.kp.tolist()}'
             f', kd {self.controller.kd.tolist()}, {self.control_rate:g} Hz')
+
+    def _excitation(self, q_start: np.ndarray, t0: float):
+        try:
+            traj = excitation(self.arm, q_start, t0, self.excitation)
+        except ExcitationError as exc:
+            self.get_logger().error(f'trajectory excitation: {exc}; holding the start position')
+            return QuinticTrajectory(q_start, q_start, t0, self.move_duration)
+        self.get_logger().info(
+            f'excitation: {traj.harmonics} harmonics of {traj.base_frequency:g} Hz, scaled by '
+            f'{traj.scale:.3g} into the limits, from {t0:.3f} s')
+        return traj
 
     # -- parameters ----------------------------------------------------------------------------
     def _gains_after(self, params) -> ComputedTorqueController:

@@ -31,7 +31,8 @@ from .pipeline import EstimationPipeline
 from .plant import Plant
 from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .sensor import Potentiometer
-from .trajectory import QuinticTrajectory
+from .trajectory import (excitation, ExcitationError, ExcitationSettings, QuinticTrajectory,
+                         TRAJECTORIES)
 
 ESTIMATOR_NAMES = ('observer', 'filtered_diff')
 METRIC_KEYS = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms')
@@ -85,6 +86,13 @@ class Setup:
     goal_position: List[float] = field(default_factory=lambda: [1.0, 1.5])  # rad
     move_start: float = 1.0             # s after the first estimate
     move_duration: float = 3.0          # s
+    trajectory: str = 'quintic'         # quintic | excitation (controller_node's keys)
+    excitation_base_frequency: float = 0.2   # Hz
+    excitation_harmonics: int = 5
+    excitation_amplitude: List[float] = field(default_factory=lambda: [0.5])  # rad
+    excitation_seed: int = 0
+    excitation_blend: float = 2.0       # s
+    excitation_limit_share: float = 0.8
     seeds: int = 10
 
     @classmethod
@@ -120,6 +128,33 @@ class Setup:
                               'noise_stddev_deg, position_noise_stddev_deg and sample_period '
                               'must be numbers') from None
         return setup
+
+    def desired_trajectory(self, arm: ArmModel, q_start: np.ndarray, t0: float,
+                           goal: np.ndarray):
+        """
+        Return the desired trajectory from rest at ``q_start`` (rad), starting at ``t0`` (s).
+
+        :param arm: the controller's model (the excitation's limits and inverse dynamics)
+        :param q_start: rad per joint
+        :param t0: s
+        :param goal: rad per joint, the quintic move's goal
+        :raises ConfigError: on an unknown trajectory or an excitation that cannot fit
+        """
+        if self.trajectory == 'quintic':
+            return QuinticTrajectory(q_start, goal, t0, self.move_duration)
+        if self.trajectory != 'excitation':
+            raise ConfigError(f'trajectory: {self.trajectory!r} is not one of '
+                              f'{", ".join(TRAJECTORIES)}')
+        settings = ExcitationSettings(
+            base_frequency=float(self.excitation_base_frequency),
+            harmonics=int(self.excitation_harmonics),
+            amplitude=[float(a) for a in self.excitation_amplitude],
+            seed=int(self.excitation_seed), blend=float(self.excitation_blend),
+            limit_share=float(self.excitation_limit_share))
+        try:
+            return excitation(arm, q_start, t0, settings)
+        except ExcitationError as exc:
+            raise ConfigError(str(exc)) from None
 
     def hydro(self) -> HydroParams:
         """Return the water around the simulated arm (no term acting when none is set)."""
@@ -319,8 +354,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
                 spikes_reached += sensor.last_spikes   # a spike the validation let through
                 q_meas, v_hat = est.q, est.v
                 if traj is None:
-                    traj = QuinticTrajectory(q_meas, goal, t + setup.move_start,
-                                             setup.move_duration)
+                    traj = setup.desired_trajectory(arm, q_meas, t + setup.move_start, goal)
             rec_s['t'].append(t)
             rec_s['qm'].append(qm)
             rec_s['q'].append(plant.q.copy())
@@ -649,6 +683,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--plant-mass-scale', type=float, default=None, metavar='F',
                         help="the simulated arm's last link is F times heavier than the model "
                              'the estimators and the controller use (a model error; default 1)')
+    parser.add_argument('--trajectory', choices=TRAJECTORIES, default=None,
+                        help="the desired trajectory (default: the parameter file's, quintic); "
+                             'excitation: the Fourier series for identification')
     parser.add_argument('--jobs', type=int, default=study.default_jobs(),
                         help='parallel processes (default: %(default)s)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
@@ -660,6 +697,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         if not args.plant_mass_scale > 0.0:
             raise cli.BadInput(f'--plant-mass-scale: must be > 0, got {args.plant_mass_scale}')
         setup.plant_mass_scale = float(args.plant_mass_scale)
+    if args.trajectory is not None:
+        setup.trajectory = args.trajectory
     if args.seeds is not None and args.seeds < 1:
         raise cli.BadInput(f'--seeds: must be >= 1, got {args.seeds}')
     if args.jobs < 1 or args.points < 2:

@@ -24,7 +24,7 @@ is limited to ``max_effort_rate``.
 
 from collections import Counter
 from dataclasses import dataclass, replace
-from typing import List, Optional, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -79,7 +79,8 @@ class Supervisor:
                  goal: Optional[np.ndarray], move_start: float, move_duration: float,
                  settings: Optional[WatchdogSettings] = None,
                  fallback_gains: Optional[Sequence[float]] = None,
-                 guards: Optional[Guards] = None, period: float = NOMINAL_PERIOD):
+                 guards: Optional[Guards] = None, period: float = NOMINAL_PERIOD,
+                 trajectory_factory: Optional[Callable] = None):
         """
         Create the watchdog.
 
@@ -93,6 +94,9 @@ class Supervisor:
         :param guards: the measurement checks (limits, outlier gate, stamps) of the
             controller's own estimation pipeline; its stuck-sensor check is the watchdog's
         :param period: s, the sample interval the fallback gains are checked at
+        :param trajectory_factory: ``f(q_start, t0)`` giving the trajectory to run from the
+            first estimate on (e.g. the excitation); default the quintic move to ``goal``. A
+            re-plan (a reset, fresh inputs after a stop) goes to ``goal`` (None: holds)
         """
         self.arm = arm.fork()
         self.controller = controller
@@ -103,6 +107,7 @@ class Supervisor:
         self.goal = None if goal is None else np.asarray(goal, dtype=float)
         self.move_start = float(move_start)
         self.move_duration = float(move_duration)
+        self.trajectory_factory = trajectory_factory
         limit = np.where(arm.effort_limit > 0, arm.effort_limit, np.inf)
         rate = DEFAULT_EFFORT_RATE * limit if s.max_effort_rate is None else \
             per_joint(s.max_effort_rate, arm.joint_names, 'max_effort_rate')
@@ -172,8 +177,11 @@ class Supervisor:
         self.t_est = t
         if self.mode == 'waiting' and self.q is not None:
             goal = self.q.copy() if self.goal is None else self.goal
-            self.trajectory = QuinticTrajectory(self.q.copy(), goal, t + self.move_start,
-                                                self.move_duration)
+            if self.trajectory_factory is not None:
+                self.trajectory = self.trajectory_factory(self.q.copy(), t + self.move_start)
+            else:
+                self.trajectory = QuinticTrajectory(self.q.copy(), goal, t + self.move_start,
+                                                    self.move_duration)
             self._enter(t, 'tracking', 'first estimate')
 
     def reset(self, t: float) -> Tuple[bool, str]:
