@@ -10,6 +10,7 @@ in the bag it also reports the RMS estimation error per joint.
 """
 
 from collections import Counter
+import argparse
 import json
 import math
 from pathlib import Path
@@ -18,7 +19,7 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
-from . import cli
+from . import cli, compare
 from .bagio import (BagError, BagReader, BagWriter, joint_state, ns_to_sec, stamp_to_ns,
                     typestore)
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
@@ -34,7 +35,8 @@ ESTIMATED_TOPIC = '/joint_states_estimated'
 TRUTH_TOPIC = '/joint_states_true'
 USAGE = ('%(prog)s INPUT_BAG -o OUTPUT_BAG [--estimator NAME] [--gains G...] [--params YAML]\n'
          '       [--urdf PATH] [--joints J...] [--rotor-inertia I...] [--joint-states-topic T]\n'
-         '       [--effort-topic T] [--report FILE.json]')
+         '       [--effort-topic T] [--report FILE.json]\n'
+         '       %(prog)s INPUT_BAG --compare NAME... [--compare-window S] [options above]')
 
 
 def build_parser() -> cli.Parser:
@@ -47,8 +49,8 @@ def build_parser() -> cli.Parser:
                     'section and shared keys).')
     p.add_argument('input', metavar='INPUT_BAG', help='the bag to replay (directory, .db3 or '
                    '.mcap)')
-    p.add_argument('-o', '--output', metavar='OUTPUT_BAG', required=True,
-                   help='the bag to write (sqlite3); must not exist')
+    p.add_argument('-o', '--output', metavar='OUTPUT_BAG',
+                   help='the bag to write (sqlite3); must not exist (not with --compare)')
     p.add_argument('--estimator', metavar='NAME',
                    help=f"{' | '.join(ESTIMATORS)} (default: the parameter file's)")
     p.add_argument('--gains', metavar='G', nargs='+', type=float,
@@ -73,6 +75,14 @@ def build_parser() -> cli.Parser:
                    help='effort commands, Float64MultiArray in joint order '
                         '(default: %(default)s)')
     p.add_argument('--report', metavar='FILE.json', help='write the summary as JSON')
+    p.add_argument('--compare', metavar='NAME', nargs='+', choices=list(ESTIMATORS),
+                   help='rank these estimators on the bag without ground truth, by decimation '
+                        'cross-validation: each runs on the even samples, and its estimate is '
+                        'scored against a local cubic fit of the hidden odd samples, minus that '
+                        "fit's known noise (each with the parameter file's gains; no bag is "
+                        'written)')
+    p.add_argument('--compare-window', metavar='S', type=float, default=compare.WINDOW,
+                   help="s, half-width of the hidden samples' fit (default: %(default)s)")
     return p
 
 
@@ -307,8 +317,140 @@ def format_summary(s: dict) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def _read_events(args) -> tuple:
+    """Return the bag's joint states and efforts as compare events, and its truth by stamp."""
+    inp, js_topic, effort_topic = Path(args.input), args.joint_states_topic, args.effort_topic
+    events, truth = [], {}
+    with BagReader(inp) as reader:
+        if not _check_type(reader, js_topic, JOINT_STATE):
+            topics = ', '.join(sorted(reader.topics)) or 'none'
+            raise cli.BadInput(f'{inp}: no {js_topic} topic (topics: {topics})')
+        has_effort = _check_type(reader, effort_topic, EFFORT)
+        has_truth = _check_type(reader, TRUTH_TOPIC, JOINT_STATE)
+        wanted = {js_topic, effort_topic, TRUTH_TOPIC}
+        for m in reader.messages():
+            if m.topic not in wanted:
+                continue
+            msg = reader.deserialize(m.rawdata, m.msgtype)
+            if m.topic == effort_topic:
+                events.append(('effort', ns_to_sec(m.timestamp), list(msg.data)))
+            elif m.topic == js_topic:
+                events.append(('js', ns_to_sec(stamp_to_ns(msg.header.stamp)), list(msg.name),
+                               list(msg.position)))
+            elif has_truth:
+                vel = _truth_velocities(msg)
+                if vel is not None:
+                    truth[ns_to_sec(stamp_to_ns(msg.header.stamp))] = vel
+    return events, truth, has_effort
+
+
+def _truth_rms(events, pipe: EstimationPipeline, truth: dict) -> Optional[list]:
+    # the ordinary full-rate replay's error against the bag's ground truth
+    estimates = {}
+    for event in events:
+        if event[0] == 'effort':
+            pipe.add_effort(event[1], event[2])
+        else:
+            est = pipe.add_joint_state(event[1], event[2], event[3])
+            if est is not None:
+                estimates[event[1]] = est.v
+    return _rms_error(estimates, truth, pipe.model.joint_names)[0]
+
+
+def compare_bag(args) -> dict:
+    """
+    Rank ``args.compare``'s estimators on the bag by decimation cross-validation.
+
+    See :mod:`manip_observer.compare` for the criterion. With ``/joint_states_true`` in the
+    bag each estimator's ordinary (full-rate) ``est_err_rms`` is given beside its score.
+
+    :param args: the parsed command line
+    :raises cli.BadInput: on a missing topic or a model-based estimator without efforts
+    """
+    if not args.compare_window > 0.0:
+        raise cli.BadInput(f'--compare-window: must be > 0 s, got {args.compare_window}')
+    observer = node_params(load_params(args.params), 'observer')
+    try:
+        sigma = math.radians(float(observer.get('position_noise_stddev_deg', 0.0818)))  # rad
+    except (TypeError, ValueError):
+        raise ConfigError('position_noise_stddev_deg: not a number') from None
+    events, truth, has_effort = _read_events(args)
+    scores = {}
+    joints: Sequence[str] = []
+    for name in dict.fromkeys(args.compare):          # each once, in the order given
+        one = argparse.Namespace(**{**vars(args), 'estimator': name, 'gains': None})
+        pipe = make_pipeline(one, observer)
+        joints = pipe.model.joint_names
+        if pipe.estimator.needs_effort and not has_effort:
+            raise cli.BadInput(f'{args.input}: no {args.effort_topic} topic; the {name} '
+                               'estimator needs effort commands')
+        scores[name] = compare.cross_validate(
+            events, lambda: make_pipeline(one, observer), joints, sigma, args.compare_window)
+        scores[name]['gains'] = pipe.estimator.gains.tolist()
+        if truth:
+            scores[name]['est_err_rms'] = _truth_rms(events, pipe, truth)
+    ranking = compare.rank(scores)
+    for place, name in enumerate(ranking, 1):
+        scores[name]['rank'] = place
+    return {'input': str(args.input), 'joints': list(joints),
+            'criterion': 'decimation cross-validation: estimate from the even samples, '
+                         'reference = slope of a local cubic least-squares fit of the hidden '
+                         f'odd samples within +-{args.compare_window:g} s; cv_err_rms = '
+                         'sqrt(mean (v^ - v_ref)^2 - sigma^2 mean |w|^2)',
+            'window': args.compare_window, 'sigma': sigma, 'ranking': ranking,
+            'estimators': scores, 'truth': bool(truth)}
+
+
+def format_ranking(c: dict) -> str:
+    """Return the ranking table of :func:`compare_bag`."""
+    joints = c['joints']
+    head = ' '.join(f'{j[:12]:>12}' for j in joints)
+    lines = [f'{c["input"]}: estimators ranked by {c["criterion"]}',
+             f'  sigma {math.degrees(c["sigma"]):.4g} deg; cv_err_rms per joint (rad/s)'
+             + ('; est_err_rms against /joint_states_true (full rate) below each' if c['truth']
+                else ''),
+             f'  {"rank":>4} {"estimator":<14} {head} {"mean":>9}']
+
+    def cells(values):
+        return ' '.join(f'{v:12.4f}' if v is not None else f'{"n/a":>12}' for v in values)
+
+    for name in c['ranking']:
+        s = c['estimators'][name]
+        mean = f'{s["score"]:9.4f}' if s['score'] is not None else f'{"n/a":>9}'
+        lines.append(f'  {s["rank"]:>4} {name:<14} {cells(s["cv_err_rms"])} {mean}')
+        if c['truth'] and s.get('est_err_rms') is not None:
+            truth = s['est_err_rms']
+            lines.append(f'  {"":>4} {"  (truth)":<14} {cells(truth)} '
+                         f'{float(np.mean([t for t in truth if t is not None])):9.4f}')
+    measured = c['estimators'][c['ranking'][0]]['sigma_measured']
+    if measured and measured[0] is not None:
+        lines.append('  noise in the fits: sigma_measured '
+                     + ', '.join(f'{j} {math.degrees(m):.4g}' for j, m in zip(joints, measured))
+                     + ' deg (the criterion assumes the sigma above)')
+    return '\n'.join(lines) + '\n'
+
+
+def _write_report(path: str, content: dict) -> None:
+    report = Path(path)
+    try:
+        report.write_text(json.dumps(content, indent=2) + '\n')
+    except OSError as exc:
+        raise cli.BadInput(f'{report}: cannot write report ({exc.strerror})') from None
+
+
 def _main(argv: Optional[Sequence[str]]) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.compare:
+        if args.output:
+            raise cli.BadInput('-o/--output: no bag is written with --compare')
+        ranking = compare_bag(args)
+        sys.stdout.write(format_ranking(ranking))
+        if args.report:
+            _write_report(args.report, {'compare': ranking})
+        return cli.EXIT_OK
+    if not args.output:
+        raise cli.BadInput('-o/--output: required (the bag to write), unless --compare')
     summary = replay(args)
     sys.stdout.write(format_summary(summary))
     if summary['joint_states'] and not summary['estimated']:
