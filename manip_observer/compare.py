@@ -1,9 +1,8 @@
 """
-Rank velocity estimators on recorded positions without ground truth: decimation
-cross-validation.
+Rank velocity estimators on recorded positions without ground truth (cross-validation).
 
-The criterion (``replay_bag --compare``): the joint-state samples are split by their index into
-even ones, which the estimator sees (through the one
+The criterion, decimation cross-validation (``replay_bag --compare``): the joint-state
+samples are split by their index into even ones, which the estimator sees (through the one
 :class:`~manip_observer.pipeline.EstimationPipeline`, every effort command included, so it
 runs at half the sample rate), and odd ones, which it never sees. At each even sample t_i a
 reference velocity is fitted to the hidden odd samples alone: the slope at t_i of a
@@ -90,7 +89,7 @@ def cross_validate(events: Sequence[tuple], make_pipeline: Callable, joints: Seq
     """
     pipe = make_pipeline()
     js = [e for e in events if e[0] == 'js']
-    hidden_ids = set(id(js[i]) for i in split_samples(js)[1])
+    hidden_ids = {id(js[i]) for i in split_samples(js)[1]}
     t_hidden, q_hidden = [], []
     t_est, v_est = [], []
     for event in events:

@@ -9,8 +9,8 @@ order, and writes a new sqlite3 bag holding every input topic (copied raw) plus
 in the bag it also reports the RMS estimation error per joint.
 """
 
-from collections import Counter
 import argparse
+from collections import Counter
 import json
 import math
 from pathlib import Path
