@@ -24,6 +24,8 @@ from .cli import BadInput, Parser, run
 
 PROG = 'launch_summary'
 TRUE_TOPIC = '/joint_states_true'
+#: without ground truth (a real arm, ``launch.sh --no-sim``) tracking is taken on the measurement
+MEASURED_TOPIC = '/joint_states'
 DESIRED_TOPIC = '/desired_joint_states'
 ESTIMATED_TOPIC = '/joint_states_estimated'
 DIAGNOSTICS_TOPIC = '/diagnostics'
@@ -79,7 +81,7 @@ def summarize(bag: Path) -> Dict:
     log_times: Dict[str, List[int]] = {}
     header_times: Dict[str, List[int]] = {}
     types: Dict[str, str] = {}
-    wanted = (TRUE_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC)
+    wanted = (TRUE_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC, MEASURED_TOPIC)
     series: Dict[str, Dict[str, list]] = {t: {'stamp': [], 'name': [], 'position': [],
                                               'velocity': []} for t in wanted}
     nodes: Dict[str, Dict] = {}
@@ -112,6 +114,9 @@ def summarize(bag: Path) -> Dict:
     duration = (max(all_times) - min(all_times)) * 1e-9 if all_times else 0.0
 
     true = series[TRUE_TOPIC]
+    tracked = 'true'
+    if not true['stamp'] and series[MEASURED_TOPIC]['stamp']:
+        true, tracked = series[MEASURED_TOPIC], 'measured'   # no ground truth: a real arm
     joints = true['name'][0] if true['name'] else []
     for topic in (DESIRED_TOPIC, ESTIMATED_TOPIC):
         if not joints and series[topic]['name']:
@@ -136,11 +141,13 @@ def summarize(bag: Path) -> Dict:
             tracking = {'pos_err_rms_deg': _rms(err),
                         'pos_err_max_deg': [float(v) for v in np.max(np.abs(err), axis=0)],
                         'samples': int(len(t_in))}
+    tracking['position'] = tracked
 
     estimation = {'est_err_rms': nan, 'est_err_max': nan, 'matched': 0}
     est = series[ESTIMATED_TOPIC]
     t_est, v_est = _joint_series(est['stamp'], est['name'], est['velocity'], joints)
-    t_tv, v_true = _joint_series(true['stamp'], true['name'], true['velocity'], joints)
+    truth = series[TRUE_TOPIC]
+    t_tv, v_true = _joint_series(truth['stamp'], truth['name'], truth['velocity'], joints)
     if n and len(t_est) and len(t_tv):
         by_stamp = {int(t): i for i, t in enumerate(t_tv)}
         pairs = [(i, by_stamp[int(t)]) for i, t in enumerate(t_est) if int(t) in by_stamp]
@@ -221,7 +228,9 @@ def format_summary(summary: Dict) -> str:
     lines = [f'Summary of {summary["bag"]} ({summary["duration_s"]:.2f} s recorded)']
     lines.append('  ' + ' ' * 38 + '  '.join(f'{j:>10}' for j in joints))
     tracking, estimation = summary['tracking'], summary['estimation']
-    lines.append(f'  {"tracking error RMS, true q - q_d (deg)":<38}'
+    label = 'tracking RMS, measured q - q_d (deg)' if tracking.get('position') == 'measured' \
+        else 'tracking error RMS, true q - q_d (deg)'
+    lines.append(f'  {label:<38}'
                  f'{row(tracking["pos_err_rms_deg"])}   ({tracking["samples"]} samples)')
     lines.append(f'  {"tracking error max (deg)":<38}{row(tracking["pos_err_max_deg"])}')
     lines.append(f'  {"estimation error RMS, v^ - v (rad/s)":<38}'

@@ -19,7 +19,7 @@ READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 usage() {
   cat <<EOF
 usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
-                         [--max-error DEG]
+                         [--max-error DEG] [--no-sim]
 
 Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
 each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
@@ -30,8 +30,12 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
   --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
   --params FILE   parameter file (default: config/manip_observer.yaml)
   --estimator E   the observer's estimator: observer | filtered_diff | kalman | levant |
-                  full_order (default: from FILE)
+                  full_order | model_kf (default: from FILE)
   --max-error DEG fail (exit 1) when a joint's largest tracking error exceeds DEG
+  --no-sim        no simulated arm: observer_node, controller_node and record_bag only, on a
+                  real arm's joint_states (and its effort_controller/commands input) in this
+                  ROS domain; /joint_states_true is not recorded, the tracking summary is
+                  taken against the measured positions and there is no estimation error
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
@@ -48,9 +52,11 @@ BAG=''
 PARAMS="$ROOT/config/manip_observer.yaml"
 ESTIMATOR=''
 MAX_ERROR=''
+NO_SIM=0
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
+    --no-sim) NO_SIM=1; shift; continue ;;
     --duration|--record|--params|--estimator|--max-error)
       [ $# -ge 2 ] || bad_usage "$1: expects a value"
       case "$1" in
@@ -78,6 +84,11 @@ if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
 fi
 if [ -z "$BAG" ]; then
   BAG="$ROOT/bags/run-$(date +%Y%m%d-%H%M%S)"
+fi
+if [ "$NO_SIM" = 1 ]; then
+  # a real arm publishes no ground truth
+  TOPICS=(/joint_states /joint_states_estimated /effort_controller/commands
+          /desired_joint_states /diagnostics)
 fi
 if [ -e "$BAG" ] || [ -L "$BAG" ]; then
   bad_usage "--record $BAG: already exists; give a new bag folder"
@@ -208,6 +219,13 @@ trap cleanup EXIT
 
 echo "$PROG: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE," \
      "${DURATION} s, params $PARAMS, bag $BAG" >&2
+if [ "$NO_SIM" = 1 ]; then
+  echo "$PROG: --no-sim: no simulated arm is started. observer_node and controller_node run" \
+       "on the real arm's joint_states and the controller sends effort_controller/commands" \
+       "to it (domain $ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE): the arm's" \
+       "driver must publish and subscribe there; the controller starts on the first" \
+       "estimate." >&2
+fi
 ROS_ARGS=(--ros-args --params-file "$PARAMS")
 OBSERVER_ARGS=("${ROS_ARGS[@]}")
 # Node-qualified: a plain -p is a /** override, which the file's observer: section outranks.
@@ -237,7 +255,9 @@ if [ ! -f "$LOG_DIR/record_bag.ready" ]; then
   tail -n 20 "$LOG_DIR/record_bag.log" >&2
   exit 1
 fi
-start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
+if [ "$NO_SIM" = 0 ]; then
+  start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
+fi
 REC=0
 
 deadline=$(( $(now_us) + duration_us ))
@@ -258,7 +278,9 @@ if [ "$STOP_REQUESTED" = 1 ]; then echo "$PROG: interrupted; stopping" >&2; fi
 # The recorder first, so that the bag ends while the loop is still closed, then the nodes.
 trap '' INT TERM HUP  # a second Ctrl-C must not cut the orderly stop short
 stop "$BAG_STOP_WAIT" "$REC"
-stop "$NODE_STOP_WAIT" 1 2 3
+NODES=()
+for i in "${!PIDS[@]}"; do [ "$i" = "$REC" ] || NODES+=("$i"); done
+stop "$NODE_STOP_WAIT" "${NODES[@]}"
 CLEANED=1
 for i in "${!PIDS[@]}"; do
   if [ "${STATUS[$i]}" != 0 ] && [ "$FAILED" = 0 ]; then
@@ -272,6 +294,12 @@ grep -v '^\[' "$LOG_DIR/record_bag.log" >&2 || true
 if [ ! -f "$BAG/metadata.yaml" ]; then
   echo "$PROG: no bag at $BAG (record_bag exited ${STATUS[$REC]}); logs in $LOG_DIR" >&2
   exit 1
+fi
+if [ "$NO_SIM" = 1 ] && ! grep -q -E '\]: published [1-9]' "$LOG_DIR/observer_node.log"; then
+  echo "$PROG: --no-sim: the observer estimated nothing: no joint_states of the arm's joints" \
+       "arrived in domain $ROS_DOMAIN_ID (is the arm's driver running there, with the URDF's" \
+       "joint names?)" >&2
+  FAILED=1
 fi
 echo "$PROG: final counters:" >&2
 for name in sim_arm_node observer_node controller_node; do

@@ -6,6 +6,7 @@ from pathlib import Path
 import signal
 import sqlite3
 import subprocess
+import sys
 import time
 import uuid
 
@@ -282,3 +283,51 @@ def test_summary_rate_is_the_publishers_not_the_recorders(tmp_path):
     assert info['count'] == 601
     assert info['rate_hz'] == pytest.approx(150.0, rel=1e-3)
     assert info['receipt_rate_hz'] == pytest.approx(600 / 3.5, rel=1e-3)  # 171 Hz
+
+
+def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
+    # the "real arm": a sim arm started here, apart from launch.sh, in the same ROS domain
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    arm_log = (tmp_path / 'arm.log').open('w')
+    # (its physics at 750 Hz, a common multiple of 150 and 250 still: the arm is not what is
+    # tested, and the 2-core machine then has the CPU to keep the nodes at their rates)
+    arm = subprocess.Popen([str(Path(sys.executable).parent / 'sim_arm_node'), '--ros-args',
+                            '--params-file', str(ROOT / 'config' / 'manip_observer.yaml'),
+                            '-p', 'sim_arm:physics_rate:=750.0'],
+                           stdout=arm_log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        rc, out, err = launch('--no-sim', '--duration', '8', '--record', str(bag), mark=mark)
+        assert arm.poll() is None, 'launch.sh stopped the arm it did not start'
+    finally:
+        arm.send_signal(signal.SIGINT)
+        try:
+            arm.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            arm.kill()
+            arm.wait(timeout=10)
+        arm_log.close()
+    assert rc == 0, err[-3000:]
+    assert '--no-sim: no simulated arm is started' in err
+    assert processes_marked(mark) == []
+    summary = summarize(bag)
+    # no ground truth from a real arm: not recorded; tracking taken on the measurement
+    assert set(summary['topics']) == {'/joint_states', '/joint_states_estimated',
+                                      '/effort_controller/commands', '/desired_joint_states',
+                                      '/diagnostics'}
+    assert summary['tracking']['position'] == 'measured'
+    assert summary['tracking']['samples'] > 300
+    assert max(summary['tracking']['pos_err_rms_deg']) < TRACKING_RMS_MAX_DEG
+    assert 'tracking RMS, measured q - q_d' in out
+    # the loop closed through the arm apart: it followed the move toward the goal
+    with BagReader(bag) as reader:
+        last = [reader.deserialize(m.rawdata, m.msgtype).position for m in reader.messages()
+                if m.topic == '/joint_states'][-1]
+    assert last[0] > 0.5 * GOAL[0] and last[1] > 0.5 * GOAL[1]
+
+
+def test_no_sim_without_an_arm_fails_and_says_why(tmp_path):
+    rc, out, err = launch('--no-sim', '--duration', '3', '--record', str(tmp_path / 'bag'),
+                          mark=uuid.uuid4().hex)
+    assert rc == 1
+    assert 'the observer estimated nothing' in err
