@@ -7,11 +7,15 @@ Write the sample bags of ``bags/``: offline closed-loop runs recorded as the nod
   with the package's YAML.
 * ``ur5_pd_gravity_sqlite3``: example-robot-data's UR5, 3 s, a quintic move of every joint
   under eq. (6) with per-joint gains scaled to H(q0), the observer in the loop.
+* with ``--excitation``, also ``puma_excitation_sqlite3``: the PUMA tracking the excitation
+  trajectory (``trajectory: excitation``, the YAML's ``excitation_*`` keys), 12 s, seed 0, the
+  observer in the loop: an identification bag recorded offline (not shipped in ``bags/``).
 
 Topics: ``/joint_states`` (noisy), ``/joint_states_true`` (q, q', applied effort),
 ``/effort_controller/commands``, ``/desired_joint_states``; log time = stamp = simulation time.
 
-Usage: ``scripts/make_sample_bags.py [--out DIR] [--force]`` (default ``bags/`` of the checkout).
+Usage: ``scripts/make_sample_bags.py [--out DIR] [--force] [--excitation]`` (default ``bags/``
+of the checkout).
 """
 
 import argparse
@@ -30,7 +34,6 @@ from manip_observer.bagio import BagWriter, float64_multi_array, joint_state  # 
 from manip_observer.config import load_arm  # noqa: E402, I100
 from manip_observer.controller import ComputedTorqueController  # noqa: E402, I100
 from manip_observer.experiment import Run, Setup, simulate  # noqa: E402, I100
-from manip_observer.trajectory import QuinticTrajectory  # noqa: E402, I100
 
 JS = 'sensor_msgs/msg/JointState'
 F64 = 'std_msgs/msg/Float64MultiArray'
@@ -64,8 +67,8 @@ def write_run(run: Run, setup: Setup, path: Path, *, storage: str, kp: Sequence[
     names = arm.joint_names
     ctrl = ComputedTorqueController(arm, kp, kd)
     goal = np.asarray(setup.goal_position, dtype=float)
-    traj = QuinticTrajectory(run.q_meas[0], goal, run.t_sample[0] + setup.move_start,
-                             setup.move_duration)
+    traj = setup.desired_trajectory(arm, run.q_meas[0], run.t_sample[0] + setup.move_start,
+                                    goal)
     with BagWriter(path, storage=storage) as bag:
         for topic, typ in (('/joint_states', JS), ('/joint_states_true', JS),
                            ('/effort_controller/commands', F64), ('/desired_joint_states', JS)):
@@ -122,6 +125,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     p.add_argument('--out', default=str(ROOT / 'bags'), help='folder (default: %(default)s)')
     p.add_argument('--force', action='store_true', help='replace existing sample bags')
+    p.add_argument('--excitation', action='store_true',
+                   help='also write puma_excitation_sqlite3 (an identification run)')
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -134,6 +139,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ur5, kp, kd = ur5_setup()
     ur5_run = simulate(ur5, 'observer', 0)
     jobs.append((out / 'ur5_pd_gravity_sqlite3', ur5_run, ur5, 'sqlite3', kp, kd))
+    if args.excitation:
+        exc = puma_setup()
+        exc.trajectory, exc.duration = 'excitation', 12.0
+        jobs.append((out / 'puma_excitation_sqlite3', simulate(exc, 'observer', 0), exc,
+                     'sqlite3', exc.kp, exc.kd))
     for path, run, setup, storage, kp_, kd_ in jobs:
         if path.exists():
             if not args.force:
