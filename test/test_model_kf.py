@@ -1,7 +1,10 @@
 """The model-aided Kalman filter ``model_kf``: its defining properties against its neighbours."""
 
+from pathlib import Path
+import sys
+
 from estimator_runs import noisy_run_errors, wrong_start_errors
-from manip_observer.config import load_arm
+from manip_observer.config import controller_defaults, load_arm
 from manip_observer.estimators import ESTIMATORS, make_estimator
 from manip_observer.estimators.base import measured_noise_gain
 from manip_observer.estimators.model_kf import disturbance_density, DISTURBANCE_RMS
@@ -147,3 +150,24 @@ def test_a_held_arm_with_the_right_model_stays_at_rest(arm):
         v = est.update(i * DELTA, q0, arm.gravity(q0))
     np.testing.assert_allclose(v, 0.0, atol=1e-12)
     np.testing.assert_allclose(est.disturbance, 0.0, atol=1e-9)
+
+
+PANDA = next(Path(sys.prefix).glob('lib/python3*/site-packages/cmeel.prefix/share/'
+                                   'example-robot-data/robots/panda_description/urdf/panda.urdf'),
+             None)
+
+
+@pytest.mark.skipif(PANDA is None, reason='example-robot-data is not installed')
+def test_light_wrist_joints_lean_on_the_measurements():
+    # the same 1 N m disturbance RMS on every Panda joint is a far larger acceleration on the
+    # wrist (diag H^-1 at q = 0: joint 7 183, joint 2 1.6 1/(kg m^2)): there the filter's
+    # bandwidth, and so its noise gain, is higher (measured 124 against 13 1/s), and the
+    # controller's default K_d still passes the noise-torque check on every joint
+    arm = load_arm(str(PANDA), [f'panda_joint{i}' for i in range(1, 8)])
+    est = make_estimator('model_kf', arm)
+    gain = est.noise_gain()
+    b = np.diag(np.linalg.inv(arm.inertia(np.zeros(7))))
+    assert gain[6] > 5.0 * gain[1] and b[6] > 50.0 * b[1]
+    assert np.argmax(gain) == np.argmax(b)
+    kd = np.array(controller_defaults(arm)[1])
+    check_estimate_noise(arm, est, kd, SIGMA, DELTA)
