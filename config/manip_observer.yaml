@@ -58,6 +58,8 @@ controller:
     excitation_harmonics: 5      # harmonics 1 .. 5 of f (up to 1 Hz)
     excitation_amplitude: [0.5]  # rad: each joint's peak before scaling into the limits
     excitation_seed: 0           # seed of the random Fourier coefficients
+    # excitation_coefficients: rad, the series itself instead of the seed: per joint a_1..a_L
+    #   then b_1..b_L, joint after joint (unset: random from the seed)
     excitation_blend: 2.0        # s: blended in from rest at the start position
     excitation_limit_share: 0.8  # of the URDF velocity and effort limits (feed-forward)
 

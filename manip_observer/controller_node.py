@@ -42,8 +42,8 @@ from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_P
 from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .supervisor import DEFAULT_EFFORT_RATE, HOLD_MODES, ON_STALE, Supervisor
 from .supervisor import WatchdogSettings
-from .trajectory import (excitation, ExcitationError, ExcitationSettings, QuinticTrajectory,
-                         TRAJECTORIES)
+from .trajectory import (excitation, excitation_coefficients, ExcitationError,
+                         ExcitationSettings, QuinticTrajectory, TRAJECTORIES)
 from .validation import JointStateValidator
 
 PROG = 'controller_node'
@@ -87,6 +87,10 @@ PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
     ParamSpec('excitation_seed', Parameter.Type.INTEGER,
               "excitation: the seed of the series' random coefficients", 0, low=0,
               high=2**31 - 1),
+    ParamSpec('excitation_coefficients', Parameter.Type.DOUBLE_ARRAY,
+              'rad, excitation: the series given instead of the seed, per joint a_1 .. a_L '
+              'then b_1 .. b_L (L = excitation_harmonics), joints after each other',
+              default_doc='unset: random from excitation_seed, peak excitation_amplitude'),
     ParamSpec('excitation_blend', Parameter.Type.DOUBLE,
               's, excitation: the time over which the series is blended in from rest', 2.0,
               low=1e-3, high=3600.0),
@@ -185,13 +189,19 @@ class ControllerNode(Node):
         if self.trajectory_kind not in TRAJECTORIES:
             raise ParamError(f'parameter trajectory: {self.trajectory_kind!r} is not one of '
                              f'{", ".join(TRAJECTORIES)}')
+        harmonics = declare(self, spec['excitation_harmonics'])
+        try:
+            coefficients = excitation_coefficients(
+                declare(self, spec['excitation_coefficients']), n, harmonics)
+        except ExcitationError as exc:
+            raise ParamError(f'parameter {exc}') from None
         self.excitation = ExcitationSettings(
             base_frequency=declare(self, spec['excitation_base_frequency']),
-            harmonics=declare(self, spec['excitation_harmonics']),
-            amplitude=declare(self, spec['excitation_amplitude']),
+            harmonics=harmonics, amplitude=declare(self, spec['excitation_amplitude']),
             seed=declare(self, spec['excitation_seed']),
             blend=declare(self, spec['excitation_blend']),
-            limit_share=declare(self, spec['excitation_limit_share']))
+            limit_share=declare(self, spec['excitation_limit_share']),
+            coefficients=coefficients)
         factory = self._excitation if self.trajectory_kind == 'excitation' else None
         self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
                                      self.move_duration, settings, self.fallback_gains,

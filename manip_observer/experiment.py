@@ -31,8 +31,8 @@ from .pipeline import EstimationPipeline
 from .plant import Plant
 from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .sensor import Potentiometer
-from .trajectory import (excitation, ExcitationError, ExcitationSettings, QuinticTrajectory,
-                         TRAJECTORIES)
+from .trajectory import (excitation, excitation_coefficients, ExcitationError,
+                         ExcitationSettings, QuinticTrajectory, TRAJECTORIES)
 
 ESTIMATOR_NAMES = ('observer', 'filtered_diff')
 METRIC_KEYS = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms')
@@ -93,6 +93,7 @@ class Setup:
     excitation_seed: int = 0
     excitation_blend: float = 2.0       # s
     excitation_limit_share: float = 0.8
+    excitation_coefficients: Optional[List[float]] = None  # rad; None: from the seed
     seeds: int = 10
 
     @classmethod
@@ -145,13 +146,15 @@ class Setup:
         if self.trajectory != 'excitation':
             raise ConfigError(f'trajectory: {self.trajectory!r} is not one of '
                               f'{", ".join(TRAJECTORIES)}')
-        settings = ExcitationSettings(
-            base_frequency=float(self.excitation_base_frequency),
-            harmonics=int(self.excitation_harmonics),
-            amplitude=[float(a) for a in self.excitation_amplitude],
-            seed=int(self.excitation_seed), blend=float(self.excitation_blend),
-            limit_share=float(self.excitation_limit_share))
         try:
+            settings = ExcitationSettings(
+                base_frequency=float(self.excitation_base_frequency),
+                harmonics=int(self.excitation_harmonics),
+                amplitude=[float(a) for a in self.excitation_amplitude],
+                seed=int(self.excitation_seed), blend=float(self.excitation_blend),
+                limit_share=float(self.excitation_limit_share),
+                coefficients=excitation_coefficients(self.excitation_coefficients, arm.nv,
+                                                     int(self.excitation_harmonics)))
             return excitation(arm, q_start, t0, settings)
         except ExcitationError as exc:
             raise ConfigError(str(exc)) from None

@@ -279,6 +279,25 @@ class ExcitationTrajectory:
         return self.t0 + np.linspace(0.0, span, count)
 
 
+def excitation_coefficients(values: Optional[Sequence[float]], n: int,
+                            harmonics: int) -> Optional[np.ndarray]:
+    """
+    Return a flat list of coefficients as (n, 2 L), or None when none are given.
+
+    :param values: rad, per joint a_1 .. a_L then b_1 .. b_L, joint after joint
+    :param n: joints
+    :param harmonics: L
+    :raises ExcitationError: on a wrong count or a non-finite value
+    """
+    if values is None or len(values) == 0:
+        return None
+    arr = np.asarray(list(values), dtype=float)
+    if arr.size != 2 * n * harmonics or not np.all(np.isfinite(arr)):
+        raise ExcitationError(f'excitation coefficients: need {2 * n * harmonics} finite values '
+                              f'({n} joints x 2 x {harmonics} harmonics), got {arr.size}')
+    return arr.reshape(n, 2 * harmonics)
+
+
 def random_coefficients(n: int, harmonics: int, seed: int) -> np.ndarray:
     """
     Return (n, 2 L) coefficients of unit peak: a_jl, b_jl ~ N(0, 1) / l, then normalised.

@@ -111,6 +111,15 @@ def test_run_experiment_tracks_the_excitation(arm):
 def test_controller_node_runs_the_excitation_from_the_measured_position(ros):
     with pytest.raises(ParamError, match='trajectory'):
         ControllerNode(context=ros.context, parameter_overrides=params(trajectory='spline'))
+    with pytest.raises(ParamError, match='need 4 finite values'):
+        ControllerNode(context=ros.context, parameter_overrides=params(
+            trajectory='excitation', excitation_harmonics=1, excitation_coefficients=[0.1]))
+    given = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        trajectory='excitation', excitation_harmonics=1,
+        excitation_coefficients=[0.1, 0.0, -0.2, 0.05])))
+    traj = given._excitation(np.zeros(2), 0.0)
+    np.testing.assert_array_equal(traj.coefficients, [[0.1, 0.0], [-0.2, 0.05]])
+    assert traj.scale == 1.0        # small and slow: fits as given
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
         trajectory='excitation', move_start=0.0, input_timeout=10.0,
         excitation_amplitude=[0.3], excitation_seed=4)))
