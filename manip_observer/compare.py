@@ -7,7 +7,8 @@ samples are split by their index into even ones, which the estimator sees (throu
 runs at half the sample rate), and odd ones, which it never sees. At each even sample t_i a
 reference velocity is fitted to the hidden odd samples alone: the slope at t_i of a
 least-squares cubic through the odd samples within +-W of t_i (non-causal; unbiased on any
-cubic motion, so a constant jerk costs it nothing). Its noise is independent of the estimate's
+cubic motion, so a constant jerk costs it nothing); then the other way round (odd shown, even
+hidden), the two pooled. Its noise is independent of the estimate's
 (other samples) and known: sigma^2 |w_i|^2, with w_i the fit's slope weights and sigma the
 sensor's noise (``position_noise_stddev_deg``). Hence, per joint,
 
@@ -67,29 +68,18 @@ def reference_velocity(t_hidden: np.ndarray, q_hidden: np.ndarray, t_eval: np.nd
     return v_ref, w2, rss, dof
 
 
-def split_samples(samples: Sequence[tuple]) -> Tuple[List[int], List[int]]:
-    """Return the indices of the even (shown) and odd (hidden) joint-state samples."""
+def split_samples(samples: Sequence[tuple], parity: int = 0) -> Tuple[List[int], List[int]]:
+    """Return the indices of the shown and the hidden joint-state samples (even/odd by index)."""
     idx = list(range(len(samples)))
-    return idx[0::2], idx[1::2]
+    return idx[parity::2], idx[1 - parity::2]
 
 
-def cross_validate(events: Sequence[tuple], make_pipeline: Callable, joints: Sequence[str],
-                   sigma: float, window: float = WINDOW) -> Dict[str, object]:
-    """
-    Score one estimator by decimation cross-validation (see the module's docstring).
-
-    :param events: the bag in log-time order: ``('effort', t, values)`` and
-        ``('js', stamp, names, positions)`` (t, stamp in s)
-    :param make_pipeline: returns a fresh :class:`~manip_observer.pipeline.EstimationPipeline`
-    :param joints: the model's joint order
-    :param sigma: rad, the sensor's position noise standard deviation
-    :param window: s, the reference fit's half-width W
-    :returns: ``cv_err_rms``, ``raw_rms`` (of v^ - v_ref), ``reference_noise_rms``,
-        ``sigma_measured`` (per joint), ``scored`` (samples), ``score`` (mean cv_err_rms)
-    """
+def _one_split(events: Sequence[tuple], make_pipeline: Callable, joints: Sequence[str],
+               window: float, parity: int) -> Optional[tuple]:
+    """Run one split; return (squared errors, |w|^2, residual sums, dof) of its scored samples."""
     pipe = make_pipeline()
     js = [e for e in events if e[0] == 'js']
-    hidden_ids = {id(js[i]) for i in split_samples(js)[1]}
+    hidden_ids = {id(js[i]) for i in split_samples(js, parity)[1]}
     t_hidden, q_hidden = [], []
     t_est, v_est = [], []
     for event in events:
@@ -107,22 +97,49 @@ def cross_validate(events: Sequence[tuple], make_pipeline: Callable, joints: Seq
         if est is not None:
             t_est.append(est.t)
             v_est.append(est.v)
-    n = len(joints)
     if len(t_hidden) < MIN_POINTS or not t_est:
-        return {'cv_err_rms': [None] * n, 'raw_rms': [None] * n,
-                'reference_noise_rms': None, 'sigma_measured': [None] * n, 'scored': 0,
-                'score': None}
+        return None
     v_ref, w2, rss, dof = reference_velocity(np.array(t_hidden), np.array(q_hidden),
                                              np.array(t_est), window)
     ok = np.isfinite(w2)
-    err2 = (np.array(v_est)[ok] - v_ref[ok]) ** 2
-    floor = sigma**2 * float(np.mean(w2[ok]))
+    return (np.array(v_est)[ok] - v_ref[ok]) ** 2, w2[ok], rss[ok], dof[ok]
+
+
+def cross_validate(events: Sequence[tuple], make_pipeline: Callable, joints: Sequence[str],
+                   sigma: float, window: float = WINDOW) -> Dict[str, object]:
+    """
+    Score one estimator by decimation cross-validation (see the module's docstring).
+
+    Both ways round: the even samples shown and the odd ones hidden, then the odd shown and the
+    even hidden; the two runs' scored samples are pooled.
+
+    :param events: the bag in log-time order: ``('effort', t, values)`` and
+        ``('js', stamp, names, positions)`` (t, stamp in s)
+    :param make_pipeline: returns a fresh :class:`~manip_observer.pipeline.EstimationPipeline`
+    :param joints: the model's joint order
+    :param sigma: rad, the sensor's position noise standard deviation
+    :param window: s, the reference fit's half-width W
+    :returns: ``cv_err_rms``, ``raw_rms`` (of v^ - v_ref), ``reference_noise_rms``,
+        ``sigma_measured`` (per joint), ``scored`` (samples), ``score`` (mean cv_err_rms)
+    """
+    runs = [r for r in (_one_split(events, make_pipeline, joints, window, parity)
+                        for parity in (0, 1)) if r is not None and len(r[1])]
+    n = len(joints)
+    if not runs:
+        return {'cv_err_rms': [None] * n, 'raw_rms': [None] * n,
+                'reference_noise_rms': None, 'sigma_measured': [None] * n, 'scored': 0,
+                'score': None}
+    err2 = np.concatenate([r[0] for r in runs])
+    w2 = np.concatenate([r[1] for r in runs])
+    rss = np.concatenate([r[2] for r in runs])
+    dof = np.concatenate([r[3] for r in runs])
+    floor = sigma**2 * float(np.mean(w2))
     raw = np.mean(err2, axis=0)
     cv = np.sqrt(np.maximum(0.0, raw - floor))
-    sigma_measured = np.sqrt(np.sum(rss[ok], axis=0) / max(1, int(np.sum(dof[ok]))))
+    sigma_measured = np.sqrt(np.sum(rss, axis=0) / max(1, int(np.sum(dof))))
     return {'cv_err_rms': cv.tolist(), 'raw_rms': np.sqrt(raw).tolist(),
             'reference_noise_rms': float(np.sqrt(floor)),
-            'sigma_measured': sigma_measured.tolist(), 'scored': int(np.sum(ok)),
+            'sigma_measured': sigma_measured.tolist(), 'scored': int(len(w2)),
             'score': float(np.mean(cv))}
 
 

@@ -83,7 +83,7 @@ def test_reference_is_exact_on_a_cubic_and_its_noise_is_the_stated_one():
 
 def test_ranking_on_the_paper_bag_agrees_with_the_ground_truth(tmp_path, capsys):
     # the paper's run (exact model): measured cv / truth (rad/s, mean of the joints): model_kf
-    # 0.010 / 0.009, filtered_diff 0.040 / 0.040, observer 0.044 / 0.038, kalman 0.095 / 0.093
+    # 0.012 / 0.009, filtered_diff 0.042 / 0.040, observer 0.045 / 0.038, kalman 0.099 / 0.093
     c = compare(SAMPLE, tmp_path, capsys)
     assert c['ranking'][0] == 'model_kf' and c['ranking'][-1] == 'kalman'
     assert assert_agrees_where_separated(c) >= 4
