@@ -17,7 +17,8 @@ a = psi(q^, v^, tau + d^) = psi + H^-1 d, held over the interval:
     q <- q + v Delta + a Delta^2 / 2,   v <- v + a Delta,   d <- exp(-Delta / T) d
 
 Covariance (linearised, per joint, couplings between joints neglected): with b = (H^-1)_jj at
-q^ (from ``crba``) and c = b f'_j (``friction_slope``; the Coriolis terms' Jacobian neglected),
+q^ (``pin.computeMinverse``) and c = b f'_j (``friction_slope``; the Coriolis terms' Jacobian
+neglected),
 
     A = [[1, Delta - c Delta^2 / 2, b Delta^2 / 2], [0, 1 - c Delta, b Delta],
          [0, 0, exp(-Delta / T)]]
