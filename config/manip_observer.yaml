@@ -28,13 +28,18 @@ sim_arm:
 
 observer:
   ros__parameters:
-    estimator: observer          # observer | filtered_diff | kalman | levant | full_order
+    estimator: observer          # observer | filtered_diff | kalman | levant | full_order | model_kf
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
     # The other estimators' gains, one per joint or one for all (each its own unit):
     kalman_gains: [3000.0]       # rad^2/s^5: spectral density S of the white jerk (process noise)
     kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
     levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
     full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
+    # model_kf_gains: N^2 m^2/s, spectral density S of model_kf's disturbance torque, per joint
+    #   (a joint of small inertia, a wrist, wants its own). Unset = 2 rms^2 / T from the
+    #   model's identification residual torque_residual_rms, else from 1 N m RMS.
+    model_kf_correlation_time: 1.0  # s: T of model_kf's Gauss-Markov disturbance torque
+    model_kf_dynamics: true      # false: model_kf without the model (= the kalman filter)
     max_gap: 0.05                # s: a longer gap or backward jump restarts the estimator
 
 controller:
@@ -48,6 +53,15 @@ controller:
     goal_position: [1.0, 1.5]    # rad: the end of the rest-to-rest quintic move
     move_start: 1.0              # s after the first estimate
     move_duration: 3.0           # s
+    trajectory: quintic          # quintic | excitation (identification: Fourier series below)
+    excitation_base_frequency: 0.2  # Hz: the series' period is 1 / f = 5 s
+    excitation_harmonics: 5      # harmonics 1 .. 5 of f (up to 1 Hz)
+    excitation_amplitude: [0.5]  # rad: each joint's peak before scaling into the limits
+    excitation_seed: 0           # seed of the random Fourier coefficients
+    # excitation_coefficients: rad, the series itself instead of the seed: per joint a_1..a_L
+    #   then b_1..b_L, joint after joint (unset: random from the seed)
+    excitation_blend: 2.0        # s: blended in from rest at the start position
+    excitation_limit_share: 0.8  # of the URDF velocity and effort limits (feed-forward)
 
 run_experiment:
   ros__parameters:

@@ -80,6 +80,10 @@ def estimator_gains(omega: float, estimators: Sequence[str],
     """
     Return each estimator's gain at loop bandwidth ``omega`` (one value for all joints).
 
+    An estimator without a bandwidth exponent or a best PUMA gain (``model_kf``, whose gain is
+    a disturbance torque's spectral density, not a bandwidth) is left out: it keeps the
+    parameter file's setting.
+
     :param omega: rad/s
     :param estimators: the estimators
     :param best: the gains at :data:`PUMA_LOOP_BANDWIDTH` (default the sweep's best)
@@ -87,7 +91,8 @@ def estimator_gains(omega: float, estimators: Sequence[str],
     from .study import documented_best
     best = best or documented_best()
     ratio = omega / PUMA_LOOP_BANDWIDTH
-    return {n: float(best[n] * ratio ** GAIN_EXPONENT[n]) for n in estimators}
+    return {n: float(best[n] * ratio ** GAIN_EXPONENT[n]) for n in estimators
+            if n in GAIN_EXPONENT and n in best}
 
 
 def start_and_goal(arm: ArmModel, move: float = MOVE) -> Tuple[np.ndarray, np.ndarray]:
@@ -133,7 +138,7 @@ def arm_setups(setup, arm: ArmModel, estimators: Sequence[str],
     base = replace(setup, kp=kp.tolist(), kd=kd.tolist(), initial_position=start.tolist(),
                    initial_velocity=[0.0] * arm.nv, goal_position=goal.tolist(),
                    move_duration=duration)
-    setups = {n: _set_gain(base, n, gains[n]) for n in estimators}
+    setups = {n: _set_gain(base, n, gains[n]) if n in gains else base for n in estimators}
     rule = {'omega': float(omega), 'zeta': ZETA,
             'effective_inertia': effective_inertia(arm).tolist(), 'kp': kp.tolist(),
             'kd': kd.tolist(), 'estimator_gains': gains, 'initial_position': start.tolist(),
