@@ -43,7 +43,7 @@ class HeldEffort:
         self._times.clear()
         self._values.clear()
 
-    def add(self, t: float, tau: np.ndarray) -> None:
+    def add(self, t: float, tau: np.ndarray, copy: bool = True) -> None:
         """
         Record a command that holds from ``t`` (s) on.
 
@@ -52,8 +52,10 @@ class HeldEffort:
 
         :param t: the time the command takes effect (s)
         :param tau: effort per joint (N m), finite
+        :param copy: False when ``tau`` is a float array the caller hands over (kept as is)
         """
-        tau = np.array(tau, dtype=float)
+        if copy:
+            tau = np.array(tau, dtype=float)
         if self._times and t < self._times[-1]:
             times = list(self._times)
             values = list(self._values)
@@ -85,28 +87,32 @@ class HeldEffort:
             and no command holds anywhere in the interval, None is returned
         :returns: N m per joint, or None when nothing is known over the interval
         """
+        times, values = self._times, self._values
         # keep the last command at or before t0 and everything after it
-        while len(self._times) > 1 and self._times[1] <= t0:
-            self._times.popleft()
-            self._values.popleft()
-        if not self._times or self._times[0] >= t1:
+        while len(times) > 1 and times[1] <= t0:
+            times.popleft()
+            values.popleft()
+        if not times or times[0] >= t1:
             return None if before is None else np.array(before, dtype=float)
-        total = np.zeros(self.n)
         span = t1 - t0
         cursor = t0
-        if self._times[0] > t0:
+        total = None  # the sum of effort x time; starts with its first term (no zeros added)
+        if times[0] > t0:
             if before is None:
                 # nothing known before the first command: average over the known part only
-                span = t1 - self._times[0]
+                span = t1 - times[0]
             else:
-                total += np.asarray(before) * (self._times[0] - t0)
-            cursor = self._times[0]
-        for k, start in enumerate(self._times):
+                total = np.asarray(before) * (times[0] - t0)
+            cursor = times[0]
+        last = len(times) - 1
+        for k, start in enumerate(times):
             if start >= t1:
                 break
-            end = self._times[k + 1] if k + 1 < len(self._times) else t1
-            end = min(end, t1)
+            end = t1 if k == last else min(times[k + 1], t1)
             lo = max(start, cursor)
             if end > lo:
-                total += self._values[k] * (end - lo)
+                term = values[k] * (end - lo)
+                total = term if total is None else total + term
+        if total is None:
+            return np.zeros(self.n)
         return total / span

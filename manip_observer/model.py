@@ -160,18 +160,18 @@ class ArmModel:
     # -- dynamics ------------------------------------------------------------------------------
     def inertia(self, q: np.ndarray) -> np.ndarray:
         """Return H(q) (kg m^2), rotor inertia included, symmetric."""
-        M = pin.crba(self.model, self.data, self._to_pin(q))
-        return self._mat_from_pin(np.array(M))
+        # Pinocchio's Python bindings return new arrays (copies of data's): no copy here
+        return self._mat_from_pin(pin.crba(self.model, self.data, self._to_pin(q)))
 
     def coriolis(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Return C(q, v) (N m s/rad), Christoffel symbols of the first kind (Property 3 holds)."""
-        C = pin.computeCoriolisMatrix(self.model, self.data, self._to_pin(q), self._to_pin(v))
-        return self._mat_from_pin(np.array(C))
+        return self._mat_from_pin(
+            pin.computeCoriolisMatrix(self.model, self.data, self._to_pin(q), self._to_pin(v)))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Return g(q) (N m)."""
         return self._from_pin(
-            np.array(pin.computeGeneralizedGravity(self.model, self.data, self._to_pin(q))))
+            pin.computeGeneralizedGravity(self.model, self.data, self._to_pin(q)))
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         """Return F v (N m), the viscous joint friction."""
@@ -205,16 +205,15 @@ class ArmModel:
         One articulated-body (``pin.aba``) call; it is also the forward dynamics of eq. (2).
         """
         tau_net = tau - self.F * v
-        qdd = pin.aba(self.model, self.data, self._to_pin(q), self._to_pin(v),
-                      self._to_pin(tau_net))
-        return self._from_pin(np.array(qdd))
+        return self._from_pin(pin.aba(self.model, self.data, self._to_pin(q), self._to_pin(v),
+                                      self._to_pin(tau_net)))
 
     forward_dynamics = psi
 
     def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Return tau = H a + C v + F v + g (N m), by ``pin.rnea``."""
         tau = pin.rnea(self.model, self.data, self._to_pin(q), self._to_pin(v), self._to_pin(a))
-        return self._from_pin(np.array(tau)) + self.F * v
+        return self._from_pin(tau) + self.F * v
 
 
 def per_joint(values: Optional[Sequence[float]], joints: Sequence[str], name: str,

@@ -85,14 +85,20 @@ class StuckDetector:
         """Forget the window (e.g. after a restart); a detection is kept until disproved."""
         self._t0 = None
 
-    def update(self, t: float, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> List[str]:
+    def update(self, t: float, q: np.ndarray, v: np.ndarray,
+               tau: Optional[np.ndarray] = None) -> List[str]:
         """
         Take one sample and return the joints found stuck (empty when none).
+
+        The prediction (one forward-dynamics call) is made only while some joint is still in
+        this window: a joint that moved cannot be found stuck before the window closes, so
+        once none is still the window's outcome is known (no joint) without it.
 
         :param t: s
         :param q: rad, the measured position
         :param v: rad/s, the velocity estimate
-        :param tau: N m, the effort applied since the previous sample
+        :param tau: N m, the effort applied since the previous sample; None: the arm held,
+            g(q) (computed only when the prediction is made)
         """
         if self.timeout <= 0.0:
             return []
@@ -106,17 +112,24 @@ class StuckDetector:
             return self.stuck
         self._t = t
         self._samples += 1
-        with np.errstate(all='ignore'):
-            # the motion the model predicts from the estimate and the applied effort
-            acc = self.model.forward_dynamics(q, v, tau)
-            self._qs = self._qs + v * dt + 0.5 * acc * dt * dt
-        self._still &= np.abs(q - self._q0) <= self.still_band
-        self._saturated &= np.abs(tau) >= self.saturated_at
+        still = self._still
+        if np.count_nonzero(still):
+            still &= np.abs(q - self._q0) <= self.still_band
+        if np.count_nonzero(still):
+            if tau is None:
+                tau = self.model.gravity(q)
+            with np.errstate(all='ignore'):
+                # the motion the model predicts from the estimate and the applied effort
+                acc = self.model.forward_dynamics(q, v, tau)
+                self._qs = self._qs + v * dt + 0.5 * acc * dt * dt
+            self._saturated &= np.abs(tau) >= self.saturated_at
         if t - self._t0 >= self.timeout and self._samples >= MIN_WINDOW_SAMPLES:
-            moved = np.abs(self._qs - self._q0)
-            moved = np.where(np.isfinite(moved), moved, np.inf)
-            driven = (moved > self.moved_band) | self._saturated
-            stuck = [n for n, s in zip(self.model.joint_names, self._still & driven) if s]
+            stuck: List[str] = []
+            if np.count_nonzero(still):
+                moved = np.abs(self._qs - self._q0)
+                moved = np.where(np.isfinite(moved), moved, np.inf)
+                driven = (moved > self.moved_band) | self._saturated
+                stuck = [n for n, s in zip(self.model.joint_names, still & driven) if s]
             if stuck and not self.stuck:
                 self.detections += 1
             self.stuck = stuck

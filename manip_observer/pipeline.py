@@ -93,6 +93,13 @@ class EstimationPipeline:
         vmax = model.velocity_limit if g.max_velocity is None else \
             per_joint(g.max_velocity, model.joint_names, 'max_velocity')
         self.max_velocity = np.where(np.isfinite(vmax) & (vmax > 0), vmax, np.inf)
+        # the per-sample checks fused: |x| <= bound with every bound finite (an infinite limit
+        # as the largest float) is one test of "finite and within the limit"; only a failed
+        # test looks for which it was
+        big = np.finfo(float).max
+        self._effort_bound = np.minimum(self.effort_limit, big)
+        self._speed_bound = np.minimum(self.max_velocity, big)
+        self._gated = bool(np.isfinite(self.max_velocity).any())
         # the kinematic estimate a model-based estimator falls back to without a fresh effort
         self.kinematic: Optional[VelocityEstimator] = None
         if self.estimator.needs_effort:
@@ -123,18 +130,19 @@ class EstimationPipeline:
         :returns: whether it was accepted (rejections counted as ``effort_length`` or
             ``effort_non_finite``; a clamped one is accepted and counted as ``effort_clamped``)
         """
-        verdict = check_effort(values, self.model.nv)
-        if not verdict.ok:
-            self.effort_rejected[verdict.reason] += 1
-            self.last_rejection = verdict.detail
-            return False
-        tau = verdict.q
-        # ndarray.any()/.all() on the per-sample path: np.any/np.all give the same result
-        # through a Python wrapper that costs about 1 µs a call (benchmarks/estimator_step.py)
-        if (np.abs(tau) > self.effort_limit).any():
+        tau = np.array(values, dtype=float).ravel()  # a copy: the signal keeps it
+        # np.count_nonzero on the fused mask: ndarray.all() costs about 1 µs a call through
+        # numpy's Python wrapper, count_nonzero a fifth of it (benchmarks/estimator_step.py)
+        if tau.size != self.model.nv or \
+                np.count_nonzero(np.abs(tau) <= self._effort_bound) != tau.size:
+            verdict = check_effort(tau, self.model.nv)
+            if not verdict.ok:
+                self.effort_rejected[verdict.reason] += 1
+                self.last_rejection = verdict.detail
+                return False
             self.events['effort_clamped'] += 1  # the arm applies no more than its limit
             tau = np.clip(tau, -self.effort_limit, self.effort_limit)
-        self.effort.add(t, tau)
+        self.effort.add(t, tau, copy=False)
         self._last_effort = t if self._last_effort is None else max(self._last_effort, t)
         self.effort_accepted += 1
         return True
@@ -158,27 +166,35 @@ class EstimationPipeline:
             v = fallback if fallback is not None else np.zeros(self.model.nv)
         return v
 
+    def _within(self, dq: np.ndarray, dt: float, noise: float) -> bool:
+        """Return whether every |dq| (rad) <= max_velocity dt + noise (dt in s, noise rad)."""
+        return np.count_nonzero(np.abs(dq) <= self.max_velocity * dt + noise) == dq.size
+
     def _gate(self, stamp: float, q: np.ndarray) -> str:
         """Return '' to accept ``q``, 'outlier' to reject it, 'reacquired' to restart on it."""
         est, g = self.estimator, self.guards
         if not est.initialised or g.outlier_sigmas <= 0:
             return ''
+        if not self._gated:
+            # no finite velocity limit: every finite sample is within the gate
+            self._pending.clear()
+            return ''
         noise = g.outlier_sigmas * g.noise_stddev
         dt = stamp - est.t_prev
         predicted = est.q_prev + est.estimate * dt
-        if (np.abs(q - predicted) <= self.max_velocity * dt + noise).all():
+        if self._within(q - predicted, dt, noise):
             self._pending.clear()
             return ''
         if len(self._history) >= 2 and not self._pending:
             # the sample before may have been the outlier (a spike inside the gate): a sample
             # that agrees with the one before that is good, and is taken
             t_2, q_2 = self._history[-2]
-            if (np.abs(q - q_2) <= self.max_velocity * (stamp - t_2) + noise).all():
+            if self._within(q - q_2, stamp - t_2, noise):
                 self.events['accepted_after_spike'] += 1
                 return ''
         if self._pending:
             t_p, q_p = self._pending[-1]
-            if not (np.abs(q - q_p) <= self.max_velocity * (stamp - t_p) + noise).all():
+            if not self._within(q - q_p, stamp - t_p, noise):
                 self._pending.clear()
         self._pending.append((stamp, q))
         if len(self._pending) < max(1, g.reacquire_samples):
@@ -241,9 +257,10 @@ class EstimationPipeline:
                 self.events['effort_resumed'] += 1
             self.effort_stale = False
             v = est.update(stamp, q, tau)
-        if not (np.isfinite(v).all() and (np.abs(v) <= self.max_velocity).all()):
-            # an absurd estimate is never handed out: start again from the measurements
-            why = 'non_finite_estimate' if not np.all(np.isfinite(v)) else 'overspeed'
+        if np.count_nonzero(np.abs(v) <= self._speed_bound) != v.size:
+            # an absurd estimate (not finite, or beyond max_velocity) is never handed out:
+            # start again from the measurements
+            why = 'non_finite_estimate' if not np.isfinite(v).all() else 'overspeed'
             self.events[f'restart_{why}'] += 1
             self._history.append((stamp, q))
             v = self._restart_velocity(v_kin)
@@ -252,8 +269,8 @@ class EstimationPipeline:
             restart = restart or why
         else:
             self._history.append((stamp, q))
-        if self.stuck.timeout > 0.0:  # off in the controller's pipeline: no g(q) per sample
-            self.stuck.update(stamp, q, v, tau if tau is not None else self.model.gravity(q))
+        if self.stuck.timeout > 0.0:  # off in the controller's pipeline
+            self.stuck.update(stamp, q, v, tau)  # tau None: g(q), computed if it is needed
         return Estimate(stamp, q, v, restart, 'stale_effort' if stale else '')
 
     def _restart_all(self, velocity: Optional[np.ndarray]) -> None:

@@ -157,8 +157,8 @@ class Supervisor:
         if self.mode in ('tracking', 'degraded', 'holding', 'braking'):
             # only while this controller commands the arm: its commands are what drives it
             v_used = self.v_est if self._fresh(self.t_est, t) else est.v
-            tau = self.tau_prev if self.tau_prev is not None else self.arm.gravity(self.q)
-            self.stuck.update(stamp, self.q, v_used, tau)
+            # no command yet: None, the detector's g(q), computed only if it is needed
+            self.stuck.update(stamp, self.q, v_used, self.tau_prev)
         return True
 
     def on_estimate(self, t: float, v: np.ndarray) -> None:

@@ -94,6 +94,11 @@ class JointStateValidator:
         self.upper = inf if upper is None else np.where(np.isfinite(upper), upper, np.inf)
         self.lower = self.lower - margin
         self.upper = self.upper + margin
+        # the same limits clipped to the largest float: ``lower <= q <= upper`` then also
+        # fails for a NaN or an infinity, one fused check per sample (finite and in limits)
+        big = np.finfo(float).max
+        self._lower_finite = np.maximum(self.lower, -big)
+        self._upper_finite = np.minimum(self.upper, big)
         self.max_clock_skew = float(max_clock_skew)
         self.rejected: Counter = Counter()
         self.restarts: Counter = Counter()
@@ -101,6 +106,7 @@ class JointStateValidator:
         self.t_last: Optional[float] = None
         self._last_names: Optional[tuple] = None
         self._index: Optional[np.ndarray] = None
+        self._in_order = False  # the last names are the model's joints, in model order
 
     def _reject(self, reason: str, detail: str) -> Verdict:
         self.rejected[reason] += 1
@@ -119,6 +125,7 @@ class JointStateValidator:
             return None, 'missing_joint:' + ','.join(missing)
         self._last_names = key
         self._index = np.array([where[n] for n in self.joint_names], dtype=int)
+        self._in_order = self._index.tolist() == list(range(len(key)))
         return self._index, ''
 
     def check(self, stamp: float, names: Sequence[str], positions: Sequence[float],
@@ -141,13 +148,15 @@ class JointStateValidator:
         if idx is None:
             reason, _, which = problem.partition(':')
             return self._reject(reason, which)
-        q = np.asarray(positions, dtype=float)[idx]
-        if not np.isfinite(q).all():
-            bad = [self.joint_names[k] for k in np.flatnonzero(~np.isfinite(q))]
-            return self._reject('non_finite', ','.join(bad))
-        outside = (q < self.lower) | (q > self.upper)
-        if outside.any():
-            j = int(np.flatnonzero(outside)[0])
+        # a copy in model order (the message's array is not kept)
+        q = np.array(positions, dtype=float) if self._in_order else \
+            np.asarray(positions, dtype=float)[idx]
+        if np.count_nonzero((q >= self._lower_finite) & (q <= self._upper_finite)) != q.size:
+            # rare: which check failed, in the order of REASONS
+            if not np.isfinite(q).all():
+                bad = [self.joint_names[k] for k in np.flatnonzero(~np.isfinite(q))]
+                return self._reject('non_finite', ','.join(bad))
+            j = int(np.flatnonzero((q < self.lower) | (q > self.upper))[0])
             return self._reject('out_of_limits', f'{self.joint_names[j]} at {q[j]:.6g} rad')
         if not math.isfinite(stamp):
             return self._reject('non_finite_stamp', str(stamp))
