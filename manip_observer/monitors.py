@@ -12,6 +12,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .model import ArmModel
+from .validation import any_true
 
 
 #: s: a longer gap between two samples restarts the stuck detector's window
@@ -113,9 +114,9 @@ class StuckDetector:
         self._t = t
         self._samples += 1
         still = self._still
-        if np.count_nonzero(still):
+        if any_true(still):
             still &= np.abs(q - self._q0) <= self.still_band
-        if np.count_nonzero(still):
+        if any_true(still):
             if tau is None:
                 tau = self.model.gravity(q)
             with np.errstate(all='ignore'):
@@ -125,7 +126,7 @@ class StuckDetector:
             self._saturated &= np.abs(tau) >= self.saturated_at
         if t - self._t0 >= self.timeout and self._samples >= MIN_WINDOW_SAMPLES:
             stuck: List[str] = []
-            if np.count_nonzero(still):
+            if any_true(still):
                 moved = np.abs(self._qs - self._q0)
                 moved = np.where(np.isfinite(moved), moved, np.inf)
                 driven = (moved > self.moved_band) | self._saturated

@@ -25,7 +25,7 @@ from .estimators import FilteredDifferentiator, make_estimator, NOMINAL_PERIOD
 from .estimators import VelocityEstimator
 from .model import ArmModel, per_joint
 from .monitors import slope, StuckDetector
-from .validation import check_effort, JointStateValidator
+from .validation import all_true, check_effort, JointStateValidator
 
 #: s, default of Guards.effort_timeout: 25 periods of the 250 Hz controller
 EFFORT_TIMEOUT = 0.1
@@ -131,10 +131,7 @@ class EstimationPipeline:
             ``effort_non_finite``; a clamped one is accepted and counted as ``effort_clamped``)
         """
         tau = np.array(values, dtype=float).ravel()  # a copy: the signal keeps it
-        # np.count_nonzero on the fused mask: ndarray.all() costs about 1 µs a call through
-        # numpy's Python wrapper, count_nonzero a fifth of it (benchmarks/estimator_step.py)
-        if tau.size != self.model.nv or \
-                np.count_nonzero(np.abs(tau) <= self._effort_bound) != tau.size:
+        if tau.size != self.model.nv or not all_true(np.abs(tau) <= self._effort_bound):
             verdict = check_effort(tau, self.model.nv)
             if not verdict.ok:
                 self.effort_rejected[verdict.reason] += 1
@@ -168,7 +165,7 @@ class EstimationPipeline:
 
     def _within(self, dq: np.ndarray, dt: float, noise: float) -> bool:
         """Return whether every |dq| (rad) <= max_velocity dt + noise (dt in s, noise rad)."""
-        return np.count_nonzero(np.abs(dq) <= self.max_velocity * dt + noise) == dq.size
+        return all_true(np.abs(dq) <= self.max_velocity * dt + noise)
 
     def _gate(self, stamp: float, q: np.ndarray) -> str:
         """Return '' to accept ``q``, 'outlier' to reject it, 'reacquired' to restart on it."""
@@ -257,7 +254,7 @@ class EstimationPipeline:
                 self.events['effort_resumed'] += 1
             self.effort_stale = False
             v = est.update(stamp, q, tau)
-        if np.count_nonzero(np.abs(v) <= self._speed_bound) != v.size:
+        if not all_true(np.abs(v) <= self._speed_bound):
             # an absurd estimate (not finite, or beyond max_velocity) is never handed out:
             # start again from the measurements
             why = 'non_finite_estimate' if not np.isfinite(v).all() else 'overspeed'

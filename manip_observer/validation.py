@@ -44,6 +44,24 @@ class Verdict:
         return self.q is not None
 
 
+def all_true(mask: np.ndarray) -> bool:
+    """
+    Return whether every element of the boolean array ``mask`` is True (True when empty).
+
+    ``mask.all()`` on the few joints of an arm costs about 1.5 µs, nearly all of it numpy's
+    Python wrapper; a numpy bool is one byte, 0 or 1, so this looks for a zero byte instead,
+    about 0.05 µs (benchmarks/estimator_step.py). For the per-sample checks.
+
+    :param mask: a numpy array of dtype bool
+    """
+    return 0 not in mask.tobytes()
+
+
+def any_true(mask: np.ndarray) -> bool:
+    """Return whether any element of the boolean array ``mask`` is True (see :func:`all_true`)."""
+    return 1 in mask.tobytes()
+
+
 def check_effort(values: Sequence[float], n: int) -> Verdict:
     """
     Validate one effort command: ``n`` finite values.
@@ -151,7 +169,7 @@ class JointStateValidator:
         # a copy in model order (the message's array is not kept)
         q = np.array(positions, dtype=float) if self._in_order else \
             np.asarray(positions, dtype=float)[idx]
-        if np.count_nonzero((q >= self._lower_finite) & (q <= self._upper_finite)) != q.size:
+        if not all_true((q >= self._lower_finite) & (q <= self._upper_finite)):
             # rare: which check failed, in the order of REASONS
             if not np.isfinite(q).all():
                 bad = [self.joint_names[k] for k in np.flatnonzero(~np.isfinite(q))]

@@ -246,3 +246,93 @@ def test_a_spike_inside_the_gate_does_not_reject_the_good_samples_after_it(arm):
     outs = [pipe.add_joint_state((21 + k) / 150.0, NAMES, [0.1, 0.2]) for k in range(5)]
     assert all(e is not None for e in outs)
     assert pipe.rejected['outlier'] == 0 and pipe.events['accepted_after_spike'] >= 1
+
+
+def test_all_true_and_any_true_agree_with_numpy():
+    # the per-sample checks' byte test against ndarray.all()/.any(), empty arrays included
+    from manip_observer.validation import all_true, any_true
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 2, 7, 9):
+        for p_true in (0.0, 0.5, 0.9, 1.0):
+            mask = rng.random(n) < p_true
+            assert all_true(mask) == bool(mask.all())
+            assert any_true(mask) == bool(mask.any())
+            strided = np.repeat(mask, 2)[::2]  # not contiguous
+            assert all_true(strided) == bool(mask.all())
+
+
+def _held_mean_by_quadrature(times, values, t0, t1, before, steps=20000):
+    # the zero-order-hold signal sampled at the midpoints of `steps` cells of [t0, t1]
+    t = t0 + (np.arange(steps) + 0.5) * (t1 - t0) / steps
+    k = np.searchsorted(times, t, side='right') - 1
+    held = np.where(k[:, None] >= 0, np.asarray(values)[np.maximum(k, 0)], before)
+    return held.mean(axis=0)
+
+
+def test_held_effort_mean_against_quadrature():
+    # HeldEffort.mean's interval arithmetic against the signal itself, on random commands
+    # (irregular times, some inside one interval); tolerance: the midpoint quadrature's
+    # error, at most one cell (1/20000 of the interval) per switch times the value range
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        times = np.sort(rng.uniform(0.0, 1.0, size=rng.integers(1, 6)))
+        values = rng.uniform(-50.0, 50.0, size=(times.size, 2))
+        before = rng.uniform(-50.0, 50.0, size=2)
+        t0, t1 = np.sort(rng.uniform(-0.2, 1.2, size=2))
+        if t1 - t0 < 1e-3:
+            continue
+        e = HeldEffort(2)
+        for t, v in zip(times, values):
+            e.add(float(t), v)
+        got = e.mean(float(t0), float(t1), before=before)
+        want = _held_mean_by_quadrature(times, values, t0, t1, before)
+        np.testing.assert_allclose(got, want, atol=100.0 * 6 / 20000)
+
+
+def test_stuck_detector_skipping_the_prediction_changes_no_outcome(arm):
+    # the detector predicts only while a joint is still; an eager copy that predicts every
+    # sample (the plain formula) must find the same joints at the same samples
+    from manip_observer.monitors import StuckDetector
+
+    class Eager(StuckDetector):
+        def update(self, t, q, v, tau=None):
+            if self._t0 is not None and t - self._t <= 0.1:
+                acc = self.model.forward_dynamics(q, v, self.model.gravity(q) if tau is None
+                                                  else tau)
+                dt = t - self._t
+                qs = self._qs + v * dt + 0.5 * acc * dt * dt
+                still = self._still & (np.abs(q - self._q0) <= self.still_band)
+                sat = self._saturated & (np.abs(tau if tau is not None else 0.0)
+                                         >= self.saturated_at)
+                self._samples += 1
+                self._t = t
+                self._qs, self._still, self._saturated = qs, still, sat
+                if t - self._t0 >= self.timeout and self._samples >= 10:
+                    moved = np.abs(self._qs - self._q0)
+                    driven = (moved > self.moved_band) | self._saturated
+                    found = [n for n, s in zip(self.model.joint_names, still & driven) if s]
+                    if found and not self.stuck:
+                        self.detections += 1
+                    self.stuck = found
+                    self._open(t, q, v)
+                return self.stuck
+            return super().update(t, q, v, tau)
+
+    rng = np.random.default_rng(11)
+    detections = 0
+    for case in range(6):
+        lazy, eager = StuckDetector(arm, 0.5, 0.01), Eager(arm, 0.5, 0.01)
+        q = np.array([0.2, 0.3])
+        stuck_joint = case % 3          # 0, 1: that joint's sensor freezes; 2: none
+        for i in range(600):
+            t = i / 150.0
+            moving = np.array([0.3 * np.sin(2.0 * t + case), 0.2 * np.cos(1.5 * t)])
+            qm = q + (moving if case < 3 else 0.0) + 1e-3 * rng.standard_normal(2)
+            if stuck_joint < 2 and i > 200:
+                qm[stuck_joint] = 0.2
+            v = (0.6 if case % 2 else 0.0) + rng.normal(0.0, 0.05, 2)  # rad/s: driven or not
+            tau = None if i < 50 else arm.gravity(qm) + rng.normal(0.0, 30.0, 2)
+            assert lazy.update(t, qm, v, tau) == eager.update(t, qm, v, tau), (case, i)
+        assert lazy.detections == eager.detections
+        detections += lazy.detections
+    assert detections > 0  # the cases do find stuck joints
