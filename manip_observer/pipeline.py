@@ -139,7 +139,10 @@ class EstimationPipeline:
                 return False
             self.events['effort_clamped'] += 1  # the arm applies no more than its limit
             tau = np.clip(tau, -self.effort_limit, self.effort_limit)
-        self.effort.add(t, tau, copy=False)
+        if self.estimator.needs_effort:
+            # only a model-based estimator reads the held signal (and prunes it): for the
+            # others a command is checked and counted, not kept
+            self.effort.add(t, tau, copy=False)
         self._last_effort = t if self._last_effort is None else max(self._last_effort, t)
         self.effort_accepted += 1
         return True
