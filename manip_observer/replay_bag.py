@@ -19,8 +19,9 @@ from typing import Dict, Optional, Sequence
 import numpy as np
 
 from . import cli
-from .bagio import (BagError, BagReader, BagWriter, joint_state, ns_to_sec, stamp_to_ns,
-                    typestore)
+from .bagio import BagError, BagMessage, BagReader, BagWriter, ns_to_sec, typestore
+from .cdr import decode_float64_multi_array, decode_joint_state, encode_joint_state
+from .cdr import JointStateData
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
                      node_params, per_joint_or_default, PUMA_GAINS)
 from .estimators import ESTIMATORS, NOMINAL_PERIOD
@@ -152,6 +153,22 @@ def _truth_velocities(msg) -> Optional[dict]:
     return {n: float(x) for n, x in zip(names, vel)}
 
 
+def _joint_state(reader: BagReader, m: BagMessage) -> JointStateData:
+    # the CDR read straight into arrays; rosbags for anything else (and its errors)
+    js = decode_joint_state(m.rawdata)
+    if js is None:
+        msg = reader.deserialize(m.rawdata, m.msgtype)
+        stamp = msg.header.stamp
+        js = JointStateData(int(stamp.sec), int(stamp.nanosec), msg.header.frame_id,
+                            list(msg.name), msg.position, msg.velocity, msg.effort)
+    return js
+
+
+def _effort(reader: BagReader, m: BagMessage) -> np.ndarray:
+    data = decode_float64_multi_array(m.rawdata)
+    return data if data is not None else reader.deserialize(m.rawdata, m.msgtype).data
+
+
 def _progress(total: int):
     if not sys.stderr.isatty():
         return None
@@ -226,26 +243,24 @@ def replay(args) -> dict:
                         continue
                     writer.write(out_conn, m.timestamp, m.rawdata)
                     if m.topic == effort_topic:
-                        msg = reader.deserialize(m.rawdata, m.msgtype)
-                        pipe.add_effort(ns_to_sec(m.timestamp), msg.data)
+                        pipe.add_effort(ns_to_sec(m.timestamp), _effort(reader, m))
                     elif m.topic == js_topic:
-                        msg = reader.deserialize(m.rawdata, m.msgtype)
-                        stamp_ns = stamp_to_ns(msg.header.stamp)
-                        est = pipe.add_joint_state(ns_to_sec(stamp_ns), list(msg.name),
-                                                   msg.position)
+                        js = _joint_state(reader, m)
+                        stamp_ns = js.stamp_ns
+                        est = pipe.add_joint_state(ns_to_sec(stamp_ns), js.name, js.position)
                         if est is None:
                             continue
                         estimated += 1
-                        out_msg = joint_state(stamp_ns, joints, est.q, est.v,
-                                              frame_id=msg.header.frame_id)
-                        writer.write_message(est_conn, m.timestamp, out_msg)
+                        # the CDR written directly: rosbags' bytes (test/test_cdr.py)
+                        writer.write(est_conn, m.timestamp, encode_joint_state(
+                            stamp_ns, joints, est.q, est.v, frame_id=js.frame_id))
                         if has_truth:
                             estimates[stamp_ns] = est.v
                     elif m.topic == TRUTH_TOPIC and has_truth:
-                        msg = reader.deserialize(m.rawdata, m.msgtype)
-                        vel = _truth_velocities(msg)
+                        js = _joint_state(reader, m)
+                        vel = _truth_velocities(js)
                         if vel is not None:
-                            truth[stamp_to_ns(msg.header.stamp)] = vel
+                            truth[js.stamp_ns] = vel
             finally:
                 if bar is not None:
                     bar.close()
