@@ -10,7 +10,10 @@ at 250 Hz (the exact inverse-dynamics effort). Then, in this one process, altern
 * ``replay``: :func:`manip_observer.replay_bag.replay` (observer, the package's parameters);
 * ``floor``: what the replay contract asks of I/O and nothing else, on rosbags directly:
   read and deserialize every message, copy every input message raw to a new sqlite3 bag, and
-  serialize and write one JointState per joint-state sample.
+  serialize and write one JointState per joint-state sample;
+* ``replay I/O``: the same replay with the pipeline's two calls replaced by a constant
+  estimate, i.e. the replay's own reading (the CDR fast path), copying and writing: what it
+  pays against the floor for the same work.
 
 Each is the best of ``--repeat`` runs; the ratio is replay / floor. Then the top entries of a
 pyinstrument profile of one replay.
@@ -19,6 +22,7 @@ Usage: ``benchmarks/replay_throughput.py [--samples N] [--repeat R] [--keep DIR]
 """
 
 import argparse
+from contextlib import contextmanager
 from pathlib import Path
 import shutil
 import sys
@@ -28,8 +32,9 @@ from typing import Optional, Sequence
 
 from common import arms, machine_line, profile_top, table
 from estimator_step import Motion
-from manip_observer import replay_bag
+from manip_observer import pipeline, replay_bag
 from manip_observer.bagio import BagWriter, float64_multi_array, joint_state, typestore
+import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 JS = 'sensor_msgs/msg/JointState'
@@ -83,6 +88,20 @@ def replay(inp: Path, out: Path) -> dict:
     return replay_bag.replay(args)
 
 
+@contextmanager
+def pipeline_stubbed():
+    """Make every EstimationPipeline return one constant estimate (the replay's I/O alone)."""
+    cls = pipeline.EstimationPipeline
+    saved = cls.add_joint_state, cls.add_effort
+    est = pipeline.Estimate(0.0, np.zeros(2), np.zeros(2))
+    cls.add_joint_state = lambda self, stamp, names, positions, received=None: est
+    cls.add_effort = lambda self, t, values: True
+    try:
+        yield
+    finally:
+        cls.add_joint_state, cls.add_effort = saved
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Print the table and the profile; return 0."""
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
@@ -105,22 +124,26 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             t0 = time.perf_counter()
             counts = make_bag(bag, args.samples)
             print(f'wrote {bag}: {counts} in {time.perf_counter() - t0:.1f} s')
-        best = {'floor': float('inf'), 'replay': float('inf')}
+        kinds = ('floor', 'replay', 'replay I/O')
+        best = {kind: float('inf') for kind in kinds}
         summary = None
         for r in range(max(1, args.repeat)):
-            for kind in ('floor', 'replay'):
-                out = work / f'out_{kind}_{r}'
+            for kind in kinds:
+                out = work / f'out_{r}'
                 t0 = time.perf_counter()
                 if kind == 'floor':
                     floor(bag, out)
-                else:
+                elif kind == 'replay':
                     summary = replay(bag, out)
+                else:
+                    with pipeline_stubbed():
+                        replay(bag, out)
                 best[kind] = min(best[kind], time.perf_counter() - t0)
                 shutil.rmtree(out)
         n = summary['joint_states']
         messages = summary['read']
         rows = []
-        for kind in ('floor', 'replay'):
+        for kind in kinds:
             secs = best[kind]
             rows.append([kind, f'{secs:.2f}', f'{n / secs:,.0f}', f'{messages / secs:,.0f}',
                          f'{secs / n * 1e6:.1f}', f'{secs / best["floor"]:.2f}x'])

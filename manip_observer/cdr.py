@@ -19,6 +19,7 @@ field): the caller then decodes with rosbags, which also raises the error a bad 
 deserves. No ROS, no rosbags import.
 """
 
+from functools import lru_cache
 import struct
 from typing import List, NamedTuple, Optional, Sequence, Tuple
 
@@ -81,22 +82,31 @@ def decode_joint_state(raw: bytes) -> Optional[JointStateData]:
     """
     Read a little-endian JointState's CDR; None when it is anything else (see the module).
 
+    A stream repeats its frame and joint names: when the bytes from the frame to the last name
+    are those of the previous message, they are not parsed again.
+
     :param raw: the serialized message, encapsulation header included
     """
     if raw[:4] != CDR_LE:
         return None
     try:
         sec, nanosec = _STAMP.unpack_from(raw, 4)
-        frame_id, pos = _string(raw, 12)
-        pos = _align(pos, 4)
-        (count,) = _U32.unpack_from(raw, pos)
-        pos += 4
-        if 5 * count > len(raw) - pos:  # a string takes at least 5 bytes
-            return None
-        names = []
-        for _ in range(count):
-            name, pos = _string(raw, _align(pos, 4))
-            names.append(name)
+        last = _last_names_block
+        if last is not None and raw.startswith(last[0], 12):
+            block, frame_id, names = last
+            pos = 12 + len(block)
+        else:
+            frame_id, pos = _string(raw, 12)
+            pos = _align(pos, 4)
+            (count,) = _U32.unpack_from(raw, pos)
+            pos += 4
+            if 5 * count > len(raw) - pos:  # a string takes at least 5 bytes
+                return None
+            names = []
+            for _ in range(count):
+                name, pos = _string(raw, _align(pos, 4))
+                names.append(name)
+            _remember_names_block(raw[12:pos], frame_id, names)
         position, pos = _f64_sequence(raw, pos)
         velocity, pos = _f64_sequence(raw, pos)
         effort, pos = _f64_sequence(raw, pos)
@@ -104,7 +114,16 @@ def decode_joint_state(raw: bytes) -> Optional[JointStateData]:
         return None
     if len(raw) - pos > MAX_TRAILING:
         return None
-    return JointStateData(sec, nanosec, frame_id, names, position, velocity, effort)
+    return JointStateData(sec, nanosec, frame_id, list(names), position, velocity, effort)
+
+
+#: (bytes from the frame_id to the last name, frame_id, names) of the last JointState read
+_last_names_block: Optional[Tuple[bytes, str, Tuple[str, ...]]] = None
+
+
+def _remember_names_block(block: bytes, frame_id: str, names: Sequence[str]) -> None:
+    global _last_names_block
+    _last_names_block = (block, frame_id, tuple(names))
 
 
 def decode_float64_multi_array(raw: bytes) -> Optional[np.ndarray]:
@@ -144,12 +163,17 @@ def _pad(out: bytearray, size: int) -> None:
     out += bytes(-(len(out) - 4) % size)
 
 
-def _put_f64_sequence(out: bytearray, values: np.ndarray) -> None:
+@lru_cache(maxsize=64)
+def _names_block(frame_id: str, names: Tuple[str, ...]) -> bytes:
+    """Return the bytes from the frame_id to the last name (they start at offset 12)."""
+    out = bytearray(12)  # header and stamp: only the length counts here
+    _put_string(out, frame_id)
     _pad(out, 4)
-    out += _U32.pack(values.size)
-    if values.size:
-        _pad(out, 8)
-        out += values.tobytes()
+    out += _U32.pack(len(names))
+    for name in names:
+        _pad(out, 4)
+        _put_string(out, name)
+    return bytes(out[12:])
 
 
 def encode_joint_state(t_ns: int, names: Sequence[str], position: Sequence[float] = (),
@@ -169,14 +193,14 @@ def encode_joint_state(t_ns: int, names: Sequence[str], position: Sequence[float
     """
     out = bytearray(CDR_LE)
     out += _STAMP.pack(*divmod(int(t_ns), 1_000_000_000))
-    _put_string(out, frame_id)
-    _pad(out, 4)
-    out += _U32.pack(len(names))
-    for name in names:
-        _pad(out, 4)
-        _put_string(out, name)
+    out += _names_block(frame_id, tuple(names))
     for values in (position, velocity, effort):
-        _put_f64_sequence(out, np.asarray(values, dtype=_F64).ravel())
+        values = np.asarray(values, dtype=_F64).ravel()
+        _pad(out, 4)
+        out += _U32.pack(values.size)
+        if values.size:
+            _pad(out, 8)
+            out += values.tobytes()
     return bytes(out)
 
 
