@@ -5,6 +5,7 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from .model import ArmModel, per_joint
+from .validation import all_true, any_true
 
 
 class NonFiniteEffort(ValueError):
@@ -23,10 +24,11 @@ def limit_effort(tau: np.ndarray, limit: np.ndarray) -> np.ndarray:
     :raises NonFiniteEffort: when any value of ``tau`` is NaN or infinite
     """
     tau = np.asarray(tau, dtype=float)
-    if not np.all(np.isfinite(tau)):
+    if not all_true(np.isfinite(tau)):
         raise NonFiniteEffort(f'non-finite effort {tau.tolist()}')
     lim = np.where((limit > 0) & np.isfinite(limit), limit, np.inf)
-    return np.clip(tau, -lim, lim)
+    # np.clip's result for finite values, without its Python-level dispatch (per command)
+    return np.minimum(np.maximum(tau, -lim), lim)
 
 
 class ComputedTorqueController:
@@ -56,8 +58,11 @@ class ComputedTorqueController:
 
     def feedforward(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
                     qd_ddot: np.ndarray) -> np.ndarray:
-        """Return H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) (N m)."""
+        """Return H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) (N m); g(q) at rest."""
         m = self.model
+        if not (any_true(qd_dot != 0.0) or any_true(qd_ddot != 0.0)):
+            # a trajectory at rest (before and after the move): the other terms are zeros
+            return m.gravity(q)
         return (m.inertia(q) @ qd_ddot + m.coriolis(q, v) @ qd_dot + m.friction(qd_dot)
                 + m.gravity(q))
 

@@ -22,6 +22,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from . import cli
+from .blas import one_blas_thread
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
                      node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
 from .controller import ComputedTorqueController, NonFiniteEffort
@@ -32,6 +33,7 @@ from .plant import Plant
 from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .sensor import Potentiometer
 from .trajectory import QuinticTrajectory
+from .validation import all_true, any_true
 
 ESTIMATOR_NAMES = ('observer', 'filtered_diff')
 METRIC_KEYS = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms')
@@ -261,6 +263,17 @@ def check_setup(setup: 'Setup', arm: ArmModel, estimator, ctrl: ComputedTorqueCo
 def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = None,
              plant_arm: Optional[ArmModel] = None) -> Run:
     """
+    Run the closed loop once, with one BLAS thread (see :mod:`manip_observer.blas`).
+
+    The arguments are those of :func:`_simulate`.
+    """
+    with one_blas_thread():  # the set-up's checks and filters solve small matrices
+        return _simulate(setup, estimator, seed, arm, plant_arm)
+
+
+def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = None,
+              plant_arm: Optional[ArmModel] = None) -> Run:
+    """
     Run the closed loop once.
 
     :param setup: the experiment's parameters
@@ -305,6 +318,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
     traj = None
     diverged = False
     saturated = 0
+    saturation = arm.effort_limit - 1e-12  # N m, a command at its limit
     for k in range(n_steps + 1):
         t = k / setup.physics_rate
         if k % every_sample == 0:
@@ -328,7 +342,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
             except NonFiniteEffort:
                 diverged = True
                 break
-            saturated += int(np.any(np.abs(tau) >= arm.effort_limit - 1e-12))
+            saturated += any_true(np.abs(tau) >= saturation)
             pipe.add_effort(t, tau)
             tau_applied = tau
             for key, val in (('t', t), ('q', plant.q.copy()), ('v', plant.v.copy()),
@@ -336,7 +350,7 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
                 rec_c[key].append(val)
         if k < n_steps:
             plant.step(tau_applied)
-            if not np.abs(plant.v).max() < DIVERGED_SPEED:   # NaN fails too
+            if not all_true(np.abs(plant.v) < DIVERGED_SPEED):   # NaN fails too
                 diverged = True
                 break
     return Run(estimator, seed, names,

@@ -18,6 +18,7 @@ from typing import Optional, Sequence
 import numpy as np
 from scipy.linalg import expm
 
+from .blas import one_blas_thread
 from .model import ArmModel, ModelError
 
 #: an estimator's (K + H^-1 F) Delta must not exceed this
@@ -162,8 +163,10 @@ def check_pd_gains(arm: ArmModel, kp: Sequence[float], kd: Sequence[float],
     """
     kp = np.asarray(kp, dtype=float)
     kd = np.asarray(kd, dtype=float)
-    for q in arm.configurations(count):
-        radius = closed_loop_radius(arm, kp, kd, control_rate, q)
+    with one_blas_thread():  # 64 small expm: threaded OpenBLAS only slows them
+        radii = [closed_loop_radius(arm, kp, kd, control_rate, q)
+                 for q in arm.configurations(count)]
+    for q, radius in zip(arm.configurations(count), radii):
         if not radius < 1.0:
             raise SafetyError(
                 f'kp {kp.tolist()}, kd {kd.tolist()}: the sampled closed loop at '

@@ -49,6 +49,10 @@ class QuinticTrajectory:
             (20 * h - 12 * v0 * T - 3 * a0 * T**2) / (2 * T**3),
             (-30 * h + 16 * v0 * T + 3 * a0 * T**2) / (2 * T**4),
             (12 * h - 6 * v0 * T - a0 * T**2) / (2 * T**5)])
+        # per sample: the rows and the derivatives' multiples, not re-made at every call
+        c = self._c
+        self._rows = tuple(c)
+        self._scaled = (2 * c[2], 3 * c[3], 4 * c[4], 6 * c[3], 12 * c[4])
 
     @property
     def t_end(self) -> float:
@@ -61,16 +65,16 @@ class QuinticTrajectory:
 
         :param t: time (s)
         """
-        zero = np.zeros_like(self.q_start)
         if t < self.t0:
-            return self.q_start.copy(), zero, zero.copy()
+            return self.q_start.copy(), np.zeros(self.q_start.size), np.zeros(self.q_start.size)
         if t >= self.t_end:
-            return self.q_goal.copy(), zero, zero.copy()
+            return self.q_goal.copy(), np.zeros(self.q_start.size), np.zeros(self.q_start.size)
         tau = t - self.t0
-        c = self._c
-        q = c[0] + tau * (c[1] + tau * (c[2] + tau * (c[3] + tau * (c[4] + tau * c[5]))))
-        v = c[1] + tau * (2 * c[2] + tau * (3 * c[3] + tau * (4 * c[4] + tau * 5 * c[5])))
-        a = 2 * c[2] + tau * (6 * c[3] + tau * (12 * c[4] + tau * 20 * c[5]))
+        c0, c1, c2, c3, c4, c5 = self._rows
+        c2x2, c3x3, c4x4, c3x6, c4x12 = self._scaled  # k c_k, computed once (the same values)
+        q = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))
+        v = c1 + tau * (c2x2 + tau * (c3x3 + tau * (c4x4 + tau * 5 * c5)))
+        a = c2x2 + tau * (c3x6 + tau * (c4x12 + tau * 20 * c5))
         return q, v, a
 
     def peaks(self) -> Tuple[np.ndarray, np.ndarray]:
