@@ -122,3 +122,33 @@ def test_closed_loop_converges_without_noise(arm):
     assert np.all(err_end < 1e-5)
     np.testing.assert_allclose(run.q_des[-1], setup.goal_position, atol=1e-12)
     assert np.max(np.abs(run.v_est[-20:] - run.v_true_s[-20:])) < 1e-6
+
+
+def _textbook_rk4(arm, q, v, tau, h):
+    # classical RK4 on x = (q, q'), x' = (q', psi(q, q', tau)): the plain formula
+    def f(q, v):
+        return v, arm.forward_dynamics(q, v, tau)
+    k1q, k1v = f(q, v)
+    k2q, k2v = f(q + 0.5 * h * k1q, v + 0.5 * h * k1v)
+    k3q, k3v = f(q + 0.5 * h * k2q, v + 0.5 * h * k2v)
+    k4q, k4v = f(q + h * k3q, v + h * k3v)
+    return (q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q),
+            v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
+
+
+@pytest.mark.parametrize('joints', [None, ['elbow', 'shoulder']])
+def test_plant_step_is_the_textbook_rk4(joints):
+    # Plant.step's inlined arithmetic (URDF order) and its general path (joints reversed)
+    # against classical RK4 written out: the same operations, so the same bits
+    arm = load_arm('', joints)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        q, v = rng.uniform(-1.0, 1.0, 2), rng.uniform(-3.0, 3.0, 2)
+        tau = rng.uniform(-60.0, 60.0, 2)
+        for rate in (750.0, 1500.0):
+            plant = Plant(arm, q, v, rate)
+            plant.step(tau)
+            q_ref, v_ref = _textbook_rk4(arm, q, v, tau, 1.0 / rate)
+            np.testing.assert_array_equal(plant.q, q_ref)
+            np.testing.assert_array_equal(plant.v, v_ref)
+            assert np.abs(plant.v - v).max() > 1e-6   # the step did move the state
