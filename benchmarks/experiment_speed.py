@@ -5,6 +5,7 @@ Experiment speed: the closed-loop ``simulate`` run as a multiple of real time.
 The paper's 11 s run (the package's parameters: PUMA, RK4 plant, 150 Hz sensor, 250 Hz
 controller) timed
 
+* the floor: the run's physics steps alone (``Plant.step`` under a constant effort);
 * per run: one :func:`~manip_observer.experiment.simulate` in this process, best of
   ``--repeat``, for the observer and the filtered differentiator;
 * per batch: ``--seeds`` seeds of each estimator through
@@ -21,6 +22,7 @@ Usage: ``benchmarks/experiment_speed.py [--seeds N] [--jobs J] [--repeat R] [--q
 
 import argparse
 from dataclasses import replace
+import resource
 import sys
 import time
 from typing import Dict, List, Optional, Sequence
@@ -29,33 +31,61 @@ from common import machine_line, profile_top, table
 from manip_observer import study
 from manip_observer.config import load_arm
 from manip_observer.experiment import ESTIMATOR_NAMES, METRIC_KEYS, Setup, simulate
+from manip_observer.plant import Plant
 import numpy as np
 
 RATES = (1500.0, 750.0)  # Hz
 
 
-def per_run(setup: Setup, estimator: str, repeat: int) -> float:
-    """Return the best wall time (s) of one run, seed 0, in this process."""
-    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
-    best = float('inf')
+def best_times(fn, repeat: int) -> tuple:
+    """Return the best wall time and the best CPU time of this process (s) of ``fn()``."""
+    wall = cpu = float('inf')
     for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        simulate(setup, estimator, 0, arm)
-        best = min(best, time.perf_counter() - t0)
-    return best
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu
+
+
+def per_run(setup: Setup, estimator: str, repeat: int) -> tuple:
+    """Return the best (wall, CPU) time (s) of one run, seed 0, in this process."""
+    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    return best_times(lambda: simulate(setup, estimator, 0, arm), repeat)
+
+
+def plant_alone(setup: Setup, repeat: int) -> tuple:
+    """Return the best (wall, CPU) time (s) of the run's physics steps alone: its floor."""
+    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    steps = int(round(setup.duration * setup.physics_rate))
+    q0 = np.asarray(setup.initial_position, dtype=float)
+
+    def body() -> None:
+        plant = Plant(arm, q0, None, setup.physics_rate)
+        tau = plant.holding_torque()
+        for _ in range(steps):
+            plant.step(tau)
+    return best_times(body, repeat)
 
 
 def batch(setup: Setup, seeds: int, jobs: int) -> tuple:
-    """Run ``seeds`` seeds of each estimator on ``jobs`` processes; return (wall s, metrics)."""
+    """
+    Run ``seeds`` seeds of each estimator on ``jobs`` processes.
+
+    :returns: (wall s, CPU s of the worker processes, metrics per estimator)
+    """
     tasks = [(name, setup, name, seed, False) for name in ESTIMATOR_NAMES
              for seed in range(seeds)]
     t0 = time.perf_counter()
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     results = study.run_many(tasks, jobs, quiet=True)
     wall = time.perf_counter() - t0
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
     metrics: Dict[str, List[dict]] = {name: [] for name in ESTIMATOR_NAMES}
     for key, m, _ in results:
         metrics[key].append(m)
-    return wall, metrics
+    return wall, cpu, metrics
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -79,18 +109,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     metrics = {}
     for rate in RATES:
         setup = replace(base, physics_rate=rate)
+        timed = [('the plant alone (its RK4 steps)', plant_alone(setup, args.repeat))]
         for name in ESTIMATOR_NAMES:
-            secs = per_run(setup, name, args.repeat)
-            rows.append([f'{rate:g}', f'one run, {name}', f'{secs:.2f}',
-                         f'{base.duration / secs:.1f}x'])
-        wall = float('inf')
+            timed.append((f'one run, {name}', per_run(setup, name, args.repeat)))
+        for what, (wall, cpu) in timed:
+            rows.append([f'{rate:g}', what, f'{wall:.2f}', f'{base.duration / wall:.1f}x',
+                         f'{cpu:.2f}', f'{base.duration / cpu:.1f}x'])
+        wall = cpu = float('inf')
         for _ in range(max(1, args.repeat // 2)):
-            secs, metrics[rate] = batch(setup, args.seeds, args.jobs)
-            wall = min(wall, secs)
+            secs, used, metrics[rate] = batch(setup, args.seeds, args.jobs)
+            wall, cpu = min(wall, secs), min(cpu, used)
         runs = args.seeds * len(ESTIMATOR_NAMES)
         rows.append([f'{rate:g}', f'batch: {runs} runs on {args.jobs} processes',
-                     f'{wall:.2f}', f'{runs * base.duration / wall:.1f}x'])
-    print(table(['physics Hz', 'what', 'wall s', 'x real time'], rows))
+                     f'{wall:.2f}', f'{runs * base.duration / wall:.1f}x', f'{cpu:.2f}',
+                     f'{runs * base.duration / cpu:.1f}x'])
+    print(table(['physics Hz', 'what', 'wall s', 'x real time', 'CPU s',
+                 'x real time per CPU s'], rows))
+    print('(CPU s: the process\'s own CPU time, the batch\'s summed over its workers: on a '
+          'loaded machine the wall time also holds the waits for a core)')
 
     ref, low = RATES
     print(f'\n## paper metrics: {low:g} Hz against the seed spread at {ref:g} Hz '
