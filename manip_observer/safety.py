@@ -130,23 +130,34 @@ def closed_loop_radius(arm: ArmModel, kp: np.ndarray, kd: np.ndarray, control_ra
     :param control_rate: Hz
     :param q: rad, the configuration
     """
+    return float(closed_loop_radii(arm, kp, kd, control_rate, np.asarray(q)[None])[0])
+
+
+def closed_loop_radii(arm: ArmModel, kp: np.ndarray, kd: np.ndarray, control_rate: float,
+                      qs: np.ndarray) -> np.ndarray:
+    """
+    Return :func:`closed_loop_radius` at each configuration of ``qs`` (rad, one per row).
+
+    All configurations in one stacked ``expm`` and ``eigvals`` (one call each, not one per
+    configuration).
+    """
     n = arm.nv
-    h_inv = np.linalg.inv(arm.inertia(q))
-    a = np.zeros((2 * n, 2 * n))
-    a[:n, n:] = np.eye(n)
-    a[n:, n:] = -h_inv @ np.diag(arm.F)
-    b = np.vstack([np.zeros((n, n)), h_inv])
-    aug = np.zeros((3 * n, 3 * n))
-    aug[:2 * n, :2 * n] = a
-    aug[:2 * n, 2 * n:] = b
+    count = len(qs)
+    h_inv = np.linalg.inv(np.array([arm.inertia(q) for q in qs]))
+    aug = np.zeros((count, 3 * n, 3 * n))
+    aug[:, :n, n:2 * n] = np.eye(n)
+    aug[:, n:2 * n, n:2 * n] = -h_inv @ np.diag(arm.F)
+    aug[:, n:2 * n, 2 * n:] = h_inv
     e = expm(aug / control_rate)
-    phi, gamma = e[:2 * n, :2 * n], e[:2 * n, 2 * n:]
+    phi, gamma = e[:, :2 * n, :2 * n], e[:, :2 * n, 2 * n:]
     k = np.hstack([np.diag(kp), np.diag(kd)])
+    radii = np.full(count, np.inf)
     with np.errstate(over='ignore', invalid='ignore'):
         closed = phi - gamma @ k
-        if not np.all(np.isfinite(closed)):
-            return float('inf')
-        return float(np.max(np.abs(np.linalg.eigvals(closed))))
+        finite = np.isfinite(closed).all(axis=(1, 2))
+        if finite.any():
+            radii[finite] = np.abs(np.linalg.eigvals(closed[finite])).max(axis=1)
+    return radii
 
 
 def check_pd_gains(arm: ArmModel, kp: Sequence[float], kd: Sequence[float],
@@ -163,10 +174,10 @@ def check_pd_gains(arm: ArmModel, kp: Sequence[float], kd: Sequence[float],
     """
     kp = np.asarray(kp, dtype=float)
     kd = np.asarray(kd, dtype=float)
-    with one_blas_thread():  # 64 small expm: threaded OpenBLAS only slows them
-        radii = [closed_loop_radius(arm, kp, kd, control_rate, q)
-                 for q in arm.configurations(count)]
-    for q, radius in zip(arm.configurations(count), radii):
+    qs = arm.configurations(count)
+    with one_blas_thread():  # small matrices: threaded OpenBLAS only slows them
+        radii = closed_loop_radii(arm, kp, kd, control_rate, qs)
+    for q, radius in zip(qs, radii):
         if not radius < 1.0:
             raise SafetyError(
                 f'kp {kp.tolist()}, kd {kd.tolist()}: the sampled closed loop at '

@@ -152,3 +152,30 @@ def test_plant_step_is_the_textbook_rk4(joints):
             np.testing.assert_array_equal(plant.q, q_ref)
             np.testing.assert_array_equal(plant.v, v_ref)
             assert np.abs(plant.v - v).max() > 1e-6   # the step did move the state
+
+
+def _radius_one_by_one(arm, kp, kd, rate, q):
+    # the sampled loop's radius at one configuration, written out (one expm per q)
+    from scipy.linalg import expm
+    n = arm.nv
+    h_inv = np.linalg.inv(arm.inertia(q))
+    aug = np.zeros((3 * n, 3 * n))
+    aug[:n, n:2 * n] = np.eye(n)
+    aug[n:2 * n, n:2 * n] = -h_inv @ np.diag(arm.F)
+    aug[n:2 * n, 2 * n:] = h_inv
+    e = expm(aug / rate)
+    closed = e[:2 * n, :2 * n] - e[:2 * n, 2 * n:] @ np.hstack([np.diag(kp), np.diag(kd)])
+    return float(np.max(np.abs(np.linalg.eigvals(closed))))
+
+
+@pytest.mark.parametrize('kp, kd', [([100.0, 500.0], [55.0, 48.0]), ([1e4, 1e4], [1e3, 1e3])])
+def test_stacked_closed_loop_radii_equal_the_one_by_one_formula(arm, kp, kd):
+    # check_pd_gains takes all configurations in one stacked expm; the radii must be those of
+    # the per-configuration formula (to rounding: 1e-12), stable and unstable gains alike
+    from manip_observer.safety import closed_loop_radii
+    qs = arm.configurations(64)
+    kp, kd = np.array(kp), np.array(kd)
+    got = closed_loop_radii(arm, kp, kd, 250.0, qs)
+    want = [_radius_one_by_one(arm, kp, kd, 250.0, q) for q in qs]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert (max(want) < 1.0) == (kp[0] == 100.0)   # one stable, one unstable gain set
