@@ -23,10 +23,19 @@ def limit_effort(tau: np.ndarray, limit: np.ndarray) -> np.ndarray:
         means no limit
     :raises NonFiniteEffort: when any value of ``tau`` is NaN or infinite
     """
+    return _clamp(tau, usable_limit(limit))
+
+
+def usable_limit(limit: np.ndarray) -> np.ndarray:
+    """Return the effort limit (N m) with a non-positive or non-finite one as no limit (inf)."""
+    return np.where((limit > 0) & np.isfinite(limit), limit, np.inf)
+
+
+def _clamp(tau: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    # limit_effort with the limit already through usable_limit
     tau = np.asarray(tau, dtype=float)
     if not all_true(np.isfinite(tau)):
         raise NonFiniteEffort(f'non-finite effort {tau.tolist()}')
-    lim = np.where((limit > 0) & np.isfinite(limit), limit, np.inf)
     # np.clip's result for finite values, without its Python-level dispatch (per command)
     return np.minimum(np.maximum(tau, -lim), lim)
 
@@ -55,6 +64,7 @@ class ComputedTorqueController:
             raise ValueError('kp: must be > 0')
         if np.any(self.kd < 0):
             raise ValueError('kd: must be >= 0')
+        self._limit = usable_limit(self.model.effort_limit)  # N m, made once
 
     def feedforward(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
                     qd_ddot: np.ndarray) -> np.ndarray:
@@ -75,4 +85,4 @@ class ComputedTorqueController:
         """
         ff = self.feedforward(q, v, qd, qd_dot, qd_ddot)
         tau = ff - self.kd * (v - qd_dot) - self.kp * (q - qd)
-        return limit_effort(tau, self.model.effort_limit), ff
+        return _clamp(tau, self._limit), ff
