@@ -179,3 +179,17 @@ def test_stacked_closed_loop_radii_equal_the_one_by_one_formula(arm, kp, kd):
     want = [_radius_one_by_one(arm, kp, kd, 250.0, q) for q in qs]
     np.testing.assert_allclose(got, want, rtol=1e-12)
     assert (max(want) < 1.0) == (kp[0] == 100.0)   # one stable, one unstable gain set
+
+
+def test_one_blas_thread_limits_and_restores_every_blas_library():
+    import scipy.linalg  # noqa: F401 - SciPy's own OpenBLAS loaded too
+    from manip_observer.blas import one_blas_thread
+    threadpoolctl = pytest.importorskip('threadpoolctl')
+
+    def threads():
+        return [d['num_threads'] for d in threadpoolctl.threadpool_info()
+                if d['user_api'] == 'blas']
+    before = threads()
+    with one_blas_thread():
+        assert threads() and all(n == 1 for n in threads())
+    assert threads() == before
