@@ -1,0 +1,216 @@
+#!/usr/bin/env python3
+"""
+Live latency: the three nodes in separate processes, timed from a probe node.
+
+Starts ``sim_arm_node``, ``observer_node`` and ``controller_node`` (the package's parameter
+file, a random ROS domain, discovery on this host only), subscribes from this process to
+``joint_states``, ``joint_states_estimated``, ``effort_controller/commands`` and
+``joint_states_true``, runs ``--duration`` s, stops the nodes (SIGINT) and prints, as p50 / p99 /
+max over the run:
+
+* ``measurement -> probe``: a joint state's receipt here less its stamp (one middleware hop, the
+  floor of the next line);
+* ``measurement -> estimate``: an estimate's receipt here less its stamp (= the measurement's):
+  the sim arm's publication, the observer's pipeline and two hops;
+* ``estimate age at a command``: a command's receipt less the receipt of the newest estimate
+  before it (the controller runs on its own 250 Hz timer: this is how old the estimate it used
+  was at most, plus one hop);
+* ``command -> seen applied``: a command's receipt less the stamp of the first
+  ``joint_states_true`` sample whose effort is that command (the arm applies a command from its
+  next physics step; it is seen at the next 150 Hz sample, so this holds up to 6.7 ms of
+  sampling);
+
+then the rates and interval jitter of the 150 Hz joint states (their stamps) and the 250 Hz
+commands (receipt times), and each node's CPU (its process's user + system time from the first
+estimate on, % of one core). Receipt times are this probe's: one more hop than the nodes see.
+ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE are kept when set (default: a random domain,
+LOCALHOST).
+
+Usage: ``benchmarks/live_latency.py [--duration S] [--quick]``
+"""
+
+import argparse
+import os
+from pathlib import Path
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Dict, List, Optional, Sequence
+
+from common import machine_line, ROOT, table
+import numpy as np
+
+NODES = ('sim_arm_node', 'observer_node', 'controller_node')
+CLOCK_TICKS = os.sysconf('SC_CLK_TCK')  # /proc's CPU time unit (1/s)
+
+
+def cpu_seconds(pid: int) -> float:
+    """Return the user + system CPU time (s) of process ``pid`` so far (0 when it is gone)."""
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS  # utime, stime
+
+
+def percentiles(values: List[float]) -> List[str]:
+    """Return count, p50, p99 and max of ``values`` (s) as ms strings."""
+    if not values:
+        return ['0', '-', '-', '-']
+    arr = np.asarray(values) * 1e3
+    return [str(arr.size), f'{np.percentile(arr, 50):.2f}', f'{np.percentile(arr, 99):.2f}',
+            f'{arr.max():.2f}']
+
+
+def rate_row(what: str, times_s: List[float]) -> List[str]:
+    """Return the mean rate (Hz) and the intervals' std and max (ms) of ``times_s``."""
+    if len(times_s) < 3:
+        return [what, '-', '-', '-', '-']
+    dt = np.diff(np.asarray(times_s))
+    return [what, str(len(times_s)), f'{1.0 / dt.mean():.1f}', f'{dt.std() * 1e3:.2f}',
+            f'{dt.max() * 1e3:.2f}']
+
+
+def probe(duration: float, procs: Dict[str, subprocess.Popen]) -> tuple:
+    """
+    Spin a probe node for ``duration`` s after the first estimate (at most twice that in all).
+
+    :returns: what it received, with receipt times; each node's CPU seconds from the first
+        estimate on (start-up excluded); the seconds from the first estimate to the end
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    got: Dict[str, list] = {'js': [], 'est': [], 'cmd': [], 'true': []}
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('latency_probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    clock = node.get_clock()
+
+    def stamp(msg) -> float:
+        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+    def now() -> float:
+        return clock.now().nanoseconds * 1e-9
+
+    node.create_subscription(JointState, 'joint_states',
+                             lambda m: got['js'].append((now(), stamp(m))), 10)
+    node.create_subscription(JointState, 'joint_states_estimated',
+                             lambda m: got['est'].append((now(), stamp(m))), 10)
+    node.create_subscription(Float64MultiArray, 'effort_controller/commands',
+                             lambda m: got['cmd'].append((now(), tuple(m.data))), 10)
+    node.create_subscription(JointState, 'joint_states_true',
+                             lambda m: got['true'].append((stamp(m), tuple(m.effort))), 10)
+    cpu0: Dict[str, float] = {}
+    t_ready = None
+    try:
+        end = time.monotonic() + 2.0 * duration   # the nodes' start-up included
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.1)
+            if t_ready is None and got['est']:
+                t_ready = time.monotonic()
+                cpu0 = {name: cpu_seconds(proc.pid) for name, proc in procs.items()}
+                end = t_ready + duration
+        cpu = {name: cpu_seconds(proc.pid) - cpu0.get(name, 0.0) for name, proc in procs.items()}
+        span = time.monotonic() - (t_ready if t_ready is not None else end - 2.0 * duration)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return got, cpu, span
+
+
+def stop(procs: Dict[str, subprocess.Popen]) -> None:
+    """Stop the started nodes: SIGINT, then SIGTERM and SIGKILL to any that stays."""
+    for proc in procs.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for sig in (None, signal.SIGTERM, signal.SIGKILL):
+        deadline = time.monotonic() + 5.0
+        for proc in procs.values():
+            if sig is not None and proc.poll() is None:
+                proc.send_signal(sig)
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        if all(p.poll() is not None for p in procs.values()):
+            return
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the nodes and the probe; print the tables; return 0 (1 when a node died)."""
+    p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    p.add_argument('--duration', type=float, default=12.0,
+                   help='seconds of probing after the nodes start (%(default)s)')
+    p.add_argument('--quick', action='store_true', help='a short run (smoke test only)')
+    args = p.parse_args(argv)
+    if args.quick:
+        args.duration = 4.0
+    bin_dir = Path(sys.executable).parent
+    params = ROOT / 'config' / 'manip_observer.yaml'
+    env = dict(os.environ)
+    env.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    print(f'# live_latency: {args.duration:g} s, three processes, ROS_DOMAIN_ID '
+          f'{env["ROS_DOMAIN_ID"]}; {machine_line()}')
+    logs = Path(tempfile.mkdtemp(prefix='live-latency-'))
+    procs: Dict[str, subprocess.Popen] = {}
+    try:
+        for name in ('observer_node', 'controller_node', 'sim_arm_node'):
+            with open(logs / f'{name}.log', 'w') as log:
+                procs[name] = subprocess.Popen(
+                    [str(bin_dir / name), '--ros-args', '--params-file', str(params)],
+                    env=env, stdout=log, stderr=subprocess.STDOUT)
+        got, cpu, wall = probe(args.duration, procs)
+        died = [name for name, proc in procs.items() if proc.poll() is not None]
+    finally:
+        stop(procs)
+
+    est = got['est']
+    rows = [['measurement -> probe', *percentiles([r - s for r, s in got['js']])],
+            ['measurement -> estimate', *percentiles([r - s for r, s in est])]]
+    ages, k = [], 0
+    for t_cmd, _ in got['cmd']:
+        while k + 1 < len(est) and est[k + 1][0] <= t_cmd:
+            k += 1
+        if est and est[k][0] <= t_cmd:
+            ages.append(t_cmd - est[k][0])
+    rows.append(['estimate age at a command', *percentiles(ages)])
+    applied, truth = [], got['true']
+    first_seen: Dict[tuple, float] = {}
+    for t_true, effort in truth:
+        first_seen.setdefault(effort, t_true)
+    for t_cmd, values in got['cmd']:
+        seen = first_seen.get(values)
+        if seen is not None and seen >= t_cmd:
+            applied.append(seen - t_cmd)
+    rows.append(['command -> seen applied', *percentiles(applied)])
+    print(table(['hop', 'count', 'p50 ms', 'p99 ms', 'max ms'], rows))
+    print()
+    print(table(['stream', 'messages', 'rate Hz', 'interval std ms', 'interval max ms'], [
+        rate_row('joint_states (stamps)', [s for _, s in got['js']]),
+        rate_row('joint_states (receipt)', [r for r, _ in got['js']]),
+        rate_row('commands (receipt)', [r for r, _ in got['cmd']]),
+        rate_row('estimates (receipt)', [r for r, _ in est])]))
+    print()
+    # CPU from the first estimate to the end (start-up excluded), % of one core
+    print(table(['node', 'CPU s', '% of one core'],
+                [[name, f'{secs:.2f}', f'{100.0 * secs / wall:.1f}']
+                 for name, secs in cpu.items()]))
+    if died:
+        print(f'nodes that died early: {", ".join(died)} (logs in {logs})')
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
