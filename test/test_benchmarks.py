@@ -14,6 +14,7 @@ BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
     ('estimator_step.py', ['| arm (joints) | estimator', '| panda (7)', '## profile:']),
     ('replay_throughput.py', ['| run ', '| replay ', '| floor ', '## profile:']),
     ('experiment_speed.py', ['| physics Hz', '| 750 ', 'diff/std', '## profile:']),
+    ('live_latency.py', ['| measurement -> estimate', '| commands (receipt)', '| observer_node']),
 ])
 def test_benchmark_runs(script, expected, tmp_path):
     proc = subprocess.run([sys.executable, str(BENCH / script), '--quick'], cwd=BENCH,
