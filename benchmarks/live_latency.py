@@ -26,7 +26,7 @@ estimate on, % of one core). Receipt times are this probe's: one more hop than t
 ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE are kept when set (default: a random domain,
 LOCALHOST).
 
-Usage: ``benchmarks/live_latency.py [--duration S] [--quick]``
+Usage: ``benchmarks/live_latency.py [--duration S] [--rate HZ] [--quick]``
 """
 
 import argparse
@@ -150,6 +150,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     p.add_argument('--duration', type=float, default=12.0,
                    help='seconds of probing after the nodes start (%(default)s)')
+    p.add_argument('--rate', type=float, metavar='HZ',
+                   help='stress: sensor and controller both at HZ (physics at 2 HZ, gains '
+                        'checked at 1/HZ); default the parameter file\'s 150 / 250 Hz')
     p.add_argument('--quick', action='store_true', help='a short run (smoke test only)')
     args = p.parse_args(argv)
     if args.quick:
@@ -160,7 +163,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     env.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
-    print(f'# live_latency: {args.duration:g} s, three processes, ROS_DOMAIN_ID '
+    extra: List[str] = []
+    if args.rate:
+        hz = args.rate
+        extra = ['-p', f'sim_arm:publish_rate:={hz}', '-p', f'sim_arm:physics_rate:={2 * hz}',
+                 '-p', f'controller:control_rate:={hz}']
+        for node in ('sim_arm', 'observer', 'controller'):
+            extra += ['-p', f'{node}:sample_period:={1.0 / hz}']
+    rates = f'sensor and controller at {args.rate:g} Hz' if args.rate else '150 / 250 Hz'
+    print(f'# live_latency: {args.duration:g} s, three processes, {rates}, ROS_DOMAIN_ID '
           f'{env["ROS_DOMAIN_ID"]}; {machine_line()}')
     logs = Path(tempfile.mkdtemp(prefix='live-latency-'))
     procs: Dict[str, subprocess.Popen] = {}
@@ -168,7 +179,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for name in ('observer_node', 'controller_node', 'sim_arm_node'):
             with open(logs / f'{name}.log', 'w') as log:
                 procs[name] = subprocess.Popen(
-                    [str(bin_dir / name), '--ros-args', '--params-file', str(params)],
+                    [str(bin_dir / name), '--ros-args', '--params-file', str(params), *extra],
                     env=env, stdout=log, stderr=subprocess.STDOUT)
         got, cpu, wall = probe(args.duration, procs)
         died = [name for name, proc in procs.items() if proc.poll() is not None]
