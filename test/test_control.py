@@ -122,3 +122,74 @@ def test_closed_loop_converges_without_noise(arm):
     assert np.all(err_end < 1e-5)
     np.testing.assert_allclose(run.q_des[-1], setup.goal_position, atol=1e-12)
     assert np.max(np.abs(run.v_est[-20:] - run.v_true_s[-20:])) < 1e-6
+
+
+def _textbook_rk4(arm, q, v, tau, h):
+    # classical RK4 on x = (q, q'), x' = (q', psi(q, q', tau)): the plain formula
+    def f(q, v):
+        return v, arm.forward_dynamics(q, v, tau)
+    k1q, k1v = f(q, v)
+    k2q, k2v = f(q + 0.5 * h * k1q, v + 0.5 * h * k1v)
+    k3q, k3v = f(q + 0.5 * h * k2q, v + 0.5 * h * k2v)
+    k4q, k4v = f(q + h * k3q, v + h * k3v)
+    return (q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q),
+            v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
+
+
+@pytest.mark.parametrize('joints', [None, ['elbow', 'shoulder']])
+def test_plant_step_is_the_textbook_rk4(joints):
+    # Plant.step's inlined arithmetic (URDF order) and its general path (joints reversed)
+    # against classical RK4 written out: the same operations, so the same bits
+    arm = load_arm('', joints)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        q, v = rng.uniform(-1.0, 1.0, 2), rng.uniform(-3.0, 3.0, 2)
+        tau = rng.uniform(-60.0, 60.0, 2)
+        for rate in (750.0, 1500.0):
+            plant = Plant(arm, q, v, rate)
+            plant.step(tau)
+            q_ref, v_ref = _textbook_rk4(arm, q, v, tau, 1.0 / rate)
+            np.testing.assert_array_equal(plant.q, q_ref)
+            np.testing.assert_array_equal(plant.v, v_ref)
+            assert np.abs(plant.v - v).max() > 1e-6   # the step did move the state
+
+
+def _radius_one_by_one(arm, kp, kd, rate, q):
+    # the sampled loop's radius at one configuration, written out (one expm per q)
+    from scipy.linalg import expm
+    n = arm.nv
+    h_inv = np.linalg.inv(arm.inertia(q))
+    aug = np.zeros((3 * n, 3 * n))
+    aug[:n, n:2 * n] = np.eye(n)
+    aug[n:2 * n, n:2 * n] = -h_inv @ np.diag(arm.F)
+    aug[n:2 * n, 2 * n:] = h_inv
+    e = expm(aug / rate)
+    closed = e[:2 * n, :2 * n] - e[:2 * n, 2 * n:] @ np.hstack([np.diag(kp), np.diag(kd)])
+    return float(np.max(np.abs(np.linalg.eigvals(closed))))
+
+
+@pytest.mark.parametrize('kp, kd', [([100.0, 500.0], [55.0, 48.0]), ([1e4, 1e4], [1e3, 1e3])])
+def test_stacked_closed_loop_radii_equal_the_one_by_one_formula(arm, kp, kd):
+    # check_pd_gains takes all configurations in one stacked expm; the radii must be those of
+    # the per-configuration formula (to rounding: 1e-12), stable and unstable gains alike
+    from manip_observer.safety import closed_loop_radii
+    qs = arm.configurations(64)
+    kp, kd = np.array(kp), np.array(kd)
+    got = closed_loop_radii(arm, kp, kd, 250.0, qs)
+    want = [_radius_one_by_one(arm, kp, kd, 250.0, q) for q in qs]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert (max(want) < 1.0) == (kp[0] == 100.0)   # one stable, one unstable gain set
+
+
+def test_one_blas_thread_limits_and_restores_every_blas_library():
+    import scipy.linalg  # noqa: F401 - SciPy's own OpenBLAS loaded too
+    from manip_observer.blas import one_blas_thread
+    threadpoolctl = pytest.importorskip('threadpoolctl')
+
+    def threads():
+        return [d['num_threads'] for d in threadpoolctl.threadpool_info()
+                if d['user_api'] == 'blas']
+    before = threads()
+    with one_blas_thread():
+        assert threads() and all(n == 1 for n in threads())
+    assert threads() == before
