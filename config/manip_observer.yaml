@@ -9,6 +9,7 @@
     rotor_inertia: [4.71, 0.83]  # kg m^2, im1 and im2 of the paper (PUMA URDF only)
     sample_period: 0.0066666666666666671  # s, the sensor's Delta (1/150) gains are checked at
     position_noise_stddev_deg: 0.0818  # degrees, the sensor's sigma (section V.B)
+    model_params: ''             # a MODEL.yaml of identify_model; '' = the URDF's own values
 
 sim_arm:
   ros__parameters:

@@ -12,6 +12,7 @@ import numpy as np
 import yaml
 
 from .model import ArmModel, ModelError
+from .model_file import apply_model_file, read_model_file
 from .paths import default_params, default_urdf
 
 #: PUMA-560 links 2-3 defaults that only apply to the shipped URDF
@@ -112,7 +113,8 @@ def is_shipped_urdf(urdf_path: str) -> bool:
 
 
 def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
-             rotor_inertia: Optional[Sequence[float]] = None) -> ArmModel:
+             rotor_inertia: Optional[Sequence[float]] = None,
+             model_params: str = '') -> ArmModel:
     """
     Build the arm model the way every executable does.
 
@@ -123,8 +125,15 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     :param urdf_path: a URDF file; '' for the shipped PUMA-560 links 2-3
     :param joints: the estimated joints; default every movable joint of the URDF
     :param rotor_inertia: kg m^2 per joint or one for all
-    :raises ModelError: on an unusable URDF, joint list or rotor inertia
+    :param model_params: a MODEL.yaml of ``identify_model`` ('' = the URDF's own values): its
+        inertials, rotor inertia (which then override ``rotor_inertia``), friction and net
+        weight; without ``joints`` its joints are the model's
+    :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file
     """
+    doc = None
+    if model_params:
+        doc = read_model_file(model_params)
+        joints = joints or doc['joints']
     shipped = is_shipped_urdf(urdf_path)
     path = default_urdf() if not urdf_path else Path(urdf_path)
     ri = [float(x) for x in rotor_inertia] if rotor_inertia is not None else []
@@ -134,6 +143,8 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     if shipped and not ri:
         ri = [PUMA_ROTOR_INERTIA[name] for name in arm.joint_names]
     arm.set_rotor_inertia(ri)
+    if doc is not None:
+        apply_model_file(arm, model_params)
     return arm
 
 

@@ -1,11 +1,14 @@
 """
 Manipulator dynamics of eq. (1) from a URDF, through Pinocchio.
 
-    H(q) q'' + C(q, q') q' + F q' + g(q) = tau                                    (1)
+    H(q) q'' + C(q, q') q' + f(q') + g(q) = tau                                   (1)
 
-H includes the rotor inertia (``model.armature``); F is the URDF's viscous joint damping, which
-no Pinocchio algorithm applies, so it is added here. Every vector is in the order of
-``ArmModel.joint_names`` (the ``joints`` parameter when it is given, URDF order otherwise).
+H includes the rotor inertia (``model.armature``); f is the joint friction, which no Pinocchio
+algorithm applies, so it is added here: with the URDF alone f(q') = F q', F the URDF's viscous
+damping; with an identified model (``MODEL.yaml``, :mod:`manip_observer.model_file`)
+f(q') = F q' + F_c tanh(q'/v_s) + offset, and g(q) also holds a per-link net-weight term (an
+arm in water: buoyancy moves the gravity moments, not the inertia). Every vector is in the order
+of ``ArmModel.joint_names`` (the ``joints`` parameter when it is given, URDF order otherwise).
 """
 
 from pathlib import Path
@@ -56,6 +59,14 @@ class ArmModel:
         self.lower_limit = np.asarray(model.lowerPositionLimit, dtype=float)[self._perm].copy()
         self.upper_limit = np.asarray(model.upperPositionLimit, dtype=float)[self._perm].copy()
         self.velocity_limit = np.asarray(model.velocityLimit, dtype=float)[self._perm].copy()
+        # the identified model's terms (set_friction, set_net_weight); none with the URDF alone
+        self.coulomb = np.zeros(self.nv)                # N m, F_c
+        self.coulomb_velocity = np.full(self.nv, 0.01)  # rad/s, v_s of tanh(v / v_s)
+        self.offset = np.zeros(self.nv)                 # N m
+        self.net_weight: Optional[np.ndarray] = None    # (nv, 4): per link m, m c (kg, kg m)
+        self._linear_friction = True
+        #: N m per joint: the identification's held-out torque residual RMS (None: URDF values)
+        self.torque_residual_rms: Optional[np.ndarray] = None
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -131,7 +142,81 @@ class ArmModel:
         other = ArmModel(self.model, self.joint_names, self.source)
         other.F = self.F.copy()
         other.effort_limit = self.effort_limit.copy()
+        other.copy_model_terms(self)
         return other
+
+    def copy_model_terms(self, other: 'ArmModel') -> None:
+        """Take ``other``'s Coulomb friction, offset, net weight and residual (same joints)."""
+        self.coulomb = other.coulomb.copy()
+        self.coulomb_velocity = other.coulomb_velocity.copy()
+        self.offset = other.offset.copy()
+        self.net_weight = None if other.net_weight is None else other.net_weight.copy()
+        self._linear_friction = other._linear_friction
+        self.torque_residual_rms = (None if other.torque_residual_rms is None
+                                    else np.array(other.torque_residual_rms, dtype=float))
+        if hasattr(other, 'rotor_inertia'):
+            self.rotor_inertia = np.array(other.rotor_inertia, dtype=float)
+
+    def set_friction(self, viscous: Sequence[float], coulomb: Sequence[float] = (),
+                     coulomb_velocity: Sequence[float] = (),
+                     offset: Sequence[float] = ()) -> None:
+        """
+        Set the friction f(v) = F v + F_c tanh(v / v_s) + offset per joint.
+
+        :param viscous: F, N m s/rad, >= 0
+        :param coulomb: F_c, N m, >= 0 (default 0)
+        :param coulomb_velocity: v_s, rad/s, > 0 (default 0.01)
+        :param offset: N m (default 0)
+        :raises ModelError: on a wrong count, a non-finite or an out-of-range value
+        """
+        names = self.joint_names
+        f = per_joint(viscous, names, 'viscous')
+        fc = per_joint(coulomb, names, 'coulomb', default=0.0)
+        vs = per_joint(coulomb_velocity, names, 'coulomb_velocity', default=0.01)
+        off = per_joint(offset, names, 'offset', default=0.0)
+        if np.any(f < 0.0) or np.any(fc < 0.0):
+            raise ModelError('friction: viscous and coulomb must be >= 0')
+        if not np.all(vs > 0.0):
+            raise ModelError('friction: coulomb_velocity must be > 0 rad/s')
+        self.F, self.coulomb, self.coulomb_velocity, self.offset = f, fc, vs, off
+        self._linear_friction = not (np.any(fc != 0.0) or np.any(off != 0.0))
+
+    def set_net_weight(self, net_weight: Optional[np.ndarray]) -> None:
+        """
+        Set the per-link net-weight term of g(q): extra mass and first moment per link.
+
+        The term is the gravity torque of a mass m and first moment m c (joint frame) per link
+        that has no inertia (buoyancy, a float): g(q) gains Y_g(q) w, Y_g the gravity columns
+        of the joint-torque regressor for m and m c.
+
+        :param net_weight: (nv, 4) in ``joint_names`` order: kg, kg m, kg m, kg m; None: none
+        :raises ModelError: on a wrong shape or a non-finite value
+        """
+        if net_weight is None:
+            self.net_weight = None
+            return
+        w = np.asarray(net_weight, dtype=float)
+        if w.shape != (self.nv, 4) or not np.all(np.isfinite(w)):
+            raise ModelError(f'net_weight: expected {self.nv} rows of 4 finite values '
+                             '(m, m cx, m cy, m cz)')
+        self.net_weight = None if not np.any(w) else w.copy()
+
+    @property
+    def linear_dynamics(self) -> bool:
+        """Return whether the model is the URDF's alone: friction F v, no net weight."""
+        return self._linear_friction and self.net_weight is None
+
+    def net_weight_torque(self, q: np.ndarray) -> np.ndarray:
+        """Return the net-weight term of g(q) (N m); zero without one."""
+        if self.net_weight is None:
+            return np.zeros(self.nv)
+        qp = self._to_pin(q)
+        zero = np.zeros(self.nv)
+        y = pin.computeJointTorqueRegressor(self.model, self.data, qp, zero, zero)
+        w = np.zeros(10 * self.nv)
+        for k, jpin in enumerate(self._perm):
+            w[10 * jpin:10 * jpin + 4] = self.net_weight[k]
+        return self._from_pin(np.asarray(y) @ w)
 
     def set_rotor_inertia(self, rotor_inertia: Optional[Sequence[float]]) -> None:
         """
@@ -169,17 +254,24 @@ class ArmModel:
         return self._mat_from_pin(np.array(C))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
-        """Return g(q) (N m)."""
-        return self._from_pin(
+        """Return g(q) (N m), the net-weight term included."""
+        g = self._from_pin(
             np.array(pin.computeGeneralizedGravity(self.model, self.data, self._to_pin(q))))
+        if self.net_weight is not None:
+            g = g + self.net_weight_torque(q)
+        return g
 
     def friction(self, v: np.ndarray) -> np.ndarray:
-        """Return F v (N m), the viscous joint friction."""
-        return self.F * v
+        """Return f(v) = F v + F_c tanh(v / v_s) + offset (N m); F v with the URDF alone."""
+        if self._linear_friction:
+            return self.F * v
+        return self.F * v + self.coulomb * np.tanh(v / self.coulomb_velocity) + self.offset
 
     def friction_slope(self) -> np.ndarray:
-        """Return d f / d v per joint at v = 0 (N m s/rad): the friction's damping rate."""
-        return self.F.copy()
+        """Return the largest d f / d v per joint, F + F_c / v_s (N m s/rad), at v = 0."""
+        if self._linear_friction:
+            return self.F.copy()
+        return self.F + self.coulomb / self.coulomb_velocity
 
     def configurations(self, count: int = 64, seed: int = 0) -> np.ndarray:
         """
@@ -200,11 +292,14 @@ class ArmModel:
 
     def psi(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """
-        Return psi = H^-1(q) [tau - C(q, v) v - F v - g(q)] (rad/s^2), eq. (3).
+        Return psi = H^-1(q) [tau - C(q, v) v - f(v) - g(q)] (rad/s^2), eq. (3).
 
         One articulated-body (``pin.aba``) call; it is also the forward dynamics of eq. (2).
+        f is :meth:`friction`; the net-weight term of g is subtracted here when there is one.
         """
-        tau_net = tau - self.F * v
+        tau_net = tau - self.friction(v)
+        if self.net_weight is not None:
+            tau_net = tau_net - self.net_weight_torque(q)
         qdd = pin.aba(self.model, self.data, self._to_pin(q), self._to_pin(v),
                       self._to_pin(tau_net))
         return self._from_pin(np.array(qdd))
@@ -212,9 +307,12 @@ class ArmModel:
     forward_dynamics = psi
 
     def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """Return tau = H a + C v + F v + g (N m), by ``pin.rnea``."""
+        """Return tau = H a + C v + f(v) + g (N m), by ``pin.rnea`` (net weight included)."""
         tau = pin.rnea(self.model, self.data, self._to_pin(q), self._to_pin(v), self._to_pin(a))
-        return self._from_pin(np.array(tau)) + self.F * v
+        tau = self._from_pin(np.array(tau)) + self.friction(v)
+        if self.net_weight is not None:
+            tau = tau + self.net_weight_torque(q)
+        return tau
 
 
 def per_joint(values: Optional[Sequence[float]], joints: Sequence[str], name: str,

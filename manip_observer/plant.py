@@ -14,7 +14,7 @@ class Plant:
     State (q, q') of the arm, advanced one fixed physics step at a time.
 
     The effort is held constant over each step (zero-order hold); the acceleration is
-    ``ArmModel.forward_dynamics`` (one ``pin.aba`` call, friction F q' included).
+    ``ArmModel.forward_dynamics`` (one ``pin.aba`` call, friction f(q') included).
 
     In water (``hydro`` with a term that acts) the plant integrates a copy of the arm whose
     links carry their added mass, and the water's buoyancy and drag
@@ -57,7 +57,7 @@ class Plant:
         if self.water is not None:
             self._step_in_water(tau)
             return
-        if self.model._identity:
+        if self.model._identity and self.model.linear_dynamics:
             # the same arithmetic as forward_dynamics without its order conversions (the
             # offline experiment spends most of its time here)
             model, data, F = self.model.model, self.model.data, self.model.F

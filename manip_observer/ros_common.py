@@ -115,6 +115,10 @@ SHARED_PARAMS = (
               "degrees, the sensor's position noise sigma (Kalman filters and gain checks use "
               "it; the sim arm's noise_stddev_deg follows it unless set)", 0.0818,
               low=0.0, high=90.0),
+    ParamSpec('model_params', Parameter.Type.STRING,
+              "a MODEL.yaml written by identify_model (identified inertials, rotor inertia, "
+              "friction, net weight); '' = the URDF's own values; the sim arm (the simulated "
+              'truth) ignores it', default=''),
 )
 
 
@@ -203,17 +207,20 @@ def declare_shared(node: Node, name: str) -> Any:
     return declare(node, spec)
 
 
-def load_arm_from_params(node: Node) -> ArmModel:
+def load_arm_from_params(node: Node, use_model_params: bool = True) -> ArmModel:
     """
     Declare the shared parameters and build the arm model from them.
 
     :param node: the node
-    :raises ModelError: on an unusable URDF, joint list or rotor inertia (one line)
+    :param use_model_params: apply ``model_params`` (declared either way)
+    :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file (one line)
     """
     joints = declare(node, SHARED_PARAMS[0])
     urdf_path = declare(node, SHARED_PARAMS[1])
     rotor_inertia = declare(node, SHARED_PARAMS[2])
-    return load_arm(urdf_path or '', joints or None, rotor_inertia)
+    model_params = declare_shared(node, 'model_params') or ''
+    return load_arm(urdf_path or '', joints or None, rotor_inertia,
+                    model_params if use_model_params else '')
 
 
 def ns_to_seconds(nanoseconds: int) -> float:

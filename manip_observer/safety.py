@@ -133,7 +133,7 @@ def closed_loop_radius(arm: ArmModel, kp: np.ndarray, kd: np.ndarray, control_ra
     h_inv = np.linalg.inv(arm.inertia(q))
     a = np.zeros((2 * n, 2 * n))
     a[:n, n:] = np.eye(n)
-    a[n:, n:] = -h_inv @ np.diag(arm.F)
+    a[n:, n:] = -h_inv @ np.diag(arm.friction_slope())
     b = np.vstack([np.zeros((n, n)), h_inv])
     aug = np.zeros((3 * n, 3 * n))
     aug[:2 * n, :2 * n] = a

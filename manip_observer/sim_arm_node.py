@@ -181,7 +181,7 @@ class SimArmNode(Node):
         :raises ParamError: on a bad parameter value
         """
         super().__init__('sim_arm', **kwargs)
-        self.arm = load_arm_from_params(self)
+        self.arm = load_arm_from_params(self, use_model_params=False)
         arm = self.arm
         n = arm.nv
         spec = {s.name: s for s in PARAMS}

@@ -48,7 +48,7 @@ class FullOrderObserver(VelocityEstimator):
         """
         n = self.n
         q0 = np.clip(np.zeros(n), self.model.lower_limit, self.model.upper_limit)
-        hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.F))
+        hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.friction_slope()))
         ld, lp = np.diag(2.0 * k), np.diag(k**2)
         a = np.block([[-ld, np.eye(n)], [hinv_f @ ld - lp, -hinv_f]])
         return np.eye(2 * n) + period * a

@@ -31,7 +31,7 @@ class ReducedOrderObserver(VelocityEstimator):
     def _friction_rate(self) -> np.ndarray:
         """Return |diag(H^-1 F)| at the neutral configuration (1/s), the model's own damping."""
         q0 = np.clip(np.zeros(self.n), self.model.lower_limit, self.model.upper_limit)
-        hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.F))
+        hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.friction_slope()))
         return np.abs(np.diag(hinv_f))
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
