@@ -31,6 +31,7 @@ setup(
             'reindex_bag = manip_observer.reindex_bag:main',
             'play_bag = manip_observer.play_bag:main',
             'run_experiment = manip_observer.experiment:main',
+            'identify_model = manip_observer.identify_model:main',
         ],
     },
 )

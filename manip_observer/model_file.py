@@ -240,3 +240,81 @@ def write_model_file(path: 'str | Path', doc: dict) -> None:
         Path(path).write_text(text)
     except OSError as exc:
         raise ModelError(f'{path}: cannot write model file ({exc.strerror})') from None
+
+
+#: what a URDF has no field for, named in the comment and the message of :func:`write_urdf`
+URDF_CANNOT_HOLD = ('rotor inertia (armature)', 'smooth Coulomb friction and its v_s',
+                    'the friction offset', 'the net weight (buoyancy)')
+
+
+def write_urdf(urdf_path: 'str | Path', arm: ArmModel, out: 'str | Path') -> str:
+    """
+    Write a copy of a URDF with ``arm``'s identified link inertials and viscous damping.
+
+    The body each joint moves is the joint's child link merged with the links hanging from it
+    by fixed or locked joints (Pinocchio's reduced model); the identified inertial goes into the
+    child link and the merged links' own inertials are removed, so that the URDF's model has the
+    same bodies. An XML comment lists what a URDF cannot hold, with the identified values.
+
+    :param urdf_path: the URDF the model was identified for
+    :param arm: the identified model
+    :param out: the URDF to write
+    :returns: a one-line note of what the URDF does not hold (for stderr)
+    :raises ModelError: on an unreadable URDF or an unwritable output
+    """
+    import xml.etree.ElementTree as ET
+    try:
+        parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
+        tree = ET.parse(str(urdf_path), parser=parser)
+    except (OSError, ET.ParseError) as exc:
+        raise ModelError(f'{urdf_path}: cannot read URDF ({exc})') from None
+    root = tree.getroot()
+    joints = {j.get('name'): j for j in root.findall('joint')}
+    links = {ln.get('name'): ln for ln in root.findall('link')}
+    children = {}
+    for j in joints.values():
+        children.setdefault(j.find('parent').get('link'), []).append(j)
+    estimated = set(arm.joint_names)
+    for k, name in enumerate(arm.joint_names):
+        joint = joints[name]
+        link = links[joint.find('child').get('link')]
+        inert = arm.model.inertias[arm.model.getJointId(name)]
+        for old in link.findall('inertial'):
+            link.remove(old)
+        el = ET.SubElement(link, 'inertial')
+        ET.SubElement(el, 'origin', xyz=' '.join(repr(float(x)) for x in inert.lever),
+                      rpy='0 0 0')
+        ET.SubElement(el, 'mass', value=repr(float(inert.mass)))
+        I = np.asarray(inert.inertia)
+        ET.SubElement(el, 'inertia', ixx=repr(float(I[0, 0])), ixy=repr(float(I[0, 1])),
+                      ixz=repr(float(I[0, 2])), iyy=repr(float(I[1, 1])),
+                      iyz=repr(float(I[1, 2])), izz=repr(float(I[2, 2])))
+        stack = [c for c in children.get(link.get('name'), []) if c.get('name') not in estimated]
+        while stack:  # the links merged into this body
+            j = stack.pop()
+            merged = links[j.find('child').get('link')]
+            for old in merged.findall('inertial'):
+                merged.remove(old)
+            stack += [c for c in children.get(merged.get('name'), [])
+                      if c.get('name') not in estimated]
+        dyn = joint.find('dynamics')
+        if dyn is None:
+            dyn = ET.SubElement(joint, 'dynamics')
+        dyn.set('damping', repr(float(arm.F[k])))
+    values = [f'rotor_inertia {[round(float(x), 6) for x in arm.rotor_inertia]} kg m^2',
+              f'coulomb {[round(float(x), 6) for x in arm.coulomb]} N m with coulomb_velocity '
+              f'{[round(float(x), 6) for x in arm.coulomb_velocity]} rad/s',
+              f'offset {[round(float(x), 6) for x in arm.offset]} N m']
+    if arm.net_weight is not None:
+        values.append(f'net_weight {np.round(arm.net_weight, 6).tolist()} (m, m c per link)')
+    note = ('identified inertials and viscous damping written; a URDF cannot hold '
+            + ', '.join(URDF_CANNOT_HOLD) + ': use the MODEL.yaml for those')
+    comment = ET.Comment(f' written by identify_model (manip_observer) for joints '
+                         f'{", ".join(arm.joint_names)}: {note}. Not held here: '
+                         + '; '.join(values) + ' ')
+    root.insert(0, comment)
+    try:
+        tree.write(str(out), encoding='unicode', xml_declaration=True)
+    except OSError as exc:
+        raise ModelError(f'{out}: cannot write URDF ({exc.strerror})') from None
+    return note
