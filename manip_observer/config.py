@@ -137,7 +137,13 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     shipped = is_shipped_urdf(urdf_path)
     path = default_urdf() if not urdf_path else Path(urdf_path)
     ri = [float(x) for x in rotor_inertia] if rotor_inertia is not None else []
-    arm = ArmModel.from_urdf(path, joints or None, None)
+    try:
+        arm = ArmModel.from_urdf(path, joints or None, None)
+    except ModelError as exc:
+        if doc is None or joints is not doc['joints']:
+            raise
+        raise ModelError(f'{model_params}: identified for joints {", ".join(doc["joints"])}, '
+                         f'which the URDF does not match ({exc})') from None
     if tuple(ri) == tuple(PUMA_ROTOR_INERTIA.values()):
         ri = []  # the package's PUMA default, not a value chosen for this joint list
     if shipped and not ri:

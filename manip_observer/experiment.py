@@ -46,6 +46,7 @@ class Setup:
     urdf_path: str = ''
     joints: Optional[List[str]] = None
     rotor_inertia: Optional[List[float]] = None
+    model_params: str = ''              # MODEL.yaml of the estimators' and controller's model
     duration: float = 11.0              # s
     physics_rate: float = 1500.0        # Hz
     publish_rate: float = 150.0         # Hz, the potentiometer sampling
@@ -271,10 +272,13 @@ def simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] = 
         the water of ``setup``'s hydrodynamic keys when any is set
     """
     if arm is None:
-        arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+        arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, setup.model_params)
     if plant_arm is None:
-        plant_arm = arm if setup.plant_mass_scale == 1.0 else \
-            scaled_last_link(arm, setup.plant_mass_scale)
+        # the simulated truth is the URDF's arm; an identified model is the estimators' only
+        truth = arm if not setup.model_params else \
+            load_arm(setup.urdf_path, arm.joint_names, setup.rotor_inertia)
+        plant_arm = truth if setup.plant_mass_scale == 1.0 else \
+            scaled_last_link(truth, setup.plant_mass_scale)
     n = arm.nv
     names = arm.joint_names
     every_sample = setup.steps_per(setup.publish_rate, 'publish_rate')
@@ -412,7 +416,7 @@ def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
     seeds = setup.seeds if seeds is None else seeds
     if seeds < 1:
         raise ConfigError(f'seeds: must be >= 1, got {seeds}')
-    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+    arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, setup.model_params)
     names = list(estimators)
     tasks = [(name, setup, name, s, s == seed) for s in range(seed, seed + seeds)
              for name in names]
@@ -644,6 +648,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--plant-mass-scale', type=float, default=None, metavar='F',
                         help="the simulated arm's last link is F times heavier than the model "
                              'the estimators and the controller use (a model error; default 1)')
+    parser.add_argument('--model-params', metavar='MODEL.yaml', default=None,
+                        help='an identified model (identify_model) for the estimators and the '
+                             "controller; the simulated arm stays the URDF's (default: the "
+                             "parameter file's model_params, '' = the URDF's values)")
     parser.add_argument('--jobs', type=int, default=study.default_jobs(),
                         help='parallel processes (default: %(default)s)')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
@@ -651,6 +659,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     args = parser.parse_args(argv)
     setup = Setup.from_params(args.params)
     setup.allow_unsafe_gains = bool(args.allow_unsafe_gains)
+    if args.model_params is not None:
+        setup.model_params = args.model_params
+    if setup.model_params:
+        load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, setup.model_params)
     if args.plant_mass_scale is not None:
         if not args.plant_mass_scale > 0.0:
             raise cli.BadInput(f'--plant-mass-scale: must be > 0, got {args.plant_mass_scale}')

@@ -331,21 +331,49 @@ class Fit:
     message: str
 
 
+def reference_scale(reg: Regressor, prior: np.ndarray, samples: int = 40,
+                    seed: int = 0) -> np.ndarray:
+    """
+    Return each parameter's normalised torque per unit on a reference motion (data-free).
+
+    The reference motion is the random states of :func:`base_parameters` (positions over the
+    joint range, velocities and accelerations standard normal, rad/s and rad/s^2); each
+    joint's torque is normalised by the std of the prior's torque there.
+
+    :param reg: the regressor
+    :param prior: the prior's parameters
+    :param samples: random states
+    :param seed: their seed
+    """
+    arm = reg.arm
+    rng = np.random.default_rng(seed)
+    q = arm.configurations(samples, seed=seed)
+    W = reg.matrix(q, rng.standard_normal(q.shape), rng.standard_normal(q.shape))
+    tau = (W @ prior).reshape(samples, reg.n)
+    sigma = np.maximum(np.std(tau, axis=0), 1e-9)
+    Wn = W * np.tile(1.0 / sigma, samples)[:, None]
+    return np.sqrt(np.mean(Wn ** 2, axis=0))
+
+
 def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
-        regularisation: float = DEFAULT_REGULARISATION) -> Fit:
+        regularisation: float = DEFAULT_REGULARISATION,
+        reference: Optional[np.ndarray] = None) -> Fit:
     """
     Fit a physically consistent theta to tau = W theta, pulled toward ``prior``.
 
     The cost is mean_j,s ((W theta - tau) / sigma_j)^2 + regularisation sum_k (r_k (theta_k -
     prior_k))^2 with sigma_j the std of joint j's effort and r_k the RMS of column k over the
     weighted rows (a parameter's change measured by the normalised torque it produces; a column
-    that is zero everywhere gets 1e-3 of the largest r).
+    that is zero everywhere gets 1e-3 of the largest r). With ``reference``
+    (:func:`reference_scale`) r_k is at least the reference's: a parameter that these data
+    hardly excite is still held near the prior as firmly as a typical motion would hold it.
 
     :param W: (N n, p), rows sample by sample
     :param tau: (N, n) effort
     :param reg: the regressor (its layout)
     :param prior: (p,) the prior's parameters (the URDF's)
     :param regularisation: the weight of the pull toward the prior
+    :param reference: per parameter, the data-free floor of r_k
     """
     n = reg.n
     sigma = np.maximum(np.std(tau, axis=0), 1e-6 * max(float(np.max(np.abs(tau))), 1e-9))
@@ -356,6 +384,8 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     Q, R = np.linalg.qr(A)
     qb = Q.T @ b
     rk = np.sqrt(np.sum(A ** 2, axis=0))
+    if reference is not None:
+        rk = np.maximum(rk, reference)
     rk = np.maximum(rk, 1e-3 * float(rk.max()))
     lam = np.sqrt(regularisation) * rk
     nl = 10 * n
@@ -463,7 +493,7 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     base = base_parameters(reg)
     cond = condition_number(W_fit, base)
     theta0 = reg.theta(prior)
-    result = fit(W_fit, tau_fit, reg, theta0, regularisation)
+    result = fit(W_fit, tau_fit, reg, theta0, regularisation, reference_scale(reg, theta0))
     arm = reg.to_arm(result.theta, prior)
     if split < N:
         W_hold, tau_hold = W[split * n:], sm.tau[split:]

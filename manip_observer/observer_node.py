@@ -28,7 +28,7 @@ from .config import (controller_defaults, estimator_options, GAINS_KEY, gains_ke
 from .estimators import ESTIMATORS, make_estimator, NOMINAL_PERIOD
 from .model import ModelError, per_joint
 from .monitors import SourceTracker
-from .pipeline import EFFORT_TIMEOUT, EstimationPipeline
+from .pipeline import EFFORT_SOURCES, EFFORT_TIMEOUT, EstimationPipeline
 from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_PARAMS,
                          Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, ParamError,
@@ -66,6 +66,10 @@ PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
               '1/s per joint (or one for all): full_order (Nicosia-Tomei), bandwidth w; '
               'L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',
               read_only=False, default_doc='[5.0]'),
+    ParamSpec('effort_source', Parameter.Type.STRING,
+              'where the effort the model uses comes from: command (the effort_controller/'
+              "commands topic) | joint_states (the measurement's effort field, e.g. joint "
+              'torque sensors or motor currents; a sample without it is rejected)', 'command'),
     ParamSpec('max_gap', Parameter.Type.DOUBLE,
               's: a longer gap between samples, or a longer backward jump, restarts the '
               'estimator', 0.05, low=1e-4, high=3600.0),
@@ -118,6 +122,10 @@ class ObserverNode(Node):
         if self.gains_key == 'gains':
             gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
         max_gap = declare(self, spec['max_gap'])
+        self.effort_source = declare(self, spec['effort_source'])
+        if self.effort_source not in EFFORT_SOURCES:
+            raise ParamError(f'parameter effort_source: {self.effort_source!r} is not one of '
+                             f'{", ".join(EFFORT_SOURCES)}')
         self.sigma = math.radians(sigma_deg)  # rad
         guards = declare_guards(self, self.arm, self.sigma,
                                 effort_timeout=declare(self, spec['effort_timeout']),
@@ -128,7 +136,7 @@ class ObserverNode(Node):
         self.kd = per_joint(kd or kd_default, self.arm.joint_names, 'kd')
         self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap,
                                            period=self.sample_period, guards=guards,
-                                           options=options)
+                                           options=options, effort_source=self.effort_source)
         self._check_noise(self.pipeline.estimator)
         effective = self.pipeline.estimator.gains.tolist()
         if gains is None or list(gains) != effective:
@@ -142,8 +150,10 @@ class ObserverNode(Node):
         self.pub = self.create_publisher(JointState, 'joint_states_estimated', QOS_DEPTH)
         self.sub_js = self.create_subscription(
             JointState, 'joint_states', self._on_joint_state, QOS_DEPTH)
-        self.sub_cmd = self.create_subscription(
-            Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
+        self.sub_cmd = None
+        if self.effort_source == 'command':
+            self.sub_cmd = self.create_subscription(
+                Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
         # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
         self.effort_times: deque = deque(maxlen=10000)
         self.health = Health(self, 1.0 / self.sample_period, self._health)
@@ -151,7 +161,7 @@ class ObserverNode(Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
             f'{self.arm.source}: joints {", ".join(self.arm.joint_names)}; estimator {name}, '
-            f'gains {effective}')
+            f'gains {effective}; effort from {self.effort_source}')
 
     # -- parameters ----------------------------------------------------------------------------
     def _check_parameters(self, params) -> SetParametersResult:
@@ -191,7 +201,7 @@ class ObserverNode(Node):
             self.get_logger().error(f'joint_states: joint {", ".join(doubled)} published by '
                                     'more than one source', throttle_duration_sec=1.0)
         est = self.pipeline.add_joint_state(stamp_to_seconds(msg.header.stamp), msg.name,
-                                            msg.position, received)
+                                            msg.position, received, msg.effort)
         if est is None:
             self._warn_rejected()
             return

@@ -23,12 +23,14 @@ import numpy as np
 from .effort import HeldEffort
 from .estimators import FilteredDifferentiator, make_estimator, NOMINAL_PERIOD
 from .estimators import VelocityEstimator
-from .model import ArmModel, per_joint
+from .model import ArmModel, ModelError, per_joint
 from .monitors import slope, StuckDetector
 from .validation import check_effort, JointStateValidator
 
 #: s, default of Guards.effort_timeout: 25 periods of the 250 Hz controller
 EFFORT_TIMEOUT = 0.1
+#: where the effort the model uses comes from: the command topic or joint_states' effort field
+EFFORT_SOURCES = ('command', 'joint_states')
 
 
 @dataclass
@@ -68,7 +70,8 @@ class EstimationPipeline:
     def __init__(self, model: ArmModel, estimator: str = 'observer',
                  gains: Optional[Sequence[float]] = None, max_gap: float = 0.05, *,
                  unsafe: bool = False, period: float = NOMINAL_PERIOD,
-                 options: Optional[Dict[str, Any]] = None, guards: Optional[Guards] = None):
+                 options: Optional[Dict[str, Any]] = None, guards: Optional[Guards] = None,
+                 effort_source: str = 'command'):
         """
         Create the pipeline.
 
@@ -80,7 +83,15 @@ class EstimationPipeline:
         :param period: the sample interval the gains are checked at (s)
         :param options: the estimator's own settings (see ``options`` of its class)
         :param guards: the magnitude checks; default :class:`Guards` ()
+        :param effort_source: ``command``: efforts come from :meth:`add_effort`;
+            ``joint_states``: from the ``effort`` argument of :meth:`add_joint_state` (the
+            measured effort of each sample, held from its stamp until the next sample)
+        :raises ModelError: on an unknown effort source (and see ``make_estimator``)
         """
+        if effort_source not in EFFORT_SOURCES:
+            raise ModelError(f'effort_source: {effort_source!r} is not one of '
+                             f'{", ".join(EFFORT_SOURCES)}')
+        self.effort_source = effort_source
         self.model = model
         self.guards = g = guards or Guards()
         self.estimator: VelocityEstimator = make_estimator(
@@ -185,8 +196,26 @@ class EstimationPipeline:
             return 'outlier'
         return 'reacquired'
 
+    def _joint_state_effort(self, names: Sequence[str],
+                            effort: Optional[Sequence[float]]) -> 'Optional[np.ndarray] | str':
+        """Return the sample's effort in model order, None to leave it to the validator, or ''."""
+        idx, _ = self.validator._indices(names)
+        if idx is None:
+            return None
+        n_eff = 0 if effort is None else len(effort)
+        if n_eff != len(names):
+            self._reject('effort_missing', f'{n_eff} effort values for {len(names)} joints '
+                         '(effort_source joint_states)')
+            return ''
+        tau = np.asarray(effort, dtype=float)[idx]
+        if not np.isfinite(tau).all():
+            self._reject('effort_non_finite', 'joint_states effort with non-finite values')
+            return ''
+        return tau
+
     def add_joint_state(self, stamp: float, names: Sequence[str], positions: Sequence[float],
-                        received: Optional[float] = None) -> Optional[Estimate]:
+                        received: Optional[float] = None,
+                        effort: Optional[Sequence[float]] = None) -> Optional[Estimate]:
         """
         Take one joint-state sample.
 
@@ -195,13 +224,25 @@ class EstimationPipeline:
         :param positions: the message's positions (rad)
         :param received: when the message was received (s, the clock efforts are held on);
             given, a zero stamp or one farther than ``max_clock_skew`` from it is rejected
+        :param effort: the message's effort (N m, in the order of ``names``); with
+            ``effort_source`` ``joint_states`` a sample without one per name, or with a
+            non-finite one, is rejected (``effort_missing``, ``effort_non_finite``)
         :returns: the estimate, or None when the sample was rejected (``last_rejection`` says
             why; the counter by reason is :attr:`rejected`)
         """
+        tau_js = None
+        if self.effort_source == 'joint_states':
+            tau_js = self._joint_state_effort(names, effort)
+            if isinstance(tau_js, str):
+                return None
         verdict = self.validator.check(stamp, names, positions, received)
         if not verdict.ok:
             self.last_rejection = f'{verdict.reason} ({verdict.detail})'
             return None
+        if tau_js is not None:
+            # the measured effort holds from this sample on: it is the one applied over the
+            # interval to the next sample
+            self.add_effort(stamp, tau_js)
         q = verdict.q
         est, kin = self.estimator, self.kinematic
         restart = verdict.restart

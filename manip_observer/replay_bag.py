@@ -25,7 +25,7 @@ from .config import (ConfigError, estimator_options, gains_key, load_arm, load_p
                      node_params, per_joint_or_default, PUMA_GAINS)
 from .estimators import ESTIMATORS, NOMINAL_PERIOD
 from .model import ModelError
-from .pipeline import EstimationPipeline
+from .pipeline import EFFORT_SOURCES, EstimationPipeline
 
 PROG = 'replay_bag'
 JOINT_STATE = 'sensor_msgs/msg/JointState'
@@ -34,7 +34,8 @@ ESTIMATED_TOPIC = '/joint_states_estimated'
 TRUTH_TOPIC = '/joint_states_true'
 USAGE = ('%(prog)s INPUT_BAG -o OUTPUT_BAG [--estimator NAME] [--gains G...] [--params YAML]\n'
          '       [--urdf PATH] [--joints J...] [--rotor-inertia I...] [--joint-states-topic T]\n'
-         '       [--effort-topic T] [--report FILE.json]')
+         '       [--effort-topic T] [--report FILE.json] [--model-params MODEL.yaml]\n'
+         '       [--effort-source command|joint_states]')
 
 
 def build_parser() -> cli.Parser:
@@ -72,6 +73,12 @@ def build_parser() -> cli.Parser:
                    help='effort commands, Float64MultiArray in joint order '
                         '(default: %(default)s)')
     p.add_argument('--report', metavar='FILE.json', help='write the summary as JSON')
+    p.add_argument('--model-params', metavar='MODEL.yaml',
+                   help="an identified model (identify_model); default the parameter file's "
+                        "model_params, '' = the URDF's values")
+    p.add_argument('--effort-source', choices=EFFORT_SOURCES,
+                   help="the effort the model uses: the effort topic (command) or joint_states' "
+                        "effort field (default: the parameter file's effort_source, command)")
     return p
 
 
@@ -102,7 +109,9 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
         raise ConfigError('max_gap, sample_period: not numbers '
                           f'({observer.get("max_gap")!r}, '
                           f'{observer.get("sample_period")!r})') from None
-    arm = load_arm(urdf, joints, rotor)
+    model_params = str(_setting(args.model_params, observer, 'model_params', ''))
+    source = str(_setting(args.effort_source, observer, 'effort_source', 'command'))
+    arm = load_arm(urdf, joints, rotor, model_params)
     key = gains_key(estimator)
     if args.gains is not None:
         gains = list(args.gains)
@@ -111,7 +120,8 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
     else:
         gains = observer.get(key) or None
     return EstimationPipeline(arm, estimator, gains, max_gap, period=period,
-                              options=estimator_options(estimator, observer))
+                              options=estimator_options(estimator, observer),
+                              effort_source=source)
 
 
 def _check_type(reader: BagReader, topic: str, expected: str) -> bool:
@@ -183,8 +193,9 @@ def replay(args) -> dict:
         if not _check_type(reader, js_topic, JOINT_STATE):
             topics = ', '.join(sorted(reader.topics)) or 'none'
             raise cli.BadInput(f'{inp}: no {js_topic} topic (topics: {topics})')
-        has_effort = _check_type(reader, effort_topic, EFFORT)
-        if pipe.estimator.needs_effort and not has_effort:
+        from_js = pipe.effort_source == 'joint_states'
+        has_effort = _check_type(reader, effort_topic, EFFORT) and not from_js
+        if pipe.estimator.needs_effort and not has_effort and not from_js:
             raise cli.BadInput(f'{inp}: no {effort_topic} topic; the {pipe.estimator.name} '
                                'estimator needs effort commands (use --effort-topic, or '
                                '--estimator filtered_diff)')
@@ -225,15 +236,20 @@ def replay(args) -> dict:
                         dropped[m.topic] += 1
                         continue
                     writer.write(out_conn, m.timestamp, m.rawdata)
-                    if m.topic == effort_topic:
+                    if m.topic == effort_topic and not from_js:
                         msg = reader.deserialize(m.rawdata, m.msgtype)
                         pipe.add_effort(ns_to_sec(m.timestamp), msg.data)
                     elif m.topic == js_topic:
                         msg = reader.deserialize(m.rawdata, m.msgtype)
                         stamp_ns = stamp_to_ns(msg.header.stamp)
                         est = pipe.add_joint_state(ns_to_sec(stamp_ns), list(msg.name),
-                                                   msg.position)
+                                                   msg.position, effort=msg.effort)
                         if est is None:
+                            if from_js and pipe.last_rejection.startswith('effort_'):
+                                raise cli.BadInput(
+                                    f'{inp}: {js_topic} at {ns_to_sec(stamp_ns):.6f} s: '
+                                    f'{pipe.last_rejection}; record the effort field or use '
+                                    '--effort-source command')
                             continue
                         estimated += 1
                         out_msg = joint_state(stamp_ns, joints, est.q, est.v,
@@ -256,6 +272,8 @@ def replay(args) -> dict:
         'output': str(out),
         'storage': storage,
         'estimator': pipe.estimator.name,
+        'effort_source': pipe.effort_source,
+        'model': pipe.model.source,
         'gains': pipe.estimator.gains.tolist(),
         'joints': list(joints),
         'read': int(sum(read.values())),

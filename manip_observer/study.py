@@ -46,9 +46,11 @@ _ARMS: Dict[tuple, object] = {}
 
 
 def _arm(setup):
-    key = (setup.urdf_path, tuple(setup.joints or ()), tuple(setup.rotor_inertia or ()))
+    model_params = getattr(setup, 'model_params', '')
+    key = (setup.urdf_path, tuple(setup.joints or ()), tuple(setup.rotor_inertia or ()),
+           model_params)
     if key not in _ARMS:
-        _ARMS[key] = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
+        _ARMS[key] = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, model_params)
     return _ARMS[key]
 
 

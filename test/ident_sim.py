@@ -82,7 +82,7 @@ def simulate(arm, duration: float = 40.0, amplitude: float = 1.0, noise_deg: flo
 
 
 def write_bag(path: Path, joints, run: dict, joint_effort: bool = False,
-              with_commands: bool = True) -> Path:
+              with_commands: bool = True, truth: bool = False) -> Path:
     """
     Write ``run`` as a bag: /joint_states (noisy), /effort_controller/commands.
 
@@ -91,6 +91,7 @@ def write_bag(path: Path, joints, run: dict, joint_effort: bool = False,
     :param run: from :func:`simulate`
     :param joint_effort: fill joint_states' effort with the applied effort
     :param with_commands: write the command topic
+    :param truth: write /joint_states_true (true position and velocity) too
     """
     offset_ns = 1_000_000_000  # stamps from 1 s (a zero stamp is not a valid one)
     msgs = []
@@ -98,6 +99,9 @@ def write_bag(path: Path, joints, run: dict, joint_effort: bool = False,
         ns = offset_ns + int(round(t * 1e9))
         effort = run['effort'][k] if joint_effort else ()
         msgs.append((ns, '/joint_states', joint_state(ns, joints, run['q'][k], (), effort)))
+        if truth:
+            msgs.append((ns, '/joint_states_true',
+                         joint_state(ns, joints, run['q_true'][k], run['v_true'][k])))
     if with_commands:
         for k, t in enumerate(run['t_cmd']):
             ns = offset_ns + int(round(t * 1e9)) + 1000  # received 1 us after it is computed
@@ -105,6 +109,8 @@ def write_bag(path: Path, joints, run: dict, joint_effort: bool = False,
     msgs.sort(key=lambda m: m[0])
     with BagWriter(path) as writer:
         writer.add_topic('/joint_states', 'sensor_msgs/msg/JointState')
+        if truth:
+            writer.add_topic('/joint_states_true', 'sensor_msgs/msg/JointState')
         if with_commands:
             writer.add_topic('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray')
         for ns, topic, msg in msgs:
