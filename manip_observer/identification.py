@@ -312,8 +312,8 @@ def physical_link(theta10: np.ndarray) -> np.ndarray:
     """
     inert = pin.Inertia.FromDynamicParameters(np.asarray(theta10, dtype=float))
     mass = max(float(inert.mass), 1e-6)
-    I = np.asarray(inert.inertia)
-    w, V = np.linalg.eigh(0.5 * (I + I.T))
+    inertia = np.asarray(inert.inertia)
+    w, V = np.linalg.eigh(0.5 * (inertia + inertia.T))
     floor = max(1e-6 * float(np.max(np.abs(w))), 1e-9)
     w = np.maximum(w, floor)
     # the triangle inequality: the largest moment at most the sum of the others

@@ -18,8 +18,8 @@ from .bagio import BagError, BagReader, ns_to_sec, stamp_to_ns
 from .config import ConfigError, load_arm, load_params, node_params
 from .effort import HeldEffort
 from .identification import (DEFAULT_COULOMB_VELOCITY, DEFAULT_CUTOFF, DEFAULT_REGULARISATION,
-                             identify, IdentificationError, POOR_EXCITATION)
-from .model import ArmModel, ModelError
+                             IdentificationError, identify, POOR_EXCITATION)
+from .model import ModelError
 from .model_file import model_document, write_model_file, write_urdf
 from .paths import default_urdf
 
@@ -40,7 +40,7 @@ def build_parser() -> cli.Parser:
                     'Coulomb, offset) and optionally a per-link net weight from a bag with '
                     'joint_states and effort; write MODEL.yaml for --model-params / '
                     'model_params. Prints the held-out torque residual RMS per joint before '
-                    '(URDF) and after, the base parameters and the excitation\'s condition '
+                    "(URDF) and after, the base parameters and the excitation's condition "
                     'number.')
     p.add_argument('bag', metavar='BAG', help='the recorded bag (directory, .db3 or .mcap)')
     p.add_argument('-o', '--output', metavar='MODEL.yaml', required=True,
@@ -254,7 +254,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     if res.poor_excitation:
         sys.stderr.write(f'{PROG}: warning: {args.bag}: poor excitation (condition number '
                          f'{res.condition_number:.3g} > {POOR_EXCITATION:g}): the parameters '
-                         'the data do not determine stay near the URDF\'s; record a richer '
+                         "the data do not determine stay near the URDF's; record a richer "
                          'motion (larger, faster, over more of the range)\n')
     if not res.fit.success:
         sys.stderr.write(f'{PROG}: warning: the fit stopped early ({res.fit.message})\n')

@@ -285,10 +285,10 @@ def write_urdf(urdf_path: 'str | Path', arm: ArmModel, out: 'str | Path') -> str
         ET.SubElement(el, 'origin', xyz=' '.join(repr(float(x)) for x in inert.lever),
                       rpy='0 0 0')
         ET.SubElement(el, 'mass', value=repr(float(inert.mass)))
-        I = np.asarray(inert.inertia)
-        ET.SubElement(el, 'inertia', ixx=repr(float(I[0, 0])), ixy=repr(float(I[0, 1])),
-                      ixz=repr(float(I[0, 2])), iyy=repr(float(I[1, 1])),
-                      iyz=repr(float(I[1, 2])), izz=repr(float(I[2, 2])))
+        rot = np.asarray(inert.inertia)
+        ET.SubElement(el, 'inertia', ixx=repr(float(rot[0, 0])), ixy=repr(float(rot[0, 1])),
+                      ixz=repr(float(rot[0, 2])), iyy=repr(float(rot[1, 1])),
+                      iyz=repr(float(rot[1, 2])), izz=repr(float(rot[2, 2])))
         stack = [c for c in children.get(link.get('name'), []) if c.get('name') not in estimated]
         while stack:  # the links merged into this body
             j = stack.pop()

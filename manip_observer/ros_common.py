@@ -116,7 +116,7 @@ SHARED_PARAMS = (
               "it; the sim arm's noise_stddev_deg follows it unless set)", 0.0818,
               low=0.0, high=90.0),
     ParamSpec('model_params', Parameter.Type.STRING,
-              "a MODEL.yaml written by identify_model (identified inertials, rotor inertia, "
+              'a MODEL.yaml written by identify_model (identified inertials, rotor inertia, '
               "friction, net weight); '' = the URDF's own values; the sim arm (the simulated "
               'truth) ignores it', default=''),
 )

@@ -10,10 +10,9 @@ the controller); the 150 Hz positions carry the potentiometer's Gaussian noise.
 import math
 from pathlib import Path
 
-import numpy as np
-
 from manip_observer.bagio import BagWriter, float64_multi_array, joint_state
 from manip_observer.plant import Plant
+import numpy as np
 
 CONTROL_RATE = 250.0   # Hz
 SENSOR_RATE = 150.0    # Hz

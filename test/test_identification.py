@@ -11,6 +11,7 @@ import math
 import subprocess
 import sys
 
+import ident_sim
 from manip_observer import identify_model, replay_bag
 from manip_observer.config import load_arm
 from manip_observer.experiment import scaled_last_link
@@ -22,8 +23,6 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
-
-import ident_sim
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -62,7 +61,7 @@ def mismatch_run():
 
 def held_out_exact(res, true_arm):
     """Return the exact model's held-out residual RMS on the same smoothed data."""
-    sm, n = res.smoothed, res.regressor.n
+    sm = res.smoothed
     W = res.regressor.matrix(sm.q[res.train_samples:], sm.v[res.train_samples:],
                              sm.a[res.train_samples:])
     return residual_rms(W, sm.tau[res.train_samples:], res.regressor.theta(true_arm))
@@ -222,8 +221,8 @@ def test_identify_model_writes_a_model_every_executable_loads(mismatch_bag, tmp_
     doc = read_model_file(model)
     assert doc['joints'] == ['shoulder', 'elbow'] and doc['effort_source'] == 'command'
     assert len(doc['torque_residual_rms']) == 2 and doc['filter']['cutoff_hz'] == 5.0
-    assert all(b < a for a, b in zip(doc['torque_residual_rms_urdf'],
-                                      doc['torque_residual_rms']))
+    pairs = zip(doc['torque_residual_rms_urdf'], doc['torque_residual_rms'])
+    assert all(after < before for before, after in pairs)
     # round trip: the loaded model is the identified one
     arm = load_arm(model_params=str(model))
     np.testing.assert_allclose(arm.F, doc['friction']['viscous'], rtol=1e-15)
