@@ -37,7 +37,7 @@ observer:
     levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
     full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
     max_gap: 0.05                # s: a longer gap or backward jump restarts the estimator
-    effort_source: command       # command (effort_controller/commands) | joint_states (effort field)
+    effort_source: command       # command (the command topic) | joint_states (its effort field)
 
 controller:
   ros__parameters:

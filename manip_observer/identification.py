@@ -212,10 +212,13 @@ class Regressor:
         arm = ArmModel(model, prior.joint_names, prior.source)
         arm.effort_limit = prior.effort_limit.copy()
         c = 10 * n
-        arm.set_rotor_inertia(np.maximum(theta[c:c + n], 0.0))
-        arm.set_friction(np.maximum(theta[c + n:c + 2 * n], 0.0),
-                         np.maximum(theta[c + 2 * n:c + 3 * n], 0.0), self.vs,
-                         theta[c + 3 * n:c + 4 * n])
+
+        def nonneg(x):
+            # the bounded fit stays a hair inside its bound (least_squares' interior): 0
+            return np.where(x > 1e-8, x, 0.0)
+        arm.set_rotor_inertia(nonneg(theta[c:c + n]))
+        arm.set_friction(nonneg(theta[c + n:c + 2 * n]), nonneg(theta[c + 2 * n:c + 3 * n]),
+                         self.vs, theta[c + 3 * n:c + 4 * n])
         if self.net_weight:
             arm.set_net_weight(theta[c + 4 * n:].reshape(n, 4))
         return arm

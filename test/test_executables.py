@@ -15,7 +15,7 @@ from rclpy.node import Node
 BIN = Path(sys.executable).parent
 SAMPLE_BAG = Path(__file__).resolve().parent.parent / 'bags' / 'puma_paper_sqlite3'
 EXECUTABLES = ['sim_arm_node', 'observer_node', 'controller_node', 'record_bag', 'replay_bag',
-               'run_experiment', 'reindex_bag', 'play_bag']
+               'run_experiment', 'reindex_bag', 'play_bag', 'identify_model']
 RUN_TIMEOUT = 60.0  # seconds for a -h or a refused call
 START_TIMEOUT = 30.0  # seconds for a node to appear in the ROS graph
 STOP_TIMEOUT = 15.0  # seconds for a node to exit after SIGINT
