@@ -417,12 +417,15 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
         return J
 
     def residual(x):
-        th = theta_of(x)
-        return np.concatenate([R @ th - qb, lam * (th - prior)])
+        # a trial step may overflow exp() in the log-Cholesky map: least_squares rejects it
+        with np.errstate(over='ignore', invalid='ignore'):
+            th = theta_of(x)
+            return np.concatenate([R @ th - qb, lam * (th - prior)])
 
     def jacobian(x):
-        J = dtheta(x)
-        return np.vstack([R @ J, lam[:, None] * J])
+        with np.errstate(over='ignore', invalid='ignore'):
+            J = dtheta(x)
+            return np.vstack([R @ J, lam[:, None] * J])
 
     sol = optimize.least_squares(residual, np.maximum(x0, lb), jac=jacobian,
                                  bounds=(lb, np.full(x0.size, np.inf)), method='trf',

@@ -37,7 +37,7 @@ def excitation(n: int, amplitude: float, seed: int, base_hz: float = 0.1, harmon
 
 
 def simulate(arm, duration: float = 40.0, amplitude: float = 1.0, noise_deg: float = 0.0818,
-             seed: int = 0, joint_effort: bool = False):
+             seed: int = 0, hydro=None):
     """
     Run the plant ``arm`` along the excitation and return the recorded signals.
 
@@ -46,14 +46,14 @@ def simulate(arm, duration: float = 40.0, amplitude: float = 1.0, noise_deg: flo
     :param amplitude: rad, the first harmonic's amplitude
     :param noise_deg: degrees, sigma of the position noise
     :param seed: the excitation's and the noise's seed
-    :param joint_effort: also return the applied effort at each sensor sample
-    :returns: dict with t (s), q (noisy, rad), q_true, v_true, t_cmd (s), cmd (N m) and, with
-        ``joint_effort``, effort (N m, the command held at each sample time)
+    :param hydro: the water around the plant (``HydroParams``), None: in air
+    :returns: dict with t (s), q (noisy, rad), q_true, v_true, t_cmd (s), cmd (N m) and
+        effort (N m, the command held at each sample time)
     """
     n = arm.nv
     traj = excitation(n, amplitude, seed)
     q0, v0, _ = traj(0.0)
-    plant = Plant(arm, q0, v0, physics_rate=PHYSICS_RATE)
+    plant = Plant(arm, q0, v0, physics_rate=PHYSICS_RATE, hydro=hydro)
     rng = np.random.default_rng(seed + 1000)
     sigma = math.radians(noise_deg)
     kp, kd = 400.0, 40.0  # N m/rad, N m s/rad on the true state

@@ -177,6 +177,43 @@ def test_mismatched_plant_residual_comes_down_to_the_exact_models(mismatch_run):
         true.model.inertias[2].mass * true.model.inertias[2].lever[0], rel=0.03)
 
 
+def test_net_weight_in_water_reaches_the_exact_models_residual():
+    from manip_observer.hydro import HydroParams, SEA_WATER_DENSITY
+    true = load_arm()
+    volume, centre = [0.008, 0.003], [[0.15, 0.0, 0.0], [0.2, 0.0, 0.02]]   # m^3, m
+    hydro = HydroParams(buoyancy_volume=volume, buoyancy_center=sum(centre, []))
+    run = ident_sim.simulate(true, duration=30.0, hydro=hydro, seed=7)
+    dry = identify(load_arm(), run['t'], run['q'], run['effort'])
+    wet = identify(load_arm(), run['t'], run['q'], run['effort'], net_weight=True)
+    # the exact model: the dry arm plus the buoyancy as a negative net weight
+    th = wet.regressor.theta(true)
+    rho = SEA_WATER_DENSITY
+    for k in range(2):
+        th[28 + 4 * k:32 + 4 * k] = -rho * volume[k] * np.array([1.0] + centre[k])
+    sm, split = wet.smoothed, wet.train_samples
+    W = wet.regressor.matrix(sm.q[split:], sm.v[split:], sm.a[split:])
+    exact = residual_rms(W, sm.tau[split:], th)
+    print(f'in water, held-out residual (N m): URDF {np.round(wet.residual_rms_prior, 3)}, '
+          f'identified without net weight {np.round(dry.residual_rms, 3)}, with '
+          f'{np.round(wet.residual_rms, 3)}, exact {np.round(exact, 3)}')
+    assert np.all(wet.residual_rms <= 1.05 * exact)
+    # without the net-weight term the inertial parameters cannot take the buoyancy alone
+    assert np.any(dry.residual_rms > 1.2 * exact)
+    assert check_physical(wet.arm) == '' and wet.arm.net_weight is not None
+
+
+def test_net_weight_round_trip(tmp_path):
+    from manip_observer.model_file import model_document, write_model_file
+    arm = load_arm()
+    arm.set_net_weight([[-8.2, -1.2, 0.0, 0.0], [-3.1, -0.6, 0.0, -0.06]])
+    path = tmp_path / 'MODEL.yaml'
+    write_model_file(path, model_document(arm))
+    back = load_arm(model_params=str(path))
+    q = np.array([0.3, 1.1])
+    np.testing.assert_array_equal(back.gravity(q), arm.gravity(q))
+    assert np.max(np.abs(back.gravity(q) - load_arm().gravity(q))) > 1.0
+
+
 @pytest.mark.parametrize('case', ['heavy_noise', 'poor_excitation'])
 def test_stays_physical_under_noise_and_poor_excitation(case):
     true = true_puma()
