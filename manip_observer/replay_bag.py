@@ -109,8 +109,10 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
         raise ConfigError('max_gap, sample_period: not numbers '
                           f'({observer.get("max_gap")!r}, '
                           f'{observer.get("sample_period")!r})') from None
-    model_params = str(_setting(args.model_params, observer, 'model_params', ''))
-    source = str(_setting(args.effort_source, observer, 'effort_source', 'command'))
+    model_params = str(_setting(getattr(args, 'model_params', None), observer, 'model_params',
+                                ''))
+    source = str(_setting(getattr(args, 'effort_source', None), observer, 'effort_source',
+                          'command'))
     arm = load_arm(urdf, joints, rotor, model_params)
     key = gains_key(estimator)
     if args.gains is not None:
