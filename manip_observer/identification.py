@@ -29,8 +29,15 @@ Steps (:func:`identify`):
    joint's torque rows weighted by 1/std of that joint's effort; regularised toward the prior
    (the URDF's values) by ``regularisation`` x (each parameter's change in the normalised
    torque it produces)^2, so that what the data do not determine stays at the URDF's value.
-5. The held-out check: the last ``holdout`` of the time is not fitted; the per-joint RMS of
-   (filtered effort - W theta) there, for the prior and the identified model.
+   Unless given, the weight is chosen from :data:`REGULARISATION_CANDIDATES` by validation:
+   each is fitted on the first 75 % of the fitted time and scored on the rest by the mean
+   over joints of (residual RMS / the prior's residual RMS)^2, so that no joint is traded
+   away; of those within 2 % of the best score the largest weight is taken, then the fit is
+   repeated on the whole fitted time. A short or poorly exciting recording thus ends up near
+   the prior rather than fitted to its noise.
+5. The held-out check: the last ``holdout`` of the time is not fitted (nor used to choose the
+   weight); the per-joint RMS of (filtered effort - W theta) there, for the prior and the
+   identified model.
 """
 
 from dataclasses import dataclass, field
@@ -52,8 +59,17 @@ POOR_EXCITATION = 1000.0
 DEFAULT_CUTOFF = 5.0
 #: rad/s, default v_s of the smooth Coulomb friction tanh(v / v_s)
 DEFAULT_COULOMB_VELOCITY = 0.05
-#: default weight of the pull toward the prior (see :func:`fit`)
-DEFAULT_REGULARISATION = 1e-4
+#: the weights of the pull toward the prior (see :func:`fit`) that :func:`identify` chooses
+#: from by validation when none is given
+REGULARISATION_CANDIDATES = (1e-4, 1e-2, 1.0, 100.0)
+#: of the candidates whose validation score is within this factor of the best, the largest
+#: (the one closest to the prior) is taken
+VALIDATION_TOLERANCE = 1.02
+#: the last part of the fitted time used to choose the weight
+VALIDATION_SHARE = 0.25
+#: relative tolerance of the least-squares fit (cost, step and gradient): the cost is a mean
+#: of squared normalised residuals of order 1e-2, far above it
+FIT_TOLERANCE = 1e-9
 #: the inertial parameters' names, Pinocchio's order (inertia about the joint origin)
 INERTIAL_NAMES = ('m', 'mcx', 'mcy', 'mcz', 'Ixx', 'Ixy', 'Iyy', 'Ixz', 'Iyz', 'Izz')
 JOINT_TERMS = ('armature', 'viscous', 'coulomb', 'offset')
@@ -359,8 +375,8 @@ def reference_scale(reg: Regressor, prior: np.ndarray, samples: int = 40,
 
 
 def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
-        regularisation: float = DEFAULT_REGULARISATION,
-        reference: Optional[np.ndarray] = None) -> Fit:
+        regularisation: float = REGULARISATION_CANDIDATES[0],
+        reference: Optional[np.ndarray] = None, max_nfev: int = 300) -> Fit:
     """
     Fit a physically consistent theta to tau = W theta, pulled toward ``prior``.
 
@@ -377,6 +393,7 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     :param prior: (p,) the prior's parameters (the URDF's)
     :param regularisation: the weight of the pull toward the prior
     :param reference: per parameter, the data-free floor of r_k
+    :param max_nfev: the solver's evaluation budget
     """
     n = reg.n
     sigma = np.maximum(np.std(tau, axis=0), 1e-6 * max(float(np.max(np.abs(tau))), 1e-9))
@@ -429,8 +446,8 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
 
     sol = optimize.least_squares(residual, np.maximum(x0, lb), jac=jacobian,
                                  bounds=(lb, np.full(x0.size, np.inf)), method='trf',
-                                 x_scale='jac', xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                                 max_nfev=2000)
+                                 x_scale='jac', xtol=FIT_TOLERANCE, ftol=FIT_TOLERANCE,
+                                 gtol=FIT_TOLERANCE, max_nfev=max_nfev)
     return Fit(theta_of(sol.x), float(sol.cost), bool(sol.success), str(sol.message))
 
 
@@ -459,12 +476,40 @@ class Identification:
     holdout_samples: int
     smoothed: Smoothed
     fit: Fit
+    regularisation: float = 0.0     # the weight used
+    validation: dict = field(default_factory=dict)  # weight -> validation score (chosen: auto)
+
+
+def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
+                          reference: Optional[np.ndarray]) -> tuple:
+    """
+    Return the weight of the pull toward the prior chosen by validation, and the scores.
+
+    :param W: the fitted part's regressor (rows sample by sample)
+    :param tau: the fitted part's effort, (N, n)
+    :param reg: the regressor
+    :param prior: the prior's parameters
+    :param reference: see :func:`fit`
+    """
+    n = reg.n
+    N = tau.shape[0]
+    cut = N - int(round(VALIDATION_SHARE * N))
+    W_a, tau_a, W_b, tau_b = W[:cut * n], tau[:cut], W[cut * n:], tau[cut:]
+    base = residual_rms(W_b, tau_b, prior)
+    base = np.maximum(base, 1e-9 * max(float(np.max(base)), 1e-12))
+    scores = {}
+    for lam in REGULARISATION_CANDIDATES:
+        theta = fit(W_a, tau_a, reg, prior, lam, reference).theta
+        scores[lam] = float(np.mean((residual_rms(W_b, tau_b, theta) / base) ** 2))
+    best = min(scores.values())
+    chosen = max(lam for lam, score in scores.items() if score <= VALIDATION_TOLERANCE * best)
+    return chosen, scores
 
 
 def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
              holdout: float = 0.3, cutoff: float = DEFAULT_CUTOFF,
              coulomb_velocity: Optional[Sequence[float]] = None, net_weight: bool = False,
-             regularisation: float = DEFAULT_REGULARISATION) -> Identification:
+             regularisation: Optional[float] = None) -> Identification:
     """
     Identify the model of ``prior``'s arm from positions and efforts (see the module text).
 
@@ -476,12 +521,12 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     :param cutoff: Hz, the smoothing's cut-off
     :param coulomb_velocity: rad/s, v_s per joint or one for all
     :param net_weight: fit a per-link net weight (an arm in water)
-    :param regularisation: the pull toward the prior
+    :param regularisation: the pull toward the prior; None: chosen by validation
     :raises IdentificationError: on too little data or a bad setting
     """
     if not 0.0 <= holdout <= 0.9:
         raise IdentificationError(f'holdout {holdout:g}: must be in [0, 0.9]')
-    if not regularisation >= 0.0:
+    if regularisation is not None and not regularisation >= 0.0:
         raise IdentificationError(f'regularisation {regularisation:g}: must be >= 0')
     vs = DEFAULT_COULOMB_VELOCITY if coulomb_velocity is None else coulomb_velocity
     vs = np.broadcast_to(np.asarray(vs, dtype=float), (prior.nv,))
@@ -499,7 +544,11 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     base = base_parameters(reg)
     cond = condition_number(W_fit, base)
     theta0 = reg.theta(prior)
-    result = fit(W_fit, tau_fit, reg, theta0, regularisation, reference_scale(reg, theta0))
+    reference = reference_scale(reg, theta0)
+    scores: dict = {}
+    if regularisation is None:
+        regularisation, scores = choose_regularisation(W_fit, tau_fit, reg, theta0, reference)
+    result = fit(W_fit, tau_fit, reg, theta0, regularisation, reference)
     arm = reg.to_arm(result.theta, prior)
     if split < N:
         W_hold, tau_hold = W[split * n:], sm.tau[split:]
@@ -510,7 +559,7 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     arm.torque_residual_rms = rms
     return Identification(arm, reg, base, result.theta, theta0, base.values(result.theta),
                           base.values(theta0), cond, not cond <= POOR_EXCITATION, rms, rms0,
-                          split, N - split, sm, result)
+                          split, N - split, sm, result, regularisation, scores)
 
 
 def check_physical(arm: ArmModel) -> str:
@@ -526,4 +575,5 @@ def check_physical(arm: ArmModel) -> str:
 
 __all__ = ['identify', 'Identification', 'IdentificationError', 'Regressor', 'smooth',
            'base_parameters', 'condition_number', 'fit', 'residual_rms', 'check_physical',
-           'POOR_EXCITATION', 'DEFAULT_CUTOFF', 'DEFAULT_COULOMB_VELOCITY', 'ModelError']
+           'POOR_EXCITATION', 'DEFAULT_CUTOFF', 'DEFAULT_COULOMB_VELOCITY', 'ModelError',
+           'choose_regularisation', 'REGULARISATION_CANDIDATES']

@@ -17,8 +17,8 @@ from . import cli
 from .bagio import BagError, BagReader, ns_to_sec, stamp_to_ns
 from .config import ConfigError, load_arm, load_params, node_params
 from .effort import HeldEffort
-from .identification import (DEFAULT_COULOMB_VELOCITY, DEFAULT_CUTOFF, DEFAULT_REGULARISATION,
-                             IdentificationError, identify, POOR_EXCITATION)
+from .identification import (DEFAULT_COULOMB_VELOCITY, DEFAULT_CUTOFF, IdentificationError,
+                             identify, POOR_EXCITATION, REGULARISATION_CANDIDATES)
 from .model import ModelError
 from .model_file import model_document, write_model_file, write_urdf
 from .paths import default_urdf
@@ -77,8 +77,10 @@ def build_parser() -> cli.Parser:
                         '(default: %(default)s)')
     p.add_argument('--net-weight', action='store_true',
                    help='also fit a per-link net weight (an arm in water: buoyancy)')
-    p.add_argument('--regularisation', metavar='W', type=float, default=DEFAULT_REGULARISATION,
-                   help='weight of the pull toward the prior (default: %(default)s)')
+    p.add_argument('--regularisation', metavar='W', type=float,
+                   help='weight of the pull toward the prior (default: chosen by validation '
+                        'on the fitted part from '
+                        f'{", ".join(f"{w:g}" for w in REGULARISATION_CANDIDATES)})')
     p.add_argument('--urdf-out', metavar='FILE',
                    help='also write a URDF with the identified inertials and damping')
     return p
@@ -220,6 +222,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         'holdout': float(args.holdout),
         'samples': {'fit': int(res.train_samples), 'holdout': int(res.holdout_samples)},
         'condition_number': float(res.condition_number),
+        'regularisation': float(res.regularisation),
+        'validation_scores': {f'{k:g}': float(v) for k, v in res.validation.items()},
         'poor_excitation': bool(res.poor_excitation),
         'poor_excitation_threshold': POOR_EXCITATION,
         'torque_residual_rms_urdf': [float(x) for x in res.residual_rms_prior],
@@ -233,6 +237,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         f'{res.train_samples}, held out {res.holdout_samples} (last {args.holdout:g})',
         f'  smoothing: zero-phase Butterworth, order 4, cut-off {args.cutoff:g} Hz',
         f'  condition number (base regressor, unit columns): {res.condition_number:.4g}',
+        f'  regularisation {res.regularisation:g}'
+        + (' (chosen by validation: ' + ', '.join(f'{k:g} {v:.3g}' for k, v in
+                                                  res.validation.items()) + ')'
+           if res.validation else ''),
         f'  {"joint":12s} {"residual URDF":>14s} {"identified":>11s}  (N m RMS, held out)',
     ]
     for k, name in enumerate(prior.joint_names):

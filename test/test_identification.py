@@ -8,6 +8,7 @@ The simulated runs (test/ident_sim.py) are 40 s of the PUMA plant following a su
 
 import json
 import math
+from pathlib import Path
 import subprocess
 import sys
 
@@ -16,7 +17,7 @@ from manip_observer import identify_model, replay_bag
 from manip_observer.config import load_arm
 from manip_observer.experiment import scaled_last_link
 from manip_observer.identification import (check_physical, identify, POOR_EXCITATION,
-                                           residual_rms)
+                                           REGULARISATION_CANDIDATES, residual_rms)
 from manip_observer.model import ModelError
 from manip_observer.model_file import read_model_file
 import numpy as np
@@ -122,7 +123,9 @@ def test_net_weight_is_the_gravity_of_a_mass_without_inertia():
 # -- recovery ----------------------------------------------------------------------------------
 def test_recovers_base_parameters_rotor_inertia_and_friction(exact_run):
     true, run = exact_run
-    res = identify(load_arm(), run['t'], run['q'], run['effort'])
+    # the weakest pull toward the URDF (the first candidate): recovery is the fit's property;
+    # the weight chosen by validation (0.01 here) is checked on its residual below
+    res = identify(load_arm(), run['t'], run['q'], run['effort'], regularisation=1e-4)
     truth = res.base.values(res.regressor.theta(true))
     names = res.base.names
     got = dict(zip(names, res.base_values))
@@ -158,6 +161,11 @@ def test_recovers_base_parameters_rotor_inertia_and_friction(exact_run):
     assert np.all(res.residual_rms <= 1.05 * exact)
     assert res.condition_number < POOR_EXCITATION
     assert check_physical(arm) == ''
+    auto = identify(load_arm(), run['t'], run['q'], run['effort'])
+    print(f'validation scores {auto.validation}, chosen {auto.regularisation:g}; held-out '
+          f'residual {auto.residual_rms} N m')
+    assert set(auto.validation) == set(REGULARISATION_CANDIDATES)
+    assert np.all(auto.residual_rms <= 1.05 * exact)
 
 
 def test_mismatched_plant_residual_comes_down_to_the_exact_models(mismatch_run):
@@ -385,3 +393,28 @@ def test_run_experiment_uses_the_model_for_estimation_only(tmp_path, mismatch_ba
     np.testing.assert_array_equal(run.q_meas[0], plain.q_meas[0])
     assert not np.allclose(run.v_est, plain.v_est)
     assert math.isfinite(float(np.max(np.abs(run.v_est))))
+
+
+UR5 = next(Path(sys.prefix).glob('lib/python3*/site-packages/cmeel.prefix/share/'
+                                 'example-robot-data/robots/ur_description/urdf/ur5_robot.urdf'),
+           None)
+UR5_BAG = Path(__file__).resolve().parent.parent / 'bags' / 'ur5_pd_gravity_sqlite3'
+
+
+@pytest.mark.skipif(UR5 is None, reason='example-robot-data is not installed')
+def test_a_short_poor_recording_of_another_arm_stays_near_its_urdf(tmp_path, capsys):
+    # 3 s of the UR5 held by PD + gravity: six joints, hardly any excitation
+    model = tmp_path / 'ur5.yaml'
+    assert identify_model.main([str(UR5_BAG), '--urdf', str(UR5), '-o', str(model)]) == 0
+    assert 'poor excitation' in capsys.readouterr().err
+    doc = read_model_file(model)
+    assert len(doc['joints']) == 6
+    before, after = np.array(doc['torque_residual_rms_urdf']), np.array(
+        doc['torque_residual_rms'])
+    print(f'UR5 held-out residual (N m): URDF {before}, identified {after}, regularisation '
+          f'{doc["regularisation"]}')
+    # the weight chosen by validation keeps it from fitting the noise: no joint is worse than
+    # with the URDF by more than 2 % (the weakest weight made the wrists 5-10x worse)
+    assert np.all(after <= 1.02 * before)
+    arm = load_arm(str(UR5), model_params=str(model))
+    assert check_physical(arm) == ''
