@@ -1,5 +1,9 @@
 """effort_source (command | joint_states) and model_params: the pipeline and the live node."""
 
+from pathlib import Path
+import subprocess
+import sys
+
 from manip_observer.config import load_arm
 from manip_observer.model import ModelError
 from manip_observer.model_file import model_document, write_model_file
@@ -96,3 +100,18 @@ def test_observer_node_loads_model_params(ros, tmp_path):
     with pytest.raises(ModelError, match='identified for joints') as info:
         ObserverNode(context=ros.context, parameter_overrides=params(model_params=str(bad)))
     assert '\n' not in str(info.value)
+
+
+@pytest.mark.parametrize('exe, args, words', [
+    ('observer_node', ['-p', 'model_params:={tmp}/none.yaml'], 'cannot read model file'),
+    ('controller_node', ['-p', 'model_params:={tmp}/bad.yaml'], 'not a model file'),
+    ('observer_node', ['-p', 'effort_source:=current'], 'effort_source'),
+])
+def test_nodes_refuse_a_bad_model_file_or_effort_source(exe, args, words, tmp_path):
+    (tmp_path / 'bad.yaml').write_text('format: something else\n')
+    argv = [str(Path(sys.executable).parent / exe), '--ros-args'] + \
+        [a.format(tmp=tmp_path) for a in args]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0] and lines[0].startswith(exe)

@@ -414,7 +414,7 @@ def test_a_short_poor_recording_of_another_arm_stays_near_its_urdf(tmp_path, cap
     print(f'UR5 held-out residual (N m): URDF {before}, identified {after}, regularisation '
           f'{doc["regularisation"]}')
     # the weight chosen by validation keeps it from fitting the noise: no joint is worse than
-    # with the URDF by more than 2 % (the weakest weight made the wrists 5-10x worse)
+    # with the URDF by more than 2 % (the weakest weight, 1e-4, made the wrists 3-9x worse)
     assert np.all(after <= 1.02 * before)
     arm = load_arm(str(UR5), model_params=str(model))
     assert check_physical(arm) == ''
