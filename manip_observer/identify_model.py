@@ -211,7 +211,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     except IdentificationError as exc:
         raise cli.BadInput(f'{args.bag}: {exc}') from None
     sm = res.smoothed
+    # a second pass (--model-params) starts from, and compares with, the given model
+    before = 'residual prior' if args.model_params else 'residual URDF'
     report = {
+        'prior': str(args.model_params or urdf_path),
         'source_bag': str(args.bag),
         'urdf': urdf_path,
         'effort_source': source,
@@ -241,7 +244,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         + (' (chosen by validation: ' + ', '.join(f'{k:g} {v:.3g}' for k, v in
                                                   res.validation.items()) + ')'
            if res.validation else ''),
-        f'  {"joint":12s} {"residual URDF":>14s} {"identified":>11s}  (N m RMS, held out)',
+        f'  {"joint":12s} {before:>14s} {"identified":>11s}  (N m RMS, held out)',
     ]
     for k, name in enumerate(prior.joint_names):
         lines.append(f'  {name:12s} {res.residual_rms_prior[k]:14.4g} '
