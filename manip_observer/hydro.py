@@ -160,6 +160,7 @@ class Hydrodynamics:
             lift.inertias[jid] = pin.Inertia(float(rho * V + m_a), c.copy(), np.zeros((3, 3)))
         arm = ArmModel(model, names, f'{dry.source} (in water)')
         arm.F = dry.F.copy()
+        arm.set_friction(dry.F, dry.coulomb, dry.coulomb_velocity, dry.offset)
         arm.effort_limit = dry.effort_limit.copy()
         arm.rotor_inertia = dry.rotor_inertia
         self.arm = arm

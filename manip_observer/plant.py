@@ -85,20 +85,26 @@ class Plant:
         model, data, F, aba = arm.model, arm.data, arm.F, pin.aba
         q, v = arm._to_pin(self.q), arm._to_pin(self.v)
         tau, F = arm._to_pin(tau), arm._to_pin(F)
+        if arm._linear_friction:
+            def fr(vp):
+                return F * vp
+        else:
+            def fr(vp):  # the full friction model (Coulomb, offset), in Pinocchio's order
+                return arm._to_pin(arm.friction(arm._from_pin(vp)))
         # buoyancy at every stage (one generalized-gravity call, it keeps RK4's order and the
         # energy); the drag once per step, held over it like the effort
         lift = self.water.lift_torque
         fext = self.water.drag_forces(q, v)
-        k1q, k1v = v, aba(model, data, q, v, tau - F * v + lift(q), fext)
+        k1q, k1v = v, aba(model, data, q, v, tau - fr(v) + lift(q), fext)
         k2q = v + 0.5 * h * k1v
         q2 = q + 0.5 * h * k1q
-        k2v = aba(model, data, q2, k2q, tau - F * k2q + lift(q2), fext)
+        k2v = aba(model, data, q2, k2q, tau - fr(k2q) + lift(q2), fext)
         k3q = v + 0.5 * h * k2v
         q3 = q + 0.5 * h * k2q
-        k3v = aba(model, data, q3, k3q, tau - F * k3q + lift(q3), fext)
+        k3v = aba(model, data, q3, k3q, tau - fr(k3q) + lift(q3), fext)
         k4q = v + h * k3v
         q4 = q + h * k3q
-        k4v = aba(model, data, q4, k4q, tau - F * k4q + lift(q4), fext)
+        k4v = aba(model, data, q4, k4q, tau - fr(k4q) + lift(q4), fext)
         self.q = arm._from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
         self.v = arm._from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
         self.steps += 1
@@ -111,7 +117,7 @@ class Plant:
         arm = self.model
         qp, vp = arm._to_pin(self.q), arm._to_pin(self.v)
         fext = self.water.drag_forces(qp, vp)
-        tau_net = arm._to_pin(tau - arm.F * self.v) + self.water.lift_torque(qp)
+        tau_net = arm._to_pin(tau - arm.friction(self.v)) + self.water.lift_torque(qp)
         return arm._from_pin(np.array(pin.aba(arm.model, arm.data, qp, vp, tau_net, fext)))
 
     def holding_torque(self) -> np.ndarray:

@@ -418,3 +418,21 @@ def test_a_short_poor_recording_of_another_arm_stays_near_its_urdf(tmp_path, cap
     assert np.all(after <= 1.02 * before)
     arm = load_arm(str(UR5), model_params=str(model))
     assert check_physical(arm) == ''
+
+
+def test_the_plant_in_water_applies_the_full_friction_model():
+    from manip_observer.hydro import HydroParams
+    from manip_observer.plant import Plant
+    hydro = HydroParams(buoyancy_volume=[0.008, 0.003], added_mass=[2.0, 1.0])
+    q0, v0 = np.array([0.3, 0.6]), np.array([0.4, -0.2])
+    plain = Plant(load_arm(), q0, v0, physics_rate=750.0, hydro=hydro)
+    rough = Plant(true_puma(), q0, v0, physics_rate=750.0, hydro=hydro)
+    tau = np.array([40.0, 8.0])
+    extra = np.array(COULOMB) * np.tanh(v0 / 0.05) + np.array(OFFSET)   # N m
+    h_water = plain.model.inertia(q0)   # the added mass included
+    np.testing.assert_allclose(plain.acceleration(tau) - rough.acceleration(tau),
+                               np.linalg.solve(h_water, extra), atol=1e-9)
+    # one RK4 step follows that acceleration (to O(h^2) of the 1/750 s step)
+    a = rough.acceleration(tau)
+    rough.step(tau)
+    np.testing.assert_allclose((rough.v - v0) * 750.0, a, rtol=0.02, atol=0.02)
