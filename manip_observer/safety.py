@@ -146,7 +146,7 @@ def closed_loop_radii(arm: ArmModel, kp: np.ndarray, kd: np.ndarray, control_rat
     h_inv = np.linalg.inv(np.array([arm.inertia(q) for q in qs]))
     aug = np.zeros((count, 3 * n, 3 * n))
     aug[:, :n, n:2 * n] = np.eye(n)
-    aug[:, n:2 * n, n:2 * n] = -h_inv @ np.diag(arm.F)
+    aug[:, n:2 * n, n:2 * n] = -h_inv @ np.diag(arm.friction_slope())
     aug[:, n:2 * n, 2 * n:] = h_inv
     e = expm(aug / control_rate)
     phi, gamma = e[:, :2 * n, :2 * n], e[:, :2 * n, 2 * n:]
