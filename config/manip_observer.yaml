@@ -71,5 +71,10 @@ run_experiment:
     # 250): every paper metric within 5e-11 of the 1500 Hz run (benchmarks/experiment_speed.py),
     # and a run takes about two thirds of the time
     physics_rate: 750.0
+    # s: between two events (sample, command) the effort is held, so the plant takes one RK4
+    # step of up to 4 ms there (the 750 Hz grid's 1-3 periods) instead of one per period:
+    # 7 steps per 20 ms instead of 15, every paper metric within the seed spread
+    # (benchmarks/experiment_speed.py); 0: one step per physics period
+    max_physics_step: 0.004
     duration: 11.0               # s, the paper's run length
     seeds: 10

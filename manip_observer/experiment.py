@@ -52,6 +52,9 @@ class Setup:
     model_params: str = ''              # MODEL.yaml of the estimators' and controller's model
     duration: float = 11.0              # s
     physics_rate: float = 1500.0        # Hz
+    # s: the plant's RK4 step between two events (sample, command) spans up to this many
+    # physics periods; 0: one RK4 step per physics period (the live sim arm's)
+    max_physics_step: float = 0.0
     publish_rate: float = 150.0         # Hz, the potentiometer sampling
     control_rate: float = 250.0         # Hz
     noise_stddev_deg: float = 0.0818    # degrees, the simulated sensor's sigma
@@ -125,6 +128,7 @@ class Setup:
             setup.sample_period = float(setup.sample_period)
             setup.plant_mass_scale = float(setup.plant_mass_scale)
             setup.duration = float(setup.duration)
+            setup.max_physics_step = float(setup.max_physics_step)
             setup.seeds = int(setup.seeds)
             setup.quantization_bits = int(setup.quantization_bits)
         except (TypeError, ValueError):
@@ -192,6 +196,16 @@ class Setup:
                                  coloured_cutoff_hz=self.coloured_cutoff_hz)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+
+    def steps_per_advance(self) -> int:
+        """
+        Return the most physics periods one RK4 step of the plant may span (>= 1).
+
+        :raises ConfigError: on a negative or non-finite ``max_physics_step``
+        """
+        if not 0.0 <= self.max_physics_step < math.inf:
+            raise ConfigError(f'max_physics_step: must be >= 0 s, got {self.max_physics_step}')
+        return max(1, int(math.floor(self.max_physics_step * self.physics_rate + 1e-9)))
 
     def steps_per(self, rate: float, name: str) -> int:
         """Return the physics steps per period of ``rate``; it must divide physics_rate."""
@@ -345,6 +359,10 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     every_sample = setup.steps_per(setup.publish_rate, 'publish_rate')
     every_control = setup.steps_per(setup.control_rate, 'control_rate')
     n_steps = int(round(setup.duration * setup.physics_rate))
+    most = setup.steps_per_advance()
+    # the physics steps where something happens: a sample, a command, the end
+    events = sorted(set(range(0, n_steps + 1, every_sample))
+                    | set(range(0, n_steps + 1, every_control)) | {n_steps})
 
     q0 = per_joint(setup.initial_position, names, 'initial_position')
     v0 = per_joint(setup.initial_velocity, names, 'initial_velocity')
@@ -373,7 +391,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     diverged = False
     saturated = 0
     saturation = arm.effort_limit - 1e-12  # N m, a command at its limit
-    for k in range(n_steps + 1):
+    for i, k in enumerate(events):
         t = k / setup.physics_rate
         if k % every_sample == 0:
             qm = sensor.measure(plant.q)
@@ -401,11 +419,17 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             for key, val in (('t', t), ('q', plant.q.copy()), ('v', plant.v.copy()),
                              ('qd', qd), ('vd', vd), ('tau', tau)):
                 rec_c[key].append(val)
-        if k < n_steps:
-            plant.step(tau_applied)
+        # the effort is held until the next event: up to ``most`` physics periods per RK4 step
+        k_next = events[i + 1] if k < n_steps else k
+        while k < k_next:
+            m = min(most, k_next - k)
+            plant.advance(tau_applied, m)
+            k += m
             if not all_true(np.abs(plant.v) < DIVERGED_SPEED):   # NaN fails too
                 diverged = True
                 break
+        if diverged:
+            break
     return Run(estimator, seed, names,
                np.array(rec_s['t']), np.array(rec_s['qm']), np.array(rec_s['q']),
                np.array(rec_s['v']), np.array(rec_s['ve']),

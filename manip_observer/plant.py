@@ -61,10 +61,24 @@ class Plant:
 
     def step(self, tau: np.ndarray) -> None:
         """Advance one physics step under the effort ``tau`` (N m), held over the step."""
-        h = self.dt
+        self.advance(tau, 1)
+
+    def advance(self, tau: np.ndarray, steps: int) -> None:
+        """
+        Advance ``steps`` physics periods under the effort ``tau`` (N m) in one RK4 step.
+
+        The step is ``steps`` / ``physics_rate`` long; ``advance(tau, 1)`` is :meth:`step`.
+        RK4's error per unit time grows as the step's fourth power: ``steps`` > 1 only where
+        the effort is held anyway and the state is not needed in between (the offline
+        experiment's ``max_physics_step``).
+
+        :param tau: the effort (N m), held over the step
+        :param steps: physics periods, >= 1
+        """
+        h = steps * self.dt  # s (1 * dt is dt exactly: step() is unchanged)
         q, v = self.q, self.v
         if self.water is not None:
-            self._step_in_water(tau)
+            self._step_in_water(tau, h, steps)
             return
         if self.model._identity and self.model.linear_dynamics and self.extra_torque is None:
             # the same arithmetic as forward_dynamics without its order conversions (the
@@ -85,11 +99,10 @@ class Plant:
             k4q, k4v = self._f(q + h * k3q, v + h * k3v, tau)
         self.q = q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
         self.v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        self.steps += 1
-        self.t = self.steps * h
+        self.steps += steps
+        self.t = self.steps * self.dt
 
-    def _step_in_water(self, tau: np.ndarray) -> None:
-        h = self.dt
+    def _step_in_water(self, tau: np.ndarray, h: float, steps: int) -> None:
         arm = self.model
         model, data, F, aba = arm.model, arm.data, arm.F, pin.aba
         q, v = arm._to_pin(self.q), arm._to_pin(self.v)
@@ -116,8 +129,8 @@ class Plant:
         k4v = aba(model, data, q4, k4q, tau - fr(k4q) + lift(q4), fext)
         self.q = arm._from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
         self.v = arm._from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
-        self.steps += 1
-        self.t = self.steps * h
+        self.steps += steps
+        self.t = self.steps * self.dt
 
     def acceleration(self, tau: np.ndarray) -> np.ndarray:
         """Return q'' (rad/s^2) at the current state under ``tau`` (the water's forces too)."""
