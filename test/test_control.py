@@ -152,6 +152,13 @@ def test_plant_step_is_the_textbook_rk4(joints):
             np.testing.assert_array_equal(plant.q, q_ref)
             np.testing.assert_array_equal(plant.v, v_ref)
             assert np.abs(plant.v - v).max() > 1e-6   # the step did move the state
+            # advance(tau, m): one RK4 step m physics periods long, the same formula
+            plant = Plant(arm, q, v, rate)
+            plant.advance(tau, 3)
+            q_ref, v_ref = _textbook_rk4(arm, q, v, tau, 3 * (1.0 / rate))
+            np.testing.assert_array_equal(plant.q, q_ref)
+            np.testing.assert_array_equal(plant.v, v_ref)
+            assert plant.steps == 3 and plant.t == 3 / rate
 
 
 def _radius_one_by_one(arm, kp, kd, rate, q):

@@ -2,6 +2,7 @@
 
 import json
 
+from manip_observer.config import ConfigError
 from manip_observer.experiment import main, run_experiment, Setup, simulate
 import numpy as np
 import pytest
@@ -24,6 +25,36 @@ def test_same_seed_same_numbers():
     np.testing.assert_array_equal(a.q_meas[0], c.q_meas[0])   # same noise for both methods
     d = simulate(setup, 'observer', 8)
     assert not np.array_equal(a.q_meas, d.q_meas)
+
+
+def test_event_stepped_plant_keeps_rk4s_order_against_a_finer_integration():
+    # The reference: RK4 at 6000 Hz, 8x finer than 750 Hz (its own error 8^4 = 4096x below).
+    # RK4's error over a fixed time is C h^4: halving the step (750 -> 1500 Hz) divides it by
+    # 2^4 = 16. Stepping from event to event (max_physics_step 4 ms on the 750 Hz grid) takes,
+    # per 20 ms, steps of 3, 2, 1, 3, 1, 2, 3 periods; each step's error is C' h^5, so the sum
+    # is 795 against 15 one-period steps: 53x the 750 Hz fixed step's error. Bounds: a factor
+    # of 2 either way (the closed loop feeds the error back through the controller).
+    ref = simulate(Setup(duration=2.0, physics_rate=6000.0), 'observer', 3)
+
+    def error(**kw):
+        run = simulate(Setup(duration=2.0, **kw), 'observer', 3)
+        assert run.q_true_s.shape == ref.q_true_s.shape and not run.diverged
+        return float(np.max(np.abs(run.q_true_s - ref.q_true_s)))  # rad
+    fixed_750, fixed_1500 = error(physics_rate=750.0), error(physics_rate=1500.0)
+    events = error(physics_rate=750.0, max_physics_step=0.004)
+    assert 16 / 2 < fixed_750 / fixed_1500 < 16 * 2
+    assert 53 / 2 < events / fixed_750 < 53 * 2
+    # the same grid of events at 1500 Hz: the same steps, so the same run
+    assert error(physics_rate=1500.0, max_physics_step=0.004) == events
+
+
+def test_max_physics_step_is_checked():
+    with pytest.raises(ConfigError, match='max_physics_step'):
+        simulate(Setup(duration=0.1, max_physics_step=-1.0), 'observer', 0)
+    # shorter than one physics period: one period per step, the fixed-step run itself
+    a = simulate(Setup(duration=0.5, physics_rate=750.0, max_physics_step=1e-4), 'observer', 0)
+    b = simulate(Setup(duration=0.5, physics_rate=750.0), 'observer', 0)
+    np.testing.assert_array_equal(a.q_true_s, b.q_true_s)
 
 
 def test_paper_headline_observer_tracks_better_on_both_joints(paper):

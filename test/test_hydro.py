@@ -1,5 +1,6 @@
 """The arm in water: buoyancy, drag and added mass against hand-computed one-link cases."""
 
+from dataclasses import replace
 import math
 from pathlib import Path
 
@@ -137,6 +138,12 @@ def test_no_water_is_bit_identical_to_the_dry_simulation():
                  drag_linear=[0.0], drag_quadratic=[0.0], drag_point=[0.1, 0.0, 0.0])
     m = simulate(zero, 'observer', 3).metrics()
     assert {k: m[k] for k in before['observer']} == before['observer']
+    # the same with the plant stepped from event to event (the package's run_experiment)
+    dry = simulate(Setup(duration=2.0, max_physics_step=0.004), 'observer', 3)
+    wet = simulate(replace(zero, max_physics_step=0.004), 'observer', 3)
+    np.testing.assert_array_equal(wet.q_true_s, dry.q_true_s)
+    np.testing.assert_array_equal(wet.tau, dry.tau)
+    assert wet.metrics() != m   # it is a different integration (test_experiment: how far)
 
 
 def test_the_experiment_reads_the_water_and_it_is_a_model_error():
