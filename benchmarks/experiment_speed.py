@@ -12,9 +12,11 @@ controller) timed
   :func:`manip_observer.study.run_many` on ``--jobs`` processes (what ``run_experiment`` does),
   wall time (best of ``--repeat // 2`` batches), as (runs x 11 s) / wall;
 
-at ``physics_rate`` 1500 Hz (the default) and 750 Hz (a common multiple of 150 and 250). Then
-whether the paper metrics at 750 Hz stay within their seed spread at 1500 Hz: per metric and
-joint, the difference of the seed means in units of the 1500 Hz seed standard deviation
+at ``physics_rate`` 1500 Hz (the default, one RK4 step per physics period), 750 Hz (a common
+multiple of 150 and 250) and 750 Hz with ``max_physics_step`` 4 ms (the package's
+run_experiment section: one RK4 step from event to event, 7 per 20 ms instead of 15). Then
+whether the paper metrics of the last two stay within their seed spread at 1500 Hz: per metric
+and joint, the difference of the seed means in units of the 1500 Hz seed standard deviation
 (``within`` when it is at most 1). Then the top entries of a pyinstrument profile of one run.
 
 Usage: ``benchmarks/experiment_speed.py [--seeds N] [--jobs J] [--repeat R] [--quick]``
@@ -34,7 +36,14 @@ from manip_observer.experiment import ESTIMATOR_NAMES, METRIC_KEYS, Setup, simul
 from manip_observer.plant import Plant
 import numpy as np
 
-RATES = (1500.0, 750.0)  # Hz
+#: (physics_rate Hz, max_physics_step s); the first is the reference of the seed spread
+CONFIGS = ((1500.0, 0.0), (750.0, 0.0), (750.0, 0.004))
+
+
+def label(config: tuple) -> str:
+    """Return the table's name of a (physics_rate, max_physics_step) pair."""
+    rate, most = config
+    return f'{rate:g}' + (f' (steps <= {most * 1e3:g} ms)' if most > 0 else '')
 
 
 def best_times(fn, repeat: int) -> tuple:
@@ -55,16 +64,26 @@ def per_run(setup: Setup, estimator: str, repeat: int) -> tuple:
 
 
 def plant_alone(setup: Setup, repeat: int) -> tuple:
-    """Return the best (wall, CPU) time (s) of the run's physics steps alone: its floor."""
+    """
+    Return the best (wall, CPU) time (s) of the run's physics steps alone: its floor.
+
+    The same RK4 steps as the run takes: one per physics period, or (``max_physics_step``)
+    from event to event, cut at sample and command times.
+    """
     arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia)
     steps = int(round(setup.duration * setup.physics_rate))
+    every = {setup.steps_per(setup.publish_rate, 'publish_rate'),
+             setup.steps_per(setup.control_rate, 'control_rate')}
+    events = sorted({k for e in every for k in range(0, steps + 1, e)} | {steps})
+    most = setup.steps_per_advance()
+    spans = [min(most, b - a) for a, b in zip(events, events[1:])] if most > 1 else [1] * steps
     q0 = np.asarray(setup.initial_position, dtype=float)
 
     def body() -> None:
         plant = Plant(arm, q0, None, setup.physics_rate)
         tau = plant.holding_torque()
-        for _ in range(steps):
-            plant.step(tau)
+        for m in spans:
+            plant.advance(tau, m)
     return best_times(body, repeat)
 
 
@@ -107,20 +126,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
           f'{machine_line()}')
     rows = []
     metrics = {}
-    for rate in RATES:
-        setup = replace(base, physics_rate=rate)
+    for config in CONFIGS:
+        rate, most = config
+        setup = replace(base, physics_rate=rate, max_physics_step=most)
         timed = [('the plant alone (its RK4 steps)', plant_alone(setup, args.repeat))]
         for name in ESTIMATOR_NAMES:
             timed.append((f'one run, {name}', per_run(setup, name, args.repeat)))
         for what, (wall, cpu) in timed:
-            rows.append([f'{rate:g}', what, f'{wall:.2f}', f'{base.duration / wall:.1f}x',
+            rows.append([label(config), what, f'{wall:.2f}', f'{base.duration / wall:.1f}x',
                          f'{cpu:.2f}', f'{base.duration / cpu:.1f}x'])
         wall = cpu = float('inf')
         for _ in range(max(1, args.repeat // 2)):
-            secs, used, metrics[rate] = batch(setup, args.seeds, args.jobs)
+            secs, used, metrics[config] = batch(setup, args.seeds, args.jobs)
             wall, cpu = min(wall, secs), min(cpu, used)
         runs = args.seeds * len(ESTIMATOR_NAMES)
-        rows.append([f'{rate:g}', f'batch: {runs} runs on {args.jobs} processes',
+        rows.append([label(config), f'batch: {runs} runs on {args.jobs} processes',
                      f'{wall:.2f}', f'{runs * base.duration / wall:.1f}x', f'{cpu:.2f}',
                      f'{runs * base.duration / cpu:.1f}x'])
     print(table(['physics Hz', 'what', 'wall s', 'x real time', 'CPU s',
@@ -128,31 +148,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print('(CPU s: the process\'s own CPU time, the batch\'s summed over its workers: on a '
           'loaded machine the wall time also holds the waits for a core)')
 
-    ref, low = RATES
-    print(f'\n## paper metrics: {low:g} Hz against the seed spread at {ref:g} Hz '
-          f'({args.seeds} seeds; |mean {low:g} - mean {ref:g}| / std {ref:g})')
-    spread_rows = []
+    ref = CONFIGS[0]
     worst = 0.0
-    for name in ESTIMATOR_NAMES:
-        for key in METRIC_KEYS:
-            a = np.array([m[key] for m in metrics[ref][name]], dtype=float)
-            b = np.array([m[key] for m in metrics[low][name]], dtype=float)
-            std = a.std(axis=0, ddof=1) if len(a) > 1 else np.full(a.shape[1], np.nan)
-            diff = np.abs(b.mean(axis=0) - a.mean(axis=0))
-            ratio = diff / std
-            worst = max(worst, float(np.nanmax(ratio)))
-            for j in range(a.shape[1]):
-                spread_rows.append([name, key, str(j + 1), f'{a[:, j].mean():.5g}',
-                                    f'{std[j]:.3g}', f'{b[:, j].mean():.5g}', f'{diff[j]:.1e}',
-                                    f'{ratio[j]:.1e}', 'yes' if ratio[j] <= 1.0 else 'NO'])
-    print(table(['estimator', 'metric', 'joint', f'mean {ref:g}', f'std {ref:g}',
-                 f'mean {low:g}', 'abs diff', 'diff/std', 'within'], spread_rows))
+    for low in CONFIGS[1:]:
+        print(f'\n## paper metrics: {label(low)} against the seed spread at {label(ref)} '
+              f'({args.seeds} seeds; |mean {label(low)} - mean {label(ref)}| / std)')
+        spread_rows = []
+        for name in ESTIMATOR_NAMES:
+            for key in METRIC_KEYS:
+                a = np.array([m[key] for m in metrics[ref][name]], dtype=float)
+                b = np.array([m[key] for m in metrics[low][name]], dtype=float)
+                std = a.std(axis=0, ddof=1) if len(a) > 1 else np.full(a.shape[1], np.nan)
+                diff = np.abs(b.mean(axis=0) - a.mean(axis=0))
+                ratio = diff / std
+                worst = max(worst, float(np.nanmax(ratio)))
+                for j in range(a.shape[1]):
+                    spread_rows.append([name, key, str(j + 1), f'{a[:, j].mean():.5g}',
+                                        f'{std[j]:.3g}', f'{b[:, j].mean():.5g}',
+                                        f'{diff[j]:.1e}', f'{ratio[j]:.1e}',
+                                        'yes' if ratio[j] <= 1.0 else 'NO'])
+        print(table(['estimator', 'metric', 'joint', 'mean ref', 'std ref', 'mean',
+                     'abs diff', 'diff/std', 'within'], spread_rows))
     print(f'worst diff/std: {worst:.1e}')
 
     arm = load_arm(base.urdf_path, base.joints, base.rotor_inertia)
     text, total = profile_top(lambda: simulate(base, 'observer', 0, arm), top=16)
-    print(f'\n## profile: one run, observer, {base.physics_rate:g} Hz ({total:.2f} s under the '
-          'profiler), top functions by own time')
+    print(f'\n## profile: one run, observer, {label((base.physics_rate, base.max_physics_step))} '
+          f'({total:.2f} s under the profiler), top functions by own time')
     print(text)
     return 0
 
