@@ -8,6 +8,9 @@ filter on its steady-state-gain path), on a 150 Hz sampled sinusoidal motion of 
 with white position noise and the exact inverse-dynamics effort, commanded at 250 Hz:
 
 * ``aba``: one ``pin.aba(model, data, q, v, tau)`` call on a state of that motion, the floor;
+* ``op``: one numpy ``a + b`` of two arrays of the arm's size, the cost of any one small-array
+  numpy call (the call, not the arithmetic); ``pipeline/op`` is what a pipeline sample costs in
+  such calls;
 * ``update``: :meth:`VelocityEstimator.update` per sample;
 * ``pipeline``: one :meth:`EstimationPipeline.add_joint_state` sample plus the 250 Hz
   :meth:`~EstimationPipeline.add_effort` calls that fall between two samples (5 per 3 samples),
@@ -17,7 +20,8 @@ Each figure is the fastest chunk of ``--chunk`` consecutive samples (or aba call
 ``--repeat`` passes of ``--samples`` samples, all in this one process: on a shared, loaded
 machine a short chunk is the one measure that some chunks escape the other load (timeit's
 "best of" idea); the ratios compare figures taken the same way, minutes apart at most. Then the
-top entries of a pyinstrument profile of the pipeline running the observer on the Panda.
+top entries of a pyinstrument profile of the pipeline running the observer on the PUMA and
+on the Panda.
 
 Usage: ``benchmarks/estimator_step.py [--samples N] [--repeat R] [--chunk C] [--quick]``
 """
@@ -95,6 +99,16 @@ def time_aba(arm: ArmModel, motion: Motion, chunk: int, repeat: int) -> float:
     def body() -> None:
         for _ in range(chunk):
             aba(model, data, q, v, tau)
+    return best_of(body, repeat) / chunk * 1e6
+
+
+def time_op(n: int, chunk: int, repeat: int) -> float:
+    """Return µs per numpy ``a + b`` on two ``n``-element arrays: the best of ``repeat`` chunks."""
+    a, b = np.linspace(0.1, 0.7, n), np.linspace(0.2, 0.9, n)
+
+    def body() -> None:
+        for _ in range(chunk):
+            a + b
     return best_of(body, repeat) / chunk * 1e6
 
 
@@ -189,7 +203,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
           f'{args.chunk}; {machine_line()}')
     header = ['arm (joints)', 'estimator', 'aba µs', 'update µs', 'update/aba',
               'pipeline µs', 'pipeline/aba', 'add_joint_state µs', '% of 6.7 ms',
-              'accepted']
+              'op µs', 'pipeline/op', 'accepted']
     rows: List[List[str]] = []
     notes: List[str] = []
     motions = {}
@@ -200,13 +214,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 continue
             # aba beside each row, the same number of chunks: under the same load
             aba_us = time_aba(arm, motion, args.chunk, args.repeat * args.samples // args.chunk)
+            op_us = time_op(arm.nv, args.chunk, args.repeat * args.samples // args.chunk)
             up_us = time_update(arm, motion, name, options, args.chunk, args.repeat)
             pipe_us, js_us, accepted, counts = time_pipeline(arm, motion, name, options,
                                                              args.chunk, args.repeat)
             rows.append([f'{arm_name} ({arm.nv})', label, f'{aba_us:.2f}', f'{up_us:.2f}',
                          f'{up_us / aba_us:.1f}x', f'{pipe_us:.2f}',
                          f'{pipe_us / aba_us:.1f}x', f'{js_us:.2f}',
-                         f'{100.0 * pipe_us / period_us:.2f} %',
+                         f'{100.0 * pipe_us / period_us:.2f} %', f'{op_us:.2f}',
+                         f'{pipe_us / op_us:.0f}',
                          f'{accepted}/{len(motion.t)}'])
             if counts:
                 notes.append(f'{arm_name} {label}: {counts}')
@@ -216,14 +232,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print('\n(pipeline = add_joint_state + the 250 Hz add_effort calls between two samples; '
           '% of the 150 Hz sample period is of the pipeline figure)')
 
-    arm = arms(['panda'])['panda']
-    motion = Motion(arm, args.profile_samples, seed=1)
-    pipe = EstimationPipeline(arm, 'observer', unsafe=True)
-    text, total = profile_top(lambda: run_pipeline(pipe, motion), top=18)
-    print(f'\n## profile: pipeline, observer, Panda, {args.profile_samples} samples '
-          f'({total * 1e6 / args.profile_samples:.1f} µs/sample under the profiler), '
-          'top functions by own time')
-    print(text)
+    for arm_name, arm in arms(['puma', 'panda']).items():
+        motion = Motion(arm, args.profile_samples, seed=1)
+        pipe = EstimationPipeline(arm, 'observer', unsafe=True)
+        text, total = profile_top(lambda: run_pipeline(pipe, motion), top=18)
+        print(f'\n## profile: pipeline, observer, {arm_name}, {args.profile_samples} samples '
+              f'({total * 1e6 / args.profile_samples:.1f} µs/sample under the profiler), '
+              'top functions by own time')
+        print(text)
     return 0
 
 
