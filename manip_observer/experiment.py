@@ -4,7 +4,9 @@ The paper's closed-loop comparison (section V), offline, without ROS.
 The plant (RK4 at ``physics_rate``), the potentiometer (``publish_rate``), the estimator (one
 :class:`~manip_observer.pipeline.EstimationPipeline`, exactly as observer_node runs it) and the
 eq. (6) controller (``control_rate``, estimate held between samples) share one time base:
-physics steps. Both estimators see the same noise sequence for a given seed.
+physics steps. With ``max_physics_step`` > 0 the plant takes one RK4 step from each event (a
+sample, a command) to the next, up to that long, instead of one per physics period: the effort
+is held over it either way. Both estimators see the same noise sequence for a given seed.
 
 ``run_experiment --out DIR [--seed N] [--seeds M] [--params YAML]`` writes ``DIR/metrics.json``,
 ``DIR/summary.md`` and the figures ``fig2_torques.png``, ``fig3_filtered_diff_joint1.png``,
