@@ -70,7 +70,9 @@ class Plant:
         The step is ``steps`` / ``physics_rate`` long; ``advance(tau, 1)`` is :meth:`step`.
         RK4's error per unit time grows as the step's fourth power: ``steps`` > 1 only where
         the effort is held anyway and the state is not needed in between (the offline
-        experiment's ``max_physics_step``).
+        experiment's ``max_physics_step``). In water it is ``steps`` steps of one period: the
+        drag is held over one physics period, a first-order approximation that a longer step
+        would make coarser.
 
         :param tau: the effort (N m), held over the step
         :param steps: physics periods, >= 1
@@ -78,7 +80,8 @@ class Plant:
         h = steps * self.dt  # s (1 * dt is dt exactly: step() is unchanged)
         q, v = self.q, self.v
         if self.water is not None:
-            self._step_in_water(tau, h, steps)
+            for _ in range(steps):
+                self._step_in_water(tau)
             return
         if self.model._identity and self.model.linear_dynamics and self.extra_torque is None:
             # the same arithmetic as forward_dynamics without its order conversions (the
@@ -102,7 +105,8 @@ class Plant:
         self.steps += steps
         self.t = self.steps * self.dt
 
-    def _step_in_water(self, tau: np.ndarray, h: float, steps: int) -> None:
+    def _step_in_water(self, tau: np.ndarray) -> None:
+        h = self.dt
         arm = self.model
         model, data, F, aba = arm.model, arm.data, arm.F, pin.aba
         q, v = arm._to_pin(self.q), arm._to_pin(self.v)
@@ -129,7 +133,7 @@ class Plant:
         k4v = aba(model, data, q4, k4q, tau - fr(k4q) + lift(q4), fext)
         self.q = arm._from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
         self.v = arm._from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
-        self.steps += steps
+        self.steps += 1
         self.t = self.steps * self.dt
 
     def acceleration(self, tau: np.ndarray) -> np.ndarray:

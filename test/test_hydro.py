@@ -155,6 +155,11 @@ def test_the_experiment_reads_the_water_and_it_is_a_model_error():
     assert not wet.diverged
     # the controller's g(q) is the dry one: the buoyancy pushes the arm off its set point
     assert wet.metrics()['pos_err_rms_deg'][0] > 10 * dry.metrics()['pos_err_rms_deg'][0]
+    # in water the plant keeps one RK4 step per physics period (the drag is held over one):
+    # max_physics_step changes nothing there
+    wet_events = simulate(replace(setup, max_physics_step=0.004), 'observer', 3)
+    np.testing.assert_array_equal(wet_events.q_true_s, wet.q_true_s)
+    np.testing.assert_array_equal(wet_events.tau, wet.tau)
     with pytest.raises(ModelError, match='drag_point'):
         simulate(Setup(duration=0.1, drag_linear=[1.0], drag_point=[0.1, 0.0]), 'observer', 0)
 
