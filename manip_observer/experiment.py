@@ -134,9 +134,9 @@ class Setup:
             setup.seeds = int(setup.seeds)
             setup.quantization_bits = int(setup.quantization_bits)
         except (TypeError, ValueError):
-            raise ConfigError(f'{path or "parameters"}: duration, seeds, quantization_bits, '
-                              'noise_stddev_deg, position_noise_stddev_deg and sample_period '
-                              'must be numbers') from None
+            raise ConfigError(f'{path or "parameters"}: duration, max_physics_step, seeds, '
+                              'quantization_bits, noise_stddev_deg, position_noise_stddev_deg '
+                              'and sample_period must be numbers') from None
         return setup
 
     def desired_trajectory(self, arm: ArmModel, q_start: np.ndarray, t0: float,
