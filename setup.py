@@ -32,6 +32,7 @@ setup(
             'play_bag = manip_observer.play_bag:main',
             'run_experiment = manip_observer.experiment:main',
             'identify_model = manip_observer.identify_model:main',
+            'run_composed = manip_observer.run_composed:main',
         ],
     },
 )

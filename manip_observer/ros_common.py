@@ -371,6 +371,57 @@ def usage(prog: str, summary: str, specs: Sequence[ParamSpec]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+#: the executors a process of nodes can spin on (``run_composed --executor``)
+EXECUTORS = ('single', 'multi', 'events')
+
+
+def make_executor(kind: str):
+    """
+    Return a new executor of ``kind`` (one of :data:`EXECUTORS`) on the default context.
+
+    ``single`` is rclpy's SingleThreadedExecutor (what ``rclpy.spin`` uses), ``multi`` its
+    MultiThreadedExecutor (a thread per core; the callbacks of a node's default group still
+    run one at a time) and ``events`` Jazzy's ``rclpy.experimental.EventsExecutor`` (for
+    measurements only: in rclpy 7.1.6 its spin outlives a context shut down by a stop signal,
+    so the process needs SIGKILL).
+
+    :param kind: the executor's name
+    :raises BadInput: on an unknown name
+    """
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    if kind == 'single':
+        return SingleThreadedExecutor()
+    if kind == 'multi':
+        return MultiThreadedExecutor()
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    raise BadInput(f'--executor {kind}: not one of {", ".join(EXECUTORS)}')
+
+
+class StopSignals:
+    """
+    Python-level SIGINT and SIGTERM handlers that only note the signal.
+
+    rclpy's own handlers (installed by ``rclpy.init``, chained to these) shut the context down
+    from a thread of their own, which ends ``spin``. Python's default SIGINT handler raised a
+    KeyboardInterrupt on top of that, at the main thread's next bytecode: often only once the
+    teardown (``destroy_node``, ``try_shutdown``) had begun, which it then broke off (exit 130,
+    or pybind11's "Unable to convert call argument" from inside rclpy). Installed before
+    ``rclpy.init``, these leave the stop to rclpy alone; a signal that comes before rclpy's
+    handlers are in place is seen in :attr:`received`.
+    """
+
+    def __init__(self):
+        """Install the handlers (main thread only)."""
+        self.received: List[int] = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._note)
+
+    def _note(self, signum, _frame) -> None:
+        self.received.append(signum)
+
+
 def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
              specs: Sequence[ParamSpec], args: Optional[List[str]] = None) -> int:
     """
@@ -378,7 +429,7 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
 
     ``-h``/``--help`` before ``--ros-args`` prints the usage and returns 0; any other
     argument outside ``--ros-args`` is bad usage. A bad parameter or URDF gives one line on
-    stderr and exit 2.
+    stderr and exit 2. SIGINT, SIGTERM and SIGHUP stop the node: exit 0.
 
     :param prog: the executable's name, the prefix of every message
     :param node_factory: builds the node (after ``rclpy.init``)
@@ -387,52 +438,86 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
     :param args: the command line without the program name; default ``sys.argv[1:]``
     """
     argv = list(sys.argv[1:] if args is None else args)
+    return run(prog, lambda a: run_nodes(prog, [node_factory], usage(prog, summary, specs), a),
+               argv, bad_input=(ModelError, ConfigError, ParamError))
 
-    def _main(argv: List[str]) -> int:
-        own = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
-        own = [a for a in own if a != '--']
-        if '-h' in own or '--help' in own:
-            sys.stdout.write(usage(prog, summary, specs))
-            return EXIT_OK
-        if own:
-            raise BadInput(f'unrecognized arguments: {" ".join(own)} (see --help)')
-        try:
-            use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
-            rclpy.init(args=[prog] + argv)
-        except Exception as exc:  # noqa: B902 - rcl raises RCLError on bad --ros-args
-            raise BadInput(f'bad ROS arguments ({_first_line(exc)})') from None
-        signal.signal(signal.SIGHUP, _sighup_stops)
-        die_with_parent()
-        node = None
-        try:
+
+def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str,
+              argv: List[str], executor: str = 'single',
+              own_args: Optional[Callable[[List[str]], None]] = None) -> int:
+    """
+    Build nodes in one process and spin them on one executor until a stop signal.
+
+    The body of :func:`run_node` and of ``run_composed``; meant to run inside
+    :func:`~manip_observer.cli.run` (which turns the exceptions into exit codes).
+
+    :param prog: the executable's name, the prefix of every message
+    :param factories: build the nodes, in this order (after ``rclpy.init``)
+    :param help_text: printed for ``-h``/``--help``
+    :param argv: the command line without the program name
+    :param executor: one of :data:`EXECUTORS`
+    :param own_args: takes the arguments before ``--ros-args`` (none allowed when None)
+    :raises BadInput: on bad usage, a bad ROS argument, parameter file or parameter value
+    """
+    own = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
+    own = [a for a in own if a != '--']
+    if '-h' in own or '--help' in own:
+        sys.stdout.write(help_text)
+        return EXIT_OK
+    if own_args is not None:
+        own_args(own)
+    elif own:
+        raise BadInput(f'unrecognized arguments: {" ".join(own)} (see --help)')
+    ros_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
+    stops = StopSignals()  # before rclpy.init, which chains its handlers to these
+    try:
+        use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
+        rclpy.init(args=[prog] + ros_args)
+    except Exception as exc:  # noqa: B902 - rcl raises RCLError on bad --ros-args
+        raise BadInput(f'bad ROS arguments ({_first_line(exc)})') from None
+    signal.signal(signal.SIGHUP, _sighup_stops)
+    die_with_parent()
+    nodes: List[Node] = []
+    spinner = None
+    try:
+        if stops.received:
+            return EXIT_OK  # stopped before rclpy's handlers were in place
+        for factory in factories:
             try:
-                node = node_factory()
-            except KeyboardInterrupt:
-                return EXIT_OK  # Ctrl-C while starting: a clean stop
+                nodes.append(factory())
             except (ModelError, ConfigError, ParamError, BadInput):
+                if not rclpy.ok():
+                    return EXIT_OK
                 raise
             except ValueError as exc:
+                if not rclpy.ok():
+                    return EXIT_OK
                 raise BadInput(str(exc)) from None
             except Exception as exc:  # noqa: B902 - e.g. RCLError on an unreadable params file
                 if not rclpy.ok():
-                    return EXIT_OK  # SIGTERM/SIGHUP while starting shut the context down
+                    return EXIT_OK  # a stop signal while starting shut the context down
                 if type(exc).__name__ == 'RCLError':
                     raise BadInput(_first_line(exc)) from None
                 raise
-            try:
-                rclpy.spin(node)
-            except (KeyboardInterrupt, ExternalShutdownException):
-                pass
-            except Exception:  # noqa: B902 - a stop signal before spin leaves a dead context
-                if rclpy.ok():
-                    raise
-        finally:
-            if node is not None:
-                node.destroy_node()
-            rclpy.try_shutdown()
-        return EXIT_OK
-
-    return run(prog, _main, argv, bad_input=(ModelError, ConfigError, ParamError))
+        if not rclpy.ok():
+            return EXIT_OK  # a stop signal while starting: no executor on a dead context
+        try:
+            spinner = make_executor(executor)
+            for node in nodes:
+                spinner.add_node(node)
+            spinner.spin()
+        except ExternalShutdownException:
+            pass
+        except Exception:  # noqa: B902 - a stop signal before spin leaves a dead context
+            if rclpy.ok():
+                raise
+    finally:
+        if spinner is not None:
+            spinner.shutdown()
+        for node in reversed(nodes):
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return EXIT_OK
 
 
 def _first_line(exc: BaseException) -> str:
@@ -440,8 +525,8 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-__all__ = ['ERROR', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 'ParamError', 'ParamSpec',
-           'SHARED_PARAMS', 'WARN', 'die_with_parent', 'GUARD_PARAMS', 'declare_guards',
-           'declare', 'declare_shared', 'load_arm_from_params', 'log_final', 'ns_to_seconds',
-           'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns', 'joint_state', 'usage',
-           'run_node']
+__all__ = ['ERROR', 'EXECUTORS', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 'ParamError',
+           'ParamSpec', 'SHARED_PARAMS', 'WARN', 'die_with_parent', 'GUARD_PARAMS',
+           'declare_guards', 'declare', 'declare_shared', 'load_arm_from_params', 'log_final',
+           'ns_to_seconds', 'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns',
+           'joint_state', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals']

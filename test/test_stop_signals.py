@@ -1,0 +1,118 @@
+"""
+A stop signal always stops a node cleanly (exit 0), whenever it lands (issue 12, item C).
+
+Seen under load: observer_node exited 1 on SIGINT with pybind11's "Unable to convert call
+argument". rclpy's signal thread had shut the context down, which ended ``spin``; Python's
+own SIGINT handler then raised a KeyboardInterrupt in the main thread during the teardown
+(``destroy_node``, ``try_shutdown``) and broke it off. The first test makes that order of
+events certain (before the fix it exits 130 every time); the second sends SIGINT to a running
+observer_node at random moments, as the launch script does.
+"""
+
+import os
+from pathlib import Path
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parent.parent
+RUN_TIMEOUT = 60.0  # seconds for a node's whole run: start-up, the stop, the teardown
+STOP_TIMEOUT = 15.0  # seconds for a node to exit after SIGINT
+
+pytestmark = pytest.mark.timeout(240)
+
+# A node whose spin ends by SIGTERM (rclpy shuts the context down) and which gets a SIGINT
+# during its teardown: before or after Node.destroy_node.
+RACER = """
+import os, signal, sys
+from rclpy.node import Node
+from manip_observer.ros_common import run_node
+
+WHERE = sys.argv[1]
+
+
+class Racer(Node):
+    def __init__(self):
+        super().__init__('racer')
+        self.timer = self.create_timer(0.05, self._stop)
+
+    def _stop(self):
+        self.timer.cancel()
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    def destroy_node(self):
+        if WHERE == 'before':
+            os.kill(os.getpid(), signal.SIGINT)
+        sum(range(100000))  # a little Python work for the pending signal to land in
+        super().destroy_node()
+        if WHERE == 'after':
+            os.kill(os.getpid(), signal.SIGINT)
+        sum(range(100000))
+        sys.stderr.write('teardown complete\\n')
+
+
+sys.exit(run_node('racer', Racer, 'a test node', (), []))
+"""
+
+
+@pytest.mark.parametrize('where', ['before', 'after'])
+def test_sigint_during_the_teardown_still_exits_0(tmp_path, where):
+    script = tmp_path / 'racer.py'
+    script.write_text(RACER)
+    proc = subprocess.run([sys.executable, str(script), where], capture_output=True, text=True,
+                          timeout=RUN_TIMEOUT, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert 'teardown complete' in proc.stderr
+    assert 'Traceback' not in proc.stderr and 'error' not in proc.stderr
+
+
+def test_sigint_at_random_moments_always_exits_0(tmp_path):
+    """SIGINT to an observer_node fed by a sim arm, at random moments after it started."""
+    params = ROOT / 'config' / 'manip_observer.yaml'
+    arm = subprocess.Popen([str(BIN / 'sim_arm_node'), '--ros-args', '--params-file',
+                            str(params), '-p', 'sim_arm:physics_rate:=750.0'],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           start_new_session=True)
+    rng = random.Random(int(os.environ['ROS_DOMAIN_ID']))
+    failures = []
+    try:
+        for run in range(5):
+            log = tmp_path / f'observer{run}.log'
+            with log.open('w') as out:
+                proc = subprocess.Popen([str(BIN / 'observer_node'), '--ros-args',
+                                         '--params-file', str(params)],
+                                        stdout=out, stderr=subprocess.STDOUT,
+                                        start_new_session=True)
+            try:
+                deadline = time.monotonic() + RUN_TIMEOUT
+                while 'estimator observer' not in log.read_text():  # its start-up line
+                    assert proc.poll() is None, log.read_text()[-2000:]
+                    assert time.monotonic() < deadline, 'observer_node did not start'
+                    time.sleep(0.05)
+                time.sleep(rng.uniform(0.0, 1.0))  # the random moment (not a wait for state)
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=STOP_TIMEOUT)
+                except subprocess.TimeoutExpired:
+                    pytest.fail(f'observer_node did not stop within {STOP_TIMEOUT} s')
+            finally:
+                if proc.poll() is None:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(timeout=10)
+            text = log.read_text()
+            if proc.returncode != 0 or 'error' in text.lower().split('published')[-1]:
+                failures.append(f'run {run}: exit {proc.returncode}\n{text[-1500:]}')
+            assert 'published ' in text, text[-2000:]  # its closing line: a full teardown
+    finally:
+        arm.send_signal(signal.SIGINT)
+        try:
+            arm.wait(timeout=STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            os.killpg(arm.pid, signal.SIGKILL)
+            arm.wait(timeout=10)
+    assert not failures, '\n'.join(failures)
