@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """
-Live latency: the three nodes in separate processes, timed from a probe node.
+Live latency: the three nodes in separate processes or composed, timed from a probe node.
 
-Starts ``sim_arm_node``, ``observer_node`` and ``controller_node`` (the package's parameter
+Starts ``sim_arm_node``, ``observer_node`` and ``controller_node`` -- or, with ``--composed``,
+the three in one ``run_composed`` process on the ``--executor`` given (the package's parameter
 file, a random ROS domain, discovery on this host only), subscribes from this process to
 ``joint_states``, ``joint_states_estimated``, ``effort_controller/commands`` and
 ``joint_states_true``, runs ``--duration`` s, stops the nodes (SIGINT) and prints, as p50 / p99 /
@@ -26,7 +27,12 @@ estimate on, % of one core). Receipt times are this probe's: one more hop than t
 ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE are kept when set (default: a random domain,
 LOCALHOST).
 
-Usage: ``benchmarks/live_latency.py [--duration S] [--rate HZ] [--quick]``
+``--qos RELIABILITY:DEPTH`` (e.g. ``best_effort:1``) sets the QoS of joint_states,
+joint_states_estimated and effort_controller/commands in the nodes and the probe (through
+MANIP_OBSERVER_STREAM_QOS); default reliable, depth 10.
+
+Usage: ``benchmarks/live_latency.py [--duration S] [--rate HZ] [--composed [--executor E]]
+[--qos Q] [--quick]``
 """
 
 import argparse
@@ -74,7 +80,7 @@ def rate_row(what: str, times_s: List[float]) -> List[str]:
             f'{dt.max() * 1e3:.2f}']
 
 
-def probe(duration: float, procs: Dict[str, subprocess.Popen]) -> tuple:
+def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
     """
     Spin a probe node for ``duration`` s after the first estimate (at most twice that in all).
 
@@ -101,11 +107,11 @@ def probe(duration: float, procs: Dict[str, subprocess.Popen]) -> tuple:
         return clock.now().nanoseconds * 1e-9
 
     node.create_subscription(JointState, 'joint_states',
-                             lambda m: got['js'].append((now(), stamp(m))), 10)
+                             lambda m: got['js'].append((now(), stamp(m))), qos)
     node.create_subscription(JointState, 'joint_states_estimated',
-                             lambda m: got['est'].append((now(), stamp(m))), 10)
+                             lambda m: got['est'].append((now(), stamp(m))), qos)
     node.create_subscription(Float64MultiArray, 'effort_controller/commands',
-                             lambda m: got['cmd'].append((now(), tuple(m.data))), 10)
+                             lambda m: got['cmd'].append((now(), tuple(m.data))), qos)
     node.create_subscription(JointState, 'joint_states_true',
                              lambda m: got['true'].append((stamp(m), tuple(m.effort))), 10)
     cpu0: Dict[str, float] = {}
@@ -153,6 +159,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument('--rate', type=float, metavar='HZ',
                    help='stress: sensor and controller both at HZ (physics at 2 HZ, gains '
                         'checked at 1/HZ); default the parameter file\'s 150 / 250 Hz')
+    p.add_argument('--composed', action='store_true',
+                   help='the three nodes in one run_composed process')
+    p.add_argument('--executor', default='single',
+                   help="run_composed's executor: single | multi | events (%(default)s)")
+    p.add_argument('--qos', default='',
+                   help='RELIABILITY:DEPTH of the loop streams, e.g. best_effort:1 '
+                        '(default reliable:10)')
     p.add_argument('--quick', action='store_true', help='a short run (smoke test only)')
     args = p.parse_args(argv)
     if args.quick:
@@ -163,6 +176,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     env.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    from manip_observer.ros_common import STREAM_QOS_ENV, stream_qos
+    if args.qos:
+        env[STREAM_QOS_ENV] = os.environ[STREAM_QOS_ENV] = args.qos
+    qos = stream_qos()
     extra: List[str] = []
     if args.rate:
         hz = args.rate
@@ -171,17 +188,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for node in ('sim_arm', 'observer', 'controller'):
             extra += ['-p', f'{node}:sample_period:={1.0 / hz}']
     rates = f'sensor and controller at {args.rate:g} Hz' if args.rate else '150 / 250 Hz'
-    print(f'# live_latency: {args.duration:g} s, three processes, {rates}, ROS_DOMAIN_ID '
+    layout = (f'one run_composed process ({args.executor} executor)' if args.composed
+              else 'three processes')
+    print(f'# live_latency: {args.duration:g} s, {layout}, {rates}, QoS '
+          f'{args.qos or "reliable:10"}, ROS_DOMAIN_ID '
           f'{env["ROS_DOMAIN_ID"]}; {machine_line()}')
     logs = Path(tempfile.mkdtemp(prefix='live-latency-'))
     procs: Dict[str, subprocess.Popen] = {}
     try:
-        for name in ('observer_node', 'controller_node', 'sim_arm_node'):
+        commands = {name: [name] for name in ('observer_node', 'controller_node',
+                                              'sim_arm_node')}
+        if args.composed:
+            commands = {'run_composed': ['run_composed', '--executor', args.executor]}
+        for name, command in commands.items():
             with open(logs / f'{name}.log', 'w') as log:
                 procs[name] = subprocess.Popen(
-                    [str(bin_dir / name), '--ros-args', '--params-file', str(params), *extra],
-                    env=env, stdout=log, stderr=subprocess.STDOUT)
-        got, cpu, wall = probe(args.duration, procs)
+                    [str(bin_dir / command[0]), *command[1:], '--ros-args', '--params-file',
+                     str(params), *extra], env=env, stdout=log, stderr=subprocess.STDOUT)
+        got, cpu, wall = probe(args.duration, procs, qos)
         died = [name for name, proc in procs.items() if proc.poll() is not None]
     finally:
         stop(procs)

@@ -38,7 +38,7 @@ from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_P
                          Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp,
                          OK, ParamError, ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS,
-                         stamp_to_seconds, WARN)
+                         stamp_to_seconds, stream_qos, WARN)
 from .safety import check_estimate_noise, check_pd_gains, check_within_limits
 from .supervisor import DEFAULT_EFFORT_RATE, HOLD_MODES, ON_STALE, Supervisor
 from .supervisor import WatchdogSettings
@@ -213,12 +213,12 @@ class ControllerNode(Node):
         self._logged = 0   # transitions of the supervisor already logged
 
         self.pub_cmd = self.create_publisher(
-            Float64MultiArray, 'effort_controller/commands', QOS_DEPTH)
+            Float64MultiArray, 'effort_controller/commands', stream_qos())
         self.pub_des = self.create_publisher(JointState, 'desired_joint_states', QOS_DEPTH)
         self.sub_js = self.create_subscription(
-            JointState, 'joint_states', self._on_joint_state, QOS_DEPTH)
+            JointState, 'joint_states', self._on_joint_state, stream_qos())
         self.sub_est = self.create_subscription(
-            JointState, 'joint_states_estimated', self._on_estimate, QOS_DEPTH)
+            JointState, 'joint_states_estimated', self._on_estimate, stream_qos())
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         timer_period = 1.0 / self.control_rate  # seconds
         self.timer = self.create_timer(timer_period, self._on_tick)

@@ -32,7 +32,8 @@ from .pipeline import EFFORT_SOURCES, EFFORT_TIMEOUT, EstimationPipeline
 from .ros_common import (declare, declare_guards, declare_shared, ERROR, GUARD_PARAMS,
                          Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, ParamError,
-                         ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, stamp_to_seconds, WARN)
+                         ParamSpec, run_node, SHARED_PARAMS, stamp_to_seconds,
+                         stream_qos, WARN)
 from .safety import check_estimate_noise
 from .validation import HINTS
 
@@ -160,13 +161,13 @@ class ObserverNode(Node):
         self.sources = SourceTracker(self.arm.joint_names)
         self._hinted: set = set()   # rejection reasons whose fix has been logged
 
-        self.pub = self.create_publisher(JointState, 'joint_states_estimated', QOS_DEPTH)
+        self.pub = self.create_publisher(JointState, 'joint_states_estimated', stream_qos())
         self.sub_js = self.create_subscription(
-            JointState, 'joint_states', self._on_joint_state, QOS_DEPTH)
+            JointState, 'joint_states', self._on_joint_state, stream_qos())
         self.sub_cmd = None
         if self.effort_source == 'command':
             self.sub_cmd = self.create_subscription(
-                Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
+                Float64MultiArray, 'effort_controller/commands', self._on_command, stream_qos())
         # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
         self.effort_times: deque = deque(maxlen=10000)
         self.health = Health(self, 1.0 / self.sample_period, self._health)

@@ -144,6 +144,33 @@ GUARD_PARAMS = (
 )
 
 
+#: the environment variable that sets the QoS of the loop's streams (benchmarks only)
+STREAM_QOS_ENV = 'MANIP_OBSERVER_STREAM_QOS'
+
+
+def stream_qos():
+    """
+    Return the QoS of joint_states, joint_states_estimated and effort_controller/commands.
+
+    Depth :data:`QOS_DEPTH`, reliable (the ros2/examples default) unless the environment
+    variable :data:`STREAM_QOS_ENV` says ``RELIABILITY:DEPTH`` (``best_effort:1``,
+    ``reliable:1``): the knob of ``benchmarks/live_latency.py --qos``, not a parameter (a
+    reliable subscriber, e.g. the recorder, gets nothing from a best-effort publisher).
+
+    :raises BadInput: on a value that is not ``reliable|best_effort:DEPTH``
+    """
+    text = os.environ.get(STREAM_QOS_ENV, '')
+    if not text:
+        return QOS_DEPTH
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    kind, _, depth = text.partition(':')
+    policies = {'reliable': ReliabilityPolicy.RELIABLE,
+                'best_effort': ReliabilityPolicy.BEST_EFFORT}
+    if kind not in policies or not depth.isdigit() or int(depth) < 1:
+        raise BadInput(f'{STREAM_QOS_ENV}={text}: expected reliable|best_effort:DEPTH')
+    return QoSProfile(depth=int(depth), reliability=policies[kind])
+
+
 def declare_guards(node: Node, arm: ArmModel, noise_stddev: float, **extra: Any) -> Guards:
     """
     Declare :data:`GUARD_PARAMS` and return the pipeline's guards made from them.
@@ -529,4 +556,4 @@ __all__ = ['ERROR', 'EXECUTORS', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 
            'ParamSpec', 'SHARED_PARAMS', 'WARN', 'die_with_parent', 'GUARD_PARAMS',
            'declare_guards', 'declare', 'declare_shared', 'load_arm_from_params', 'log_final',
            'ns_to_seconds', 'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns',
-           'joint_state', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals']
+           'joint_state', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals', 'stream_qos']

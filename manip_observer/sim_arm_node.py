@@ -32,7 +32,8 @@ from .model import ModelError, per_joint
 from .plant import Plant
 from .ros_common import (declare, declare_shared, ERROR, Health, joint_state,
                          load_arm_from_params, log_final, now_ns, ns_to_stamp, OK, ParamError,
-                         ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, WARN)
+                         ParamSpec, QOS_DEPTH, run_node, SHARED_PARAMS, stream_qos,
+                         WARN)
 from .sensor import NOISE_DEFAULTS, NOISE_MODELS, Potentiometer
 from .validation import check_effort
 
@@ -241,10 +242,10 @@ class SimArmNode(Node):
         self.second_controller = ''        # set while a second publisher sends commands
         self.events: Counter = Counter()   # timeouts, locks and releases
 
-        self.pub_meas = self.create_publisher(JointState, 'joint_states', QOS_DEPTH)
+        self.pub_meas = self.create_publisher(JointState, 'joint_states', stream_qos())
         self.pub_true = self.create_publisher(JointState, 'joint_states_true', QOS_DEPTH)
         self.sub_cmd = self.create_subscription(
-            Float64MultiArray, 'effort_controller/commands', self._on_command, QOS_DEPTH)
+            Float64MultiArray, 'effort_controller/commands', self._on_command, stream_qos())
         timer_period = 1.0 / publish_rate  # seconds
         self.timing = TimingStats(timer_period)
         self._origin_ns = now_ns(self)  # the physics grid starts with the timer

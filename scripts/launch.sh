@@ -19,7 +19,7 @@ READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 usage() {
   cat <<EOF
 usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
-                         [--max-error DEG] [--no-sim]
+                         [--max-error DEG] [--no-sim] [--composed [--executor E]]
 
 Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
 each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
@@ -36,6 +36,9 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
                   real arm's joint_states (and its effort_controller/commands input) in this
                   ROS domain; /joint_states_true is not recorded, the tracking summary is
                   taken against the measured positions and there is no estimation error
+  --composed      the nodes in one process (run_composed, one executor) instead of one
+                  process each; the recorder stays a process of its own
+  --executor E    with --composed: single | multi (default single; see README Performance)
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
@@ -53,11 +56,14 @@ PARAMS="$ROOT/config/manip_observer.yaml"
 ESTIMATOR=''
 MAX_ERROR=''
 NO_SIM=0
+COMPOSED=0
+EXECUTOR=''
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
     --no-sim) NO_SIM=1; shift; continue ;;
-    --duration|--record|--params|--estimator|--max-error)
+    --composed) COMPOSED=1; shift; continue ;;
+    --duration|--record|--params|--estimator|--max-error|--executor)
       [ $# -ge 2 ] || bad_usage "$1: expects a value"
       case "$1" in
         --duration) DURATION="$2" ;;
@@ -65,6 +71,7 @@ while [ $# -gt 0 ]; do
         --params) PARAMS="$2" ;;
         --estimator) ESTIMATOR="$2" ;;
         --max-error) MAX_ERROR="$2" ;;
+        --executor) EXECUTOR="$2" ;;
       esac
       shift 2 ;;
     *) bad_usage "unknown argument '$1' (see --help)" ;;
@@ -81,6 +88,13 @@ if ! [ -f "$PARAMS" ] || ! [ -r "$PARAMS" ]; then
 fi
 if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
   bad_usage "--estimator $ESTIMATOR: not an estimator name"
+fi
+if [ -n "$EXECUTOR" ]; then
+  [ "$COMPOSED" = 1 ] || bad_usage "--executor $EXECUTOR: only with --composed"
+  case "$EXECUTOR" in
+    single|multi) ;;
+    *) bad_usage "--executor $EXECUTOR: not one of single, multi" ;;
+  esac
 fi
 if [ -z "$BAG" ]; then
   BAG="$ROOT/bags/run-$(date +%Y%m%d-%H%M%S)"
@@ -244,8 +258,10 @@ for t in "${TOPICS[@]}"; do
 done
 start record_bag "$BIN/record_bag" -o "$BAG" --ready-file "$LOG_DIR/record_bag.ready" \
   "${TYPED[@]}" "${ROS_ARGS[@]}"
-start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
-start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}"
+if [ "$COMPOSED" = 0 ]; then
+  start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
+  start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}"
+fi
 ready_by=$(( $(now_us) + READY_WAIT * 1000000 ))
 while [ ! -f "$LOG_DIR/record_bag.ready" ] && alive 0 && [ "$(now_us)" -lt "$ready_by" ]; do
   sleep 0.05
@@ -255,8 +271,22 @@ if [ ! -f "$LOG_DIR/record_bag.ready" ]; then
   tail -n 20 "$LOG_DIR/record_bag.log" >&2
   exit 1
 fi
-if [ "$NO_SIM" = 0 ]; then
-  start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
+if [ "$COMPOSED" = 1 ]; then
+  # the arm is built with the others: all of them only once the recorder is ready
+  COMPOSED_ARGS=(--executor "${EXECUTOR:-single}")
+  if [ "$NO_SIM" = 1 ]; then COMPOSED_ARGS+=(--no-sim); fi
+  start run_composed "$BIN/run_composed" "${COMPOSED_ARGS[@]}" "${OBSERVER_ARGS[@]}"
+  NODE_LOGS=("$LOG_DIR/run_composed.log")
+  OBSERVER_LOG="$LOG_DIR/run_composed.log"
+else
+  if [ "$NO_SIM" = 0 ]; then
+    start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
+  fi
+  NODE_LOGS=()
+  for name in sim_arm_node observer_node controller_node; do
+    if [ -f "$LOG_DIR/$name.log" ]; then NODE_LOGS+=("$LOG_DIR/$name.log"); fi
+  done
+  OBSERVER_LOG="$LOG_DIR/observer_node.log"
 fi
 REC=0
 
@@ -295,16 +325,14 @@ if [ ! -f "$BAG/metadata.yaml" ]; then
   echo "$PROG: no bag at $BAG (record_bag exited ${STATUS[$REC]}); logs in $LOG_DIR" >&2
   exit 1
 fi
-if [ "$NO_SIM" = 1 ] && ! grep -q -E '\]: published [1-9]' "$LOG_DIR/observer_node.log"; then
+if [ "$NO_SIM" = 1 ] && ! grep -q -E '\[observer\].*: published [1-9]' "$OBSERVER_LOG"; then
   echo "$PROG: --no-sim: the observer estimated nothing: no joint_states of the arm's joints" \
        "arrived in domain $ROS_DOMAIN_ID (is the arm's driver running there, with the URDF's" \
        "joint names?)" >&2
   FAILED=1
 fi
 echo "$PROG: final counters:" >&2
-for name in sim_arm_node observer_node controller_node; do
-  grep -h -E '\]: (published|sent) ' "$LOG_DIR/$name.log" | sed 's/^/  /' >&2 || true
-done
+grep -h -E '\]: (published|sent) ' "${NODE_LOGS[@]}" | sed 's/^/  /' >&2 || true
 SUMMARY_ARGS=("$BAG")
 if [ -n "$MAX_ERROR" ]; then SUMMARY_ARGS+=(--max-error "$MAX_ERROR"); fi
 if ! "$VENV_PY" -m manip_observer.launch_summary "${SUMMARY_ARGS[@]}"; then

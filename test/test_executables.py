@@ -15,7 +15,7 @@ from rclpy.node import Node
 BIN = Path(sys.executable).parent
 SAMPLE_BAG = Path(__file__).resolve().parent.parent / 'bags' / 'puma_paper_sqlite3'
 EXECUTABLES = ['sim_arm_node', 'observer_node', 'controller_node', 'record_bag', 'replay_bag',
-               'run_experiment', 'reindex_bag', 'play_bag', 'identify_model']
+               'run_experiment', 'reindex_bag', 'play_bag', 'identify_model', 'run_composed']
 RUN_TIMEOUT = 60.0  # seconds for a -h or a refused call
 START_TIMEOUT = 30.0  # seconds for a node to appear in the ROS graph
 STOP_TIMEOUT = 15.0  # seconds for a node to exit after SIGINT
@@ -78,6 +78,8 @@ def wait_for_node(graph: Node, name: str, ns: str, proc: subprocess.Popen):
     ('controller_node', 'controller', []),
     ('record_bag', 'record_bag', ['-o', '{tmp}/bag', '/joint_states']),
     ('play_bag', 'play_bag', [str(SAMPLE_BAG), '--loop']),
+    ('run_composed', 'observer', []),
+    ('run_composed', 'sim_arm', ['--executor', 'multi']),
 ])
 def test_stops_cleanly_on_sigint(graph, tmp_path, exe, node_name, extra):
     # a namespace of its own, so that nodes of other tests do not count

@@ -120,6 +120,55 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert f'{tracking["pos_err_rms_deg"][0]:.4f}' in shown
 
 
+def test_composed_runs_records_and_summarises(tmp_path):
+    """--composed: the three nodes in one run_composed process, recorded and summarised."""
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    rc, out, err = launch('--composed', '--duration', '6', '--record', str(bag), mark=mark)
+    left = processes_marked(mark)
+    assert rc == 0, err[-3000:]
+    assert left == [], f'processes left running: {left}'
+    summary = summarize(bag)
+    topics = summary['topics']
+    assert set(summary['nodes']) == {'/sim_arm', '/observer', '/controller'}
+    assert all(node['worst'] != 'ERROR' for node in summary['nodes'].values())
+    # the three closing lines come from the one process's log
+    assert err.count('published ') >= 2 and 'sent ' in err
+    # the same bounds as the separate processes' run above
+    assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
+    assert 235.0 <= summary['nodes']['/controller']['mean_rate_hz'] <= 265.0
+    assert topics['/joint_states']['count'] >= 4 * 150
+    tracking, estimation = summary['tracking'], summary['estimation']
+    for j in range(2):
+        assert tracking['pos_err_rms_deg'][j] < TRACKING_RMS_MAX_DEG, tracking
+        assert estimation['est_err_rms'][j] < ESTIMATION_RMS_MAX[j], estimation
+    assert f'Summary of {bag}' in out
+
+
+def test_composed_ctrl_c_stops_everything(tmp_path):
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
+    proc = subprocess.Popen(['bash', str(LAUNCH), '--composed', '--executor', 'multi',
+                             '--duration', '60', '--record', str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    try:
+        wait_recording(proc, bag)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+        left = processes_marked(mark)
+        for pid in left:
+            os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == 0, err[-3000:]
+    assert left == []
+    assert f'Summary of {bag}' in out
+
+
 @pytest.mark.parametrize('case', ['bad_gains', 'unknown_estimator'])
 def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
     if case == 'bad_gains':
@@ -142,6 +191,7 @@ def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
 
 @pytest.mark.parametrize('args', [
     ['--bogus'], ['--duration'], ['--duration', 'soon'], ['--params', '/no/such/file.yaml'],
+    ['--executor', 'multi'], ['--composed', '--executor', 'events'],
 ])
 def test_bad_usage_exits_2(tmp_path, args):
     rc, out, err = launch('--record', str(tmp_path / 'bag'), *args, mark=uuid.uuid4().hex,
