@@ -556,4 +556,5 @@ __all__ = ['ERROR', 'EXECUTORS', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 
            'ParamSpec', 'SHARED_PARAMS', 'WARN', 'die_with_parent', 'GUARD_PARAMS',
            'declare_guards', 'declare', 'declare_shared', 'load_arm_from_params', 'log_final',
            'ns_to_seconds', 'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns',
-           'joint_state', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals', 'stream_qos']
+           'joint_state', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals',
+           'stream_qos']
