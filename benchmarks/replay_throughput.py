@@ -94,7 +94,7 @@ def pipeline_stubbed():
     cls = pipeline.EstimationPipeline
     saved = cls.add_joint_state, cls.add_effort
     est = pipeline.Estimate(0.0, np.zeros(2), np.zeros(2))
-    cls.add_joint_state = lambda self, stamp, names, positions, received=None: est
+    cls.add_joint_state = lambda self, stamp, names, positions, received=None, effort=None: est
     cls.add_effort = lambda self, t, values: True
     try:
         yield
