@@ -667,6 +667,11 @@ def write_study(result: dict, out: Path, with_figures: bool = True) -> List[Path
         paths[1].write_text(study.mismatch_markdown(result))
         if with_figures:
             paths += study.mismatch_figures(result, out)
+    elif result['study'] == 'identified':
+        from . import identified
+        paths[1].write_text(identified.identified_markdown(result))
+        if with_figures:
+            paths.append(identified.identified_figure(result, out))
     else:
         paths[1].write_text(study.noise_markdown(result))
         if with_figures:
@@ -694,9 +699,13 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                     "sweep into DIR/sweep, then noise at the sweep's best into DIR/noise. --study "
                     'mismatch: each estimator at its best gain on plants that differ from the '
                     'model (link masses, payload, friction, Coulomb friction, rotor inertia, '
-                    'water). --urdf: the comparison on another arm, gains by a stated rule.')
+                    'water). --study identified: each of those plants identified from its own '
+                    'excitation bag, then every estimator with the identified model, tuned per '
+                    'case, in closed loop and on replayed held-out bags. --urdf: the comparison '
+                    'on another arm, gains by a stated rule.')
     parser.add_argument('--out', required=True, metavar='DIR', help='output folder')
-    parser.add_argument('--study', choices=('paper', 'sweep', 'noise', 'all', 'mismatch'),
+    parser.add_argument('--study',
+                        choices=('paper', 'sweep', 'noise', 'all', 'mismatch', 'identified'),
                         default='paper',
                         help='what to run (default: paper)')
     parser.add_argument('--seed', type=int, default=0, help='first noise seed (default 0)')
@@ -720,7 +729,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                         help="the simulated arm's last link is F times heavier than the model "
                              'the estimators and the controller use (a model error; default 1)')
     parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
-                        help='mismatch: the plants to run (default all: '
+                        help='mismatch, identified: the plants to run (default all: '
                              f'{" ".join(mismatch.CASES)})')
     parser.add_argument('--yaml-gains', action='store_true',
                         help="mismatch: each estimator at the parameter file's gains (e.g. the "
@@ -802,6 +811,16 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                                    args.seeds or study.STUDY_SEEDS, args.jobs, args.quiet)
         paths = write_study(res, out, not args.no_figures)
         text = study.mismatch_markdown(res)
+    elif args.study == 'identified':
+        from . import identified
+        if args.model_params:
+            raise cli.BadInput('--model-params: not with --study identified (it identifies '
+                               'its own models)')
+        res = identified.identified_study(setup, args.cases, out, args.seed,
+                                          args.seeds or identified.SEEDS, args.jobs,
+                                          args.quiet)
+        paths = write_study(res, out, not args.no_figures)
+        text = identified.identified_markdown(res)
     elif args.study == 'paper':
         names = study.check_estimators(args.estimators or ESTIMATOR_NAMES)
         result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,

@@ -57,11 +57,16 @@ def _arm(setup):
 
 
 def _plant(setup, case: str):
-    """Return the plant of a :data:`manip_observer.mismatch.CASES` case (cached per process)."""
+    """
+    Return the plant of a :data:`manip_observer.mismatch.CASES` case (cached per process).
+
+    The plant is built from the URDF's model (the simulated truth), never from an identified
+    one the setup's ``model_params`` gives the estimators and the controller.
+    """
     from .mismatch import plant_for
     key = (setup.urdf_path, tuple(setup.joints or ()), tuple(setup.rotor_inertia or ()), case)
     if key not in _PLANTS:
-        _PLANTS[key] = plant_for(case, _arm(setup))
+        _PLANTS[key] = plant_for(case, _arm(replace(setup, model_params='')))
     return _PLANTS[key]
 
 

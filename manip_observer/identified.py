@@ -1,0 +1,533 @@
+"""
+The mismatch cases after identification: the evidence of issue 11 (no ROS).
+
+For each plant of :data:`manip_observer.mismatch.CASES` (the estimators' and the controller's
+model is the URDF's; the plant differs from it):
+
+1. an identification run: the mismatched plant tracking the excitation trajectory
+   (``trajectory: excitation``, :data:`IDENT_DURATION` s, seed :data:`IDENT_SEED`, the paper's
+   potentiometer noise, :data:`LOOP_ESTIMATOR` in the loop, which needs no model), written as a
+   bag (``joint_states``, ``joint_states_true``, ``effort_controller/commands``) as a user
+   records one;
+2. ``identify_model``'s path on that bag (:func:`manip_observer.identify_model.read_recording`,
+   :func:`manip_observer.identification.identify`, held out :data:`HOLDOUT`; the per-link net
+   weight on for the arm in water), written as the case's MODEL.yaml;
+3. the closed loop on the standard quintic task with the identified model, :data:`SEEDS`
+   seeds, every estimator of :data:`ESTIMATORS` at each gain of :func:`tuning_grid` (a small
+   per-case sweep around the documented best; ``model_kf``: S from the identified residual, and
+   factors of it); each estimator's closed-loop figure is at its gain of least tracking error
+   (mean over joints and seeds, stable and not saturating). For contrast the same with the
+   URDF's model at the documented best (``model_kf``: its default, 1 N m of disturbance);
+4. replay: :data:`SEEDS` held-out bags of the mismatched plant on the quintic task (seeds from
+   :data:`REPLAY_SEED`, :data:`LOOP_ESTIMATOR` in the loop), each estimator replayed over them
+   with the identified model at its gain of least estimation error in step 3 (tuned on the
+   closed-loop runs, scored on the held-out bags), and with the URDF's for contrast.
+
+Verdict per case and joint (:func:`judge`): ``model_kf`` is as good as the best other estimator
+on that joint when its mean is not above the other's by more than max(:data:`SHARE` of the
+other's mean, 2 standard errors of the paired per-seed difference); judged on tracking error
+(closed loop) and estimation error (replay). And whether the observer beats
+``filtered_diff`` (tracking error, mean over joints, on every seed) before and after.
+"""
+
+import argparse
+from dataclasses import replace
+import multiprocessing
+from pathlib import Path
+import time
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from . import study
+from .bagio import BagWriter, float64_multi_array, joint_state
+from .config import ConfigError
+from .estimators.model_kf import disturbance_density
+from .model_file import model_document, write_model_file
+
+#: the compared estimators; ``model_kf`` is judged against the best of the others
+ESTIMATORS = ('observer', 'filtered_diff', 'kalman', 'model_kf')
+#: the estimator in the loop while the identification and held-out bags are recorded: it needs
+#: no model, so the recording does not depend on the model being identified
+LOOP_ESTIMATOR = 'filtered_diff'
+#: s, the identification run (the excitation's blend-in included)
+IDENT_DURATION = 20.0
+#: the identification run's noise seed (the closed-loop seeds start at the study's seed)
+IDENT_SEED = 100
+#: the held-out bags' first noise seed
+REPLAY_SEED = 200
+#: the last part of the identification bag held out of the fit
+HOLDOUT = 0.3
+#: seeds per closed-loop point and held-out bags per case
+SEEDS = 5
+#: the per-case sweep: steps in the estimator's :data:`~.study.SWEEPS` grid around the
+#: documented best (a factor 1.7 per step for K and a, 7.7 for the kalman's S)
+GRID_STEPS = (-1, 0, 1)
+#: model_kf's per-case sweep: (its disturbance's correlation time T in s, a factor of S from the
+#: identified residual, 2 rms^2 / T); (1, 1) is the default rule. Below 1: the residual of an
+#: identification includes the noise of the smoothed acceleration (the exact model's own
+#: residual is about 1.1 / 0.2 N m on the PUMA's bag), so it overstates the model error; above
+#: 1 and T = 10 s: a trial on mass_x1.3 (3 seeds) found the closed loop's elbow tracking least at
+#: factors 10-100 and T 1-10 s (T = 0.1 s and a factor 0.1 worse there)
+MODEL_KF_POINTS = ((1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0), (1.0, 100.0),
+                   (10.0, 10.0), (10.0, 100.0))
+#: the relative margin of "as good as"
+SHARE = 0.05
+
+BAG_TOPICS = (('/joint_states', 'sensor_msgs/msg/JointState'),
+              ('/joint_states_true', 'sensor_msgs/msg/JointState'),
+              ('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray'))
+
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+def write_bag(run, arm, path: Path) -> None:
+    """
+    Write a closed-loop run as the nodes record it (log time = stamp = simulation time).
+
+    :param run: :class:`~manip_observer.experiment.Run`
+    :param arm: its model (joint names; the holding torque before the first command)
+    :param path: the bag folder to create (sqlite3)
+    """
+    names = arm.joint_names
+    with BagWriter(path, storage='sqlite3') as bag:
+        for topic, typ in BAG_TOPICS:
+            bag.add_topic(topic, typ)
+        events = [(t, 0, i) for i, t in enumerate(run.t_sample)]
+        events += [(t, 1, i) for i, t in enumerate(run.t_ctrl)]
+        for t, kind, i in sorted(events):  # a sample before a command at a tie
+            ns = _ns(t)
+            if kind == 1:
+                bag.write_message('/effort_controller/commands', ns,
+                                  float64_multi_array(run.tau[i]))
+                continue
+            bag.write_message('/joint_states', ns, joint_state(ns, names, run.q_meas[i]))
+            c = int(np.searchsorted(run.t_ctrl, t, side='right')) - 1
+            tau = run.tau[c] if c >= 0 else arm.gravity(run.q_true_s[i])
+            bag.write_message('/joint_states_true', ns,
+                              joint_state(ns, names, run.q_true_s[i], run.v_true_s[i], tau))
+
+
+def _record(setup, case: str, seed: int, path: Path):
+    """Simulate the mismatched plant of ``case`` under ``setup`` and write it as a bag."""
+    from .experiment import simulate
+    nominal = study._arm(replace(setup, model_params=''))
+    plant = study._plant(setup, case)
+    run = simulate(replace(setup, model_params=''), LOOP_ESTIMATOR, seed, nominal, plant.arm,
+                   plant.hydro, plant.extra_torque)
+    if run.diverged:
+        raise ConfigError(f'{case}: the recording at seed {seed} diverged')
+    write_bag(run, nominal, path)
+    return run
+
+
+def prepare_case(task: tuple) -> dict:
+    """
+    Record and identify one case, and record its held-out bags.
+
+    :param task: (setup, case, folder, identification run's duration in s)
+
+    :returns: the identification's figures and the paths of MODEL.yaml and the bags
+    """
+    from .identification import identify
+    from .identify_model import read_recording
+    setup, case, folder, duration = task
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    exc = replace(setup, trajectory='excitation', duration=duration, model_params='')
+    ident_bag = folder / 'identification_bag'
+    _record(exc, case, IDENT_SEED, ident_bag)
+    prior = study._arm(replace(setup, model_params=''))
+    water = case == 'water'
+    t, q, tau = read_recording(ident_bag, prior.joint_names)
+    res = identify(prior, t, q, tau, holdout=HOLDOUT, net_weight=water)
+    model = folder / 'MODEL.yaml'
+    report = {'source_bag': str(ident_bag), 'holdout': HOLDOUT,
+              'condition_number': float(res.condition_number),
+              'regularisation': float(res.regularisation),
+              'torque_residual_rms_urdf': [float(x) for x in res.residual_rms_prior]}
+    write_model_file(model, model_document(res.arm, report))
+    bags = []
+    for k in range(SEEDS):
+        path = folder / f'heldout_bag_{k}'
+        _record(replace(setup, model_params=''), case, REPLAY_SEED + k, path)
+        bags.append(str(path))
+    return {'case': case, 'model': str(model), 'bags': bags, 'net_weight': water,
+            'condition_number': float(res.condition_number),
+            'poor_excitation': bool(res.poor_excitation),
+            'regularisation': float(res.regularisation),
+            'residual_rms_urdf': [float(x) for x in res.residual_rms_prior],
+            'residual_rms_identified': [float(x) for x in res.residual_rms],
+            'samples': int(t.size), 'seconds': time.perf_counter() - t0}
+
+
+def tuning_grid(name: str, arm) -> List[List[float]]:
+    """
+    Return the per-case sweep of ``name``: per point its gains and, for model_kf, its T.
+
+    :param name: an estimator of :data:`ESTIMATORS`
+    :param arm: the identified model (model_kf: its ``torque_residual_rms``)
+    :returns: ``[{'gains': [...], 'correlation_time': s or None}, ...]``
+    """
+    if name == 'model_kf':
+        rms = np.maximum(np.asarray(arm.torque_residual_rms, dtype=float), 1e-6)
+        return [{'gains': (f * disturbance_density(rms, t)).tolist(), 'correlation_time': t}
+                for t, f in MODEL_KF_POINTS]
+    grid = study.SWEEPS[name][0]
+    best = study.SWEEP_BEST_INDEX[name]
+    return [{'gains': [float(grid[best + d])], 'correlation_time': None}
+            for d in GRID_STEPS if 0 <= best + d < len(grid)]
+
+
+def _with_gains(setup, name: str, gains: Optional[List[float]],
+                correlation_time: Optional[float] = None):
+    from .config import gains_key
+    out = replace(setup, **{gains_key(name): None if gains is None else list(gains)})
+    if correlation_time is not None:
+        out = replace(out, model_kf_correlation_time=float(correlation_time))
+    return out
+
+
+def _pool_map(func, items: list, jobs: int) -> list:
+    if jobs <= 1 or len(items) <= 1:
+        return [func(x) for x in items]
+    ctx = multiprocessing.get_context('fork')
+    with ctx.Pool(min(jobs, len(items))) as pool:
+        return pool.map(func, items, chunksize=1)
+
+
+def _replay_one(task: tuple) -> tuple:
+    """Replay one estimator over the held-out bags: (key, setup, name, bags) -> (key, rms)."""
+    from .pipeline import EstimationPipeline
+    from .replay_bag import _read_events, _truth_rms
+    key, setup, name, bags = task
+    arm = study._arm(setup)
+    out = []
+    for bag in bags:
+        ns = argparse.Namespace(input=bag, joint_states_topic='/joint_states',
+                                effort_topic='/effort_controller/commands')
+        events, truth, _ = _read_events(ns)
+        gains = setup.gains_for(name)
+        pipe = EstimationPipeline(arm, name, gains, setup.max_gap, period=setup.sample_period,
+                                  options=setup.options_for(name))
+        out.append(_truth_rms(events, pipe, truth))
+    return key, out
+
+
+def _choose(points: List[dict], metric: str) -> Optional[dict]:
+    ok = [p for p in points if p['diverged_runs'] == 0 and not p['refused']
+          and p['saturated_fraction'] <= study.SATURATION_MARK]
+    if not ok:
+        return None
+    return min(ok, key=lambda p: float(np.mean(p[metric])))
+
+
+def compare_joint(mine: np.ndarray, other: np.ndarray) -> dict:
+    """
+    Return whether ``mine`` is as good as ``other`` on one joint (errors per seed, paired).
+
+    As good: mean(mine) - mean(other) <= max(:data:`SHARE` x mean(other), 2 SE), SE the
+    standard error of the paired difference over the seeds.
+    """
+    diff = np.asarray(mine, dtype=float) - np.asarray(other, dtype=float)
+    se = float(np.std(diff, ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else 0.0
+    margin = max(SHARE * float(np.mean(other)), 2.0 * se)
+    excess = float(np.mean(diff))
+    return {'excess': excess, 'margin': margin, 'relative': excess / float(np.mean(other)),
+            'as_good': bool(excess <= margin)}
+
+
+def judge(per_estimator: Dict[str, np.ndarray], joints: Sequence[str],
+          candidate: str = 'model_kf') -> dict:
+    """
+    Judge ``candidate`` against the best other estimator on every joint.
+
+    :param per_estimator: name -> errors, (seeds, joints), the same seeds in the same order
+    :param joints: the joint names
+    :param candidate: the judged estimator
+    :returns: per joint the best other estimator and :func:`compare_joint`'s figures; ``all``
+    """
+    out: Dict[str, object] = {}
+    mine = np.asarray(per_estimator[candidate], dtype=float)
+    others = {n: np.asarray(v, dtype=float) for n, v in per_estimator.items() if n != candidate}
+    ok = True
+    for j, name in enumerate(joints):
+        best = min(others, key=lambda n: float(np.mean(others[n][:, j])))
+        verdict = compare_joint(mine[:, j], others[best][:, j])
+        verdict['best_other'] = best
+        out[name] = verdict
+        ok = ok and verdict['as_good']
+    out['all'] = bool(ok)
+    return out
+
+
+def observer_vs_baseline(obs: List[dict], fd: List[dict]) -> dict:
+    """Return the observer's tracking error relative to filtered_diff (mean over joints)."""
+    a = np.array([np.mean(m['pos_err_rms_deg']) for m in obs])
+    b = np.array([np.mean(m['pos_err_rms_deg']) for m in fd])
+    return {'ratio': float(a.mean() / b.mean()), 'seeds_better': int(np.sum(a < b)),
+            'wins': bool(np.all(a < b))}
+
+
+def _per_seed(points: dict, metric: str) -> np.ndarray:
+    return np.array([m[metric] for m in sorted(points['per_seed'], key=lambda m: m['seed'])],
+                    dtype=float)
+
+
+def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = Path('.'),
+                     seed: int = 0, seeds: int = SEEDS, jobs: int = 2,
+                     quiet: bool = False, ident_duration: float = IDENT_DURATION) -> dict:
+    """
+    Run the study of the module text; the bags and models go under ``out/cases/CASE/``.
+
+    :param setup: the experiment (dry; its model_params unset: the URDF is the prior)
+    :param cases: case names (default every case of :data:`~.mismatch.CASES`)
+    :param out: the output folder
+    :param seed: the closed loop's first seed
+    :param seeds: closed-loop seeds per point (the held-out bags stay :data:`SEEDS`)
+    :param jobs: processes
+    :param quiet: no progress output
+    :param ident_duration: s, each identification run
+    :raises ConfigError: on an unknown case, a setup in water or with a model file
+    """
+    from .mismatch import CASES
+    t_start = time.perf_counter()
+    cases = list(cases or CASES)
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        raise ConfigError(f'--cases: unknown {", ".join(unknown)} (known: {", ".join(CASES)})')
+    if setup.hydro().enabled():
+        raise ConfigError('parameters: the identified study needs a dry plant (its water case '
+                          'adds the water); drop the hydrodynamic keys')
+    if setup.model_params:
+        raise ConfigError('--model-params: the identified study identifies its own models')
+    setup = replace(setup, trajectory='quintic')
+    folders = {c: Path(out) / 'cases' / c for c in cases}
+    if not quiet:
+        print(f'identifying {len(cases)} plants ...', flush=True)
+    prepared = {p['case']: p for p in _pool_map(
+        prepare_case, [(setup, c, str(folders[c]), ident_duration) for c in cases], jobs)}
+    joints = study._arm(setup).joint_names
+    tasks = []
+    grids: Dict[tuple, List[List[float]]] = {}
+    for c in cases:
+        ident = replace(setup, model_params=prepared[c]['model'])
+        arm = study._arm(ident)
+        for name in ESTIMATORS:
+            grids[(c, name)] = tuning_grid(name, arm)
+            for k, point in enumerate(grids[(c, name)]):
+                s = _with_gains(ident, name, point['gains'], point['correlation_time'])
+                for sd in range(seed, seed + seeds):
+                    tasks.append((('identified', c, name, k), s, name, sd, False, c))
+            best = study.documented_best().get(name)
+            s = _with_gains(setup, name, None if best is None else [best])
+            for sd in range(seed, seed + seeds):
+                tasks.append((('urdf', c, name, 0), s, name, sd, False, c))
+    results = study.run_many(tasks, jobs, quiet, 'identified')
+    per: Dict[tuple, List[dict]] = {}
+    for key, m, _ in results:
+        per.setdefault(key, []).append(m)
+    data: Dict[str, dict] = {}
+    replay_tasks = []
+    for c in cases:
+        ident = replace(setup, model_params=prepared[c]['model'])
+        entry = {'identification': prepared[c], 'identified': {}, 'urdf': {}}
+        for name in ESTIMATORS:
+            pts = []
+            for k, point in enumerate(grids[(c, name)]):
+                p = study._mean_over_seeds(per[('identified', c, name, k)])
+                p.update(point)
+                p['refused'] = ''
+                pts.append(p)
+            loop = _choose(pts, 'pos_err_rms_deg') or pts[len(pts) // 2]
+            est = _choose(pts, 'est_err_rms') or loop
+            keep = ('gains', 'correlation_time', 'pos_err_rms_deg', 'est_err_rms', 'dtau_rms',
+                    'diverged_runs', 'saturated_fraction')
+            entry['identified'][name] = {'sweep': [{k: p[k] for k in keep} for p in pts],
+                                         'closed_loop': loop,
+                'replay_gains': est['gains'],
+                'replay_correlation_time': est['correlation_time']}
+            urdf = study._mean_over_seeds(per[('urdf', c, name, 0)])
+            entry['urdf'][name] = {'closed_loop': urdf}
+            replay_tasks.append((('identified', c, name),
+                                 _with_gains(ident, name, est['gains'],
+                                             est['correlation_time']), name,
+                                 prepared[c]['bags']))
+            best = study.documented_best().get(name)
+            replay_tasks.append((('urdf', c, name), _with_gains(setup, name, None if best is None
+                                                                 else [best]), name,
+                                 prepared[c]['bags']))
+        data[c] = entry
+    if not quiet:
+        print(f'replaying {len(replay_tasks)} estimator settings ...', flush=True)
+    for (model, c, name), rms in _pool_map(_replay_one, replay_tasks, jobs):
+        data[c][model][name]['replay_est_err_rms'] = np.mean(rms, axis=0).tolist()
+        data[c][model][name]['replay_per_bag'] = rms
+    for c, entry in data.items():
+        for model in ('identified', 'urdf'):
+            e = entry[model]
+            loop = {n: _per_seed(e[n]['closed_loop'], 'pos_err_rms_deg') for n in ESTIMATORS}
+            replay = {n: np.array(e[n]['replay_per_bag'], dtype=float) for n in ESTIMATORS}
+            entry[f'{model}_verdict'] = {'tracking': judge(loop, joints),
+                                         'replay': judge(replay, joints)}
+            entry[f'{model}_observer_vs_filtered_diff'] = observer_vs_baseline(
+                e['observer']['closed_loop']['per_seed'],
+                e['filtered_diff']['closed_loop']['per_seed'])
+    return {'study': 'identified', 'seeds': list(range(seed, seed + seeds)),
+            'replay_seeds': list(range(REPLAY_SEED, REPLAY_SEED + SEEDS)),
+            'joints': joints, 'estimators': list(ESTIMATORS),
+            'cases': {c: CASES[c].description for c in cases},
+            'settings': {'ident_duration_s': ident_duration, 'ident_seed': IDENT_SEED,
+                         'holdout': HOLDOUT, 'loop_estimator': LOOP_ESTIMATOR,
+                         'grid_steps': list(GRID_STEPS),
+                         'model_kf_points': [list(p) for p in MODEL_KF_POINTS],
+                         'share': SHARE,
+                         'documented_best': study.documented_best()},
+            'data': data, 'run_seconds': study._timing(results),
+            'total_seconds': time.perf_counter() - t_start}
+
+
+# -- table and figure --------------------------------------------------------------------------
+def _cell(values: Sequence[float]) -> str:
+    return ' / '.join(f'{v:.3g}' for v in values)
+
+
+def _verdict_text(v: dict, joints: Sequence[str]) -> str:
+    parts = []
+    for j in joints:
+        x = v[j]
+        mark = 'ok' if x['as_good'] else f'**{100 * x["relative"]:+.0f} %**'
+        parts.append(f'{mark} ({x["best_other"]})')
+    return ' / '.join(parts)
+
+
+def identified_markdown(result: dict) -> str:
+    """Return the study as Markdown: identification, closed loop, replay and the verdicts."""
+    joints = result['joints']
+    names = result['estimators']
+    jn = ' / '.join(joints)
+    lines = [f'Plants of the mismatch study, each identified from its own '
+             f'{result["settings"]["ident_duration_s"]:g} s '
+             f'excitation bag (seed {result["settings"]["ident_seed"]}, last '
+             f'{100 * HOLDOUT:g} % held out); closed loop: quintic task, seeds '
+             f'{result["seeds"][0]}..{result["seeds"][-1]}; replay: {SEEDS} held-out bags of '
+             f'the plant (seeds {result["replay_seeds"][0]}..{result["replay_seeds"][-1]}). '
+             f'Each cell {jn}.', '',
+             '### Identification (torque residual RMS on the held-out part, N m)', '',
+             '| case | URDF | identified | condition number | regularisation |',
+             '|---|---|---|---|---|']
+    for c in result['cases']:
+        i = result['data'][c]['identification']
+        lines.append(f'| {c} | {_cell(i["residual_rms_urdf"])} | '
+                     f'{_cell(i["residual_rms_identified"])} | {i["condition_number"]:.3g} | '
+                     f'{i["regularisation"]:g} |')
+    for model, title in (('identified', 'with the identified model, each estimator tuned per '
+                                        'case'),
+                         ('urdf', "with the URDF's model, each at the documented best "
+                                  '(contrast)')):
+        for metric, what in (('tracking', 'RMS position tracking error, closed loop (deg)'),
+                             ('replay', 'RMS velocity estimation error, replay of the held-out '
+                                        'bags (rad/s)')):
+            lines += ['', f'### {what}, {title}', '',
+                      '| case | ' + ' | '.join(names) + ' | model_kf vs the best other |',
+                      '|---|' + '---|' * (len(names) + 1)]
+            for c in result['cases']:
+                e = result['data'][c][model]
+                cells = []
+                for n in names:
+                    vals = e[n]['closed_loop']['pos_err_rms_deg'] if metric == 'tracking' \
+                        else e[n]['replay_est_err_rms']
+                    cells.append(_cell(vals))
+                verdict = result['data'][c][f'{model}_verdict'][metric]
+                lines.append(f'| {c} | ' + ' | '.join(cells) + ' | '
+                             + _verdict_text(verdict, joints) + ' |')
+    lines += ['', '"ok": model_kf not worse than the best other estimator on that joint (in '
+              f'brackets) by more than max({100 * SHARE:g} %, 2 standard errors of the paired '
+              'per-seed difference); otherwise by how much it is worse.', '',
+              "### The observer against filtered_diff (closed-loop tracking, mean over joints)",
+              '', '| case | URDF: ratio, seeds better | identified: ratio, seeds better |',
+              '|---|---|---|']
+    n_seeds = len(result['seeds'])
+    for c in result['cases']:
+        d = result['data'][c]
+        a, b = d['urdf_observer_vs_filtered_diff'], d['identified_observer_vs_filtered_diff']
+        lines.append(f'| {c} | {a["ratio"]:.2f}, {a["seeds_better"]}/{n_seeds} | '
+                     f'{"**" if b["wins"] else ""}{b["ratio"]:.2f}, {b["seeds_better"]}/'
+                     f'{n_seeds}{"**" if b["wins"] else ""} |')
+    lines += ['', 'Gains (identified model): closed loop at the least tracking error of the '
+              'per-case sweep; replay at the least closed-loop estimation error.', '',
+              '| case | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
+    for c in result['cases']:
+        e = result['data'][c]['identified']
+        cells = []
+        for n in names:
+            loop = e[n]['closed_loop']
+            text = f'{_cell(loop["gains"])}; {_cell(e[n]["replay_gains"])}'
+            if loop.get('correlation_time') is not None:
+                text += (f' (T {loop["correlation_time"]:g}; '
+                         f'{e[n]["replay_correlation_time"]:g} s)')
+            cells.append(text)
+        lines.append(f'| {c} | ' + ' | '.join(cells) + ' |')
+    summary = summary_counts(result)
+    lines += ['', f'model_kf as good as the best other on every joint: tracking in '
+              f'{summary["tracking_all"]} of {summary["cases"]} cases, replay in '
+              f'{summary["replay_all"]}; the observer beats filtered_diff on every seed in '
+              f'{summary["observer_wins_urdf"]} cases with the URDF, '
+              f'{summary["observer_wins_identified"]} identified.']
+    t = result.get('run_seconds', {})
+    if t:
+        lines += ['', f'{t["runs"]} closed-loop runs, {t["mean"]:.2f} s each on average; '
+                  f'the whole study {result["total_seconds"]:.0f} s.']
+    return '\n'.join(lines) + '\n'
+
+
+def summary_counts(result: dict) -> dict:
+    """Return in how many cases each verdict holds (identified model)."""
+    data = result['data']
+    return {'cases': len(data),
+            'tracking_all': sum(d['identified_verdict']['tracking']['all']
+                                for d in data.values()),
+            'replay_all': sum(d['identified_verdict']['replay']['all'] for d in data.values()),
+            'observer_wins_urdf': sum(d['urdf_observer_vs_filtered_diff']['wins']
+                                      for d in data.values()),
+            'observer_wins_identified': sum(d['identified_observer_vs_filtered_diff']['wins']
+                                            for d in data.values())}
+
+
+def identified_figure(result: dict, out: Path) -> Path:
+    """Draw tracking and replay estimation error per case, identified model, mean of joints."""
+    plt = study._plt()
+    names = result['estimators']
+    cases = list(result['cases'])
+    fig, axes = plt.subplots(2, 1, figsize=(13, 8), sharex=True)
+    width = 0.8 / len(names)
+    x = np.arange(len(cases))
+    for ax, metric, ylabel in ((axes[0], 'tracking', 'RMS tracking error (deg),\nclosed loop'),
+                               (axes[1], 'replay', 'RMS estimation error (rad/s),\nreplay')):
+        for k, name in enumerate(names):
+            vals, urdf = [], []
+            for c in cases:
+                for model, into in (('identified', vals), ('urdf', urdf)):
+                    e = result['data'][c][model][name]
+                    v = e['closed_loop']['pos_err_rms_deg'] if metric == 'tracking' \
+                        else e['replay_est_err_rms']
+                    into.append(float(np.mean(v)))
+            pos = x + (k - (len(names) - 1) / 2) * width
+            ax.bar(pos, vals, width, label=f'{name} (identified)', color=f'C{k}')
+            ax.plot(pos, urdf, '_', color=f'C{k}', ms=10, mew=2)
+        ax.set_yscale('log')
+        ax.set_ylabel(ylabel + ', mean of joints')
+        ax.grid(True, axis='y', which='both', lw=0.3)
+    axes[1].set_xticks(x)
+    axes[1].set_xticklabels(cases, rotation=30, ha='right', fontsize=8)
+    axes[0].legend(fontsize=8, ncol=len(names))
+    fig.suptitle('Mismatched plants after identification from an excitation bag: bars the '
+                 "identified model (tuned per case), dashes the URDF's")
+    fig.tight_layout()
+    p = Path(out) / 'identified_study.png'
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
