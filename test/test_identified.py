@@ -1,0 +1,94 @@
+"""run_experiment --study identified (manip_observer.identified): verdicts and a smoke run."""
+
+from pathlib import Path
+
+from manip_observer import identified
+from manip_observer.config import load_arm
+from manip_observer.experiment import main, Setup
+import numpy as np
+import pytest
+
+
+def test_compare_joint_uses_the_larger_of_five_percent_and_two_standard_errors():
+    other = np.array([1.0, 1.1, 0.9, 1.0, 1.0])
+    # 4 % worse on every seed: no spread of the difference, inside the 5 % margin
+    assert identified.compare_joint(other * 1.04, other)['as_good']
+    # 6 % worse on every seed: outside it, and the standard error is zero
+    v = identified.compare_joint(other * 1.06, other)
+    assert not v['as_good'] and v['relative'] == pytest.approx(0.06)
+    # 10 % worse on the mean but with a paired difference of spread 0.2: 2 SE = 0.179 > 0.1
+    diff = np.array([0.3, -0.1, 0.3, -0.1, 0.1])
+    v = identified.compare_joint(other + diff, other)
+    se = np.std(diff, ddof=1) / np.sqrt(5)
+    assert v['margin'] == pytest.approx(2 * se) and v['as_good']
+    # better is always as good
+    assert identified.compare_joint(other * 0.5, other)['as_good']
+
+
+def test_judge_takes_the_best_other_estimator_per_joint():
+    seeds = 4
+    errors = {'model_kf': np.tile([1.0, 1.0], (seeds, 1)),
+              'observer': np.tile([0.5, 2.0], (seeds, 1)),
+              'filtered_diff': np.tile([2.0, 0.99], (seeds, 1))}
+    v = identified.judge(errors, ['a', 'b'])
+    assert v['a']['best_other'] == 'observer' and not v['a']['as_good']
+    assert v['b']['best_other'] == 'filtered_diff' and v['b']['as_good']
+    assert v['all'] is False
+
+
+def test_tuning_grid_is_around_the_documented_best_and_the_residual(tmp_path):
+    from manip_observer.estimators.model_kf import disturbance_density
+    from manip_observer.study import documented_best
+    arm = load_arm()
+    arm.torque_residual_rms = np.array([1.0, 0.2])
+    grid = identified.tuning_grid('observer', arm)
+    gains = [p['gains'][0] for p in grid]
+    assert len(grid) == 3 and gains[1] == pytest.approx(documented_best()['observer'])
+    assert gains[0] < gains[1] < gains[2]
+    mk = identified.tuning_grid('model_kf', arm)
+    default = [p for p in mk if p['correlation_time'] == 1.0
+               and np.allclose(p['gains'], disturbance_density([1.0, 0.2], 1.0))]
+    assert len(mk) == len(identified.MODEL_KF_POINTS) and len(default) == 1
+
+
+def test_study_smoke_identifies_replays_and_judges(tmp_path):
+    # tiny durations: a 6 s identification run, 2 s closed loops; structure, not the figures
+    setup = Setup.from_params()
+    setup.duration = 2.0
+    res = identified.identified_study(setup, ['water'], tmp_path, seeds=2, jobs=2, quiet=True,
+                                      ident_duration=6.0)
+    d = res['data']['water']
+    ident = d['identification']
+    arm = load_arm(model_params=ident['model'])
+    assert arm.net_weight is not None          # the arm in water: the net weight was fitted
+    assert np.all(np.isfinite(arm.torque_residual_rms))
+    # buoyancy is tens of N m at the shoulder: any fit beats the dry URDF on the held-out part
+    assert np.all(np.array(ident['residual_rms_identified'])
+                  < np.array(ident['residual_rms_urdf']))
+    assert len(ident['bags']) == identified.SEEDS and all(Path(b).is_dir() for b in ident['bags'])
+    for model in ('identified', 'urdf'):
+        for name in identified.ESTIMATORS:
+            e = d[model][name]
+            assert len(e['replay_per_bag']) == identified.SEEDS
+            assert np.all(np.isfinite(e['replay_est_err_rms']))
+            assert len(e['closed_loop']['per_seed']) == 2
+        for metric in ('tracking', 'replay'):
+            assert set(d[f'{model}_verdict'][metric]) == {'shoulder', 'elbow', 'all'}
+    assert len(d['identified']['model_kf']['sweep']) == len(identified.MODEL_KF_POINTS)
+    text = identified.identified_markdown(res)
+    assert '| water |' in text and 'model_kf vs the best other' in text
+    assert identified.identified_figure(res, tmp_path).is_file()
+
+
+def test_cli_refuses_a_given_model_and_an_unknown_case(tmp_path, capsys):
+    model = tmp_path / 'm.yaml'
+    model.write_text('x')
+    assert main(['--out', str(tmp_path / 'a'), '--study', 'identified', '--model-params',
+                 str(model)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert main(['--out', str(tmp_path / 'b'), '--study', 'identified', '--cases',
+                 'bogus']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'bogus' in err[0]
+    assert not (tmp_path / 'b' / 'metrics.json').exists()
