@@ -734,6 +734,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--yaml-gains', action='store_true',
                         help="mismatch: each estimator at the parameter file's gains (e.g. the "
                              "paper's K = a = 20, 30) instead of the sweep's best")
+    parser.add_argument('--ident-excitation', choices=('task', 'start'), default='task',
+                        help="identified: the identification run's excitation centred on the "
+                             "task's range (default) or the parameter file's around the start")
     parser.add_argument('--urdf', metavar='PATH', default=None,
                         help='paper study on this arm instead of the PUMA: K_p, K_d, estimator '
                              'gains, start, goal and move by the rule of manip_observer.arms')
@@ -818,7 +821,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                                'its own models)')
         res = identified.identified_study(setup, args.cases, out, args.seed,
                                           args.seeds or identified.SEEDS, args.jobs,
-                                          args.quiet)
+                                          args.quiet, ident_excitation=args.ident_excitation)
         paths = write_study(res, out, not args.no_figures)
         text = identified.identified_markdown(res)
     elif args.study == 'paper':

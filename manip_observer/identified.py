@@ -52,6 +52,14 @@ ESTIMATORS = ('observer', 'filtered_diff', 'kalman', 'model_kf')
 LOOP_ESTIMATOR = 'filtered_diff'
 #: s, the identification run (the excitation's blend-in included)
 IDENT_DURATION = 20.0
+#: where the identification run excites the arm: ``task`` (default) centres the excitation on
+#: the midpoint of the task's start and goal with a peak of :data:`TASK_EXCITATION_AMPLITUDE`
+#: per joint (scaled into the URDF limits), so that the model is fitted over the range the task
+#: uses; ``start``: the parameter file's excitation around the start position (0.5 rad: the
+#: task's goal, 1.0 / 1.5 rad, lies outside it)
+IDENT_EXCITATIONS = ('task', 'start')
+#: rad, the peak of the ``task`` excitation before scaling into the limits
+TASK_EXCITATION_AMPLITUDE = 1.0
 #: the identification run's noise seed (the closed-loop seeds start at the study's seed)
 IDENT_SEED = 100
 #: the held-out bags' first noise seed
@@ -127,17 +135,24 @@ def prepare_case(task: tuple) -> dict:
     """
     Record and identify one case, and record its held-out bags.
 
-    :param task: (setup, case, folder, identification run's duration in s)
+    :param task: (setup, case, folder, identification run's duration in s, excitation: one of
+        :data:`IDENT_EXCITATIONS`)
 
     :returns: the identification's figures and the paths of MODEL.yaml and the bags
     """
     from .identification import identify
     from .identify_model import read_recording
-    setup, case, folder, duration = task
+    setup, case, folder, duration, where = task
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     exc = replace(setup, trajectory='excitation', duration=duration, model_params='')
+    if where == 'task':
+        start = np.asarray(setup.initial_position, dtype=float)
+        goal = np.asarray(setup.goal_position, dtype=float)
+        exc = replace(exc, initial_position=((start + goal) / 2.0).tolist(),
+                      initial_velocity=[0.0] * start.size,
+                      excitation_amplitude=[TASK_EXCITATION_AMPLITUDE])
     ident_bag = folder / 'identification_bag'
     _record(exc, case, IDENT_SEED, ident_bag)
     prior = study._arm(replace(setup, model_params=''))
@@ -279,7 +294,8 @@ def _per_seed(points: dict, metric: str) -> np.ndarray:
 
 def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = Path('.'),
                      seed: int = 0, seeds: int = SEEDS, jobs: int = 2,
-                     quiet: bool = False, ident_duration: float = IDENT_DURATION) -> dict:
+                     quiet: bool = False, ident_duration: float = IDENT_DURATION,
+                     ident_excitation: str = 'task') -> dict:
     """
     Run the study of the module text; the bags and models go under ``out/cases/CASE/``.
 
@@ -291,6 +307,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     :param jobs: processes
     :param quiet: no progress output
     :param ident_duration: s, each identification run
+    :param ident_excitation: one of :data:`IDENT_EXCITATIONS`
     :raises ConfigError: on an unknown case, a setup in water or with a model file
     """
     from .mismatch import CASES
@@ -304,12 +321,15 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                           'adds the water); drop the hydrodynamic keys')
     if setup.model_params:
         raise ConfigError('--model-params: the identified study identifies its own models')
+    if ident_excitation not in IDENT_EXCITATIONS:
+        raise ConfigError(f'identification excitation: {ident_excitation!r} is not one of '
+                          f'{", ".join(IDENT_EXCITATIONS)}')
     setup = replace(setup, trajectory='quintic')
     folders = {c: Path(out) / 'cases' / c for c in cases}
     if not quiet:
         print(f'identifying {len(cases)} plants ...', flush=True)
-    prepared = {p['case']: p for p in _pool_map(
-        prepare_case, [(setup, c, str(folders[c]), ident_duration) for c in cases], jobs)}
+    work = [(setup, c, str(folders[c]), ident_duration, ident_excitation) for c in cases]
+    prepared = {p['case']: p for p in _pool_map(prepare_case, work, jobs)}
     joints = study._arm(setup).joint_names
     tasks = []
     grids: Dict[tuple, List[List[float]]] = {}
@@ -346,10 +366,9 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
             est = _choose(pts, 'est_err_rms') or loop
             keep = ('gains', 'correlation_time', 'pos_err_rms_deg', 'est_err_rms', 'dtau_rms',
                     'diverged_runs', 'saturated_fraction')
-            entry['identified'][name] = {'sweep': [{k: p[k] for k in keep} for p in pts],
-                                         'closed_loop': loop,
-                'replay_gains': est['gains'],
-                'replay_correlation_time': est['correlation_time']}
+            entry['identified'][name] = {
+                'sweep': [{k: p[k] for k in keep} for p in pts], 'closed_loop': loop,
+                'replay_gains': est['gains'], 'replay_correlation_time': est['correlation_time']}
             urdf = study._mean_over_seeds(per[('urdf', c, name, 0)])
             entry['urdf'][name] = {'closed_loop': urdf}
             replay_tasks.append((('identified', c, name),
@@ -357,9 +376,8 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                                              est['correlation_time']), name,
                                  prepared[c]['bags']))
             best = study.documented_best().get(name)
-            replay_tasks.append((('urdf', c, name), _with_gains(setup, name, None if best is None
-                                                                 else [best]), name,
-                                 prepared[c]['bags']))
+            plain = _with_gains(setup, name, None if best is None else [best])
+            replay_tasks.append((('urdf', c, name), plain, name, prepared[c]['bags']))
         data[c] = entry
     if not quiet:
         print(f'replaying {len(replay_tasks)} estimator settings ...', flush=True)
@@ -380,7 +398,10 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
             'replay_seeds': list(range(REPLAY_SEED, REPLAY_SEED + SEEDS)),
             'joints': joints, 'estimators': list(ESTIMATORS),
             'cases': {c: CASES[c].description for c in cases},
-            'settings': {'ident_duration_s': ident_duration, 'ident_seed': IDENT_SEED,
+            'settings': {'ident_duration_s': ident_duration,
+                         'ident_excitation': ident_excitation,
+                         'task_excitation_amplitude': TASK_EXCITATION_AMPLITUDE,
+                         'ident_seed': IDENT_SEED,
                          'holdout': HOLDOUT, 'loop_estimator': LOOP_ESTIMATOR,
                          'grid_steps': list(GRID_STEPS),
                          'model_kf_points': [list(p) for p in MODEL_KF_POINTS],
@@ -404,6 +425,13 @@ def _verdict_text(v: dict, joints: Sequence[str]) -> str:
     return ' / '.join(parts)
 
 
+def _excitation_text(settings: dict) -> str:
+    if settings.get('ident_excitation', 'start') == 'task':
+        return (f'centred on the task\'s range, peak {settings["task_excitation_amplitude"]:g} '
+                'rad per joint')
+    return "the parameter file's excitation around the start"
+
+
 def identified_markdown(result: dict) -> str:
     """Return the study as Markdown: identification, closed loop, replay and the verdicts."""
     joints = result['joints']
@@ -411,7 +439,8 @@ def identified_markdown(result: dict) -> str:
     jn = ' / '.join(joints)
     lines = [f'Plants of the mismatch study, each identified from its own '
              f'{result["settings"]["ident_duration_s"]:g} s '
-             f'excitation bag (seed {result["settings"]["ident_seed"]}, last '
+             f'excitation bag ({_excitation_text(result["settings"])}, seed '
+             f'{result["settings"]["ident_seed"]}, last '
              f'{100 * HOLDOUT:g} % held out); closed loop: quintic task, seeds '
              f'{result["seeds"][0]}..{result["seeds"][-1]}; replay: {SEEDS} held-out bags of '
              f'the plant (seeds {result["replay_seeds"][0]}..{result["replay_seeds"][-1]}). '
@@ -447,7 +476,7 @@ def identified_markdown(result: dict) -> str:
     lines += ['', '"ok": model_kf not worse than the best other estimator on that joint (in '
               f'brackets) by more than max({100 * SHARE:g} %, 2 standard errors of the paired '
               'per-seed difference); otherwise by how much it is worse.', '',
-              "### The observer against filtered_diff (closed-loop tracking, mean over joints)",
+              '### The observer against filtered_diff (closed-loop tracking, mean over joints)',
               '', '| case | URDF: ratio, seeds better | identified: ratio, seeds better |',
               '|---|---|---|']
     n_seeds = len(result['seeds'])
