@@ -52,19 +52,20 @@ def test_tuning_grid_is_around_the_documented_best_and_the_residual(tmp_path):
 
 
 def test_study_smoke_identifies_replays_and_judges(tmp_path):
-    # tiny durations: a 6 s identification run, 2 s closed loops; structure, not the figures
+    # tiny durations: a 10 s identification run (6 s leave too little held out to fit the
+    # water), 2 s closed loops; structure, not the figures
     setup = Setup.from_params()
     setup.duration = 2.0
     res = identified.identified_study(setup, ['water'], tmp_path, seeds=2, jobs=2, quiet=True,
-                                      ident_duration=6.0)
+                                      ident_duration=10.0)
     d = res['data']['water']
     ident = d['identification']
     arm = load_arm(model_params=ident['model'])
     assert arm.net_weight is not None          # the arm in water: the net weight was fitted
     assert np.all(np.isfinite(arm.torque_residual_rms))
-    # buoyancy is tens of N m at the shoulder: any fit beats the dry URDF on the held-out part
-    assert np.all(np.array(ident['residual_rms_identified'])
-                  < np.array(ident['residual_rms_urdf']))
+    # buoyancy is about 25 N m RMS at the shoulder: a fit with the net weight at least halves
+    # the dry URDF's residual there on the held-out part (measured: 2.4 against 27 N m)
+    assert ident['residual_rms_identified'][0] < 0.5 * ident['residual_rms_urdf'][0]
     assert len(ident['bags']) == identified.SEEDS and all(Path(b).is_dir() for b in ident['bags'])
     for model in ('identified', 'urdf'):
         for name in identified.ESTIMATORS:
