@@ -214,22 +214,27 @@ def _pool_map(func, items: list, jobs: int) -> list:
         return pool.map(func, items, chunksize=1)
 
 
-def _replay_one(task: tuple) -> tuple:
-    """Replay one estimator over the held-out bags: (key, setup, name, bags) -> (key, rms)."""
+def _replay_case(task: tuple) -> list:
+    """
+    Replay estimator settings over a case's held-out bags, each bag read once.
+
+    :param task: (bags, [(key, setup, estimator name), ...])
+    :returns: [(key, [est_err_rms per bag]), ...]
+    """
     from .pipeline import EstimationPipeline
     from .replay_bag import _read_events, _truth_rms
-    key, setup, name, bags = task
-    arm = study._arm(setup)
-    out = []
+    bags, settings = task
+    rms: Dict[tuple, list] = {key: [] for key, _, _ in settings}
     for bag in bags:
         ns = argparse.Namespace(input=bag, joint_states_topic='/joint_states',
                                 effort_topic='/effort_controller/commands')
         events, truth, _ = _read_events(ns)
-        gains = setup.gains_for(name)
-        pipe = EstimationPipeline(arm, name, gains, setup.max_gap, period=setup.sample_period,
-                                  options=setup.options_for(name))
-        out.append(_truth_rms(events, pipe, truth))
-    return key, out
+        for key, setup, name in settings:
+            pipe = EstimationPipeline(study._arm(setup), name, setup.gains_for(name),
+                                      setup.max_gap, period=setup.sample_period,
+                                      options=setup.options_for(name))
+            rms[key].append(_truth_rms(events, pipe, truth))
+    return [(key, rms[key]) for key, _, _ in settings]
 
 
 def _choose(points: List[dict], metric: str) -> Optional[dict]:
@@ -355,6 +360,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     for c in cases:
         ident = replace(setup, model_params=prepared[c]['model'])
         entry = {'identification': prepared[c], 'identified': {}, 'urdf': {}}
+        settings = []
         for name in ESTIMATORS:
             pts = []
             for k, point in enumerate(grids[(c, name)]):
@@ -371,19 +377,20 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                 'replay_gains': est['gains'], 'replay_correlation_time': est['correlation_time']}
             urdf = study._mean_over_seeds(per[('urdf', c, name, 0)])
             entry['urdf'][name] = {'closed_loop': urdf}
-            replay_tasks.append((('identified', c, name),
-                                 _with_gains(ident, name, est['gains'],
-                                             est['correlation_time']), name,
-                                 prepared[c]['bags']))
+            settings.append((('identified', c, name),
+                             _with_gains(ident, name, est['gains'], est['correlation_time']),
+                             name))
             best = study.documented_best().get(name)
             plain = _with_gains(setup, name, None if best is None else [best])
-            replay_tasks.append((('urdf', c, name), plain, name, prepared[c]['bags']))
+            settings.append((('urdf', c, name), plain, name))
+        replay_tasks.append((prepared[c]['bags'], settings))
         data[c] = entry
     if not quiet:
-        print(f'replaying {len(replay_tasks)} estimator settings ...', flush=True)
-    for (model, c, name), rms in _pool_map(_replay_one, replay_tasks, jobs):
-        data[c][model][name]['replay_est_err_rms'] = np.mean(rms, axis=0).tolist()
-        data[c][model][name]['replay_per_bag'] = rms
+        print(f'replaying the held-out bags of {len(replay_tasks)} plants ...', flush=True)
+    for replayed in _pool_map(_replay_case, replay_tasks, jobs):
+        for (model, c, name), rms in replayed:
+            data[c][model][name]['replay_est_err_rms'] = np.mean(rms, axis=0).tolist()
+            data[c][model][name]['replay_per_bag'] = rms
     for c, entry in data.items():
         for model in ('identified', 'urdf'):
             e = entry[model]
