@@ -19,7 +19,7 @@ READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 usage() {
   cat <<EOF
 usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
-                         [--max-error DEG] [--no-sim] [--composed [--executor E]]
+                         [--max-error DEG] [--no-sim] [--composed]
 
 Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
 each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
@@ -36,9 +36,8 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
                   real arm's joint_states (and its effort_controller/commands input) in this
                   ROS domain; /joint_states_true is not recorded, the tracking summary is
                   taken against the measured positions and there is no estimation error
-  --composed      the nodes in one process (run_composed, one executor) instead of one
-                  process each; the recorder stays a process of its own
-  --executor E    with --composed: single | multi (default single; see README Performance)
+  --composed      the nodes in one process (run_composed, one single-threaded executor)
+                  instead of one process each; the recorder stays a process of its own
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
@@ -57,13 +56,12 @@ ESTIMATOR=''
 MAX_ERROR=''
 NO_SIM=0
 COMPOSED=0
-EXECUTOR=''
 while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
     --no-sim) NO_SIM=1; shift; continue ;;
     --composed) COMPOSED=1; shift; continue ;;
-    --duration|--record|--params|--estimator|--max-error|--executor)
+    --duration|--record|--params|--estimator|--max-error)
       [ $# -ge 2 ] || bad_usage "$1: expects a value"
       case "$1" in
         --duration) DURATION="$2" ;;
@@ -71,7 +69,6 @@ while [ $# -gt 0 ]; do
         --params) PARAMS="$2" ;;
         --estimator) ESTIMATOR="$2" ;;
         --max-error) MAX_ERROR="$2" ;;
-        --executor) EXECUTOR="$2" ;;
       esac
       shift 2 ;;
     *) bad_usage "unknown argument '$1' (see --help)" ;;
@@ -88,13 +85,6 @@ if ! [ -f "$PARAMS" ] || ! [ -r "$PARAMS" ]; then
 fi
 if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
   bad_usage "--estimator $ESTIMATOR: not an estimator name"
-fi
-if [ -n "$EXECUTOR" ]; then
-  [ "$COMPOSED" = 1 ] || bad_usage "--executor $EXECUTOR: only with --composed"
-  case "$EXECUTOR" in
-    single|multi) ;;
-    *) bad_usage "--executor $EXECUTOR: not one of single, multi" ;;
-  esac
 fi
 if [ -z "$BAG" ]; then
   BAG="$ROOT/bags/run-$(date +%Y%m%d-%H%M%S)"
@@ -273,7 +263,9 @@ if [ ! -f "$LOG_DIR/record_bag.ready" ]; then
 fi
 if [ "$COMPOSED" = 1 ]; then
   # the arm is built with the others: all of them only once the recorder is ready
-  COMPOSED_ARGS=(--executor "${EXECUTOR:-single}")
+  # the single-threaded executor: the multi-threaded one stalled the sim arm's timer by up to
+  # 0.85 s and failed the run even on a quiet machine (README, "Composed: one process")
+  COMPOSED_ARGS=(--executor single)
   if [ "$NO_SIM" = 1 ]; then COMPOSED_ARGS+=(--no-sim); fi
   start run_composed "$BIN/run_composed" "${COMPOSED_ARGS[@]}" "${OBSERVER_ARGS[@]}"
   NODE_LOGS=("$LOG_DIR/run_composed.log")

@@ -149,8 +149,8 @@ def test_composed_ctrl_c_stops_everything(tmp_path):
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
     env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
-    proc = subprocess.Popen(['bash', str(LAUNCH), '--composed', '--executor', 'multi',
-                             '--duration', '60', '--record', str(bag)],
+    proc = subprocess.Popen(['bash', str(LAUNCH), '--composed', '--duration', '60',
+                             '--record', str(bag)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             start_new_session=True)
     try:
@@ -191,7 +191,7 @@ def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
 
 @pytest.mark.parametrize('args', [
     ['--bogus'], ['--duration'], ['--duration', 'soon'], ['--params', '/no/such/file.yaml'],
-    ['--executor', 'multi'], ['--composed', '--executor', 'events'],
+    ['--executor', 'multi'], ['--composed', '--executor', 'single'],
 ])
 def test_bad_usage_exits_2(tmp_path, args):
     rc, out, err = launch('--record', str(tmp_path / 'bag'), *args, mark=uuid.uuid4().hex,
