@@ -82,6 +82,13 @@ PARAMS = SHARED_PARAMS + (
     ParamSpec('command_timeout', Parameter.Type.DOUBLE,
               's without a command after which on_timeout applies; 0 = never', 0.1,
               low=0.0, high=3600.0),
+    ParamSpec('wait_for_subscribers', Parameter.Type.INTEGER,
+              'the arm starts (its time grid, physics and first sample) only once joint_states '
+              'has this many subscriptions matched, so that none of them misses the first '
+              'samples (launch.sh: 3, the observer, controller and recorder); 0 = at once; '
+              'after start_timeout s it starts anyway, with a warning', 0, low=0, high=1000),
+    ParamSpec('start_timeout', Parameter.Type.DOUBLE,
+              's, the longest wait for wait_for_subscribers', 10.0, low=0.0, high=3600.0),
     ParamSpec('on_timeout', Parameter.Type.STRING,
               'hold | zero: lock the joints where they are (valves closed) or apply zero '
               'effort, when commands time out or a second controller publishes', 'hold'),
@@ -215,6 +222,8 @@ class SimArmNode(Node):
                 raise ParamError('parameter quantization_bits: needs finite URDF joint limits '
                                  'as the potentiometer range')
         self.command_timeout_ns = int(declare(self, spec['command_timeout']) * 1e9)
+        self.wait_for_subscribers = int(declare(self, spec['wait_for_subscribers']))
+        self.start_timeout_ns = int(declare(self, spec['start_timeout']) * 1e9)
         self.on_timeout = declare(self, spec['on_timeout'])
         if self.on_timeout not in ON_TIMEOUT:
             raise ParamError(f'parameter on_timeout: {self.on_timeout!r} is not one of '
@@ -248,7 +257,8 @@ class SimArmNode(Node):
             Float64MultiArray, 'effort_controller/commands', self._on_command, stream_qos())
         timer_period = 1.0 / publish_rate  # seconds
         self.timing = TimingStats(timer_period)
-        self._origin_ns = now_ns(self)  # the physics grid starts with the timer
+        self._origin_ns = now_ns(self)  # the physics grid starts with the timer ...
+        self.started = self.wait_for_subscribers == 0  # ... or once the subscribers match
         self.timer = self.create_timer(timer_period, self._on_tick)
         graph_period = 0.1  # seconds between checks of the command topic's publishers
         self.graph_timer = self.create_timer(graph_period, self._check_publishers)
@@ -282,8 +292,24 @@ class SimArmNode(Node):
         self.get_logger().warn(f'{message} ({sum(self.rejected.values())} rejected so far)',
                                throttle_duration_sec=1.0)
 
+    def _start_when_subscribed(self, now: int) -> bool:
+        """Start the arm once ``wait_for_subscribers`` match (or on ``start_timeout``)."""
+        matched = self.pub_meas.get_subscription_count()
+        waited = now - self._origin_ns
+        if matched < self.wait_for_subscribers and waited < self.start_timeout_ns:
+            return False
+        if matched < self.wait_for_subscribers:
+            self.get_logger().warn(
+                f'starting with {matched} of {self.wait_for_subscribers} joint_states '
+                f'subscribers after start_timeout {self.start_timeout_ns * 1e-9:g} s')
+        self._origin_ns = now  # the time grid starts here: nothing was published before
+        self.started = True
+        return True
+
     def _on_tick(self) -> None:
         now = now_ns(self)
+        if not self.started and not self._start_when_subscribed(now):
+            return
         published = 0
         while self.sample_time_ns(self._sample + 1) <= now:
             self._sample += 1

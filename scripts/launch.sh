@@ -267,12 +267,17 @@ if [ "$COMPOSED" = 1 ]; then
   # 0.85 s and failed the run even on a quiet machine (README, "Composed: one process")
   COMPOSED_ARGS=(--executor single)
   if [ "$NO_SIM" = 1 ]; then COMPOSED_ARGS+=(--no-sim); fi
-  start run_composed "$BIN/run_composed" "${COMPOSED_ARGS[@]}" "${OBSERVER_ARGS[@]}"
+  SIM_WAIT=()
+  if [ "$NO_SIM" = 0 ]; then SIM_WAIT=(-p sim_arm:wait_for_subscribers:=3); fi
+  start run_composed "$BIN/run_composed" "${COMPOSED_ARGS[@]}" "${OBSERVER_ARGS[@]}" \
+    "${SIM_WAIT[@]}"
   NODE_LOGS=("$LOG_DIR/run_composed.log")
   OBSERVER_LOG="$LOG_DIR/run_composed.log"
 else
   if [ "$NO_SIM" = 0 ]; then
-    start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}"
+    # the arm starts once observer, controller and recorder subscribe to joint_states, so the
+    # bag and the observer hold every sample from the first
+    start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}" -p sim_arm:wait_for_subscribers:=3
   fi
   NODE_LOGS=()
   for name in sim_arm_node observer_node controller_node; do

@@ -129,8 +129,10 @@ def main() -> int:
             stop(procs, list(procs))
             return 1
         time.sleep(0.05)
+    # the arm starts once observer, controller and recorder subscribe (as in launch.sh)
+    extra = {'sim_arm_node': ['-p', 'sim_arm:wait_for_subscribers:=3']}
     for name in ('sim_arm_node', 'observer_node', 'controller_node'):
-        procs[name] = start(name, [str(BIN / name), *ros_args], logs)
+        procs[name] = start(name, [str(BIN / name), *ros_args, *extra.get(name, [])], logs)
     t0 = time.monotonic()
     print(f'soak: {args.duration:g} s, bag {bag}, logs {logs}, ROS_DOMAIN_ID '
           f'{os.environ["ROS_DOMAIN_ID"]}', file=sys.stderr)

@@ -90,6 +90,28 @@ def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
     print('sim_arm alone:', stats)
 
 
+def test_sim_arm_waits_for_its_subscribers_so_none_misses_the_first_sample(ros):
+    sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        wait_for_subscribers=2, start_timeout=60.0)))
+    first = ros.collect(JointState, 'joint_states')
+    ros.spin_for(0.3)  # 45 sample periods with one of the two subscribers
+    assert not sim.started and first == [] and sim.timing_stats()['samples'] == 0
+    second = ros.collect(JointState, 'joint_states')
+    assert ros.spin_until(lambda: len(first) >= 10 and len(second) >= 10, 10.0)
+    assert sim.started
+    # both got the arm's first sample, stamped on the grid that starts with the arm
+    for got in (first, second):
+        assert stamp_to_ns(got[0].header.stamp) == sim.sample_time_ns(1)
+
+
+def test_sim_arm_starts_anyway_after_start_timeout(ros):
+    sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        wait_for_subscribers=5, start_timeout=0.2)))
+    meas = ros.collect(JointState, 'joint_states')
+    assert ros.spin_until(lambda: len(meas) >= 5, 10.0)
+    assert sim.started
+
+
 def test_sim_arm_rejects_bad_commands_and_keeps_the_last_one(ros):
     sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
         noise_stddev_deg=0.0, initial_position=[0.0, 0.0])))
