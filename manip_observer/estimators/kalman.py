@@ -63,6 +63,27 @@ def steady_state_gain(delta: float, jerk_psd: float, sigma: float) -> np.ndarray
     return (p @ H_ROW.T / (H_ROW @ p @ H_ROW.T + r)).ravel()
 
 
+def start_state(q: np.ndarray, v: np.ndarray, sigma: float, third_var):
+    """
+    Return the state [q, v, 0] per joint and its diagonal covariance at a (re)start.
+
+    :param q: rad, the first sample
+    :param v: rad/s, the start (or restart) velocity
+    :param sigma: rad, the sensor's noise: the position's standard deviation
+    :param third_var: the third state's variance (one, or one per joint)
+    :returns: ``(x, P)``, shapes (n, 3) and (n, 3, 3)
+    """
+    n = len(q)
+    x = np.zeros((n, 3))
+    x[:, 0] = q
+    x[:, 1] = v
+    P = np.zeros((n, 3, 3))
+    P[:, 0, 0] = sigma**2
+    P[:, 1, 1] = START_VELOCITY_VAR
+    P[:, 2, 2] = third_var
+    return x, P
+
+
 class KalmanFilter(VelocityEstimator):
     """
     Per-joint constant-acceleration Kalman filter; velocity is the filtered state's q'.
@@ -125,14 +146,7 @@ class KalmanFilter(VelocityEstimator):
         return out
 
     def _start(self, q: np.ndarray) -> None:
-        n = self.n
-        self.x = np.zeros((n, 3))
-        self.x[:, 0] = q
-        self.x[:, 1] = self.estimate          # the start (or restart) velocity
-        self.P = np.zeros((n, 3, 3))
-        self.P[:, 0, 0] = self.sigma**2
-        self.P[:, 1, 1] = START_VELOCITY_VAR
-        self.P[:, 2, 2] = START_ACCELERATION_VAR
+        self.x, self.P = start_state(q, self.estimate, self.sigma, START_ACCELERATION_VAR)
         if self.steady_state and getattr(self, '_k_ss', None) is None:
             self._k_ss = self.steady_state_gains()
 

@@ -41,7 +41,7 @@ import pinocchio as pin
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
-from .kalman import H_ROW, process_noise, START_ACCELERATION_VAR, START_VELOCITY_VAR
+from .kalman import H_ROW, process_noise, START_ACCELERATION_VAR, start_state
 from ..model import ModelError
 from ..safety import check_rate, worst_damping_rate
 
@@ -237,19 +237,13 @@ class ModelKalmanFilter(VelocityEstimator):
 
     # -- running -------------------------------------------------------------------------------
     def _start(self, q: np.ndarray) -> None:
-        n = self.n
-        self.x = np.zeros((n, 3))
-        self.x[:, 0] = q
-        self.x[:, 1] = self.estimate          # the start (or restart) velocity
-        self.P = np.zeros((n, 3, 3))
-        self.P[:, 0, 0] = self.sigma**2
-        self.P[:, 1, 1] = START_VELOCITY_VAR
         if self.use_model:
             # the disturbance starts at 0 with its stationary variance S T / 2 (N m)^2
             t = self.correlation_time if math.isfinite(self.correlation_time) else 1.0
-            self.P[:, 2, 2] = 0.5 * self.gains * t
+            third_var = 0.5 * self.gains * t
         else:
-            self.P[:, 2, 2] = START_ACCELERATION_VAR
+            third_var = START_ACCELERATION_VAR
+        self.x, self.P = start_state(q, self.estimate, self.sigma, third_var)
 
     def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
         x = self.x
