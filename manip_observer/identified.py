@@ -317,13 +317,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     """
     from .mismatch import CASES
     t_start = time.perf_counter()
-    cases = list(cases or CASES)
-    unknown = [c for c in cases if c not in CASES]
-    if unknown:
-        raise ConfigError(f'--cases: unknown {", ".join(unknown)} (known: {", ".join(CASES)})')
-    if setup.hydro().enabled():
-        raise ConfigError('parameters: the identified study needs a dry plant (its water case '
-                          'adds the water); drop the hydrodynamic keys')
+    cases = study.mismatch_cases(setup, cases, 'identified')
     if setup.model_params:
         raise ConfigError('--model-params: the identified study identifies its own models')
     if ident_excitation not in IDENT_EXCITATIONS:

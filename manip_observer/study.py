@@ -472,6 +472,26 @@ def documented_best() -> Dict[str, float]:
     return {name: float(SWEEPS[name][0][k]) for name, k in SWEEP_BEST_INDEX.items()}
 
 
+def mismatch_cases(setup, cases: Optional[Sequence[str]], study: str) -> List[str]:
+    """
+    Return the mismatch cases a study runs, checked, and check that its setup is dry.
+
+    :param setup: the experiment (its hydrodynamic keys must be unset: the water is a case)
+    :param cases: case names (default all, in :data:`~.mismatch.CASES` order)
+    :param study: the study's name, for the error
+    :raises ConfigError: on an unknown case or a setup already in water
+    """
+    from .mismatch import CASES
+    cases = list(cases or CASES)
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        raise ConfigError(f'--cases: unknown {", ".join(unknown)} (known: {", ".join(CASES)})')
+    if setup.hydro().enabled():
+        raise ConfigError(f'parameters: the {study} study needs a dry plant (its water case '
+                          'adds the water); drop the hydrodynamic keys')
+    return cases
+
+
 def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float]],
                    cases: Optional[Sequence[str]] = None, seed: int = 0,
                    seeds: int = STUDY_SEEDS, jobs: int = 2, quiet: bool = False) -> dict:
@@ -493,13 +513,7 @@ def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[fl
     :raises ConfigError: on an unknown case or a setup already in water
     """
     from .mismatch import CASES
-    cases = list(cases or CASES)
-    unknown = [c for c in cases if c not in CASES]
-    if unknown:
-        raise ConfigError(f'--cases: unknown {", ".join(unknown)} (known: {", ".join(CASES)})')
-    if setup.hydro().enabled():
-        raise ConfigError('parameters: the mismatch study needs a dry plant (its water case '
-                          'adds the water); drop the hydrodynamic keys')
+    cases = mismatch_cases(setup, cases, 'mismatch')
     tasks = []
     for name in estimators:
         base = setup if best.get(name) is None else _set_gain(setup, name, best[name])
