@@ -31,7 +31,7 @@ the result, as the nodes would.
 
 from dataclasses import replace
 import math
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -163,9 +163,9 @@ def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,
     :raises ModelError: when the package's checks refuse the rule's settings (SafetyError)
     """
     from .estimators import make_estimator
-    from .experiment import _aggregate, check_setup, claims, controller_for
+    from .experiment import check_setup, controller_for, run_seeds
     from .model import per_joint
-    from .study import _arm, run_many
+    from .study import _arm
     arm = _arm(setup)
     setups, rule = arm_setups(setup, arm, estimators, omega)
     for name, s in setups.items():   # refuse before running, as the nodes would
@@ -173,28 +173,8 @@ def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,
                              **s.options_for(name))
         check_setup(s, arm, est, controller_for(s, arm),
                     per_joint(s.goal_position, arm.joint_names, 'goal_position'))
-    tasks = [(name, setups[name], name, k, k == seed) for k in range(seed, seed + seeds)
-             for name in estimators]
-    per: Dict[str, List[dict]] = {name: [] for name in estimators}
-    first = {}
-    seconds = []
-    for name, m, run in run_many(tasks, jobs, quiet, 'seed'):
-        seconds.append(m.pop('run_seconds'))
-        per[name].append(m)
-        if run is not None:
-            first[name] = run
-    result: Dict[str, object] = {name: _aggregate(per[name]) for name in estimators}
-    result['joints'] = arm.joint_names
-    result['seeds'] = list(range(seed, seed + seeds))
-    if 'observer' in per and 'filtered_diff' in per:
-        result['claims'] = claims(per['observer'], per['filtered_diff'], arm.joint_names)
+    result = run_seeds(setups, arm.joint_names, seed, seeds, jobs, quiet)
     result['rule'] = rule
-    result['run_seconds'] = {'runs': len(seconds), 'mean': float(np.mean(seconds)),
-                             'max': float(np.max(seconds)),
-                             'over_one_second': int(np.sum(np.array(seconds) > 1.0))}
-    s0 = setups[estimators[0]]
-    result['setup'] = {k: getattr(s0, k) for k in s0.__dataclass_fields__}
-    result['_runs'] = first
     return result
 
 

@@ -501,13 +501,30 @@ def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
     :returns: ``{estimator: aggregated metrics, 'claims': ..., 'setup': ...}`` and the runs of the
         first seed under ``'_runs'`` (not serialised); ``claims`` needs both paper estimators
     """
-    from .study import run_many
     seeds = setup.seeds if seeds is None else seeds
     if seeds < 1:
         raise ConfigError(f'seeds: must be >= 1, got {seeds}')
     arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, setup.model_params)
-    names = list(estimators)
-    tasks = [(name, setup, name, s, s == seed) for s in range(seed, seed + seeds)
+    return run_seeds({name: setup for name in estimators}, arm.joint_names, seed, seeds,
+                     jobs, quiet)
+
+
+def run_seeds(setups: Dict[str, Setup], joints: Sequence[str], seed: int, seeds: int,
+              jobs: int = 1, quiet: bool = False) -> dict:
+    """
+    Run each estimator on its setup over seeds ``seed .. seed + seeds - 1``; aggregate them.
+
+    :param setups: the setup per estimator (the same one, or one each, as on another arm)
+    :param joints: the joint names
+    :param seed: the first noise seed
+    :param seeds: how many seeds
+    :param jobs: parallel processes
+    :param quiet: no progress output
+    :returns: the form of :func:`run_experiment`; ``setup`` is the first estimator's
+    """
+    from .study import run_many
+    names = list(setups)
+    tasks = [(name, setups[name], name, s, s == seed) for s in range(seed, seed + seeds)
              for name in names]
     per: Dict[str, List[dict]] = {name: [] for name in names}
     first_runs: Dict[str, Run] = {}
@@ -518,14 +535,15 @@ def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
         if run is not None:
             first_runs[name] = run
     result: Dict[str, object] = {name: _aggregate(per[name]) for name in names}
-    result['joints'] = arm.joint_names
+    result['joints'] = list(joints)
     result['seeds'] = list(range(seed, seed + seeds))
     if 'observer' in per and 'filtered_diff' in per:
-        result['claims'] = claims(per['observer'], per['filtered_diff'], arm.joint_names)
+        result['claims'] = claims(per['observer'], per['filtered_diff'], list(joints))
     result['run_seconds'] = {'runs': len(seconds), 'mean': float(np.mean(seconds)),
                              'max': float(np.max(seconds)),
                              'over_one_second': int(np.sum(np.array(seconds) > 1.0))}
-    result['setup'] = {k: getattr(setup, k) for k in setup.__dataclass_fields__}
+    first = setups[names[0]]
+    result['setup'] = {k: getattr(first, k) for k in first.__dataclass_fields__}
     result['_runs'] = first_runs
     return result
 
