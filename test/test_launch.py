@@ -45,6 +45,20 @@ def processes_marked(mark: str) -> list:
     return found
 
 
+def reap(proc: subprocess.Popen, mark: str) -> list:
+    """Kill launch.sh's group if it still runs, then every marked process; return those PIDs."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=10)
+    left = processes_marked(mark)
+    for pid in left:  # the nodes run in sessions of their own
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    return left
+
+
 def launch(*args, mark: str, timeout: float = LAUNCH_TIMEOUT):
     """Run launch.sh in a session of its own; kill its group on time-out. Return the result."""
     env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
@@ -57,14 +71,28 @@ def launch(*args, mark: str, timeout: float = LAUNCH_TIMEOUT):
     except subprocess.TimeoutExpired:
         pytest.fail(f'launch.sh did not finish within {timeout} s')
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=10)
-        for pid in processes_marked(mark):  # the nodes run in sessions of their own
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        reap(proc, mark)
+
+
+def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None):
+    """
+    Run launch.sh until its bag holds a second of joint states, then send it ``sig``.
+
+    The recorder writes its bag in place and commits as it goes (the nodes start only once it
+    is ready). Return (exit code, stdout, stderr, the marked processes still running after it
+    exited); those are killed.
+    """
+    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark, **(env_extra or {}))
+    proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag),
+                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env, start_new_session=True)
+    try:
+        wait_recording(proc, bag)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
+    finally:
+        left = reap(proc, mark)
+    return proc.returncode, out, err, left
 
 
 def test_launch_runs_records_and_summarises(tmp_path):
@@ -147,24 +175,9 @@ def test_composed_runs_records_and_summarises(tmp_path):
 
 def test_composed_ctrl_c_stops_everything(tmp_path):
     bag = tmp_path / 'bag'
-    mark = uuid.uuid4().hex
-    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
-    proc = subprocess.Popen(['bash', str(LAUNCH), '--composed', '--duration', '60',
-                             '--record', str(bag)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
-    try:
-        wait_recording(proc, bag)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=10)
-        left = processes_marked(mark)
-        for pid in left:
-            os.kill(pid, signal.SIGKILL)
-    assert proc.returncode == 0, err[-3000:]
+    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, '--composed',
+                                         mark=uuid.uuid4().hex)
+    assert rc == 0, err[-3000:]
     assert left == []
     assert f'Summary of {bag}' in out
 
@@ -226,32 +239,9 @@ def committed_joint_states(bag: Path) -> int:
 
 def test_ctrl_c_stops_everything_and_still_summarises(tmp_path):
     bag = tmp_path / 'bag'
-    mark = uuid.uuid4().hex
-    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
-    proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
-    try:
-        # the recorder writes its bag in place and commits as it goes: wait until it holds a
-        # second of joint states (the nodes start only once the recorder is ready)
-        deadline = time.monotonic() + 30.0
-        while committed_joint_states(bag) < 150:
-            assert proc.poll() is None, proc.communicate()[1][-3000:]
-            assert time.monotonic() < deadline, 'record_bag recorded nothing within 30 s'
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)  # what Ctrl-C sends the script
-        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=10)
-        left = processes_marked(mark)
-        for pid in left:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-    assert proc.returncode == 0, err[-3000:]
+    # SIGINT: what Ctrl-C sends the script
+    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, mark=uuid.uuid4().hex)
+    assert rc == 0, err[-3000:]
     assert 'interrupted' in err
     assert left == []
     assert (bag / 'metadata.yaml').is_file()
@@ -297,24 +287,11 @@ def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
     assert left == [], 'nodes outlived the SIGKILLed launch.sh'
     # SIGHUP (a closed terminal) stops a run like Ctrl-C: summary, exit 0 (in a domain of its
     # own: the killed run's participants linger in the graph for their lease time)
-    mark = uuid.uuid4().hex
     domain = (int(os.environ['ROS_DOMAIN_ID']) + 1) % 102
-    env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark, ROS_DOMAIN_ID=str(domain))
     bag = tmp_path / 'hup'
-    proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
-    try:
-        wait_recording(proc, bag)
-        proc.send_signal(signal.SIGHUP)
-        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate(timeout=10)
-        for pid in processes_marked(mark):
-            os.kill(pid, signal.SIGKILL)
-    assert proc.returncode == 0, err[-3000:]
+    rc, out, err, _ = launch_and_stop(bag, signal.SIGHUP, mark=uuid.uuid4().hex,
+                                      env_extra={'ROS_DOMAIN_ID': str(domain)})
+    assert rc == 0, err[-3000:]
     assert f'Summary of {bag}' in out
 
 
