@@ -302,7 +302,11 @@ class SimArmNode(Node):
             self.get_logger().warn(
                 f'starting with {matched} of {self.wait_for_subscribers} joint_states '
                 f'subscribers after start_timeout {self.start_timeout_ns * 1e-9:g} s')
-        self._origin_ns = now  # the time grid starts here: nothing was published before
+        # the time grid starts here (nothing was published before), kept in phase with the
+        # timer: the ticks so far are whole sample periods after the old origin, so sample 1
+        # falls due on the next tick, as it does when the arm starts at once
+        period_ns = 1e9 / self.publish_rate
+        self._origin_ns += int(round((now - self._origin_ns) // period_ns * period_ns))
         self.started = True
         return True
 

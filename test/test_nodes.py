@@ -93,12 +93,17 @@ def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
 def test_sim_arm_waits_for_its_subscribers_so_none_misses_the_first_sample(ros):
     sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
         wait_for_subscribers=2, start_timeout=60.0)))
+    created = sim._origin_ns
     first = ros.collect(JointState, 'joint_states')
     ros.spin_for(0.3)  # 45 sample periods with one of the two subscribers
     assert not sim.started and first == [] and sim.timing_stats()['samples'] == 0
     second = ros.collect(JointState, 'joint_states')
     assert ros.spin_until(lambda: len(first) >= 10 and len(second) >= 10, 10.0)
     assert sim.started
+    # the grid starts a whole number of sample periods after the timer did, so its samples
+    # fall due on the timer's ticks (not between them: that made 148 of 690 ticks late)
+    periods = (sim._origin_ns - created) * 150.0 / 1e9
+    assert periods >= 45 and abs(periods - round(periods)) < 1e-6
     # both got the arm's first sample, stamped on the grid that starts with the arm
     for got in (first, second):
         assert stamp_to_ns(got[0].header.stamp) == sim.sample_time_ns(1)
