@@ -279,9 +279,10 @@ else
     # bag and the observer hold every sample from the first
     start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}" -p sim_arm:wait_for_subscribers:=3
   fi
+  # the nodes started (not the logs found: a log appears only once its process has run)
   NODE_LOGS=()
-  for name in sim_arm_node observer_node controller_node; do
-    if [ -f "$LOG_DIR/$name.log" ]; then NODE_LOGS+=("$LOG_DIR/$name.log"); fi
+  for name in "${NAMES[@]}"; do
+    if [ "$name" != record_bag ]; then NODE_LOGS+=("$LOG_DIR/$name.log"); fi
   done
   OBSERVER_LOG="$LOG_DIR/observer_node.log"
 fi
