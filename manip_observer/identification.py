@@ -29,19 +29,25 @@ Steps (:func:`identify`):
    joint's torque rows weighted by 1/std of that joint's effort; regularised toward the prior
    (the URDF's values) by ``regularisation`` x (each parameter's change in the normalised
    torque it produces)^2, so that what the data do not determine stays at the URDF's value.
-   Unless given, the weight is chosen from :data:`REGULARISATION_CANDIDATES` by validation:
-   each is fitted on the first 75 % of the fitted time and scored on the rest by the mean
-   over joints of (residual RMS / the prior's residual RMS)^2, so that no joint is traded
-   away; of those within 2 % of the best score the largest weight is taken, then the fit is
+   Unless given, the weight is chosen from :data:`REGULARISATION_CANDIDATES` by blocked
+   cross-validation: the fitted time cut into :data:`VALIDATION_FOLDS` contiguous blocks, each
+   scored by a fit on the others, the score the mean over blocks and joints of (residual RMS /
+   the prior's residual RMS)^2, so that no joint is traded
+   away; the weight of the least score is taken (at a tie the larger), then the fit is
    repeated on the whole fitted time. A short or poorly exciting recording thus ends up near
-   the prior rather than fitted to its noise.
+   the prior rather than fitted to its noise. (Taking the largest weight within 2 % of the
+   best instead kept up to a fifth of a link-mass error: the held-out residual is mostly the
+   noise of the smoothed acceleration, about 1 N m on the PUMA's shoulder, and a 2 % margin
+   of it hides what the closed loop's tracking shows: 0.40 deg against 0.09 deg at the least
+   score on the identified study's mass x0.8 plant.) Each fit is solved by continuation from
+   the largest candidate weight down to its own (see :func:`fit`).
 5. The held-out check: the last ``holdout`` of the time is not fitted (nor used to choose the
    weight); the per-joint RMS of (filtered effort - W theta) there, for the prior and the
    identified model.
 """
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -62,11 +68,9 @@ DEFAULT_COULOMB_VELOCITY = 0.05
 #: the weights of the pull toward the prior (see :func:`fit`) that :func:`identify` chooses
 #: from by validation when none is given
 REGULARISATION_CANDIDATES = (1e-4, 1e-2, 1.0, 100.0)
-#: of the candidates whose validation score is within this factor of the best, the largest
-#: (the one closest to the prior) is taken
-VALIDATION_TOLERANCE = 1.02
-#: the last part of the fitted time used to choose the weight
-VALIDATION_SHARE = 0.25
+#: contiguous blocks of the fitted time for choosing the weight: each scored by a fit on the
+#: others (one block of the last quarter alone chose between scores 1e-4 apart)
+VALIDATION_FOLDS = 4
 #: relative tolerance of the least-squares fit (cost, step and gradient): the cost is a mean
 #: of squared normalised residuals of order 1e-2, far above it
 FIT_TOLERANCE = 1e-9
@@ -380,20 +384,36 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     """
     Fit a physically consistent theta to tau = W theta, pulled toward ``prior``.
 
+    :func:`fit_path` down to ``regularisation``: its fit at that weight (same parameters).
+    """
+    path = [w for w in sorted(REGULARISATION_CANDIDATES, reverse=True) if w > regularisation]
+    return fit_path(W, tau, reg, prior, path + [regularisation], reference,
+                    max_nfev)[regularisation]
+
+
+def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
+             weights: Sequence[float], reference: Optional[np.ndarray] = None,
+             max_nfev: int = 300) -> Dict[float, Fit]:
+    """
+    Fit a physically consistent theta to tau = W theta at each weight of the pull to ``prior``.
+
     The cost is mean_j,s ((W theta - tau) / sigma_j)^2 + regularisation sum_k (r_k (theta_k -
     prior_k))^2 with sigma_j the std of joint j's effort and r_k the RMS of column k over the
     weighted rows (a parameter's change measured by the normalised torque it produces; a column
     that is zero everywhere gets 1e-3 of the largest r). With ``reference``
     (:func:`reference_scale`) r_k is at least the reference's: a parameter that these data
     hardly excite is still held near the prior as firmly as a typical motion would hold it.
+    Solved by continuation: from the prior at the first weight, each next weight's solve
+    starting from the one before (weights from large to small).
 
     :param W: (N n, p), rows sample by sample
     :param tau: (N, n) effort
     :param reg: the regressor (its layout)
     :param prior: (p,) the prior's parameters (the URDF's)
-    :param regularisation: the weight of the pull toward the prior
+    :param weights: the weights of the pull toward the prior, each > 0, in the order solved
     :param reference: per parameter, the data-free floor of r_k
-    :param max_nfev: the solver's evaluation budget
+    :param max_nfev: the solver's evaluation budget (per weight)
+    :returns: weight -> :class:`Fit`
     """
     n = reg.n
     sigma = np.maximum(np.std(tau, axis=0), 1e-6 * max(float(np.max(np.abs(tau))), 1e-9))
@@ -407,7 +427,6 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     if reference is not None:
         rk = np.maximum(rk, reference)
     rk = np.maximum(rk, 1e-3 * float(rk.max()))
-    lam = np.sqrt(regularisation) * rk
     nl = 10 * n
     links0 = np.concatenate([_log_cholesky(physical_link(prior[10 * k:10 * k + 10]))
                              for k in range(n)])
@@ -433,6 +452,8 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
                 pin.LogCholeskyParameters(x[10 * k:10 * k + 10]).calculateJacobian()
         return J
 
+    lam = rk   # the residual and the Jacobian read it when called: set per weight below
+
     def residual(x):
         # a trial step may overflow exp() in the log-Cholesky map: least_squares rejects it
         with np.errstate(over='ignore', invalid='ignore'):
@@ -444,11 +465,20 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
             J = dtheta(x)
             return np.vstack([R @ J, lam[:, None] * J])
 
-    sol = optimize.least_squares(residual, np.maximum(x0, lb), jac=jacobian,
-                                 bounds=(lb, np.full(x0.size, np.inf)), method='trf',
-                                 x_scale='jac', xtol=FIT_TOLERANCE, ftol=FIT_TOLERANCE,
-                                 gtol=FIT_TOLERANCE, max_nfev=max_nfev)
-    return Fit(theta_of(sol.x), float(sol.cost), bool(sol.success), str(sol.message))
+    # continuation: each weight's solve starts from the one before. From the prior straight
+    # to a small weight the solver can stop far from the optimum (rotor_x0.5 of the identified
+    # study at 1e-4: residual 6.4 N m against 0.77 at 1e-2, the URDF's 11)
+    x = np.maximum(x0, lb)
+    out: Dict[float, Fit] = {}
+    for weight in weights:
+        lam = np.sqrt(weight) * rk
+        sol = optimize.least_squares(residual, x, jac=jacobian,
+                                     bounds=(lb, np.full(x0.size, np.inf)), method='trf',
+                                     x_scale='jac', xtol=FIT_TOLERANCE, ftol=FIT_TOLERANCE,
+                                     gtol=FIT_TOLERANCE, max_nfev=max_nfev)
+        x = sol.x
+        out[weight] = Fit(theta_of(x), float(sol.cost), bool(sol.success), str(sol.message))
+    return out
 
 
 def residual_rms(W: np.ndarray, tau: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -493,16 +523,21 @@ def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior:
     """
     n = reg.n
     N = tau.shape[0]
-    cut = N - int(round(VALIDATION_SHARE * N))
-    W_a, tau_a, W_b, tau_b = W[:cut * n], tau[:cut], W[cut * n:], tau[cut:]
-    base = residual_rms(W_b, tau_b, prior)
-    base = np.maximum(base, 1e-9 * max(float(np.max(base)), 1e-12))
-    scores = {}
-    for lam in REGULARISATION_CANDIDATES:
-        theta = fit(W_a, tau_a, reg, prior, lam, reference).theta
-        scores[lam] = float(np.mean((residual_rms(W_b, tau_b, theta) / base) ** 2))
+    weights = sorted(REGULARISATION_CANDIDATES, reverse=True)
+    scores = dict.fromkeys(weights, 0.0)
+    edges = np.linspace(0, N, VALIDATION_FOLDS + 1).round().astype(int)
+    for a, b in zip(edges[:-1], edges[1:]):
+        # fold: the samples [a, b) scored, the others fitted
+        keep = np.r_[0:a, b:N]
+        rows = (keep[:, None] * n + np.arange(n)).ravel()
+        W_b, tau_b = W[a * n:b * n], tau[a:b]
+        base = residual_rms(W_b, tau_b, prior)
+        base = np.maximum(base, 1e-9 * max(float(np.max(base)), 1e-12))
+        for lam, f in fit_path(W[rows], tau[keep], reg, prior, weights, reference).items():
+            scores[lam] += float(np.mean((residual_rms(W_b, tau_b, f.theta) / base) ** 2)) \
+                / VALIDATION_FOLDS
     best = min(scores.values())
-    chosen = max(lam for lam, score in scores.items() if score <= VALIDATION_TOLERANCE * best)
+    chosen = max(lam for lam, score in scores.items() if score <= best)  # a tie: the larger
     return chosen, scores
 
 
@@ -526,8 +561,9 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     """
     if not 0.0 <= holdout <= 0.9:
         raise IdentificationError(f'holdout {holdout:g}: must be in [0, 0.9]')
-    if regularisation is not None and not regularisation >= 0.0:
-        raise IdentificationError(f'regularisation {regularisation:g}: must be >= 0')
+    if regularisation is not None and not regularisation > 0.0:
+        raise IdentificationError(f'regularisation {regularisation:g}: must be > 0 (it holds '
+                                  'what the data do not determine; 1e-6 is a weak pull)')
     vs = DEFAULT_COULOMB_VELOCITY if coulomb_velocity is None else coulomb_velocity
     vs = np.broadcast_to(np.asarray(vs, dtype=float), (prior.nv,))
     if not np.all(vs > 0.0):

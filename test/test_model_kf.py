@@ -171,3 +171,33 @@ def test_light_wrist_joints_lean_on_the_measurements():
     assert np.argmax(gain) == np.argmax(b)
     kd = np.array(controller_defaults(arm)[1])
     check_estimate_noise(arm, est, kd, SIGMA, DELTA)
+
+
+def test_first_start_from_rest_carries_no_differentiated_noise(arm):
+    # the arm held at rest, the paper's noise: the filter's first second against its steady
+    # state. With the kinematic filter's start variance, 1 (rad/s)^2, the first second's RMS
+    # here was 0.020 / 0.037 rad/s (the differentiated noise of the first samples) against
+    # 0.004 / 0.012 after; the rest prior (START_VELOCITY_STDDEV) gives 0.006 / 0.011
+    from manip_observer.estimators.kalman import START_VELOCITY_VAR
+    from manip_observer.estimators.model_kf import START_VELOCITY_STDDEV
+    rng = np.random.default_rng(11)
+    q0 = np.array([0.0, 0.5])
+    tau = arm.gravity(q0)
+
+    def first_and_after(est):
+        out = np.array([est.update(i * DELTA, q0 + SIGMA * rng.standard_normal(2), tau)
+                        for i in range(1500)])
+        rms = lambda x: np.sqrt(np.mean(x ** 2, axis=0))   # noqa: E731
+        return rms(out[:150]), rms(out[150:])
+
+    est = make_estimator('model_kf', arm)
+    first, after = first_and_after(est)
+    print(f'model_kf at rest: first second {first}, after {after} rad/s')
+    assert np.all(first <= 3.0 * after)
+    # a restart (the arm may be moving then) keeps the wide variance: the measurements decide
+    est.reset(np.array([0.3, -0.2]))
+    est.update(1500 * DELTA, q0, tau)
+    old = make_estimator('model_kf', arm)
+    old.update(0.0, q0, tau)
+    np.testing.assert_allclose(old.P[:, 1, 1], START_VELOCITY_STDDEV**2)
+    np.testing.assert_allclose(est.P[:, 1, 1], START_VELOCITY_VAR)

@@ -63,7 +63,8 @@ def steady_state_gain(delta: float, jerk_psd: float, sigma: float) -> np.ndarray
     return (p @ H_ROW.T / (H_ROW @ p @ H_ROW.T + r)).ravel()
 
 
-def start_state(q: np.ndarray, v: np.ndarray, sigma: float, third_var):
+def start_state(q: np.ndarray, v: np.ndarray, sigma: float, third_var,
+                velocity_var: float = START_VELOCITY_VAR):
     """
     Return the state [q, v, 0] per joint and its diagonal covariance at a (re)start.
 
@@ -71,6 +72,7 @@ def start_state(q: np.ndarray, v: np.ndarray, sigma: float, third_var):
     :param v: rad/s, the start (or restart) velocity
     :param sigma: rad, the sensor's noise: the position's standard deviation
     :param third_var: the third state's variance (one, or one per joint)
+    :param velocity_var: (rad/s)^2, the start velocity's variance
     :returns: ``(x, P)``, shapes (n, 3) and (n, 3, 3)
     """
     n = len(q)
@@ -79,7 +81,7 @@ def start_state(q: np.ndarray, v: np.ndarray, sigma: float, third_var):
     x[:, 1] = v
     P = np.zeros((n, 3, 3))
     P[:, 0, 0] = sigma**2
-    P[:, 1, 1] = START_VELOCITY_VAR
+    P[:, 1, 1] = velocity_var
     P[:, 2, 2] = third_var
     return x, P
 

@@ -41,13 +41,21 @@ import pinocchio as pin
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
-from .kalman import H_ROW, process_noise, START_ACCELERATION_VAR, start_state
+from .kalman import (H_ROW, process_noise, START_ACCELERATION_VAR, start_state,
+                     START_VELOCITY_VAR)
 from ..model import ModelError
 from ..safety import check_rate, worst_damping_rate
 
 #: s, the disturbance's default correlation time: a model error that follows the motion (a
 #: mass or friction error) changes on the trajectory's time scale, about a second here
 CORRELATION_TIME = 1.0
+#: rad/s, the velocity's standard deviation at the first start from rest: the arm is held when
+#: the estimator starts (the observer's x^(0) = 0 of the paper, here with a spread). A restart
+#: (after a gap, an outlier run, an overspeed) keeps the kinematic filter's 1 rad/s: the arm may
+#: be moving then. With 1 rad/s at the first start too, the first second of a run carried the
+#: differentiated noise of its first samples (0.064 rad/s RMS on the PUMA's shoulder against
+#: 0.001 after)
+START_VELOCITY_STDDEV = 0.05
 #: N m, the disturbance's default stationary RMS when the model carries no
 #: ``torque_residual_rms``: the size of the error of an unidentified model's torque
 DISTURBANCE_RMS = 1.0
@@ -237,13 +245,19 @@ class ModelKalmanFilter(VelocityEstimator):
 
     # -- running -------------------------------------------------------------------------------
     def _start(self, q: np.ndarray) -> None:
+        # the first start of this estimator from a zero velocity: the arm is held at rest
+        # (with the dynamics off the start is the kinematic filter's too: the same filter)
+        first = self.use_model and not getattr(self, '_started', False) \
+            and not np.any(self.estimate)
+        self._started = True
+        v_var = START_VELOCITY_STDDEV**2 if first else START_VELOCITY_VAR
         if self.use_model:
             # the disturbance starts at 0 with its stationary variance S T / 2 (N m)^2
             t = self.correlation_time if math.isfinite(self.correlation_time) else 1.0
             third_var = 0.5 * self.gains * t
         else:
             third_var = START_ACCELERATION_VAR
-        self.x, self.P = start_state(q, self.estimate, self.sigma, third_var)
+        self.x, self.P = start_state(q, self.estimate, self.sigma, third_var, v_var)
 
     def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
         x = self.x
