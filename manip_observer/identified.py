@@ -69,16 +69,17 @@ HOLDOUT = 0.3
 #: seeds per closed-loop point and held-out bags per case
 SEEDS = 5
 #: the per-case sweep: steps in the estimator's :data:`~.study.SWEEPS` grid around the
-#: documented best (a factor 1.7 per step for K and a, 7.7 for the kalman's S)
-GRID_STEPS = (-1, 0, 1)
+#: documented best (a factor 1.7 per step for K and a, 7.7 for the kalman's S); with one step
+#: each way the observer's best sat at an end of it in 16 of 18 cases
+GRID_STEPS = (-2, -1, 0, 1, 2)
 #: model_kf's per-case sweep: (its disturbance's correlation time T in s, a factor of S from the
 #: identified residual, 2 rms^2 / T); (1, 1) is the default rule. Below 1: the residual of an
 #: identification includes the noise of the smoothed acceleration (the exact model's own
 #: residual is about 1.1 / 0.2 N m on the PUMA's bag), so it overstates the model error; above
 #: 1 and T = 10 s: a trial on mass_x1.3 (3 seeds) found the closed loop's elbow tracking least at
 #: factors 10-100 and T 1-10 s (T = 0.1 s and a factor 0.1 worse there)
-MODEL_KF_POINTS = ((1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0), (1.0, 100.0),
-                   (10.0, 10.0), (10.0, 100.0))
+MODEL_KF_POINTS = ((1.0, 0.001), (1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0),
+                   (1.0, 100.0), (10.0, 10.0), (10.0, 100.0))
 #: the relative margin of "as good as"
 SHARE = 0.05
 
@@ -336,7 +337,10 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
         ident = replace(setup, model_params=prepared[c]['model'])
         arm = study._arm(ident)
         for name in ESTIMATORS:
-            grids[(c, name)] = tuning_grid(name, arm)
+            # a point the nodes' safety checks refuse is not run (filtered_diff's a = 190 1/s:
+            # a Delta > 1 at 150 Hz)
+            grids[(c, name)] = [p for p in tuning_grid(name, arm) if len(p['gains']) != 1
+                                or not study.refused_reason(ident, name, p['gains'][0])]
             for k, point in enumerate(grids[(c, name)]):
                 s = _with_gains(ident, name, point['gains'], point['correlation_time'])
                 for sd in range(seed, seed + seeds):

@@ -43,8 +43,10 @@ def test_tuning_grid_is_around_the_documented_best_and_the_residual(tmp_path):
     arm.torque_residual_rms = np.array([1.0, 0.2])
     grid = identified.tuning_grid('observer', arm)
     gains = [p['gains'][0] for p in grid]
-    assert len(grid) == 3 and gains[1] == pytest.approx(documented_best()['observer'])
-    assert gains[0] < gains[1] < gains[2]
+    mid = len(identified.GRID_STEPS) // 2
+    assert len(grid) == len(identified.GRID_STEPS)
+    assert gains[mid] == pytest.approx(documented_best()['observer'])
+    assert gains == sorted(gains) and len(set(gains)) == len(gains)
     mk = identified.tuning_grid('model_kf', arm)
     default = [p for p in mk if p['correlation_time'] == 1.0
                and np.allclose(p['gains'], disturbance_density([1.0, 0.2], 1.0))]
