@@ -131,6 +131,20 @@ def arm_setups(setup, arm: ArmModel, estimators: Sequence[str],
         'estimator_gains', 'initial_position', 'goal_position', 'move_duration'})``
     """
     from .study import _set_gain
+    base, rule = arm_base_setup(setup, arm, estimators, omega)
+    gains = rule['estimator_gains']
+    setups = {n: _set_gain(base, n, gains[n]) if n in gains else base for n in estimators}
+    return setups, rule
+
+
+def arm_base_setup(setup, arm: ArmModel, estimators: Sequence[str],
+                   omega: float = PUMA_LOOP_BANDWIDTH) -> Tuple[object, dict]:
+    """
+    Return ``setup`` with the rule's K_p, K_d, task and move duration, and the rule's values.
+
+    The estimators' gains are not set in it; the rule's values (see :func:`arm_setups`) hold
+    them for ``estimators``.
+    """
     kp, kd = pd_gains(arm, omega)
     start, goal = start_and_goal(arm)
     duration = move_duration(arm, start, goal)
@@ -138,12 +152,11 @@ def arm_setups(setup, arm: ArmModel, estimators: Sequence[str],
     base = replace(setup, kp=kp.tolist(), kd=kd.tolist(), initial_position=start.tolist(),
                    initial_velocity=[0.0] * arm.nv, goal_position=goal.tolist(),
                    move_duration=duration)
-    setups = {n: _set_gain(base, n, gains[n]) if n in gains else base for n in estimators}
     rule = {'omega': float(omega), 'zeta': ZETA,
             'effective_inertia': effective_inertia(arm).tolist(), 'kp': kp.tolist(),
             'kd': kd.tolist(), 'estimator_gains': gains, 'initial_position': start.tolist(),
             'goal_position': goal.tolist(), 'move_duration': duration}
-    return setups, rule
+    return base, rule
 
 
 def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,

@@ -827,13 +827,17 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         setup.duration = float(args.duration)
     if (args.joints or args.bandwidth is not None) and not args.urdf:
         raise cli.BadInput('--joints and --bandwidth: only with --urdf')
-    if args.urdf is not None and args.study != 'paper':
-        raise cli.BadInput(f'--urdf: only with --study paper, got --study {args.study}')
+    if args.urdf is not None and args.study not in ('paper', 'identified'):
+        raise cli.BadInput(f'--urdf: only with --study paper or identified, got --study '
+                           f'{args.study}')
     if args.bandwidth is not None and not args.bandwidth > 0.0:
         raise cli.BadInput(f'--bandwidth: must be > 0 rad/s, got {args.bandwidth}')
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise cli.BadInput(f'--out {out}: exists and is not a folder')
+    if args.study == 'identified' and args.model_params:
+        raise cli.BadInput('--model-params: not with --study identified (it identifies its own '
+                           'models)')
     t0 = time.monotonic()
     if args.urdf is not None:
         if not args.urdf:
@@ -841,8 +845,22 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         setup.urdf_path = args.urdf
         setup.joints = list(args.joints) if args.joints else None
         setup.rotor_inertia = None
-        names = study.check_estimators(args.estimators or list(study.SWEEPS))
         load_arm(setup.urdf_path, setup.joints)   # a bad URDF or joint list: one line, exit 2
+    if args.urdf is not None and args.study == 'identified':
+        from . import identified
+        arm = load_arm(setup.urdf_path, setup.joints)
+        base, rule = arms.arm_base_setup(setup, arm, identified.ESTIMATORS,
+                                         args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
+        res = identified.identified_study(base, args.cases, out, args.seed,
+                                          args.seeds or identified.SEEDS, args.jobs,
+                                          args.quiet, ident_excitation=args.ident_excitation,
+                                          best=rule['estimator_gains'])
+        res['rule'] = rule
+        paths = write_study(res, out, not args.no_figures)
+        text = arms.rule_markdown({'rule': rule}) + '\n' + identified.identified_markdown(res)
+        paths[1].write_text(text)
+    elif args.urdf is not None:
+        names = study.check_estimators(args.estimators or list(study.SWEEPS))
         result = arms.compare(setup, names, args.seed, args.seeds or study.STUDY_SEEDS,
                               args.bandwidth or arms.PUMA_LOOP_BANDWIDTH, args.jobs, args.quiet)
         paths = write_results(result, out, with_figures=not args.no_figures)
@@ -860,9 +878,6 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         text = study.mismatch_markdown(res)
     elif args.study == 'identified':
         from . import identified
-        if args.model_params:
-            raise cli.BadInput('--model-params: not with --study identified (it identifies '
-                               'its own models)')
         res = identified.identified_study(setup, args.cases, out, args.seed,
                                           args.seeds or identified.SEEDS, args.jobs,
                                           args.quiet, ident_excitation=args.ident_excitation)

@@ -180,12 +180,14 @@ def prepare_case(task: tuple) -> dict:
             'samples': int(t.size), 'seconds': time.perf_counter() - t0}
 
 
-def tuning_grid(name: str, arm) -> List[List[float]]:
+def tuning_grid(name: str, arm, best: Optional[Dict[str, float]] = None) -> List[dict]:
     """
     Return the per-case sweep of ``name``: per point its gains and, for model_kf, its T.
 
     :param name: an estimator of :data:`ESTIMATORS`
     :param arm: the identified model (model_kf: its ``torque_residual_rms``)
+    :param best: the centre gain per estimator (default the documented best on the PUMA);
+        the grid keeps :data:`~.study.SWEEPS`' ratios around its documented best
     :returns: ``[{'gains': [...], 'correlation_time': s or None}, ...]``
     """
     if name == 'model_kf':
@@ -193,9 +195,10 @@ def tuning_grid(name: str, arm) -> List[List[float]]:
         return [{'gains': (f * disturbance_density(rms, t)).tolist(), 'correlation_time': t}
                 for t, f in MODEL_KF_POINTS]
     grid = study.SWEEPS[name][0]
-    best = study.SWEEP_BEST_INDEX[name]
-    return [{'gains': [float(grid[best + d])], 'correlation_time': None}
-            for d in GRID_STEPS if 0 <= best + d < len(grid)]
+    k = study.SWEEP_BEST_INDEX[name]
+    scale = 1.0 if best is None else float(best[name]) / float(grid[k])
+    return [{'gains': [float(grid[k + d]) * scale], 'correlation_time': None}
+            for d in GRID_STEPS if 0 <= k + d < len(grid)]
 
 
 def _with_gains(setup, name: str, gains: Optional[List[float]],
@@ -301,7 +304,8 @@ def _per_seed(points: dict, metric: str) -> np.ndarray:
 def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = Path('.'),
                      seed: int = 0, seeds: int = SEEDS, jobs: int = 2,
                      quiet: bool = False, ident_duration: float = IDENT_DURATION,
-                     ident_excitation: str = 'task') -> dict:
+                     ident_excitation: str = 'task',
+                     best: Optional[Dict[str, float]] = None) -> dict:
     """
     Run the study of the module text; the bags and models go under ``out/cases/CASE/``.
 
@@ -314,6 +318,8 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     :param quiet: no progress output
     :param ident_duration: s, each identification run
     :param ident_excitation: one of :data:`IDENT_EXCITATIONS`
+    :param best: per estimator the gain the sweep is centred on and the URDF contrast runs at
+        (default the documented best on the PUMA; another arm: :mod:`~.arms`' rule)
     :raises ConfigError: on an unknown case, a setup in water or with a model file
     """
     from .mismatch import CASES
@@ -325,6 +331,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
         raise ConfigError(f'identification excitation: {ident_excitation!r} is not one of '
                           f'{", ".join(IDENT_EXCITATIONS)}')
     setup = replace(setup, trajectory='quintic')
+    best = dict(study.documented_best() if best is None else best)
     folders = {c: Path(out) / 'cases' / c for c in cases}
     if not quiet:
         print(f'identifying {len(cases)} plants ...', flush=True)
@@ -339,14 +346,14 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
         for name in ESTIMATORS:
             # a point the nodes' safety checks refuse is not run (filtered_diff's a = 190 1/s:
             # a Delta > 1 at 150 Hz)
-            grids[(c, name)] = [p for p in tuning_grid(name, arm) if len(p['gains']) != 1
+            grids[(c, name)] = [p for p in tuning_grid(name, arm, best)
+                                if len(p['gains']) != 1
                                 or not study.refused_reason(ident, name, p['gains'][0])]
             for k, point in enumerate(grids[(c, name)]):
                 s = _with_gains(ident, name, point['gains'], point['correlation_time'])
                 for sd in range(seed, seed + seeds):
                     tasks.append((('identified', c, name, k), s, name, sd, False, c))
-            best = study.documented_best().get(name)
-            s = _with_gains(setup, name, None if best is None else [best])
+            s = _with_gains(setup, name, [best[name]] if name in best else None)
             for sd in range(seed, seed + seeds):
                 tasks.append((('urdf', c, name, 0), s, name, sd, False, c))
     results = study.run_many(tasks, jobs, quiet, 'identified')
@@ -378,8 +385,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
             settings.append((('identified', c, name),
                              _with_gains(ident, name, est['gains'], est['correlation_time']),
                              name))
-            best = study.documented_best().get(name)
-            plain = _with_gains(setup, name, None if best is None else [best])
+            plain = _with_gains(setup, name, [best[name]] if name in best else None)
             settings.append((('urdf', c, name), plain, name))
         replay_tasks.append((prepared[c]['bags'], settings))
         data[c] = entry
@@ -411,7 +417,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                          'grid_steps': list(GRID_STEPS),
                          'model_kf_points': [list(p) for p in MODEL_KF_POINTS],
                          'share': SHARE,
-                         'documented_best': study.documented_best()},
+                         'documented_best': best},
             'data': data, 'run_seconds': study._timing(results),
             'total_seconds': time.perf_counter() - t_start}
 

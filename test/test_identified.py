@@ -95,3 +95,21 @@ def test_cli_refuses_a_given_model_and_an_unknown_case(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'bogus' in err[0]
     assert not (tmp_path / 'b' / 'metrics.json').exists()
+
+
+def test_tuning_grid_centred_on_another_arms_rule_keeps_the_sweeps_ratios():
+    from manip_observer.study import documented_best
+    arm = load_arm()
+    plain = [p['gains'][0] for p in identified.tuning_grid('kalman', arm)]
+    centre = {'kalman': 3.0 * documented_best()['kalman']}
+    scaled = [p['gains'][0] for p in identified.tuning_grid('kalman', arm, centre)]
+    np.testing.assert_allclose(scaled, 3.0 * np.asarray(plain), rtol=1e-12)
+    assert scaled[len(scaled) // 2] == pytest.approx(centre['kalman'])
+
+
+def test_cli_urdf_only_with_the_paper_and_identified_studies(tmp_path, capsys):
+    from manip_observer.paths import default_urdf
+    urdf = str(default_urdf())
+    assert main(['--out', str(tmp_path / 'a'), '--study', 'mismatch', '--urdf', urdf]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'paper or identified' in err[0]
