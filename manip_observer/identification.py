@@ -74,6 +74,9 @@ VALIDATION_FOLDS = 4
 #: relative tolerance of the least-squares fit (cost, step and gradient): the cost is a mean
 #: of squared normalised residuals of order 1e-2, far above it
 FIT_TOLERANCE = 1e-9
+#: the relative cost change that stops a solve: none in effect (1e-9 stopped solves in the flat
+#: valleys of small weights at 7x the optimum's cost); the step and gradient tolerances end it
+COST_TOLERANCE = 1e-15
 #: the inertial parameters' names, Pinocchio's order (inertia about the joint origin)
 INERTIAL_NAMES = ('m', 'mcx', 'mcy', 'mcz', 'Ixx', 'Ixy', 'Iyy', 'Ixz', 'Iyz', 'Izz')
 JOINT_TERMS = ('armature', 'viscous', 'coulomb', 'offset')
@@ -146,15 +149,18 @@ class Regressor:
     """The columns of tau = W(q, q', q'') theta for one arm, in ``arm.joint_names`` order."""
 
     def __init__(self, arm: ArmModel, coulomb_velocity: Sequence[float],
-                 net_weight: bool = False):
+                 net_weight: bool = False, offset: bool = True):
         """
         Lay out the parameters.
 
         :param arm: the model (its reduced Pinocchio model gives the links)
         :param coulomb_velocity: rad/s per joint, v_s of tanh(v / v_s)
         :param net_weight: add the per-link net-weight columns
+        :param offset: fit the per-joint offsets; without, their columns are zeros and the
+            pull toward the prior holds them at its values
         """
         self.arm = arm
+        self.offset = offset
         self.n = n = arm.nv
         self.vs = np.broadcast_to(np.asarray(coulomb_velocity, dtype=float), (n,)).copy()
         self.net_weight = net_weight
@@ -195,7 +201,8 @@ class Regressor:
             block[:, c:c + n] = eye * a[s]
             block[:, c + n:c + 2 * n] = eye * v[s]
             block[:, c + 2 * n:c + 3 * n] = eye * np.tanh(v[s] / self.vs)
-            block[:, c + 3 * n:c + 4 * n] = eye
+            if self.offset:
+                block[:, c + 3 * n:c + 4 * n] = eye
             if self.net_weight:
                 yg = pin.computeJointTorqueRegressor(model, data, qp, zero, zero)
                 block[:, c + 4 * n:] = np.asarray(yg)[rows][:, self._nw_cols]
@@ -344,6 +351,23 @@ def physical_link(theta10: np.ndarray) -> np.ndarray:
     return pin.Inertia(mass, np.asarray(inert.lever), V @ np.diag(w) @ V.T).toDynamicParameters()
 
 
+def is_physical(theta10: np.ndarray) -> bool:
+    """
+    Return whether the 10 parameters are a strictly physical body.
+
+    The pseudo-inertia [[tr(I)/2 1 - I, m c], [(m c)^T, m]] (I about the joint origin) is
+    positive definite exactly when the mass is positive, the inertia positive definite and its
+    principal moments obey the triangle inequality (Wensing, Kim and Slotine, 2017).
+    """
+    m, hx, hy, hz, ixx, ixy, iyy, ixz, iyz, izz = np.asarray(theta10, dtype=float)
+    inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    pseudo = np.empty((4, 4))
+    pseudo[:3, :3] = 0.5 * np.trace(inertia) * np.eye(3) - inertia
+    pseudo[:3, 3] = pseudo[3, :3] = (hx, hy, hz)
+    pseudo[3, 3] = m
+    return bool(np.all(np.isfinite(pseudo)) and np.linalg.eigvalsh(pseudo)[0] > 0.0)
+
+
 @dataclass
 class Fit:
     """The result of :func:`fit`."""
@@ -469,12 +493,33 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     # to a small weight the solver can stop far from the optimum (rotor_x0.5 of the identified
     # study at 1e-4: residual 6.4 N m against 0.77 at 1e-2, the URDF's 11)
     x = np.maximum(x0, lb)
+    theta_prev = None   # the last weight's optimum when it came from the linear solve
     out: Dict[float, Fit] = {}
     for weight in weights:
         lam = np.sqrt(weight) * rk
+        # the cost is quadratic in theta: its unconstrained optimum is one linear solve, and
+        # when it is physical (every link, rotor inertia and friction >= 0) it is the
+        # constrained optimum too, exactly. The log-Cholesky solve is for the other case: it
+        # stops on its tolerances in the flat directions a small weight leaves (its optima at
+        # 1e-4 were up to 6x apart in closed-loop tracking between two solve paths)
+        theta = np.linalg.lstsq(np.vstack([R, np.diag(lam)]),
+                                np.concatenate([qb, lam * prior]), rcond=None)[0]
+        if np.all(theta[nl:nl + 3 * n] >= 0.0) and \
+                all(is_physical(theta[10 * k:10 * k + 10]) for k in range(n)):
+            cost = 0.5 * float(np.sum((R @ theta - qb) ** 2)
+                               + np.sum((lam * (theta - prior)) ** 2))
+            out[weight] = Fit(theta, cost, True, 'the unconstrained optimum is physical')
+            theta_prev = theta
+            continue
+        if theta_prev is not None:
+            # continue from the last linear optimum (physical, so it has log-Cholesky values)
+            x = np.concatenate([np.concatenate([_log_cholesky(theta_prev[10 * k:10 * k + 10])
+                                                for k in range(n)]),
+                                np.maximum(theta_prev[nl:], lb[nl:])])
+            theta_prev = None
         sol = optimize.least_squares(residual, x, jac=jacobian,
                                      bounds=(lb, np.full(x0.size, np.inf)), method='trf',
-                                     x_scale='jac', xtol=FIT_TOLERANCE, ftol=FIT_TOLERANCE,
+                                     x_scale='jac', xtol=FIT_TOLERANCE, ftol=COST_TOLERANCE,
                                      gtol=FIT_TOLERANCE, max_nfev=max_nfev)
         x = sol.x
         out[weight] = Fit(theta_of(x), float(sol.cost), bool(sol.success), str(sol.message))
@@ -544,7 +589,7 @@ def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior:
 def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
              holdout: float = 0.3, cutoff: float = DEFAULT_CUTOFF,
              coulomb_velocity: Optional[Sequence[float]] = None, net_weight: bool = False,
-             regularisation: Optional[float] = None) -> Identification:
+             regularisation: Optional[float] = None, offset: bool = True) -> Identification:
     """
     Identify the model of ``prior``'s arm from positions and efforts (see the module text).
 
@@ -557,6 +602,9 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     :param coulomb_velocity: rad/s, v_s per joint or one for all
     :param net_weight: fit a per-link net weight (an arm in water)
     :param regularisation: the pull toward the prior; None: chosen by validation
+    :param offset: fit a constant offset per joint (False: held at the prior's, e.g. when the
+        effort is the command the arm applies exactly: over a narrow range of motion an
+        offset trades against the gravity moments)
     :raises IdentificationError: on too little data or a bad setting
     """
     if not 0.0 <= holdout <= 0.9:
@@ -569,7 +617,7 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     if not np.all(vs > 0.0):
         raise IdentificationError('coulomb_velocity: must be > 0 rad/s')
     sm = smooth(t, q, tau, cutoff)
-    reg = Regressor(prior, vs, net_weight)
+    reg = Regressor(prior, vs, net_weight, offset)
     W = reg.matrix(sm.q, sm.v, sm.a)
     N = sm.t.size
     split = N - int(round(holdout * N))

@@ -159,7 +159,10 @@ def prepare_case(task: tuple) -> dict:
     prior = study._arm(replace(setup, model_params=''))
     water = case == 'water'
     t, q, tau = read_recording(ident_bag, prior.joint_names)
-    res = identify(prior, t, q, tau, holdout=HOLDOUT, net_weight=water)
+    # no offset: the simulated arm applies the command exactly, and over the excitation's
+    # range an offset trades against the gravity moments (mass x1.3: a 2.9 N m shoulder offset
+    # fitted, the shoulder's first moment 5.8 % low, tracking 0.58 deg against 0.18)
+    res = identify(prior, t, q, tau, holdout=HOLDOUT, net_weight=water, offset=False)
     model = folder / 'MODEL.yaml'
     report = {'source_bag': str(ident_bag), 'holdout': HOLDOUT,
               'condition_number': float(res.condition_number),

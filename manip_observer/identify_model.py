@@ -29,7 +29,8 @@ EFFORT = 'std_msgs/msg/Float64MultiArray'
 EFFORT_SOURCES = ('command', 'joint_states')
 USAGE = ('%(prog)s BAG -o MODEL.yaml [--urdf PATH] [--joints J...] [--holdout FRACTION]\n'
          '       [--effort-source command|joint_states] [--params YAML] [--urdf-out FILE]\n'
-         '       [--cutoff HZ] [--coulomb-velocity V] [--net-weight] [--regularisation W]')
+         '       [--cutoff HZ] [--coulomb-velocity V] [--net-weight] [--no-offset]\n'
+         '       [--regularisation W]')
 
 
 def build_parser() -> cli.Parser:
@@ -77,6 +78,11 @@ def build_parser() -> cli.Parser:
                         '(default: %(default)s)')
     p.add_argument('--net-weight', action='store_true',
                    help='also fit a per-link net weight (an arm in water: buoyancy)')
+    p.add_argument('--no-offset', action='store_true',
+                   help="hold each joint's constant effort offset at the prior's (0 from a "
+                        'URDF) instead of fitting it: for an effort that the arm applies '
+                        'exactly (a simulated arm); over a narrow motion an offset trades '
+                        'against the gravity moments')
     p.add_argument('--regularisation', metavar='W', type=float,
                    help='weight of the pull toward the prior (default: chosen by validation '
                         'on the fitted part from '
@@ -207,7 +213,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     try:
         res = identify(prior, t, q, tau, holdout=args.holdout, cutoff=args.cutoff,
                        coulomb_velocity=args.coulomb_velocity, net_weight=args.net_weight,
-                       regularisation=args.regularisation)
+                       regularisation=args.regularisation, offset=not args.no_offset)
     except IdentificationError as exc:
         raise cli.BadInput(f'{args.bag}: {exc}') from None
     sm = res.smoothed
