@@ -185,6 +185,44 @@ def test_mismatched_plant_residual_comes_down_to_the_exact_models(mismatch_run):
         true.model.inertias[2].mass * true.model.inertias[2].lever[0], rel=0.03)
 
 
+def test_physical_check_is_the_pseudo_inertias_positive_definiteness():
+    from manip_observer.identification import is_physical
+    body = pin.Inertia(2.0, np.array([0.1, 0.0, 0.05]), np.diag([0.02, 0.03, 0.04]))
+    assert is_physical(body.toDynamicParameters())
+    # a point mass (singular inertia about its centre) and a broken triangle inequality
+    point = pin.Inertia(2.0, np.array([0.1, 0.0, 0.0]), np.zeros((3, 3)))
+    assert not is_physical(point.toDynamicParameters())
+    flat = pin.Inertia(2.0, np.zeros(3), np.diag([0.01, 0.01, 0.05]))
+    assert not is_physical(flat.toDynamicParameters())
+    negative = body.toDynamicParameters()
+    negative[0] = -1.0
+    assert not is_physical(negative)
+
+
+def test_the_linear_optimum_is_the_constrained_one_when_it_is_physical(exact_run,
+                                                                       monkeypatch):
+    # the physical unconstrained optimum against the log-Cholesky solve forced on the same
+    # data: the same cost to 1e-6 relative, the linear one never above it
+    from manip_observer import identification
+    _, run = exact_run
+    res = identify(load_arm(), run['t'], run['q'], run['effort'], regularisation=1e-4)
+    assert res.fit.message == 'the unconstrained optimum is physical'
+    monkeypatch.setattr(identification, 'is_physical', lambda theta: False)
+    forced = identify(load_arm(), run['t'], run['q'], run['effort'], regularisation=1e-4)
+    assert forced.fit.message != res.fit.message
+    assert res.fit.cost <= forced.fit.cost * (1 + 1e-6)
+    assert forced.fit.cost == pytest.approx(res.fit.cost, rel=1e-6)
+    np.testing.assert_allclose(forced.base_values, res.base_values, rtol=1e-3, atol=1e-4)
+
+
+def test_without_offset_the_offsets_stay_at_the_priors(mismatch_run):
+    _, run = mismatch_run
+    res = identify(load_arm(), run['t'], run['q'], run['effort'], offset=False)
+    np.testing.assert_array_equal(res.arm.offset, 0.0)
+    with_offset = identify(load_arm(), run['t'], run['q'], run['effort'])
+    assert np.any(with_offset.arm.offset != 0.0)
+
+
 def test_net_weight_in_water_reaches_the_exact_models_residual():
     from manip_observer.hydro import HydroParams, SEA_WATER_DENSITY
     true = load_arm()
