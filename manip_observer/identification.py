@@ -517,10 +517,14 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
                                                 for k in range(n)]),
                                 np.maximum(theta_prev[nl:], lb[nl:])])
             theta_prev = None
-        sol = optimize.least_squares(residual, x, jac=jacobian,
-                                     bounds=(lb, np.full(x0.size, np.inf)), method='trf',
-                                     x_scale='jac', xtol=FIT_TOLERANCE, ftol=COST_TOLERANCE,
-                                     gtol=FIT_TOLERANCE, max_nfev=max_nfev)
+        with np.errstate(all='ignore'):
+            # the trust-region's own trial steps may overflow or divide by zero; it rejects
+            # them (their warnings only cluttered stderr)
+            sol = optimize.least_squares(residual, x, jac=jacobian,
+                                         bounds=(lb, np.full(x0.size, np.inf)), method='trf',
+                                         x_scale='jac', xtol=FIT_TOLERANCE,
+                                         ftol=COST_TOLERANCE, gtol=FIT_TOLERANCE,
+                                         max_nfev=max_nfev)
         x = sol.x
         out[weight] = Fit(theta_of(x), float(sol.cost), bool(sol.success), str(sol.message))
     return out
