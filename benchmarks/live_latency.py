@@ -80,6 +80,11 @@ def rate_row(what: str, times_s: List[float]) -> List[str]:
             f'{dt.max() * 1e3:.2f}']
 
 
+def info_times(info: dict) -> tuple:
+    """Return the source (publish) and reception times (s) of a message's info."""
+    return info['source_timestamp'] * 1e-9, info['received_timestamp'] * 1e-9
+
+
 def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
     """
     Spin a probe node for ``duration`` s after the first estimate (at most twice that in all).
@@ -106,10 +111,11 @@ def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
     def now() -> float:
         return clock.now().nanoseconds * 1e-9
 
-    node.create_subscription(JointState, 'joint_states',
-                             lambda m: got['js'].append((now(), stamp(m))), qos)
-    node.create_subscription(JointState, 'joint_states_estimated',
-                             lambda m: got['est'].append((now(), stamp(m))), qos)
+    # with the message info: the middleware's source (publish) and reception times (ns)
+    node.create_subscription(JointState, 'joint_states', lambda m, info: got['js'].append(
+        (now(), stamp(m), *info_times(info))), qos)
+    node.create_subscription(JointState, 'joint_states_estimated', lambda m, info: got[
+        'est'].append((now(), stamp(m), *info_times(info))), qos)
     node.create_subscription(Float64MultiArray, 'effort_controller/commands',
                              lambda m: got['cmd'].append((now(), tuple(m.data))), qos)
     node.create_subscription(JointState, 'joint_states_true',
@@ -131,6 +137,175 @@ def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     return got, cpu, span
+
+
+def floor_hop(duration: float, env: Dict[str, str], qos) -> dict:
+    """
+    Measure the floor: a bare publisher process (floor_publisher.py) to a probe here.
+
+    :param duration: s of publishing
+    :param env: the environment of the publisher (ROS domain, discovery range, QoS)
+    :param qos: the probe's QoS (the nodes')
+    :returns: lists (s) ``hop`` (receipt here less the stamp, read just before publish),
+        ``dds`` (the middleware's reception less its source time), ``dispatch`` (receipt
+        here less the middleware's reception: the executor's wake-up and callback dispatch),
+        ``serialize`` (source time less the stamp: rclpy's publish up to the middleware),
+        ``timer`` (the publisher's timer wake-up latency), and ``missed`` (grid times
+        skipped)
+    """
+    import json
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import JointState
+
+    topic = 'floor_joint_states'
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name('floor_publisher.py')),
+                             '--duration', str(duration), '--topic', topic], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got: list = []
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('floor_probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    clock = node.get_clock()
+    node.create_subscription(JointState, topic, lambda m, info: got.append(
+        (clock.now().nanoseconds * 1e-9, m.header.stamp.sec + m.header.stamp.nanosec * 1e-9,
+         *info_times(info))), qos)
+    try:
+        end = time.monotonic() + duration + 30.0  # its start-up and subscriber wait included
+        while proc.poll() is None and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        if proc.poll() is None:
+            proc.kill()
+        out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f'floor_publisher.py: exit {proc.returncode}: {err.strip()[-500:]}')
+    report = json.loads(out.strip().splitlines()[-1])
+    return {'hop': [r - s for r, s, _, _ in got],
+            'dds': [rec - src for _, _, src, rec in got],
+            'dispatch': [r - rec for r, _, _, rec in got],
+            'serialize': [src - s for _, s, src, _ in got],
+            'timer': report['timer_latency'], 'missed': report['missed'],
+            'published': report['published']}
+
+
+def observer_callback_cost(samples: int, params: Path) -> List[float]:
+    """
+    Time the observer node's joint-state callback in this process (pipeline and publish).
+
+    An ``ObserverNode`` built from the package's parameter file (``max_clock_skew`` 0: the
+    samples come faster than their 150 Hz stamps) takes ``samples`` joint states of the
+    shipped arm on a slow sine with the sensor's noise; no effort command (the arm taken as
+    held), no subscriber to its estimates (the publish serialises and writes to no reader).
+
+    :param samples: how many callbacks to time
+    :param params: the parameter file
+    :returns: s per callback
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+    from manip_observer.observer_node import ObserverNode
+    from manip_observer.ros_common import now_ns, ns_to_stamp
+
+    context = rclpy.Context()
+    rclpy.init(context=context, args=['--ros-args', '--params-file', str(params),
+                                      '--log-level', 'observer:=warn'])
+    node = ObserverNode(context=context, parameter_overrides=[
+        Parameter('max_clock_skew', Parameter.Type.DOUBLE, 0.0)])
+    rng = np.random.default_rng(0)
+    sigma = np.radians(0.0818)  # rad, the sensor's noise
+    period = 1.0 / 150.0  # s
+    t0 = now_ns(node)
+    costs: List[float] = []
+    try:
+        for i in range(samples):
+            msg = JointState()
+            msg.header.stamp = ns_to_stamp(t0 + int(i * period * 1e9))
+            msg.name = list(node.arm.joint_names)
+            q = 0.5 * np.sin(np.full(node.arm.nv, i * period))
+            q += rng.normal(0.0, sigma, node.arm.nv)
+            msg.position = q.tolist()
+            start = time.perf_counter()
+            node._on_joint_state(msg, {'publication_sequence_number': i + 1})
+            costs.append(time.perf_counter() - start)
+        if node.published < samples // 2:
+            raise RuntimeError(f'observer callback: {node.published} estimates of {samples} '
+                               f'({dict(node.pipeline.rejected)})')
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return costs
+
+
+def load_line() -> str:
+    """Return the 1, 5 and 15 min load averages now."""
+    return ', '.join(f'{x:.2f}' for x in os.getloadavg())
+
+
+def pooled(*parts: List[float], draws: int = 20000) -> List[float]:
+    """
+    Return ``draws`` sums of one independent random draw from each of ``parts``.
+
+    The floor of a chain of stages from each stage's own floor (independent stages: a sum's
+    percentiles are not the sum of the percentiles). Seeded: the same lists give the same sums.
+    """
+    rng = np.random.default_rng(0)
+    total = np.zeros(draws)
+    for part in parts:
+        total += rng.choice(np.asarray(part), draws)
+    return total.tolist()
+
+
+def breakdown(got: dict, floor: dict) -> str:
+    """
+    Return measurement -> estimate split into its parts, each with its floor and the ratio.
+
+    Times come from the messages' info (the middleware's source time at the publisher and
+    reception time here) and the probe's receipt: the parts of one sample add up to its total.
+    The observer's part (the arm's publish to the observer's publish) holds its own hop in, its
+    executor and its callback; its floor is a bare hop plus the callback in process.
+    """
+    by_stamp = {m[1]: m for m in got['js']}
+    parts: Dict[str, List[float]] = {k: [] for k in ('arm', 'observer', 'hop2', 'total')}
+    for recv, stamp, src, _ in got['est']:
+        js = by_stamp.get(stamp)
+        if js is None:
+            continue
+        parts['arm'].append(js[2] - stamp)
+        parts['observer'].append(src - js[2])
+        parts['hop2'].append(recv - src)
+        parts['total'].append(recv - stamp)
+    hop1 = [r - src for r, _, src, _ in got['js']]
+    dds1 = [rec - src for _, _, src, rec in got['js']]
+    dispatch1 = [r - rec for r, _, _, rec in got['js']]
+    bare_hop = [d + x for d, x in zip(floor['dds'], floor['dispatch'])]  # source -> probe
+    rows = [
+        ('sim arm: stamp -> publish', parts['arm'], 'bare timer latency', floor['timer']),
+        ('hop: arm -> probe (joint_states)', hop1, 'bare hop', bare_hop),
+        ('  DDS (source -> reception)', dds1, 'bare DDS', floor['dds']),
+        ('  dispatch (reception -> callback)', dispatch1, 'bare dispatch', floor['dispatch']),
+        ('observer: arm publish -> its publish', parts['observer'], 'bare hop + callback',
+         pooled(bare_hop, floor['callback'])),
+        ('hop: observer -> probe (estimate)', parts['hop2'], 'bare hop', bare_hop),
+        ('measurement -> estimate (sum)', parts['total'], 'timer + 2 hops + callback',
+         pooled(floor['timer'], bare_hop, floor['callback'], bare_hop)),
+    ]
+    out = []
+    for what, live, name, ref in rows:
+        n, p50, p99, top = percentiles(live)
+        _, f50, f99, _ = percentiles(ref)
+        ratio = ['-', '-']
+        if live and ref:
+            ratio = [f'{np.percentile(live, q) / np.percentile(ref, q):.1f}' for q in (50, 99)]
+        out.append([what, n, p50, p99, top, name, f50, f99, *ratio])
+    return table(['part', 'count', 'p50 ms', 'p99 ms', 'max ms', 'floor', 'floor p50',
+                  'floor p99', 'x p50', 'x p99'], out)
 
 
 def stop(procs: Dict[str, subprocess.Popen]) -> None:
@@ -166,10 +341,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument('--qos', default='',
                    help='RELIABILITY:DEPTH of the loop streams, e.g. best_effort:1 '
                         '(default reliable:10)')
+    p.add_argument('--floor', action='store_true',
+                   help='first measure the floor: a bare publisher process to this probe '
+                        '(hop and timer latency) and the observer callback in process, for '
+                        '--duration s each; then break measurement -> estimate down into '
+                        'its parts, each against its floor')
     p.add_argument('--quick', action='store_true', help='a short run (smoke test only)')
     args = p.parse_args(argv)
     if args.quick:
         args.duration = 4.0
+    from manip_observer.paths import use_package_dds_profile
+    use_package_dds_profile()  # the probe as the nodes (before any rclpy.init)
     bin_dir = Path(sys.executable).parent
     params = ROOT / 'config' / 'manip_observer.yaml'
     env = dict(os.environ)
@@ -193,6 +375,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(f'# live_latency: {args.duration:g} s, {layout}, {rates}, QoS '
           f'{args.qos or "reliable:10"}, ROS_DOMAIN_ID '
           f'{env["ROS_DOMAIN_ID"]}; {machine_line()}')
+    floor = None
+    if args.floor:
+        floor = floor_hop(2.0 if args.quick else args.duration, env, qos)
+        floor['callback'] = observer_callback_cost(300 if args.quick else 3000, params)
+        print(f'## floor (load average {load_line()}): a bare publisher process at 150 Hz to '
+              f'this probe, {floor["published"]} messages ({floor["missed"]} grid times '
+              "missed); the observer node's joint-state callback in this process, "
+              f'{len(floor["callback"])} calls')
+        print(table(['floor', 'count', 'p50 ms', 'p99 ms', 'max ms'], [
+            ['bare timer latency (wake-up - grid)', *percentiles(floor['timer'])],
+            ['bare hop (stamp before publish -> probe)', *percentiles(floor['hop'])],
+            ['  rclpy publish (stamp -> source time)', *percentiles(floor['serialize'])],
+            ['  DDS (source -> reception)', *percentiles(floor['dds'])],
+            ['  dispatch (reception -> callback)', *percentiles(floor['dispatch'])],
+            ['observer callback (in process)', *percentiles(floor['callback'])]]))
+        print()
     logs = Path(tempfile.mkdtemp(prefix='live-latency-'))
     procs: Dict[str, subprocess.Popen] = {}
     try:
@@ -211,8 +409,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         stop(procs)
 
     est = got['est']
-    rows = [['measurement -> probe', *percentiles([r - s for r, s in got['js']])],
-            ['measurement -> estimate', *percentiles([r - s for r, s in est])]]
+    rows = [['measurement -> probe', *percentiles([m[0] - m[1] for m in got['js']])],
+            ['measurement -> estimate', *percentiles([m[0] - m[1] for m in est])]]
     ages, k = [], 0
     for t_cmd, _ in got['cmd']:
         while k + 1 < len(est) and est[k + 1][0] <= t_cmd:
@@ -229,13 +427,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if seen is not None and seen >= t_cmd:
             applied.append(seen - t_cmd)
     rows.append(['command -> seen applied', *percentiles(applied)])
+    print(f'## live (load average {load_line()})')
     print(table(['hop', 'count', 'p50 ms', 'p99 ms', 'max ms'], rows))
     print()
+    if floor is not None:
+        print(breakdown(got, floor))
+        print()
     print(table(['stream', 'messages', 'rate Hz', 'interval std ms', 'interval max ms'], [
-        rate_row('joint_states (stamps)', [s for _, s in got['js']]),
-        rate_row('joint_states (receipt)', [r for r, _ in got['js']]),
+        rate_row('joint_states (stamps)', [m[1] for m in got['js']]),
+        rate_row('joint_states (receipt)', [m[0] for m in got['js']]),
         rate_row('commands (receipt)', [r for r, _ in got['cmd']]),
-        rate_row('estimates (receipt)', [r for r, _ in est])]))
+        rate_row('estimates (receipt)', [m[0] for m in est])]))
     print()
     # CPU from the first estimate to the end (start-up excluded), % of one core
     print(table(['node', 'CPU s', '% of one core'],
