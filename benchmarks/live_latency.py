@@ -44,7 +44,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence
 
 from common import machine_line, ROOT, table
 import numpy as np
@@ -85,6 +85,29 @@ def info_times(info: dict) -> tuple:
     return info['source_timestamp'] * 1e-9, info['received_timestamp'] * 1e-9
 
 
+def spin_until(executor, node, done: Callable[[], bool]) -> None:
+    """
+    Spin ``executor`` until ``done()`` is true, checked every 0.1 s by a timer of ``node``.
+
+    ``spin_until_future_complete`` without a time-out, the path of the nodes' ``spin()``:
+    ``spin_once(timeout_sec=...)`` builds a new rcl timer for every wait, which costs the
+    probe a few hundred microseconds per message.
+    """
+    from rclpy.task import Future
+    finished = Future()
+    check_period = 0.1  # seconds
+
+    def check() -> None:
+        if not finished.done() and done():
+            finished.set_result(True)
+
+    timer = node.create_timer(check_period, check)
+    try:
+        executor.spin_until_future_complete(finished)
+    finally:
+        node.destroy_timer(timer)
+
+
 def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
     """
     Spin a probe node for ``duration`` s after the first estimate (at most twice that in all).
@@ -121,17 +144,21 @@ def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
     node.create_subscription(JointState, 'joint_states_true',
                              lambda m: got['true'].append((stamp(m), tuple(m.effort))), 10)
     cpu0: Dict[str, float] = {}
-    t_ready = None
+    start = time.monotonic()
+    state = {'ready': None, 'end': start + 2.0 * duration}  # the nodes' start-up included
+
+    def check() -> bool:
+        now_s = time.monotonic()
+        if state['ready'] is None and got['est']:
+            state['ready'] = now_s
+            cpu0.update({name: cpu_seconds(proc.pid) for name, proc in procs.items()})
+            state['end'] = now_s + duration
+        return now_s >= state['end']
+
     try:
-        end = time.monotonic() + 2.0 * duration   # the nodes' start-up included
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.1)
-            if t_ready is None and got['est']:
-                t_ready = time.monotonic()
-                cpu0 = {name: cpu_seconds(proc.pid) for name, proc in procs.items()}
-                end = t_ready + duration
+        spin_until(executor, node, check)
         cpu = {name: cpu_seconds(proc.pid) - cpu0.get(name, 0.0) for name, proc in procs.items()}
-        span = time.monotonic() - (t_ready if t_ready is not None else end - 2.0 * duration)
+        span = time.monotonic() - (state['ready'] if state['ready'] is not None else start)
     finally:
         executor.shutdown()
         node.destroy_node()
@@ -174,8 +201,7 @@ def floor_hop(duration: float, env: Dict[str, str], qos) -> dict:
          *info_times(info))), qos)
     try:
         end = time.monotonic() + duration + 30.0  # its start-up and subscriber wait included
-        while proc.poll() is None and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.1)
+        spin_until(executor, node, lambda: proc.poll() is not None or time.monotonic() > end)
     finally:
         executor.shutdown()
         node.destroy_node()
