@@ -372,8 +372,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         '(hop and timer latency) and the observer callback in process, for '
                         '--duration s each; then break measurement -> estimate down into '
                         'its parts, each against its floor')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='run this process and every process it starts (nodes, floor '
+                        'publisher) under SCHED_FIFO priority N (1-99; needs CAP_SYS_NICE); '
+                        'default 0: the normal scheduler')
     p.add_argument('--quick', action='store_true', help='a short run (smoke test only)')
     args = p.parse_args(argv)
+    if args.rt_priority:
+        try:  # inherited by the processes started below
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f'live_latency.py: --rt-priority {args.rt_priority}: {exc}\n')
+            return 2
     if args.quick:
         args.duration = 4.0
     from manip_observer.paths import use_package_dds_profile
@@ -398,8 +408,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     rates = f'sensor and controller at {args.rate:g} Hz' if args.rate else '150 / 250 Hz'
     layout = (f'one run_composed process ({args.executor} executor)' if args.composed
               else 'three processes')
+    sched = f'SCHED_FIFO {args.rt_priority}' if args.rt_priority else 'normal scheduling'
     print(f'# live_latency: {args.duration:g} s, {layout}, {rates}, QoS '
-          f'{args.qos or "reliable:10"}, ROS_DOMAIN_ID '
+          f'{args.qos or "reliable:10"}, {sched}, ROS_DOMAIN_ID '
           f'{env["ROS_DOMAIN_ID"]}; {machine_line()}')
     floor = None
     if args.floor:

@@ -6,7 +6,9 @@ Time runs on the node's ROS clock. Physics steps lie on a fixed grid t_k = t_ori
 form an exact 150 Hz grid. On each timer tick at clock time T every sample due by T is
 integrated to and published, stamped with its sample time. An effort command received at time
 t holds (zero-order) from the first physics step starting at or after t; before the first
-command the arm is held by gravity compensation g(q) (in water: g(q) less the buoyancy).
+command the arm is held by gravity compensation g(q) (in water: g(q) less the buoyancy). The
+steps that start before a command's receipt are integrated when it arrives (their input is
+final then), so that a tick integrates only the rest before it publishes.
 
 It fails like a hydraulic arm whose valves close: when no command has arrived for
 ``command_timeout`` s (or while a second publisher sends commands) the joints are locked where
@@ -286,6 +288,24 @@ class SimArmNode(Node):
             return
         tau = verdict.q
         self._commands.append((t, limit_effort(tau, self.arm.effort_limit)))
+        self._integrate_ahead(t)
+
+    def _integrate_ahead(self, now: int) -> None:
+        """
+        Integrate the physics steps whose input is final at clock time ``now`` (ns).
+
+        A step that starts before ``now`` takes the command received last at or before its
+        start: every such command is queued already (receipt times are this callback's clock,
+        later callbacks read later ones), so the step is the same whenever it is integrated.
+        Done at each command's receipt, up to the next sample, it leaves the tick fewer steps
+        to integrate before it publishes (the samples' stamps, states and efforts unchanged).
+        """
+        if not self.started:
+            return
+        k_end = (self._sample + 1) * self.steps_per_sample  # the next sample's step
+        while k_end > self._step and self.step_time_ns(k_end - 1) >= now:
+            k_end -= 1
+        self._integrate_to(k_end)
 
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1

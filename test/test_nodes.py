@@ -90,6 +90,32 @@ def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
     print('sim_arm alone:', stats)
 
 
+def test_sim_arm_integrates_at_a_command_only_the_steps_that_start_before_it(ros):
+    sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
+        noise_stddev_deg=0.0, command_timeout=0.0)))
+    true = ros.collect(JointState, 'joint_states_true')
+    assert ros.spin_until(lambda: len(true) >= 3, 5.0)
+    done, sample = sim._step, sim._sample
+    assert done == sample * sim.steps_per_sample  # a tick integrates to its sample only
+    # a command's receipt at clock time t: the steps starting before t are final; integrated
+    # now, without the command (still queued)
+    t = sim.step_time_ns(done + 3) + 1
+    sim._commands.append((t, np.zeros(2)))
+    sim._integrate_ahead(t)
+    assert sim._step == done + 4 and len(sim._commands) == 1 and sim.last_command is None
+    # later, the steps to the next sample's (never past it), the command from step done + 4:
+    # the first one starting at or after its receipt
+    sim._integrate_ahead(sim.sample_time_ns(sample + 5))
+    assert sim._step == (sample + 1) * sim.steps_per_sample and not sim._commands
+    assert sim.last_command == (t, done + 4)
+    np.testing.assert_array_equal(sim.applied, np.zeros(2))
+    # the tick publishes that sample as it is, on its grid stamp
+    due = sim.sample_time_ns(sample + 1)
+    mine = lambda: [m for m in true if stamp_to_ns(m.header.stamp) == due]  # noqa: E731
+    assert ros.spin_until(lambda: mine(), 5.0)
+    np.testing.assert_array_equal(mine()[0].effort, np.zeros(2))
+
+
 def test_sim_arm_waits_for_its_subscribers_so_none_misses_the_first_sample(ros):
     sim = ros.add(SimArmNode(context=ros.context, parameter_overrides=params(
         wait_for_subscribers=2, start_timeout=60.0)))
