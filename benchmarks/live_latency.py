@@ -31,8 +31,22 @@ LOCALHOST).
 joint_states_estimated and effort_controller/commands in the nodes and the probe (through
 MANIP_OBSERVER_STREAM_QOS); default reliable, depth 10.
 
+``--floor`` measures, before the nodes start, the floor of each part: ``floor_publisher.py``, a
+bare rclpy node in a process of its own publishing a JointState of the arm's size at 150 Hz
+(same executor, QoS and FastDDS profile as the nodes), to a probe here for ``--duration`` s (its
+timer's wake-up latency after its grid time, and the hop from a stamp read just before
+``publish`` to the probe's callback, split at the middleware's source and reception times);
+and the observer node's joint-state callback (pipeline and publish) timed in this process.
+Then ``measurement -> estimate`` of the live run is broken down per sample with the same message
+info: the sim arm's stamp -> its publish, the hop to the probe, the observer (the arm's publish
+-> the observer's publish: its hop in, executor and callback) and the hop of the estimate to the
+probe, each with its floor and the ratio at p50 and p99 (a chain's floor is the sum of
+independent draws from its stages' floors). ``--rt-priority N`` runs this process and all it
+starts under SCHED_FIFO priority N (needs CAP_SYS_NICE): what the figures are without the
+machine's other load ahead of the loop.
+
 Usage: ``benchmarks/live_latency.py [--duration S] [--rate HZ] [--composed [--executor E]]
-[--qos Q] [--quick]``
+[--qos Q] [--floor] [--rt-priority N] [--quick]``
 """
 
 import argparse

@@ -14,10 +14,14 @@ BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
     ('estimator_step.py', ['| arm (joints) | estimator', '| panda (7)', '## profile:']),
     ('replay_throughput.py', ['| run ', '| replay ', '| floor ', '## profile:']),
     ('experiment_speed.py', ['| physics Hz', '| 750 ', 'diff/std', '## profile:']),
-    ('live_latency.py', ['| measurement -> estimate', '| commands (receipt)', '| observer_node']),
+    # with its floor step (a bare publisher process, the observer callback) and the breakdown
+    ('live_latency.py --floor', ['| measurement -> estimate', '| commands (receipt)',
+                                 '| observer_node', '| bare hop (stamp', '| observer callback',
+                                 '| observer: arm publish -> its publish']),
 ])
 def test_benchmark_runs(script, expected, tmp_path):
-    proc = subprocess.run([sys.executable, str(BENCH / script), '--quick'], cwd=BENCH,
+    script, *extra = script.split()
+    proc = subprocess.run([sys.executable, str(BENCH / script), '--quick', *extra], cwd=BENCH,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-2000:]
     for text in expected:
