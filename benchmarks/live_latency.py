@@ -129,17 +129,11 @@ def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
     :returns: what it received, with receipt times; each node's CPU seconds from the first
         estimate on (start-up excluded); the seconds from the first estimate to the end
     """
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
     got: Dict[str, list] = {'js': [], 'est': [], 'cmd': [], 'true': []}
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('latency_probe', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    context, node, executor = probe_node('latency_probe')
     clock = node.get_clock()
 
     def stamp(msg) -> float:
@@ -174,10 +168,28 @@ def probe(duration: float, procs: Dict[str, subprocess.Popen], qos) -> tuple:
         cpu = {name: cpu_seconds(proc.pid) - cpu0.get(name, 0.0) for name, proc in procs.items()}
         span = time.monotonic() - (state['ready'] if state['ready'] is not None else start)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        close_probe(context, node, executor)
     return got, cpu, span
+
+
+def probe_node(name: str) -> tuple:
+    """Return (context, node, single-threaded executor) of a probe node in its own context."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    return context, node, executor
+
+
+def close_probe(context, node, executor) -> None:
+    """Shut down what :func:`probe_node` made."""
+    import rclpy
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=context)
 
 
 def floor_hop(duration: float, env: Dict[str, str], qos) -> dict:
@@ -195,8 +207,6 @@ def floor_hop(duration: float, env: Dict[str, str], qos) -> dict:
         skipped)
     """
     import json
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
     topic = 'floor_joint_states'
@@ -204,11 +214,7 @@ def floor_hop(duration: float, env: Dict[str, str], qos) -> dict:
                              '--duration', str(duration), '--topic', topic], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     got: list = []
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node('floor_probe', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    context, node, executor = probe_node('floor_probe')
     clock = node.get_clock()
     node.create_subscription(JointState, topic, lambda m, info: got.append(
         (clock.now().nanoseconds * 1e-9, m.header.stamp.sec + m.header.stamp.nanosec * 1e-9,
@@ -217,9 +223,7 @@ def floor_hop(duration: float, env: Dict[str, str], qos) -> dict:
         end = time.monotonic() + duration + 30.0  # its start-up and subscriber wait included
         spin_until(executor, node, lambda: proc.poll() is not None or time.monotonic() > end)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        close_probe(context, node, executor)
         if proc.poll() is None:
             proc.kill()
         out, err = proc.communicate()
