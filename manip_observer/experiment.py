@@ -848,10 +848,15 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         load_arm(setup.urdf_path, setup.joints)   # a bad URDF or joint list: one line, exit 2
     if args.urdf is not None and args.study == 'identified':
         from . import identified
+        from .mismatch import CASES
+        if args.cases and 'water' in args.cases:
+            raise cli.BadInput('--cases water: not with --urdf (config/underwater.yaml holds '
+                               "the PUMA links' buoyancy and drag)")
+        cases = args.cases or [c for c in CASES if c != 'water']
         arm = load_arm(setup.urdf_path, setup.joints)
         base, rule = arms.arm_base_setup(setup, arm, identified.ESTIMATORS,
                                          args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
-        res = identified.identified_study(base, args.cases, out, args.seed,
+        res = identified.identified_study(base, cases, out, args.seed,
                                           args.seeds or identified.SEEDS, args.jobs,
                                           args.quiet, ident_excitation=args.ident_excitation,
                                           best=rule['estimator_gains'])

@@ -113,3 +113,8 @@ def test_cli_urdf_only_with_the_paper_and_identified_studies(tmp_path, capsys):
     assert main(['--out', str(tmp_path / 'a'), '--study', 'mismatch', '--urdf', urdf]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'paper or identified' in err[0]
+    assert main(['--out', str(tmp_path / 'b'), '--study', 'identified', '--urdf', urdf,
+                 '--cases', 'nominal', 'water']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and 'water' in err[0]
+    assert not (tmp_path / 'b' / 'metrics.json').exists()
