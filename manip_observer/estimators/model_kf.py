@@ -16,16 +16,20 @@ a = psi(q^, v^, tau + d^) = psi + H^-1 d, held over the interval:
 
     q <- q + v Delta + a Delta^2 / 2,   v <- v + a Delta,   d <- exp(-Delta / T) d
 
-Covariance (linearised, per joint, couplings between joints neglected): with b = (H^-1)_jj at
-q^ (``pin.computeMinverse``) and c = b f'_j (``friction_slope``; the Coriolis terms' Jacobian
-neglected),
+Covariance (linearised, over all joints: the state's 3n entries in blocks q, v, d): with
+B = H^-1(q^) (``pin.computeMinverse``, the joints coupled through its off-diagonal terms) and
+C = B diag(f') (``friction_slope``; the Coriolis terms' and g's Jacobians neglected),
 
-    A = [[1, Delta - c Delta^2 / 2, b Delta^2 / 2], [0, 1 - c Delta, b Delta],
-         [0, 0, exp(-Delta / T)]]
-    Q = S D Q1 D,  D = diag(b, b, 1)
+    A = [[I, Delta I - C Delta^2 / 2, B Delta^2 / 2], [0, I - C Delta, B Delta],
+         [0, 0, exp(-Delta / T) I]]
+    Q = Q1 (x) [[B S B', B S], [S B', S]]  (block (i, j) of the 3 x 3 pattern: Q1_ij times
+        B S B' for q and v pairs, B S with d, S = diag(gains) for d with d)
 
 Q1 the white-jerk process noise of :mod:`.kalman` at unit density (the random-walk value,
-exact for T = inf and to first order in Delta / T otherwise).
+exact for T = inf and to first order in Delta / T otherwise). The measurement is q of every
+joint, H = [I 0 0], R = sigma^2 I. (A per-joint covariance, B's diagonal only, was this
+filter's first form: on the Panda's 0.005 kg m^2 wrist joint its replayed estimate erred by
+0.0126 rad/s against the observer's 0.0090; coupled, 0.0059.)
 
 With ``dynamics`` off the dynamics are switched off: psi = 0, b = 1, c = 0 and d is an
 acceleration (rad/s^2) that does not decay (T = inf); A and Q are then those of the
@@ -41,8 +45,7 @@ import pinocchio as pin
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
-from .kalman import (H_ROW, process_noise, START_ACCELERATION_VAR, start_state,
-                     START_VELOCITY_VAR)
+from .kalman import process_noise, START_ACCELERATION_VAR, start_state, START_VELOCITY_VAR
 from ..model import ModelError
 from ..safety import check_rate, worst_damping_rate
 
@@ -155,42 +158,51 @@ class ModelKalmanFilter(VelocityEstimator):
 
     # -- linearisation ------------------------------------------------------------------------
     def _input_gains(self, q: np.ndarray) -> tuple:
-        """Return b = diag(H^-1(q)) (1/(kg m^2)) and c = b f' (1/s) per joint."""
+        """Return B = H^-1(q) (n, n; 1/(kg m^2)) and C = B diag(f') (n, n; 1/s)."""
         if not self.use_model:
-            return np.ones(self.n), np.zeros(self.n)
+            return np.eye(self.n), np.zeros((self.n, self.n))
         arm = self.model
-        # diag(H^-1) by Pinocchio's O(n^2) recursion (only its upper triangle is filled)
+        if getattr(self, '_upper', None) is None:
+            self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))
+            perm = np.asarray(arm._perm)
+            self._order = None if np.array_equal(perm, np.arange(self.n)) else perm
+        # H^-1 by Pinocchio's O(n^2) recursion (only its upper triangle is filled)
         minv = pin.computeMinverse(arm.model, arm.data, arm._to_pin(q))
-        b = minv.diagonal()[arm._perm]
-        return b, b * self._slope
+        bm = np.where(self._upper, minv, minv.T)
+        if self._order is not None:
+            bm = bm[self._order][:, self._order]
+        return bm, bm * self._slope
 
     def _decay(self, delta: float) -> float:
         return math.exp(-delta / self.correlation_time)
 
-    def _matrices(self, delta: float, b: np.ndarray, c: np.ndarray) -> tuple:
-        """Return A (n, 3, 3) and Q (n, 3, 3) over ``delta`` for input gains ``b``, ``c``."""
+    def _matrices(self, delta: float, bm: np.ndarray, cm: np.ndarray) -> tuple:
+        """Return A and Q (3n, 3n; blocks q, v, d) over ``delta`` for B and C."""
+        n = self.n
         cached = getattr(self, '_cache', None)
         # the stamps repeat the same Delta up to rounding (1e-12 relative): keep the last
         if cached is None or abs(cached[0] - delta) > 1e-12 * delta:
-            # what depends on Delta only: A's constant entries, S Q1 and the decay
-            a = np.zeros((self.n, 3, 3))
-            a[:, 0, 0] = 1.0
-            a[:, 2, 2] = self._decay(delta)
-            s_q1 = self.gains[:, None, None] * process_noise(delta, 1.0)[None]
-            cached = (delta, a, s_q1, s_q1.copy())
+            # what depends on Delta only: A's constant blocks, Q1 and Q's d-d block
+            a = np.eye(3 * n)
+            a[2 * n:, 2 * n:] *= self._decay(delta)
+            q1 = process_noise(delta, 1.0)
+            q = np.zeros((3 * n, 3 * n))
+            q[2 * n:, 2 * n:] = q1[2, 2] * np.diag(self.gains)
+            cached = (delta, a, q1[:2, :2, None, None], q1[:2, 2, None, None], q,
+                      delta * np.eye(n), np.eye(n))
             self._cache = cached
-        _, a, s_q1, q = cached
-        delta = cached[0]
-        cd = c * delta
-        a[:, 0, 1] = delta - 0.5 * cd * delta
-        a[:, 1, 1] = 1.0 - cd
-        a[:, 1, 2] = b * delta
-        a[:, 0, 2] = a[:, 1, 2] * (0.5 * delta)
-        if self.use_model:
-            # Q = S D Q1 D, D = diag(b, b, 1)
-            q[:, :2, :2] = s_q1[:, :2, :2] * (b * b)[:, None, None]
-            q[:, :2, 2] = s_q1[:, :2, 2] * b[:, None]
-            q[:, 2, :2] = q[:, :2, 2]
+        delta, a, q1_top, q1_side, q, delta_eye, eye = cached
+        a[:n, n:2 * n] = delta_eye - (0.5 * delta * delta) * cm
+        a[n:2 * n, n:2 * n] = eye - delta * cm
+        a[n:2 * n, 2 * n:] = delta * bm
+        a[:n, 2 * n:] = (0.5 * delta) * a[n:2 * n, 2 * n:]
+        # the white noise w of d through B: block (i, j) of the 3 x 3 pattern is Q1_ij times
+        # B S B' (i, j in q, v), B S (i in q, v; j = d) or S (both d)
+        bs = bm * self.gains
+        q[:2 * n, :2 * n] = (q1_top * (bs @ bm.T)[None, None]).transpose(0, 2, 1, 3) \
+            .reshape(2 * n, 2 * n)
+        q[:2 * n, 2 * n:] = (q1_side * bs[None]).reshape(2 * n, n)
+        q[2 * n:, :2 * n] = q[:2 * n, 2 * n:].T
         return a, q
 
     def _gains_changed(self) -> None:
@@ -198,52 +210,65 @@ class ModelKalmanFilter(VelocityEstimator):
 
     def steady_state_gains(self, period: Optional[float] = None) -> np.ndarray:
         """
-        Return the steady-state gain per joint at rest at the neutral pose, shape (n, 3).
+        Return the steady-state gain at rest at the neutral pose, per joint, shape (n, 3).
+
+        Row j: the gains of q_j, v_j and d_j on joint j's innovation (the full gain couples
+        the joints; :meth:`_steady` returns it).
 
         :param period: the sample interval (s); default the estimator's ``period``
         """
-        return self._steady(period)[1]
+        k = self._steady(period)[1]
+        n = self.n
+        return np.stack([k[[j, n + j, 2 * n + j], j] for j in range(n)])
 
     def _steady(self, period: Optional[float]) -> tuple:
         period = self.period if period is None else float(period)
-        q0 = np.clip(np.zeros(self.n), self.model.lower_limit, self.model.upper_limit)
-        b, c = self._input_gains(q0)
+        n = self.n
+        q0 = np.clip(np.zeros(n), self.model.lower_limit, self.model.upper_limit)
+        bm, cm = self._input_gains(q0)
         self._cache = None   # the cache holds the running Delta's matrices
-        a, q = self._matrices(period, b, c)
+        a, q = self._matrices(period, bm, cm)
         a, q = a.copy(), q.copy()
         self._cache = None
-        self._b0 = b
-        r = np.array([[self.sigma**2]])
-        gains = np.empty((self.n, 3))
-        for j in range(self.n):
-            p = solve_discrete_are(a[j].T, H_ROW.T, q[j], r)
-            gains[j] = (p @ H_ROW.T / (H_ROW @ p @ H_ROW.T + r)).ravel()
-        return a, gains
+        # in the state [q, v, B d] (all kinematic units) the Riccati and Lyapunov equations are
+        # well conditioned; the similarity leaves the q and v blocks as they are
+        t = np.eye(3 * n)
+        t[2 * n:, 2 * n:] = bm
+        t_inv = np.linalg.inv(t)
+        a_s, q_s = t @ a @ t_inv, t @ q @ t.T
+        h = np.hstack([np.eye(n), np.zeros((n, 2 * n))])
+        r = self.sigma**2 * np.eye(n)
+        p = solve_discrete_are(a_s.T, h.T, q_s, r)
+        k_s = p @ h.T @ np.linalg.inv(h @ p @ h.T + r)
+        self._steady_scaled = (a_s, k_s, h)
+        return a, t_inv @ k_s
 
     def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
         """
         Return sigma_v / sigma_q at rest (1/s per joint), from the steady-state gain.
 
-        As the kinematic filter's: the steady-state filter x(i) = (I - k H) A x(i-1) + k z(i)
+        As the kinematic filter's: the steady-state filter x(i) = (I - K H) A x(i-1) + K z(i)
         at rest at the neutral pose (the noise through g(q) neglected); the discrete Lyapunov
-        equation gives the state's covariance under unit white z, sigma_v is its v entry.
+        equation gives the state's covariance under white z of unit variance on every joint,
+        sigma_v is the square root of its v entries.
 
         :param period: the sample interval (s); default the estimator's ``period``
         """
-        a, gains = self._steady(period)
-        out = np.empty(self.n)
-        for j in range(self.n):
-            k = gains[j].reshape(3, 1)
-            closed = (np.eye(3) - k @ H_ROW) @ a[j]
-            # in the state [q, v, b d] (all kinematic units) the Lyapunov equation is well
-            # conditioned; the similarity leaves the v entry as it is
-            scale = np.array([1.0, 1.0, self._b0[j]])
-            closed = closed * scale[:, None] / scale[None, :]
-            k = k * scale[:, None]
-            out[j] = math.sqrt(solve_discrete_lyapunov(closed, k @ k.T, method='bilinear')[1, 1])
-        return out
+        self._steady(period)
+        a_s, k_s, h = self._steady_scaled
+        n = self.n
+        closed = (np.eye(3 * n) - k_s @ h) @ a_s
+        cov = solve_discrete_lyapunov(closed, k_s @ k_s.T, method='bilinear')
+        return np.sqrt(np.diag(cov)[n:2 * n])
 
     # -- running -------------------------------------------------------------------------------
+    @property
+    def P(self) -> np.ndarray:
+        """Return each joint's own block of the covariance, (n, 3, 3) ([q, v, d])."""
+        n = self.n
+        return np.stack([self._pf[np.ix_(i, i)] for i in
+                         (np.array([j, n + j, 2 * n + j]) for j in range(n))])
+
     def _start(self, q: np.ndarray) -> None:
         # the first start of this estimator from a zero velocity: the arm is held at rest
         # (with the dynamics off the start is the kinematic filter's too: the same filter)
@@ -257,12 +282,15 @@ class ModelKalmanFilter(VelocityEstimator):
             third_var = 0.5 * self.gains * t
         else:
             third_var = START_ACCELERATION_VAR
-        self.x, self.P = start_state(q, self.estimate, self.sigma, third_var, v_var)
+        self.x, p = start_state(q, self.estimate, self.sigma, third_var, v_var)
+        # the full covariance, blocks q, v, d: diagonal at a start
+        self._pf = np.diag(np.concatenate([p[:, 0, 0], p[:, 1, 1], p[:, 2, 2]]))
 
     def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
+        n = self.n
         x = self.x
         q_hat, v_hat, d_hat = x[:, 0], x[:, 1], x[:, 2]
-        b, c = self._input_gains(q_hat)
+        bm, cm = self._input_gains(q_hat)
         if self.use_model:
             if tau is None:
                 tau = self.model.gravity(q_hat)  # no command yet: the arm is held
@@ -273,13 +301,22 @@ class ModelKalmanFilter(VelocityEstimator):
         pred[:, 0] = q_hat + v_hat * delta + 0.5 * acc * delta**2
         pred[:, 1] = v_hat + acc * delta
         pred[:, 2] = d_hat * self._decay(delta)
-        a, q_noise = self._matrices(delta, b, c)
-        p = a @ self.P @ a.transpose(0, 2, 1) + q_noise
-        k = p[:, :, 0] / (p[:, 0, 0] + self.sigma**2)[:, None]
-        p = p - k[:, :, None] * p[:, None, 0, :]
-        self.P = 0.5 * (p + p.transpose(0, 2, 1))
-        self.last_gain = k                     # (n, 3), the gain this step used
-        self.x = pred + k * (q - pred[:, 0])[:, None]
+        a, q_noise = self._matrices(delta, bm, cm)
+        p = a @ self._pf @ a.T + q_noise
+        # the positions are measured, H = [I 0 0], R = sigma^2 I: R diagonal, so the joints'
+        # measurements are taken one after the other (the same update as all at once)
+        xf = pred.T.ravel()                     # [q, v, d] blocks
+        gain = np.empty((n, 3))
+        r = self.sigma**2
+        for j in range(n):
+            pj = p[:, j].copy()
+            kj = pj / (pj[j] + r)
+            xf += kj * (q[j] - xf[j])
+            p -= np.multiply.outer(kj, pj)
+            gain[j] = kj[j::n]
+        self._pf = 0.5 * (p + p.T)
+        self.last_gain = gain                   # (n, 3): each joint's q, v, d gains on its own
+        self.x = xf.reshape(3, n).T
         self.estimate = self.x[:, 1].copy()
 
     @property
