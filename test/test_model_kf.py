@@ -201,3 +201,38 @@ def test_first_start_from_rest_carries_no_differentiated_noise(arm):
     old.update(0.0, q0, tau)
     np.testing.assert_allclose(old.P[:, 1, 1], START_VELOCITY_STDDEV**2)
     np.testing.assert_allclose(est.P[:, 1, 1], START_VELOCITY_VAR)
+
+
+@pytest.mark.parametrize('arm_name', ['puma', 'panda'])
+def test_linearisation_is_the_predictions_jacobian_joints_coupled(arm, arm_name):
+    # A's v and d columns against central differences of the prediction map (one aba each):
+    # the joints couple through H^-1, and the filter's A must say so, in the model's joint
+    # order. On the Panda H^-1's off-diagonal terms are not small
+    from test_any_arm import PANDA, PANDA_ARM
+    model = arm if arm_name == 'puma' else load_arm(str(PANDA), PANDA_ARM)
+    n = model.nv
+    est = make_estimator('model_kf', model)
+    rng = np.random.default_rng(5)
+    q = np.clip(0.3 * rng.standard_normal(n), model.lower_limit, model.upper_limit)
+    v = 0.2 * rng.standard_normal(n)
+    tau = model.gravity(q) + 0.5 * rng.standard_normal(n)
+    d = np.zeros(n)
+    delta = DELTA
+
+    def predict(v_, d_):
+        acc = model.psi(q, v_, tau + d_)
+        return np.concatenate([q + v_ * delta + 0.5 * acc * delta**2, v_ + acc * delta])
+
+    bm, cm = est._input_gains(q)
+    a, _ = est._matrices(delta, bm, cm)
+    h = 1e-4
+    jd = np.stack([(predict(v, d + h * e) - predict(v, d - h * e)) / (2 * h)
+                   for e in np.eye(n)], axis=1)
+    np.testing.assert_allclose(a[:2 * n, 2 * n:], jd, rtol=1e-6, atol=1e-12)
+    off = np.abs(bm - np.diag(np.diag(bm))).max() / np.abs(np.diag(bm)).max()
+    print(f'{arm_name}: largest off-diagonal of H^-1 / largest diagonal {off:.3f}')
+    assert off > 0.01
+    # the v columns: friction's slope through H^-1 (Coriolis neglected, so only without v)
+    jv = np.stack([(predict(h * e, d) - predict(-h * e, d)) / (2 * h) for e in np.eye(n)],
+                  axis=1)
+    np.testing.assert_allclose(a[:2 * n, n:2 * n], jv, rtol=1e-4, atol=1e-9)
