@@ -80,6 +80,7 @@ class Setup:
     spike_amplitude_sigma: float = 20.0
     coloured_cutoff_hz: float = 5.0     # Hz
     plant_mass_scale: float = 1.0       # the simulated forearm's mass and inertia (model error)
+    true_velocity: bool = False         # the controller gets the plant's velocity (reference)
     # the water around the simulated arm (hydro.HydroParams; per link, all off when unset)
     water_density: float = SEA_WATER_DENSITY   # kg/m^3
     buoyancy_volume: Optional[List[float]] = None   # m^3 per link
@@ -388,7 +389,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     rec_s: Dict[str, list] = {k: [] for k in ('t', 'qm', 'q', 'v', 've')}
     rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}
     tau_applied = plant.holding_torque()   # the arm is held until the first command
-    q_meas = v_hat = None
+    q_meas = v_hat = v_ctrl = None
     traj = None
     diverged = False
     saturated = 0
@@ -401,6 +402,9 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             if est is not None:
                 spikes_reached += sensor.last_spikes   # a spike the validation let through
                 q_meas, v_hat = est.q, est.v
+                # true_velocity, a reference: the controller gets what a perfect estimator
+                # would give it (the estimate is still recorded and scored)
+                v_ctrl = plant.v.copy() if setup.true_velocity else v_hat
                 if traj is None:
                     traj = setup.desired_trajectory(arm, q_meas, t + setup.move_start, goal)
             rec_s['t'].append(t)
@@ -411,7 +415,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
         if k % every_control == 0 and traj is not None:
             qd, vd, ad = traj.sample(t)
             try:
-                tau, _ = ctrl.compute(q_meas, v_hat, qd, vd, ad)
+                tau, _ = ctrl.compute(q_meas, v_ctrl, qd, vd, ad)
             except NonFiniteEffort:
                 diverged = True
                 break
@@ -772,6 +776,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--plant-mass-scale', type=float, default=None, metavar='F',
                         help="the simulated arm's last link is F times heavier than the model "
                              'the estimators and the controller use (a model error; default 1)')
+    parser.add_argument('--true-velocity', action='store_true',
+                        help="a reference: the controller gets the simulated arm's true "
+                             'velocity instead of the estimate (the estimator still runs and '
+                             'is scored)')
     parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
                         help='mismatch, identified: the plants to run (default all: '
                              f'{" ".join(mismatch.CASES)})')
@@ -806,6 +814,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     args = parser.parse_args(argv)
     setup = Setup.from_params(args.params)
     setup.allow_unsafe_gains = bool(args.allow_unsafe_gains)
+    setup.true_velocity = bool(args.true_velocity)
     if args.model_params is not None:
         setup.model_params = args.model_params
     if setup.model_params:

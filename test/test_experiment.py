@@ -129,3 +129,17 @@ def test_unsafe_settings_need_the_explicit_flag(change, words):
         simulate(setup, 'observer', 0)
     setup.allow_unsafe_gains = True              # a study that runs it on purpose says so
     simulate(setup, 'observer', 0)
+
+
+def test_true_velocity_reference_feeds_the_controller_the_plants_velocity():
+    # with the reference on, the controller never sees the estimate: two estimators give the
+    # same motion to the bit (and their own, different, estimates); without it they differ
+    from dataclasses import replace
+    setup = replace(Setup.from_params(), duration=2.0, move_start=0.2)
+    ref = replace(setup, true_velocity=True)
+    a, b = simulate(ref, 'observer', 0), simulate(ref, 'filtered_diff', 0)
+    np.testing.assert_array_equal(a.q_true, b.q_true)
+    np.testing.assert_array_equal(a.tau, b.tau)
+    assert not np.allclose(a.v_est[1:], b.v_est[1:])
+    c, d = simulate(setup, 'observer', 0), simulate(setup, 'filtered_diff', 0)
+    assert not np.array_equal(c.q_true, d.q_true)
