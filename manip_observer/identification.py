@@ -305,9 +305,14 @@ def base_parameters(reg: Regressor, samples: int = 40, seed: int = 0,
     return BaseParameters(ind, dep, K, names)
 
 
-def condition_number(W: np.ndarray, base: BaseParameters) -> float:
-    """Return the condition number of the base columns of W, each scaled to unit norm."""
-    Wb = W[:, base.independent]
+def condition_number(W: np.ndarray, base: BaseParameters,
+                     without: Sequence[int] = ()) -> float:
+    """
+    Return the condition number of the base columns of W, each scaled to unit norm.
+
+    :param without: columns left out (e.g. the offsets, to see what they cost)
+    """
+    Wb = W[:, [c for c in base.independent if c not in set(without)]]
     norms = np.linalg.norm(Wb, axis=0)
     if not np.all(norms > 0.0):
         return float('inf')
@@ -557,6 +562,7 @@ class Identification:
     fit: Fit
     regularisation: float = 0.0     # the weight used
     validation: dict = field(default_factory=dict)  # weight -> validation score (chosen: auto)
+    condition_number_without_offset: float = 0.0    # the same with the offsets' columns left out
 
 
 def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
@@ -631,6 +637,8 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     W_fit, tau_fit = W[:split * n], sm.tau[:split]
     base = base_parameters(reg)
     cond = condition_number(W_fit, base)
+    offsets = range(10 * n + 3 * n, 10 * n + 4 * n)
+    cond_no_offset = condition_number(W_fit, base, offsets) if offset else cond
     theta0 = reg.theta(prior)
     reference = reference_scale(reg, theta0)
     scores: dict = {}
@@ -647,7 +655,8 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     arm.torque_residual_rms = rms
     return Identification(arm, reg, base, result.theta, theta0, base.values(result.theta),
                           base.values(theta0), cond, not cond <= POOR_EXCITATION, rms, rms0,
-                          split, N - split, sm, result, regularisation, scores)
+                          split, N - split, sm, result, regularisation, scores,
+                          cond_no_offset)
 
 
 def check_physical(arm: ArmModel) -> str:

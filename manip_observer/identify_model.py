@@ -27,6 +27,10 @@ PROG = 'identify_model'
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 EFFORT = 'std_msgs/msg/Float64MultiArray'
 EFFORT_SOURCES = ('command', 'joint_states')
+#: the condition number with the offsets over the one without above which identify_model says
+#: that the offsets are nearly collinear with the gravity moments (on the identified study's
+#: bags 77 against 6, on the workflow's live bag 310 against 5)
+OFFSET_HINT = 10.0
 USAGE = ('%(prog)s BAG -o MODEL.yaml [--urdf PATH] [--joints J...] [--holdout FRACTION]\n'
          '       [--effort-source command|joint_states] [--params YAML] [--urdf-out FILE]\n'
          '       [--cutoff HZ] [--coulomb-velocity V] [--net-weight] [--no-offset]\n'
@@ -231,6 +235,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         'holdout': float(args.holdout),
         'samples': {'fit': int(res.train_samples), 'holdout': int(res.holdout_samples)},
         'condition_number': float(res.condition_number),
+        'condition_number_without_offset': float(res.condition_number_without_offset),
         'regularisation': float(res.regularisation),
         'validation_scores': {f'{k:g}': float(v) for k, v in res.validation.items()},
         'poor_excitation': bool(res.poor_excitation),
@@ -245,7 +250,11 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         f'{args.bag}: {t.size} samples at {sm.rate:.4g} Hz, effort from {source}; fit on '
         f'{res.train_samples}, held out {res.holdout_samples} (last {args.holdout:g})',
         f'  smoothing: zero-phase Butterworth, order 4, cut-off {args.cutoff:g} Hz',
-        f'  condition number (base regressor, unit columns): {res.condition_number:.4g}',
+        f'  condition number (base regressor, unit columns): {res.condition_number:.4g}'
+        + (f' ({res.condition_number_without_offset:.3g} without the offsets: on this motion '
+           'they trade against the gravity moments; --no-offset if the effort has no bias)'
+           if res.condition_number > OFFSET_HINT * res.condition_number_without_offset
+           else ''),
         f'  regularisation {res.regularisation:g}'
         + (' (chosen by validation: ' + ', '.join(f'{k:g} {v:.3g}' for k, v in
                                                   res.validation.items()) + ')'

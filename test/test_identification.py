@@ -221,6 +221,23 @@ def test_without_offset_the_offsets_stay_at_the_priors(mismatch_run):
     np.testing.assert_array_equal(res.arm.offset, 0.0)
     with_offset = identify(load_arm(), run['t'], run['q'], run['effort'])
     assert np.any(with_offset.arm.offset != 0.0)
+    # the condition number without the offsets' columns: what they cost, and no more than it
+    assert res.condition_number_without_offset == res.condition_number
+    assert with_offset.condition_number_without_offset == pytest.approx(res.condition_number)
+    assert with_offset.condition_number > with_offset.condition_number_without_offset
+
+
+def test_offsets_collinear_with_gravity_show_in_the_condition_numbers():
+    # a narrow motion (0.3 rad around the start): a constant offset and the gravity moments
+    # look alike there (measured 100 against 7); over 1 rad they do not (7.6 against 5.0).
+    # identify_model prints its --no-offset hint above identify_model.OFFSET_HINT
+    true = load_arm()
+    ratios = []
+    for amplitude in (0.3, 1.0):
+        run = ident_sim.simulate(true, duration=20.0, seed=3, amplitude=amplitude)
+        res = identify(load_arm(), run['t'], run['q'], run['effort'])
+        ratios.append(res.condition_number / res.condition_number_without_offset)
+    assert ratios[0] > identify_model.OFFSET_HINT > ratios[1]
 
 
 def test_net_weight_in_water_reaches_the_exact_models_residual():
