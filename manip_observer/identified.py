@@ -359,6 +359,11 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
             s = _with_gains(setup, name, [best[name]] if name in best else None)
             for sd in range(seed, seed + seeds):
                 tasks.append((('urdf', c, name, 0), s, name, sd, False, c))
+        # the reference: the controller (with the identified model) fed the true velocity
+        s = replace(_with_gains(ident, LOOP_ESTIMATOR, [best[LOOP_ESTIMATOR]]),
+                    true_velocity=True)
+        for sd in range(seed, seed + seeds):
+            tasks.append((('truth', c, LOOP_ESTIMATOR, 0), s, LOOP_ESTIMATOR, sd, False, c))
     results = study.run_many(tasks, jobs, quiet, 'identified')
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
@@ -367,7 +372,8 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     replay_tasks = []
     for c in cases:
         ident = replace(setup, model_params=prepared[c]['model'])
-        entry = {'identification': prepared[c], 'identified': {}, 'urdf': {}}
+        entry = {'identification': prepared[c], 'identified': {}, 'urdf': {},
+                 'true_velocity': study._mean_over_seeds(per[('truth', c, LOOP_ESTIMATOR, 0)])}
         settings = []
         for name in ESTIMATORS:
             pts = []
@@ -474,9 +480,13 @@ def identified_markdown(result: dict) -> str:
         for metric, what in (('tracking', 'RMS position tracking error, closed loop (deg)'),
                              ('replay', 'RMS velocity estimation error, replay of the held-out '
                                         'bags (rad/s)')):
+            # the true-velocity reference beside the identified model's closed loop
+            truth = metric == 'tracking' and model == 'identified' and \
+                all('true_velocity' in result['data'][c] for c in result['cases'])
             lines += ['', f'### {what}, {title}', '',
-                      '| case | ' + ' | '.join(names) + ' | model_kf vs the best other |',
-                      '|---|' + '---|' * (len(names) + 1)]
+                      '| case | ' + ' | '.join(names) + ' | model_kf vs the best other |'
+                      + (' true velocity |' if truth else ''),
+                      '|---|' + '---|' * (len(names) + 1 + truth)]
             for c in result['cases']:
                 e = result['data'][c][model]
                 cells = []
@@ -486,10 +496,14 @@ def identified_markdown(result: dict) -> str:
                     cells.append(_cell(vals))
                 verdict = result['data'][c][f'{model}_verdict'][metric]
                 lines.append(f'| {c} | ' + ' | '.join(cells) + ' | '
-                             + _verdict_text(verdict, joints) + ' |')
+                             + _verdict_text(verdict, joints) + ' |'
+                             + (f' {_cell(result["data"][c]["true_velocity"]["pos_err_rms_deg"])}'
+                                ' |' if truth else ''))
     lines += ['', '"ok": model_kf not worse than the best other estimator on that joint (in '
               f'brackets) by more than max({100 * SHARE:g} %, 2 standard errors of the paired '
-              'per-seed difference); otherwise by how much it is worse.', '',
+              'per-seed difference); otherwise by how much it is worse. "true velocity": the '
+              "same controller and identified model fed the simulated arm's true velocity "
+              '(`--true-velocity`), a reference, not an estimator.', '',
               '### The observer against filtered_diff (closed-loop tracking, mean over joints)',
               '', '| case | URDF: ratio, seeds better | identified: ratio, seeds better |',
               '|---|---|---|']

@@ -80,6 +80,8 @@ def test_study_smoke_identifies_replays_and_judges(tmp_path):
     assert len(d['identified']['model_kf']['sweep']) == len(identified.MODEL_KF_POINTS)
     text = identified.identified_markdown(res)
     assert '| water |' in text and 'model_kf vs the best other' in text
+    # the true-velocity reference: run on the same seeds, beside the identified closed loop
+    assert len(d['true_velocity']['per_seed']) == 2 and ' true velocity |' in text
     assert identified.identified_figure(res, tmp_path).is_file()
 
 
