@@ -854,25 +854,28 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         setup.urdf_path = args.urdf
         setup.joints = list(args.joints) if args.joints else None
         setup.rotor_inertia = None
-        load_arm(setup.urdf_path, setup.joints)   # a bad URDF or joint list: one line, exit 2
-    if args.urdf is not None and args.study == 'identified':
+        # a bad URDF or joint list: one line, exit 2
+        urdf_arm = load_arm(setup.urdf_path, setup.joints)
+    if args.study == 'identified':
         from . import identified
-        from .mismatch import CASES
-        if args.cases and 'water' in args.cases:
-            raise cli.BadInput('--cases water: not with --urdf (config/underwater.yaml holds '
-                               "the PUMA links' buoyancy and drag)")
-        cases = args.cases or [c for c in CASES if c != 'water']
-        arm = load_arm(setup.urdf_path, setup.joints)
-        base, rule = arms.arm_base_setup(setup, arm, identified.ESTIMATORS,
-                                         args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
-        res = identified.identified_study(base, cases, out, args.seed,
+        cases, best, rule = args.cases, None, None
+        if args.urdf is not None:
+            from .mismatch import CASES
+            if args.cases and 'water' in args.cases:
+                raise cli.BadInput('--cases water: not with --urdf (config/underwater.yaml holds '
+                                   "the PUMA links' buoyancy and drag)")
+            cases = args.cases or [c for c in CASES if c != 'water']
+            setup, rule = arms.arm_base_setup(setup, urdf_arm, identified.ESTIMATORS,
+                                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
+            best = rule['estimator_gains']
+        res = identified.identified_study(setup, cases, out, args.seed,
                                           args.seeds or identified.SEEDS, args.jobs,
                                           args.quiet, ident_excitation=args.ident_excitation,
-                                          best=rule['estimator_gains'])
-        res['rule'] = rule
+                                          best=best)
+        if rule is not None:
+            res['rule'] = rule   # the summary's first line, and metrics.json
         paths = write_study(res, out, not args.no_figures)
-        text = arms.rule_markdown({'rule': rule}) + '\n' + identified.identified_markdown(res)
-        paths[1].write_text(text)
+        text = identified.identified_markdown(res)
     elif args.urdf is not None:
         names = study.check_estimators(args.estimators or list(study.SWEEPS))
         result = arms.compare(setup, names, args.seed, args.seeds or study.STUDY_SEEDS,
@@ -890,13 +893,6 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                                    args.seeds or study.STUDY_SEEDS, args.jobs, args.quiet)
         paths = write_study(res, out, not args.no_figures)
         text = study.mismatch_markdown(res)
-    elif args.study == 'identified':
-        from . import identified
-        res = identified.identified_study(setup, args.cases, out, args.seed,
-                                          args.seeds or identified.SEEDS, args.jobs,
-                                          args.quiet, ident_excitation=args.ident_excitation)
-        paths = write_study(res, out, not args.no_figures)
-        text = identified.identified_markdown(res)
     elif args.study == 'paper':
         names = study.check_estimators(args.estimators or ESTIMATOR_NAMES)
         result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,

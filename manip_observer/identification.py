@@ -312,7 +312,8 @@ def condition_number(W: np.ndarray, base: BaseParameters,
 
     :param without: columns left out (e.g. the offsets, to see what they cost)
     """
-    Wb = W[:, [c for c in base.independent if c not in set(without)]]
+    left_out = set(without)
+    Wb = W[:, [c for c in base.independent if c not in left_out]]
     norms = np.linalg.norm(Wb, axis=0)
     if not np.all(norms > 0.0):
         return float('inf')

@@ -348,9 +348,9 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
         arm = study._arm(ident)
         for name in ESTIMATORS:
             # a point the nodes' safety checks refuse is not run (filtered_diff's a = 190 1/s:
-            # a Delta > 1 at 150 Hz)
+            # a Delta > 1 at 150 Hz); model_kf's checks do not depend on its S
             grids[(c, name)] = [p for p in tuning_grid(name, arm, best)
-                                if len(p['gains']) != 1
+                                if name == 'model_kf'
                                 or not study.refused_reason(ident, name, p['gains'][0])]
             for k, point in enumerate(grids[(c, name)]):
                 s = _with_gains(ident, name, point['gains'], point['correlation_time'])
@@ -453,21 +453,27 @@ def _excitation_text(settings: dict) -> str:
 
 
 def identified_markdown(result: dict) -> str:
-    """Return the study as Markdown: identification, closed loop, replay and the verdicts."""
+    """
+    Return the study as Markdown: identification, closed loop, replay and the verdicts.
+
+    A result of another arm (``rule``: :mod:`~.arms`' values) starts with the rule's line.
+    """
+    from .arms import rule_markdown
     joints = result['joints']
     names = result['estimators']
     jn = ' / '.join(joints)
-    lines = [f'Plants of the mismatch study, each identified from its own '
-             f'{result["settings"]["ident_duration_s"]:g} s '
-             f'excitation bag ({_excitation_text(result["settings"])}, seed '
-             f'{result["settings"]["ident_seed"]}, last '
-             f'{100 * HOLDOUT:g} % held out); closed loop: quintic task, seeds '
-             f'{result["seeds"][0]}..{result["seeds"][-1]}; replay: {SEEDS} held-out bags of '
-             f'the plant (seeds {result["replay_seeds"][0]}..{result["replay_seeds"][-1]}). '
-             f'Each cell {jn}.', '',
-             '### Identification (torque residual RMS on the held-out part, N m)', '',
-             '| case | URDF | identified | condition number | regularisation |',
-             '|---|---|---|---|---|']
+    lines = [rule_markdown(result)] if 'rule' in result else []
+    lines += [f'Plants of the mismatch study, each identified from its own '
+              f'{result["settings"]["ident_duration_s"]:g} s '
+              f'excitation bag ({_excitation_text(result["settings"])}, seed '
+              f'{result["settings"]["ident_seed"]}, last '
+              f'{100 * HOLDOUT:g} % held out); closed loop: quintic task, seeds '
+              f'{result["seeds"][0]}..{result["seeds"][-1]}; replay: {SEEDS} held-out bags of '
+              f'the plant (seeds {result["replay_seeds"][0]}..{result["replay_seeds"][-1]}). '
+              f'Each cell {jn}.', '',
+              '### Identification (torque residual RMS on the held-out part, N m)', '',
+              '| case | URDF | identified | condition number | regularisation |',
+              '|---|---|---|---|---|']
     for c in result['cases']:
         i = result['data'][c]['identification']
         lines.append(f'| {c} | {_cell(i["residual_rms_urdf"])} | '

@@ -127,6 +127,10 @@ class ModelKalmanFilter(VelocityEstimator):
         self.correlation_time = tau_c if self.use_model else math.inf  # s
         self.needs_effort = self.use_model
         self._slope = self.model.friction_slope() if self.use_model else np.zeros(self.n)
+        # for H^-1 from computeMinverse's upper triangle, in the model's joint order
+        self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))
+        perm = np.asarray(self.model._perm)
+        self._order = None if np.array_equal(perm, np.arange(self.n)) else perm
         if not self.unsafe:
             self._check_stability(None, self.period)   # the default gains are not checked
 
@@ -162,10 +166,6 @@ class ModelKalmanFilter(VelocityEstimator):
         if not self.use_model:
             return np.eye(self.n), np.zeros((self.n, self.n))
         arm = self.model
-        if getattr(self, '_upper', None) is None:
-            self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))
-            perm = np.asarray(arm._perm)
-            self._order = None if np.array_equal(perm, np.arange(self.n)) else perm
         # H^-1 by Pinocchio's O(n^2) recursion (only its upper triangle is filled)
         minv = pin.computeMinverse(arm.model, arm.data, arm._to_pin(q))
         bm = np.where(self._upper, minv, minv.T)
