@@ -280,18 +280,10 @@ def scaled_last_link(arm: ArmModel, mass_scale: float) -> ArmModel:
     :param mass_scale: > 0
     :raises ConfigError: on a non-positive scale
     """
-    import pinocchio as pin
+    from .mismatch import scale_links
     if not mass_scale > 0.0:
         raise ConfigError(f'plant_mass_scale: must be > 0, got {mass_scale}')
-    model = pin.Model(arm.model)
-    jid = model.njoints - 1
-    inert = model.inertias[jid]
-    model.inertias[jid] = pin.Inertia(inert.mass * mass_scale, inert.lever,
-                                      inert.inertia * mass_scale)
-    out = ArmModel(model, arm.joint_names, f'{arm.source} (last link x{mass_scale:g})')
-    out.F = arm.F.copy()
-    out.rotor_inertia = arm.rotor_inertia
-    return out
+    return scale_links(arm, mass_scale, last_only=True)
 
 
 def controller_for(setup: 'Setup', arm: ArmModel) -> ComputedTorqueController:

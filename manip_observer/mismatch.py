@@ -147,7 +147,7 @@ def _copy(arm: ArmModel, model: pin.Model, what: str) -> ArmModel:
     return out
 
 
-def scale_links(arm: ArmModel, scale: float) -> ArmModel:
+def scale_links(arm: ArmModel, scale: float, last_only: bool = False) -> ArmModel:
     """
     Return a copy of ``arm`` with every link's mass and rotational inertia times ``scale``.
 
@@ -156,16 +156,17 @@ def scale_links(arm: ArmModel, scale: float) -> ArmModel:
 
     :param arm: the nominal model
     :param scale: > 0
+    :param last_only: the last link only (a payload the model does not know about)
     :raises ModelError: on a non-positive scale
     """
     if not scale > 0.0:
         raise ModelError(f'mass scale: must be > 0, got {scale}')
     model = pin.Model(arm.model)
-    for jid in range(1, model.njoints):
+    for jid in ([model.njoints - 1] if last_only else range(1, model.njoints)):
         inert = model.inertias[jid]
         model.inertias[jid] = pin.Inertia(inert.mass * scale, inert.lever.copy(),
                                           inert.inertia * scale)
-    return _copy(arm, model, f'links x{scale:g}')
+    return _copy(arm, model, f'{"last link" if last_only else "links"} x{scale:g}')
 
 
 def with_payload(arm: ArmModel, mass: float, point: Sequence[float]) -> ArmModel:
