@@ -611,9 +611,8 @@ def figures(runs: Dict[str, Run], out: Path) -> List[Path]:
     :param runs: ``{estimator: Run}`` of the same seed
     :param out: the folder to write PNGs into
     """
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from .study import _plt, save_figure
+    plt = _plt()
 
     paths = []
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, sharey=True)
@@ -627,10 +626,7 @@ def figures(runs: Dict[str, Run], out: Path) -> List[Path]:
         ax.grid(True, lw=0.3)
         ax.legend(loc='upper right')
     axes[-1].set_xlabel('time (s)')
-    fig.tight_layout()
-    p = out / 'fig2_torques.png'
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    p = save_figure(fig, out / 'fig2_torques.png')
     paths.append(p)
 
     for fig_no, name, label in ((3, 'filtered_diff', 'numerical differentiation'),
@@ -661,10 +657,7 @@ def figures(runs: Dict[str, Run], out: Path) -> List[Path]:
             ax.set_xlabel('time (s)')
         fig.suptitle(f'Trajectory tracking with the {label}, joint {run.joint_names[j]} '
                      f'(seed {run.seed})')
-        fig.tight_layout()
-        p = out / f'fig{fig_no}_{name}_joint1.png'
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+        p = save_figure(fig, out / f'fig{fig_no}_{name}_joint1.png')
         paths.append(p)
     return paths
 

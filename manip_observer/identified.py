@@ -589,8 +589,5 @@ def identified_figure(result: dict, out: Path) -> Path:
     axes[0].legend(fontsize=8, ncol=len(names))
     fig.suptitle('Mismatched plants after identification from an excitation bag: bars the '
                  "identified model (tuned per case), dashes the URDF's")
-    fig.tight_layout()
-    p = Path(out) / 'identified_study.png'
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    p = study.save_figure(fig, Path(out) / 'identified_study.png')
     return p

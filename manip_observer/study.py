@@ -313,6 +313,14 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: Path) -> Path:
+    """Lay ``fig`` out, write it as a 110 dpi PNG at ``path``, close it and return ``path``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path
+
+
 def _finite(point: dict, metric: str) -> bool:
     values = list(point.get(metric) or []) + list(point.get('dtau_rms') or [])
     return bool(values) and all(v is not None and np.isfinite(v) for v in values)
@@ -368,10 +376,7 @@ def sweep_figures(result: dict, out: Path) -> List[Path]:
                      '(> 1 % at an effort limit), star: best', fontsize=9)
         ax.grid(True, which='both', lw=0.3)
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        p = out / fname
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
+        p = save_figure(fig, out / fname)
         paths.append(p)
     return paths
 
@@ -397,10 +402,7 @@ def noise_figures(result: dict, out: Path) -> List[Path]:
     axes[0].legend(fontsize=8)
     fig.suptitle(f'Noise beyond Gaussian, each estimator at its best gain '
                  f'({len(result["seeds"])} seeds)')
-    fig.tight_layout()
-    p = out / 'noise_study.png'
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    p = save_figure(fig, out / 'noise_study.png')
     return [p]
 
 
@@ -691,8 +693,5 @@ def mismatch_figures(result: dict, out: Path) -> List[Path]:
     axes[0].legend(fontsize=8, ncol=len(names))
     fig.suptitle('Model mismatch: the plant differs from the model of the estimators and the '
                  f'controller ({len(result["seeds"])} seeds; hatched: a run diverged)')
-    fig.tight_layout()
-    p = out / 'mismatch_study.png'
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    p = save_figure(fig, out / 'mismatch_study.png')
     return [p]
