@@ -47,6 +47,10 @@ observer:
 controller:
   ros__parameters:
     control_rate: 250.0          # Hz
+    # false: eq. (6) as the paper, on the latest measurement. true: at the middle of each
+    # command's hold (half a control period ahead), the measurement extrapolated to then by
+    # the velocity estimate (README "Hold compensation")
+    hold_compensation: false
     kp: [100.0, 500.0]           # N m/rad, the paper's K_p
     # K_d: not given in the paper. Fixed before any result was looked at as the critically
     # damped value of the nominal error dynamics at q = 0 without friction, 2 sqrt(K_p H_ii(0)):

@@ -40,6 +40,29 @@ def _clamp(tau: np.ndarray, lim: np.ndarray) -> np.ndarray:
     return np.minimum(np.maximum(tau, -lim), lim)
 
 
+def hold_lead(control_rate: float, on: bool) -> float:
+    """
+    Return how far ahead (s) eq. (6) is evaluated: half a control period with hold compensation.
+
+    A command is held for one control period; the middle of that hold is where its torque acts
+    on average. Without compensation (the paper's eq. 6): 0.
+    """
+    return 0.5 / float(control_rate) if on else 0.0
+
+
+def extrapolated_state(q: np.ndarray, v: np.ndarray, a: np.ndarray,
+                       span: float) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Return the measured position and velocity estimate carried ``span`` seconds ahead.
+
+    Hold compensation feeds eq. (6) the state at the middle of the command's hold: by then the
+    latest measurement and its estimate are ``span`` = their age + :func:`hold_lead` old. The
+    acceleration over that span is the desired one, ``a`` (noise-free; the arm's while it
+    tracks): q + v span + a span^2 / 2, v + a span.
+    """
+    return q + v * span + (0.5 * span * span) * a, v + a * span
+
+
 class ComputedTorqueController:
     """
     The computed-torque controller of eq. (6).

@@ -30,7 +30,7 @@ from std_srvs.srv import Trigger
 
 from .config import controller_defaults, per_joint_or_default, PUMA_GAINS, PUMA_GOAL
 from .config import PUMA_KD, PUMA_KP
-from .controller import ComputedTorqueController, NonFiniteEffort
+from .controller import ComputedTorqueController, hold_lead, NonFiniteEffort
 from .estimators import FilteredDifferentiator
 from .model import per_joint
 from .monitors import SourceTracker
@@ -65,6 +65,11 @@ PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
               '(critically damped) otherwise'),
     ParamSpec('control_rate', Parameter.Type.DOUBLE, 'Hz, the control loop rate', 250.0,
               low=1.0, high=10000.0),
+    ParamSpec('hold_compensation', Parameter.Type.BOOL,
+              "evaluate eq. (6) at the middle of the command's hold (half a control period "
+              'ahead): the latest measurement and estimate carried to then with the desired '
+              "acceleration, q_d at then; false: the paper's eq. (6) on the latest measurement",
+              False),
     ParamSpec('goal_position', Parameter.Type.DOUBLE_ARRAY,
               'rad per joint (or one for all), the end of the quintic move',
               default_doc='[1.0, 1.5] on the shipped PUMA URDF, the start position (hold) '
@@ -168,7 +173,8 @@ class ControllerNode(Node):
             max_effort_rate=declare(self, spec['max_effort_rate'],
                                     (DEFAULT_EFFORT_RATE * arm.effort_limit).tolist()),
             stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma,
-            hold_gain_scale=declare(self, spec['hold_gain_scale']))
+            hold_gain_scale=declare(self, spec['hold_gain_scale']),
+            hold_lead=hold_lead(self.control_rate, declare(self, spec['hold_compensation'])))
         if settings.input_timeout <= self.sample_period:
             raise ParamError(f'parameter input_timeout: {settings.input_timeout:g} s is not '
                              f'longer than one sample_period ({self.sample_period:.4g} s)')
@@ -347,8 +353,10 @@ class ControllerNode(Node):
         if cmd is None:
             return  # not started, or a latched fault: nothing is commanded
         self.pub_cmd.publish(Float64MultiArray(data=cmd.tau.tolist()))
-        self.pub_des.publish(joint_state(self.arm.joint_names, ns_to_stamp(t_ns), cmd.qd,
-                                         cmd.vd, cmd.ff))
+        # stamped at the time qd is for (later than now by the hold compensation's lead)
+        self.pub_des.publish(joint_state(self.arm.joint_names,
+                                         ns_to_stamp(t_ns + int(round(cmd.lead * 1e9))),
+                                         cmd.qd, cmd.vd, cmd.ff))
         self.published += 1
         self.health.tick()
 

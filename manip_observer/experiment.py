@@ -27,7 +27,8 @@ from . import cli
 from .blas import one_blas_thread
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
                      node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
-from .controller import ComputedTorqueController, NonFiniteEffort
+from .controller import (ComputedTorqueController, extrapolated_state, hold_lead,
+                         NonFiniteEffort)
 from .hydro import HydroParams, SEA_WATER_DENSITY
 from .model import ArmModel, ModelError, per_joint
 from .pipeline import EstimationPipeline
@@ -59,6 +60,9 @@ class Setup:
     max_physics_step: float = 0.0
     publish_rate: float = 150.0         # Hz, the potentiometer sampling
     control_rate: float = 250.0         # Hz
+    # eq. (6) at the middle of the command's hold: q and the velocity it is fed extrapolated
+    # to then, q_d at then (controller_node's hold_compensation); False: the paper's eq. (6)
+    hold_compensation: bool = False
     noise_stddev_deg: float = 0.0818    # degrees, the simulated sensor's sigma
     position_noise_stddev_deg: float = 0.0818  # degrees, the sigma the estimators assume
     sample_period: float = 1.0 / 150.0  # s, the Delta the gains are checked at
@@ -125,6 +129,9 @@ class Setup:
         if 'noise_stddev_deg' not in merged and 'position_noise_stddev_deg' in merged:
             kwargs['noise_stddev_deg'] = merged['position_noise_stddev_deg']  # it follows
         setup = cls(**kwargs)
+        if not isinstance(setup.hold_compensation, bool):
+            raise ConfigError(f'{path or "parameters"}: hold_compensation must be true or '
+                              f'false, got {setup.hold_compensation!r}')
         try:
             setup.noise_stddev_deg = float(setup.noise_stddev_deg)
             setup.position_noise_stddev_deg = float(setup.position_noise_stddev_deg)
@@ -382,6 +389,8 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}
     tau_applied = plant.holding_torque()   # the arm is held until the first command
     q_meas = v_hat = v_ctrl = None
+    t_meas = 0.0
+    lead = hold_lead(setup.control_rate, setup.hold_compensation)   # s
     traj = None
     diverged = False
     saturated = 0
@@ -393,7 +402,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             est = pipe.add_joint_state(t, names, qm)
             if est is not None:
                 spikes_reached += sensor.last_spikes   # a spike the validation let through
-                q_meas, v_hat = est.q, est.v
+                q_meas, v_hat, t_meas = est.q, est.v, t
                 # true_velocity, a reference: the controller gets what a perfect estimator
                 # would give it (the estimate is still recorded and scored)
                 v_ctrl = plant.v.copy() if setup.true_velocity else v_hat
@@ -405,12 +414,20 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             rec_s['v'].append(plant.v.copy())
             rec_s['ve'].append(v_hat.copy() if v_hat is not None else np.full(n, np.nan))
         if k % every_control == 0 and traj is not None:
-            qd, vd, ad = traj.sample(t)
+            if lead:
+                # the measurement and the desired state at the middle of the command's hold
+                qd, vd, ad = traj.sample(t + lead)
+                q_ctrl, v_use = extrapolated_state(q_meas, v_ctrl, ad, t + lead - t_meas)
+            else:
+                qd, vd, ad = traj.sample(t)
+                q_ctrl, v_use = q_meas, v_ctrl
             try:
-                tau, _ = ctrl.compute(q_meas, v_ctrl, qd, vd, ad)
+                tau, _ = ctrl.compute(q_ctrl, v_use, qd, vd, ad)
             except NonFiniteEffort:
                 diverged = True
                 break
+            if lead:
+                qd, vd, _ = traj.sample(t)   # the tracking error is taken at the command's time
             saturated += any_true(np.abs(tau) >= saturation)
             pipe.add_effort(t, tau)
             tau_applied = tau
@@ -765,6 +782,11 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                         help="a reference: the controller gets the simulated arm's true "
                              'velocity instead of the estimate (the estimator still runs and '
                              'is scored)')
+    parser.add_argument('--hold-compensation', action='store_true',
+                        help="eq. (6) at the middle of each command's hold: the measurement "
+                             'extrapolated by the velocity fed to the controller, q_d half a '
+                             "control period ahead (controller_node's hold_compensation; "
+                             "default the paper's eq. 6, or the --params file's value)")
     parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
                         help='mismatch, identified: the plants to run (default all: '
                              f'{" ".join(mismatch.CASES)})')
@@ -800,6 +822,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     setup = Setup.from_params(args.params)
     setup.allow_unsafe_gains = bool(args.allow_unsafe_gains)
     setup.true_velocity = bool(args.true_velocity)
+    if args.hold_compensation:
+        setup.hold_compensation = True
     if args.model_params is not None:
         setup.model_params = args.model_params
     if setup.model_params:

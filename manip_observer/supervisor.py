@@ -28,7 +28,7 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .controller import ComputedTorqueController, limit_effort
+from .controller import ComputedTorqueController, extrapolated_state, limit_effort
 from .estimators import NOMINAL_PERIOD
 from .model import ArmModel, per_joint
 from .monitors import StuckDetector
@@ -60,6 +60,9 @@ class WatchdogSettings:
     noise_stddev: float = np.radians(0.0818)  # rad, the sensor's sigma
     min_stop_duration: float = 0.25       # s, the shortest stop
     hold_gain_scale: float = 0.5          # K_p and K_d scale while holding or braking
+    # s: eq. (6) is evaluated this far ahead, on the measurement and velocity extrapolated to
+    # then (controller.hold_lead: half a control period with hold_compensation); 0: off
+    hold_lead: float = 0.0
 
 
 @dataclass
@@ -70,6 +73,7 @@ class Command:
     qd: np.ndarray      # rad
     vd: np.ndarray      # rad/s
     ff: np.ndarray      # N m, the feed-forward part
+    lead: float = 0.0   # s, how far after the tick qd and vd are (hold compensation)
 
 
 class Supervisor:
@@ -249,6 +253,7 @@ class Supervisor:
         if self.mode in ('waiting', 'fault'):
             return None
         meas_ok = self._fresh(self.t_meas, t) and not self.stuck.stuck
+        lead = self.s.hold_lead
         est_ok = self._fresh(self.t_est, t)
         if not meas_ok:
             if self.mode != 'braking':
@@ -289,15 +294,20 @@ class Supervisor:
             elif est_ok and self.mode in ('holding', 'degraded'):
                 self._replan(t, v)
                 self._enter(t, 'tracking', 'joint_states_estimated fresh again')
-        qd, vd, ad = self._desired_state(t)
+        t_des = t + lead if lead and meas_ok else t
+        qd, vd, ad = self._desired_state(t_des)
+        self._v_used = v
+        if t_des != t:
+            # hold compensation: measurement, estimate and desired state at the middle of the
+            # hold; the measurement is at most input_timeout old here (fresh)
+            q, v = extrapolated_state(q, v, ad, t_des - self.t_meas)
         ctrl = self.controller
         if self.mode in HOLD_MODES and self.s.hold_gain_scale != 1.0:
             ctrl = self._hold_controller()
         tau, ff = ctrl.compute(q, v, qd, vd, ad)
         tau = self._rate_limited(t, tau, q)
-        self._v_used = v
         self.tau_prev, self.t_prev = tau, t
-        return Command(tau, qd, vd, ff)
+        return Command(tau, qd, vd, ff, t_des - t)
 
     def _hold_controller(self) -> ComputedTorqueController:
         c = self.controller

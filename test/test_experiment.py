@@ -143,3 +143,32 @@ def test_true_velocity_reference_feeds_the_controller_the_plants_velocity():
     assert not np.allclose(a.v_est[1:], b.v_est[1:])
     c, d = simulate(setup, 'observer', 0), simulate(setup, 'filtered_diff', 0)
     assert not np.array_equal(c.q_true, d.q_true)
+
+
+def test_hold_compensation_removes_the_sample_and_hold_error():
+    # exact model, no noise, the true velocity: eq. (6) on the latest measurement lags the arm
+    # by the measurement's age plus half the 4 ms hold (measured 0.044 / 0.049 deg RMS over the
+    # 11 s run); at the hold's middle with the state carried there, what is left is the
+    # extrapolation's error (measured 1e-4 / 3e-5 deg)
+    from dataclasses import replace
+    setup = replace(Setup.from_params(), duration=6.0, noise_stddev_deg=0.0, true_velocity=True)
+    plain = simulate(setup, 'observer', 0).metrics()['pos_err_rms_deg']
+    held = simulate(replace(setup, hold_compensation=True), 'observer', 0).metrics()
+    assert min(plain) > 0.03, plain
+    assert max(held['pos_err_rms_deg']) < 0.003, held['pos_err_rms_deg']
+    # and with the sensor's noise and the observer's estimate it still halves the error
+    noisy = replace(setup, noise_stddev_deg=0.0818, true_velocity=False)
+    a = np.mean([simulate(noisy, 'observer', s).metrics()['pos_err_rms_deg'] for s in (0, 1)],
+                axis=0)
+    b = np.mean([simulate(replace(noisy, hold_compensation=True), 'observer', s).metrics()[
+        'pos_err_rms_deg'] for s in (0, 1)], axis=0)
+    assert np.all(b < 0.7 * a), (a, b)
+
+
+def test_hold_compensation_must_be_a_boolean(tmp_path):
+    path = tmp_path / 'p.yaml'
+    path.write_text('controller:\n  ros__parameters:\n    hold_compensation: 1\n')
+    with pytest.raises(ConfigError, match='hold_compensation'):
+        Setup.from_params(str(path))
+    path.write_text('controller:\n  ros__parameters:\n    hold_compensation: true\n')
+    assert Setup.from_params(str(path)).hold_compensation is True

@@ -381,6 +381,42 @@ def test_controller_node_commands_eq6_limited_in_joint_order(ros):
     assert 0.8 * 0.004 < np.mean(np.diff(stamps)) < 1.2 * 0.004
 
 
+def test_controller_node_hold_compensation_evaluates_eq6_half_a_period_ahead(ros):
+    # hold_compensation: q_d at the middle of the 4 ms hold (desired_joint_states stamped
+    # there), the measurement and estimate carried to that time with the desired acceleration
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
+        hold_compensation=True)))
+    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+    desired = ros.collect(JointState, 'desired_joint_states')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    q, v = np.array([0.2, -0.3]), np.array([0.5, -0.4])
+    stamp = ros.tester.get_clock().now().to_msg()
+    pub_js.publish(joint_state(['shoulder', 'elbow'], stamp, q))
+    assert ros.spin_until(lambda: node.q is not None, 5.0)
+    pub_est.publish(joint_state(['shoulder', 'elbow'], stamp, q, v))
+    assert ros.spin_until(lambda: len(desired) >= 40, 5.0)
+    assert ros.spin_until(lambda: len(cmds) >= len(desired), 1.0)
+    assert node.supervisor.s.hold_lead == pytest.approx(0.5 / 250.0)
+    reference = ComputedTorqueController(node.arm, [100.0, 500.0], [55.0, 48.0])
+    t_meas = node.supervisor.t_meas          # the measurement's receipt, the controller's clock
+    moved = 0.0
+    for cmd, des in zip(cmds, desired):
+        t_des = stamp_to_seconds(des.header.stamp)    # the tick + 2 ms
+        qd, qd_dot, qd_ddot = node.trajectory.sample(t_des)
+        span = t_des - t_meas
+        tau, _ = reference.compute(q + v * span + 0.5 * qd_ddot * span ** 2,
+                                   v + qd_ddot * span, qd, qd_dot, qd_ddot)
+        # times as float seconds since the epoch are 2.4e-7 s apart: K_p |v| 2.4e-7 < 1e-4 N m
+        np.testing.assert_allclose(cmd.data, tau, rtol=0.0, atol=1e-3)
+        np.testing.assert_allclose(des.position, qd, rtol=0.0, atol=1e-6)
+        moved = max(moved, float(np.max(np.abs(
+            np.asarray(cmd.data) - reference.compute(q, v, *node.trajectory.sample(
+                t_des - 0.002))[0]))))
+    assert moved > 1.0   # N m: not eq. (6) on the held measurement
+
+
 def test_controller_node_rejects_bad_inputs_and_never_sends_non_finite(ros):
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
         input_timeout=10.0)))

@@ -118,3 +118,30 @@ def test_unsafe_pd_gains_refused(arm):
     for kp, kd in (([1e12, 500.0], [55.0, 48.0]), ([100.0, 500.0], [1e308, 48.0])):
         with pytest.raises(SafetyError, match='unstable'):
             check_pd_gains(arm, kp, kd, 250.0)
+
+
+@pytest.mark.parametrize('lead', [0.0, 0.002])
+def test_hold_compensation_feeds_eq6_the_measurement_extrapolated_to_the_hold_middle(arm, lead):
+    ctrl = ComputedTorqueController(arm, [100.0, 500.0], [55.0, 48.0])
+    settings = WatchdogSettings(max_effort_rate=[1e12], hold_lead=lead)
+    sup = Supervisor(arm, ctrl, np.array([1.0, 1.5]), 0.0, 3.0, settings)
+    q, v = np.array([0.2, -0.1]), np.array([0.3, -0.4])
+    assert sup.on_measurement(1.000, 1.000, arm.joint_names, q)
+    sup.on_estimate(1.001, v)
+    sup.tick(1.002)
+    assert sup.on_measurement(1.0067, 1.0067, arm.joint_names, q + 0.0067 * v)
+    sup.on_estimate(1.0075, v)
+    t = 1.010                       # 3.3 ms after the latest measurement's receipt
+    cmd = sup.tick(t)
+    assert sup.mode == 'tracking' and cmd.lead == pytest.approx(lead)
+    qd, vd, ad = sup.trajectory.sample(t + lead)
+    span = t + lead - 1.0067        # the measurement's age at the middle of the hold
+    q_used = q + 0.0067 * v + (v * span + 0.5 * ad * span ** 2 if lead else 0.0)
+    v_used = v + ad * span if lead else v
+    tau, ff = ctrl.compute(q_used, v_used, qd, vd, ad)
+    np.testing.assert_allclose(cmd.tau, tau, rtol=1e-12)
+    np.testing.assert_allclose(cmd.qd, qd, rtol=1e-12)
+    # the lead moves the command: K_p times the extrapolation and the desired state's change
+    if lead:
+        plain = ctrl.compute(q + 0.0067 * v, v, *sup.trajectory.sample(t))[0]
+        assert np.max(np.abs(cmd.tau - plain)) > 0.1
