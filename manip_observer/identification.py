@@ -523,16 +523,33 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
                                                 for k in range(n)]),
                                 np.maximum(theta_prev[nl:], lb[nl:])])
             theta_prev = None
-        with np.errstate(all='ignore'):
-            # the trust-region's own trial steps may overflow or divide by zero; it rejects
-            # them (their warnings only cluttered stderr)
-            sol = optimize.least_squares(residual, x, jac=jacobian,
-                                         bounds=(lb, np.full(x0.size, np.inf)), method='trf',
-                                         x_scale='jac', xtol=FIT_TOLERANCE,
-                                         ftol=COST_TOLERANCE, gtol=FIT_TOLERANCE,
-                                         max_nfev=max_nfev)
+        starts = [x]
+        # the linear optimum made physical link by link: the continuation's start can sit
+        # in a flat valley the solver stops in (Panda, every link x1.3: held-out residual
+        # 11.6 N m on the shoulder from there, the true parameters' 0.57)
+        starts.append(np.concatenate(
+            [np.concatenate([_log_cholesky(physical_link(theta[10 * k:10 * k + 10]))
+                             for k in range(n)]), np.maximum(theta[nl:], lb[nl:])]))
+        sol = None
+        for start in starts:
+            with np.errstate(all='ignore'):
+                # the trust-region's own trial steps may overflow or divide by zero; it
+                # rejects them (their warnings only cluttered stderr)
+                trial = optimize.least_squares(residual, start, jac=jacobian,
+                                               bounds=(lb, np.full(x0.size, np.inf)),
+                                               method='trf', x_scale='jac',
+                                               xtol=FIT_TOLERANCE, ftol=COST_TOLERANCE,
+                                               gtol=FIT_TOLERANCE, max_nfev=max_nfev)
+            if sol is None or trial.cost < sol.cost:
+                sol = trial
         x = sol.x
-        out[weight] = Fit(theta_of(x), float(sol.cost), bool(sol.success), str(sol.message))
+        theta = theta_of(x)
+        for k in range(n):
+            # a direction the data leave free can run to a principal moment of 1e-16: held
+            # at physical_link's floor, so that the model passes the physical check
+            if not is_physical(theta[10 * k:10 * k + 10]):
+                theta[10 * k:10 * k + 10] = physical_link(theta[10 * k:10 * k + 10])
+        out[weight] = Fit(theta, float(sol.cost), bool(sol.success), str(sol.message))
     return out
 
 

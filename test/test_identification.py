@@ -215,6 +215,33 @@ def test_the_linear_optimum_is_the_constrained_one_when_it_is_physical(exact_run
     np.testing.assert_allclose(forced.base_values, res.base_values, rtol=1e-3, atol=1e-4)
 
 
+def test_a_stalled_continuation_is_rescued_by_the_physical_linear_optimum():
+    # the Panda with every link x1.3, torques of random states with noise of the recorded
+    # residuals' size: the linear optimum is not physical (light wrist links), and from the
+    # continuation's start (the large weight's optimum) the solver used to stop at 2-4x the
+    # true parameters' residual (1.8 N m on the shoulder against 0.49). Started also from the
+    # linear optimum made physical, the better of the two reaches the true parameters' level.
+    from manip_observer import identification as ident
+    from manip_observer.mismatch import scale_links
+    import sysconfig
+    urdf = Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / \
+        'example-robot-data' / 'robots' / 'panda_description' / 'urdf' / 'panda.urdf'
+    arm = load_arm(str(urdf), [f'panda_joint{i}' for i in range(1, 8)])
+    reg = ident.Regressor(arm, np.full(7, 0.05), False, False)
+    rng = np.random.default_rng(0)
+    q = arm.configurations(150, seed=1)
+    W = reg.matrix(q, rng.standard_normal(q.shape), rng.standard_normal(q.shape))
+    truth, prior = reg.theta(scale_links(arm, 1.3)), reg.theta(arm)
+    tau = (W @ truth).reshape(q.shape) + rng.standard_normal(q.shape) * np.array(
+        [0.5, 0.5, 0.4, 0.3, 0.02, 0.04, 0.002])
+    linear = np.linalg.lstsq(W, tau.ravel(), rcond=None)[0]
+    assert not all(ident.is_physical(linear[10 * k:10 * k + 10]) for k in range(7))
+    res = ident.fit(W, tau, reg, prior, 1e-4, ident.reference_scale(reg, prior))
+    got, best = residual_rms(W, tau, res.theta), residual_rms(W, tau, truth)
+    assert np.all(got <= 1.15 * best), (got, best)
+    assert check_physical(reg.to_arm(res.theta, arm)) == ''
+
+
 def test_without_offset_the_offsets_stay_at_the_priors(mismatch_run):
     _, run = mismatch_run
     res = identify(load_arm(), run['t'], run['q'], run['effort'], offset=False)
