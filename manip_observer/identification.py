@@ -530,6 +530,10 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
         starts.append(np.concatenate(
             [np.concatenate([_log_cholesky(physical_link(theta[10 * k:10 * k + 10]))
                              for k in range(n)]), np.maximum(theta[nl:], lb[nl:])]))
+        # the links at the prior's, the joint terms at the linear optimum's: where the linear
+        # optimum's links are far from physical (PUMA rotor_x0.5 of the hold-compensated
+        # study: 2.5 N m held-out on the shoulder from the other two, the truth's 0.76)
+        starts.append(np.concatenate([links0, np.maximum(theta[nl:], lb[nl:])]))
         sol = None
         for start in starts:
             with np.errstate(all='ignore'):

@@ -132,6 +132,25 @@ def _record(setup, case: str, seed: int, path: Path):
     return run
 
 
+def identification_setup(setup, duration: float = IDENT_DURATION, where: str = 'task'):
+    """
+    Return the closed loop of a case's identification run: ``setup`` on the excitation.
+
+    :param setup: the study's experiment
+    :param duration: s, the run
+    :param where: one of :data:`IDENT_EXCITATIONS` (``task``: centred on the task's midpoint,
+        peak :data:`TASK_EXCITATION_AMPLITUDE`; ``start``: the setup's own excitation)
+    """
+    exc = replace(setup, trajectory='excitation', duration=duration, model_params='')
+    if where == 'task':
+        start = np.asarray(setup.initial_position, dtype=float)
+        goal = np.asarray(setup.goal_position, dtype=float)
+        exc = replace(exc, initial_position=((start + goal) / 2.0).tolist(),
+                      initial_velocity=[0.0] * start.size,
+                      excitation_amplitude=[TASK_EXCITATION_AMPLITUDE])
+    return exc
+
+
 def prepare_case(task: tuple) -> dict:
     """
     Record and identify one case, and record its held-out bags.
@@ -147,13 +166,7 @@ def prepare_case(task: tuple) -> dict:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    exc = replace(setup, trajectory='excitation', duration=duration, model_params='')
-    if where == 'task':
-        start = np.asarray(setup.initial_position, dtype=float)
-        goal = np.asarray(setup.goal_position, dtype=float)
-        exc = replace(exc, initial_position=((start + goal) / 2.0).tolist(),
-                      initial_velocity=[0.0] * start.size,
-                      excitation_amplitude=[TASK_EXCITATION_AMPLITUDE])
+    exc = identification_setup(setup, duration, where)
     ident_bag = folder / 'identification_bag'
     _record(exc, case, IDENT_SEED, ident_bag)
     prior = study._arm(replace(setup, model_params=''))

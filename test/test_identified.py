@@ -120,3 +120,26 @@ def test_cli_urdf_only_with_the_paper_and_identified_studies(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'water' in err[0]
     assert not (tmp_path / 'b' / 'metrics.json').exists()
+
+
+def test_rotor_x05_identification_reaches_the_true_parameters_residual(tmp_path):
+    # the study's rotor_x0.5 recording (hold-compensated loop): from the continuation's start
+    # and from the linear optimum made physical the solver stopped at 2.5 N m held-out on the
+    # shoulder, 3.3x the true parameters'; the third start (links at the URDF's, the joint
+    # terms at the linear optimum's) reaches them
+    from dataclasses import replace
+    from manip_observer import study
+    from manip_observer.identification import identify, residual_rms
+    from manip_observer.identify_model import read_recording
+    setup = replace(Setup.from_params(), hold_compensation=True)
+    bag = tmp_path / 'ident'
+    identified._record(identified.identification_setup(setup), 'rotor_x0.5',
+                       identified.IDENT_SEED, bag)
+    prior = load_arm()
+    t, q, tau = read_recording(bag, prior.joint_names)
+    res = identify(prior, t, q, tau, holdout=identified.HOLDOUT, offset=False)
+    sm, n = res.smoothed, prior.nv
+    W = res.regressor.matrix(sm.q, sm.v, sm.a)[res.train_samples * n:]
+    truth = res.regressor.theta(study._plant(setup, 'rotor_x0.5').arm)
+    best = residual_rms(W, sm.tau[res.train_samples:], truth)
+    assert np.all(res.residual_rms <= 1.1 * best), (res.residual_rms, best)
