@@ -77,9 +77,12 @@ GRID_STEPS = (-2, -1, 0, 1, 2)
 #: identification includes the noise of the smoothed acceleration (the exact model's own
 #: residual is about 1.1 / 0.2 N m on the PUMA's bag), so it overstates the model error; above
 #: 1 and T = 10 s: a trial on mass_x1.3 (3 seeds) found the closed loop's elbow tracking least at
-#: factors 10-100 and T 1-10 s (T = 0.1 s and a factor 0.1 worse there)
+#: factors 10-100 and T 1-10 s (T = 0.1 s and a factor 0.1 worse there); up to 1e5: on the
+#: coulomb case (hold-compensated loop) the shoulder's tracking falls with the factor up to
+#: there (3 seeds: 0.098 deg at 100, 0.064 at 1e5), the elbow's rises (0.025 to 0.043): the
+#: per-joint point (:func:`per_joint_point`) takes each joint's own
 MODEL_KF_POINTS = ((1.0, 0.001), (1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0),
-                   (1.0, 100.0), (10.0, 10.0), (10.0, 100.0))
+                   (1.0, 100.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (10.0, 10.0), (10.0, 100.0))
 #: the relative margin of "as good as"
 SHARE = 0.05
 
@@ -257,12 +260,53 @@ def _replay_case(task: tuple) -> list:
     return [(key, rms[key]) for key, _, _ in settings]
 
 
+def _sweep_points(per: Dict[tuple, List[dict]], grids: Dict[tuple, List[dict]], case: str,
+                  name: str) -> List[dict]:
+    # the sweep's points of (case, estimator) with their seed means
+    pts = []
+    for k, point in enumerate(grids[(case, name)]):
+        p = study._mean_over_seeds(per[('identified', case, name, k)])
+        p.update(point)
+        p.setdefault('per_joint', False)
+        p['refused'] = ''
+        pts.append(p)
+    return pts
+
+
 def _choose(points: List[dict], metric: str) -> Optional[dict]:
     ok = [p for p in points if p['diverged_runs'] == 0 and not p['refused']
           and p['saturated_fraction'] <= study.SATURATION_MARK]
     if not ok:
         return None
     return min(ok, key=lambda p: float(np.mean(p[metric])))
+
+
+def per_joint_point(points: List[dict], n: int, metric: str = 'pos_err_rms_deg') \
+        -> Optional[dict]:
+    """
+    Return the sweep's per-joint point: each joint's gain from the point best on that joint.
+
+    Only points usable by :func:`_choose` (not diverged, refused or saturated) and, for
+    model_kf, with the correlation time of the best point overall count (T is one for all
+    joints). None when every joint's best is the same point (nothing new to run).
+
+    :param points: the sweep's points with their seed means (``gains``, ``correlation_time``,
+        ``metric`` per joint)
+    :param n: joints
+    :returns: ``{'gains': [per joint], 'correlation_time': T or None}``
+    """
+    best = _choose(points, metric)
+    if best is None:
+        return None
+    ok = [p for p in points if p['diverged_runs'] == 0 and not p['refused']
+          and p['saturated_fraction'] <= study.SATURATION_MARK
+          and p['correlation_time'] == best['correlation_time']]
+    picks = [min(ok, key=lambda p: float(p[metric][j])) for j in range(n)]
+    if all(p is picks[0] for p in picks):
+        return None
+    gains = [float(np.broadcast_to(np.asarray(p['gains'], dtype=float), (n,))[j])
+             for j, p in enumerate(picks)]
+    return {'gains': gains, 'correlation_time': best['correlation_time']}
 
 
 def compare_joint(mine: np.ndarray, other: np.ndarray) -> dict:
@@ -381,6 +425,26 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
         per.setdefault(key, []).append(m)
+    # each estimator's per-joint point: the gain best on each joint, run as one more point
+    extra = []
+    for c in cases:
+        ident = replace(setup, model_params=prepared[c]['model'])
+        for name in ESTIMATORS:
+            pts = _sweep_points(per, grids, c, name)
+            point = per_joint_point(pts, len(joints))
+            if point is None or (name != 'model_kf' and study.refused_reason(
+                    ident, name, point['gains'])):
+                continue
+            grids[(c, name)].append(dict(point, per_joint=True))
+            k = len(grids[(c, name)]) - 1
+            s = _with_gains(ident, name, point['gains'], point['correlation_time'])
+            for sd in range(seed, seed + seeds):
+                extra.append((('identified', c, name, k), s, name, sd, False, c))
+    if extra:
+        more = study.run_many(extra, jobs, quiet, 'identified (per joint)')
+        for key, m, _ in more:
+            per.setdefault(key, []).append(m)
+        results = list(results) + list(more)
     data: Dict[str, dict] = {}
     replay_tasks = []
     for c in cases:
@@ -389,16 +453,11 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                  'true_velocity': study._mean_over_seeds(per[('truth', c, LOOP_ESTIMATOR, 0)])}
         settings = []
         for name in ESTIMATORS:
-            pts = []
-            for k, point in enumerate(grids[(c, name)]):
-                p = study._mean_over_seeds(per[('identified', c, name, k)])
-                p.update(point)
-                p['refused'] = ''
-                pts.append(p)
+            pts = _sweep_points(per, grids, c, name)
             loop = _choose(pts, 'pos_err_rms_deg') or pts[len(pts) // 2]
             est = _choose(pts, 'est_err_rms') or loop
-            keep = ('gains', 'correlation_time', 'pos_err_rms_deg', 'est_err_rms', 'dtau_rms',
-                    'diverged_runs', 'saturated_fraction')
+            keep = ('gains', 'correlation_time', 'per_joint', 'pos_err_rms_deg', 'est_err_rms',
+                    'dtau_rms', 'diverged_runs', 'saturated_fraction')
             entry['identified'][name] = {
                 'sweep': [{k: p[k] for k in keep} for p in pts], 'closed_loop': loop,
                 'replay_gains': est['gains'], 'replay_correlation_time': est['correlation_time']}
@@ -533,15 +592,18 @@ def identified_markdown(result: dict) -> str:
         lines.append(f'| {c} | {a["ratio"]:.2f}, {a["seeds_better"]}/{n_seeds} | '
                      f'{"**" if b["wins"] else ""}{b["ratio"]:.2f}, {b["seeds_better"]}/'
                      f'{n_seeds}{"**" if b["wins"] else ""} |')
-    lines += ['', 'Gains (identified model): closed loop at the least tracking error of the '
-              'per-case sweep; replay at the least closed-loop estimation error.', '',
+    lines += ['', 'Gains (identified model): closed loop at the least tracking error (mean over '
+              "the joints) of the per-case sweep and its per-joint point (each joint's gain "
+              'from the point best on that joint, run as one more point); replay at the least '
+              'closed-loop estimation error.', '',
               '| case | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
     for c in result['cases']:
         e = result['data'][c]['identified']
         cells = []
         for n in names:
             loop = e[n]['closed_loop']
-            text = f'{_cell(loop["gains"])}; {_cell(e[n]["replay_gains"])}'
+            text = f'{_cell(loop["gains"])}{" (per joint)" if loop.get("per_joint") else ""}; ' \
+                f'{_cell(e[n]["replay_gains"])}'
             if loop.get('correlation_time') is not None:
                 text += (f' (T {loop["correlation_time"]:g}; '
                          f'{e[n]["replay_correlation_time"]:g} s)')

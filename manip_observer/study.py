@@ -161,13 +161,18 @@ def _mean_over_seeds(per_seed: List[dict]) -> dict:
     return out
 
 
-def refused_reason(setup, estimator: str, gain: float) -> str:
-    """Return why the nodes' checks refuse ``gain`` for ``estimator`` ('' if they do not)."""
+def refused_reason(setup, estimator: str, gain) -> str:
+    """
+    Return why the nodes' checks refuse ``gain`` for ``estimator`` ('' if they do not).
+
+    :param gain: one for all joints, or a list (one per joint)
+    """
     from .experiment import check_setup, controller_for
     from .model import per_joint
     arm = _arm(setup)
+    gains = [float(g) for g in gain] if isinstance(gain, (list, tuple)) else [gain]
     try:
-        est = make_estimator(estimator, arm, [gain], period=setup.sample_period,
+        est = make_estimator(estimator, arm, gains, period=setup.sample_period,
                              **setup.options_for(estimator))
         check_setup(setup, arm, est, controller_for(setup, arm),
                     per_joint(setup.goal_position, arm.joint_names, 'goal_position'))
