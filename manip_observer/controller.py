@@ -50,8 +50,13 @@ def hold_lead(control_rate: float, on: bool) -> float:
     return 0.5 / float(control_rate) if on else 0.0
 
 
-def extrapolated_state(q: np.ndarray, v: np.ndarray, a: np.ndarray,
-                       span: float) -> Tuple[np.ndarray, np.ndarray]:
+#: the longest extrapolation of hold compensation, in sample periods past the lead: a
+#: measurement older than that (samples lost) is not carried further on its estimate
+MAX_EXTRAPOLATED_SAMPLES = 2.0
+
+
+def extrapolated_state(q: np.ndarray, v: np.ndarray, a: np.ndarray, span: float,
+                       max_span: float = float('inf')) -> Tuple[np.ndarray, np.ndarray]:
     """
     Return the measured position and velocity estimate carried ``span`` seconds ahead.
 
@@ -59,8 +64,16 @@ def extrapolated_state(q: np.ndarray, v: np.ndarray, a: np.ndarray,
     latest measurement and its estimate are ``span`` = their age + :func:`hold_lead` old. The
     acceleration over that span is the desired one, ``a`` (noise-free; the arm's while it
     tracks): q + v span + a span^2 / 2, v + a span.
+
+    :param max_span: s, ``span`` is cut to this (lost samples: no guess beyond it)
     """
+    span = min(max(span, 0.0), max_span)
     return q + v * span + (0.5 * span * span) * a, v + a * span
+
+
+def max_extrapolation(lead: float, sample_period: float) -> float:
+    """Return the longest span (s) of :func:`extrapolated_state` for ``lead`` and the sensor."""
+    return lead + MAX_EXTRAPOLATED_SAMPLES * sample_period
 
 
 class ComputedTorqueController:

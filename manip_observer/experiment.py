@@ -28,7 +28,7 @@ from .blas import one_blas_thread
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
                      node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
 from .controller import (ComputedTorqueController, extrapolated_state, hold_lead,
-                         NonFiniteEffort)
+                         max_extrapolation, NonFiniteEffort)
 from .hydro import HydroParams, SEA_WATER_DENSITY
 from .model import ArmModel, ModelError, per_joint
 from .pipeline import EstimationPipeline
@@ -391,6 +391,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     q_meas = v_hat = v_ctrl = None
     t_meas = 0.0
     lead = hold_lead(setup.control_rate, setup.hold_compensation)   # s
+    max_span = max_extrapolation(lead, setup.sample_period)          # s
     traj = None
     diverged = False
     saturated = 0
@@ -417,7 +418,8 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             if lead:
                 # the measurement and the desired state at the middle of the command's hold
                 qd, vd, ad = traj.sample(t + lead)
-                q_ctrl, v_use = extrapolated_state(q_meas, v_ctrl, ad, t + lead - t_meas)
+                q_ctrl, v_use = extrapolated_state(q_meas, v_ctrl, ad, t + lead - t_meas,
+                                                   max_span)
             else:
                 qd, vd, ad = traj.sample(t)
                 q_ctrl, v_use = q_meas, v_ctrl

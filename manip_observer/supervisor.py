@@ -28,7 +28,8 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .controller import ComputedTorqueController, extrapolated_state, limit_effort
+from .controller import (ComputedTorqueController, extrapolated_state, limit_effort,
+                         max_extrapolation)
 from .estimators import NOMINAL_PERIOD
 from .model import ArmModel, per_joint
 from .monitors import StuckDetector
@@ -144,6 +145,7 @@ class Supervisor:
         self._shadow: Optional[Tuple[np.ndarray, np.ndarray]] = None
         self._v_used: Optional[np.ndarray] = None
         self._hold: tuple = (None, None)   # (controller, its scaled copy for the hold modes)
+        self._max_span = max_extrapolation(s.hold_lead, period)   # s, hold compensation's
 
     # -- inputs --------------------------------------------------------------------------------
     def on_measurement(self, t: float, stamp: float, names: Sequence[str],
@@ -299,8 +301,8 @@ class Supervisor:
         self._v_used = v
         if t_des != t:
             # hold compensation: measurement, estimate and desired state at the middle of the
-            # hold; the measurement is at most input_timeout old here (fresh)
-            q, v = extrapolated_state(q, v, ad, t_des - self.t_meas)
+            # hold; not carried further than two samples past the lead (samples lost)
+            q, v = extrapolated_state(q, v, ad, t_des - self.t_meas, self._max_span)
         ctrl = self.controller
         if self.mode in HOLD_MODES and self.s.hold_gain_scale != 1.0:
             ctrl = self._hold_controller()

@@ -145,3 +145,21 @@ def test_hold_compensation_feeds_eq6_the_measurement_extrapolated_to_the_hold_mi
     if lead:
         plain = ctrl.compute(q + 0.0067 * v, v, *sup.trajectory.sample(t))[0]
         assert np.max(np.abs(cmd.tau - plain)) > 0.1
+
+
+def test_hold_compensation_does_not_carry_an_old_measurement_past_two_samples(arm):
+    # samples lost (the measurement 50 ms old, still fresh under a 1 s input_timeout): the
+    # extrapolation stops at the lead + two sample periods, 15.3 ms, instead of 52 ms
+    ctrl = ComputedTorqueController(arm, [100.0, 500.0], [55.0, 48.0])
+    settings = WatchdogSettings(max_effort_rate=[1e12], hold_lead=0.002, input_timeout=1.0)
+    sup = Supervisor(arm, ctrl, None, 0.0, 3.0, settings, period=1.0 / 150.0)
+    q, v = np.array([0.2, -0.1]), np.array([0.3, -0.4])
+    assert sup.on_measurement(1.0, 1.0, arm.joint_names, q)
+    sup.on_estimate(1.0, v)
+    cmd = sup.tick(1.05)
+    qd, vd, ad = sup.trajectory.sample(1.052)
+    span = 0.002 + 2.0 / 150.0
+    expected = ctrl.compute(q + v * span + 0.5 * ad * span ** 2, v + ad * span, qd, vd, ad)[0]
+    np.testing.assert_allclose(cmd.tau, expected, rtol=1e-12)
+    far = ctrl.compute(q + v * 0.052, v, qd, vd, ad)[0]
+    assert np.max(np.abs(far - cmd.tau)) > 1.0
