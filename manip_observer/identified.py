@@ -80,7 +80,7 @@ GRID_STEPS = (-2, -1, 0, 1, 2)
 #: factors 10-100 and T 1-10 s (T = 0.1 s and a factor 0.1 worse there); up to 1e5: on the
 #: coulomb case (hold-compensated loop) the shoulder's tracking falls with the factor up to
 #: there (3 seeds: 0.098 deg at 100, 0.064 at 1e5), the elbow's rises (0.025 to 0.043): the
-#: per-joint point (:func:`per_joint_point`) takes each joint's own
+#: per-joint points (:func:`per_joint_points`) take each joint's own
 MODEL_KF_POINTS = ((1.0, 0.001), (1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0),
                    (1.0, 100.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (10.0, 10.0), (10.0, 100.0))
 #: the relative margin of "as good as"
@@ -281,32 +281,32 @@ def _choose(points: List[dict], metric: str) -> Optional[dict]:
     return min(ok, key=lambda p: float(np.mean(p[metric])))
 
 
-def per_joint_point(points: List[dict], n: int, metric: str = 'pos_err_rms_deg') \
-        -> Optional[dict]:
+def per_joint_points(points: List[dict], n: int, metric: str = 'pos_err_rms_deg') -> List[dict]:
     """
-    Return the sweep's per-joint point: each joint's gain from the point best on that joint.
+    Return the sweep's per-joint points: each joint's gain from the point best on that joint.
 
-    Only points usable by :func:`_choose` (not diverged, refused or saturated) and, for
-    model_kf, with the correlation time of the best point overall count (T is one for all
-    joints). None when every joint's best is the same point (nothing new to run).
+    Only points usable by :func:`_choose` (not diverged, refused or saturated) count; one
+    per-joint point per correlation time of the sweep (model_kf's T is one for all joints; the
+    other estimators have none), none where every joint's best is the same point (nothing new
+    to run).
 
     :param points: the sweep's points with their seed means (``gains``, ``correlation_time``,
         ``metric`` per joint)
     :param n: joints
-    :returns: ``{'gains': [per joint], 'correlation_time': T or None}``
+    :returns: ``[{'gains': [per joint], 'correlation_time': T or None}, ...]``
     """
-    best = _choose(points, metric)
-    if best is None:
-        return None
     ok = [p for p in points if p['diverged_runs'] == 0 and not p['refused']
-          and p['saturated_fraction'] <= study.SATURATION_MARK
-          and p['correlation_time'] == best['correlation_time']]
-    picks = [min(ok, key=lambda p: float(p[metric][j])) for j in range(n)]
-    if all(p is picks[0] for p in picks):
-        return None
-    gains = [float(np.broadcast_to(np.asarray(p['gains'], dtype=float), (n,))[j])
-             for j, p in enumerate(picks)]
-    return {'gains': gains, 'correlation_time': best['correlation_time']}
+          and p['saturated_fraction'] <= study.SATURATION_MARK]
+    out = []
+    for t in dict.fromkeys(p['correlation_time'] for p in ok):   # in the sweep's order
+        same = [p for p in ok if p['correlation_time'] == t]
+        picks = [min(same, key=lambda p: float(p[metric][j])) for j in range(n)]
+        if all(p is picks[0] for p in picks):
+            continue
+        gains = [float(np.broadcast_to(np.asarray(p['gains'], dtype=float), (n,))[j])
+                 for j, p in enumerate(picks)]
+        out.append({'gains': gains, 'correlation_time': t})
+    return out
 
 
 def compare_joint(mine: np.ndarray, other: np.ndarray) -> dict:
@@ -425,21 +425,19 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
         per.setdefault(key, []).append(m)
-    # each estimator's per-joint point: the gain best on each joint, run as one more point
+    # each estimator's per-joint points: the gain best on each joint, run as more points
     extra = []
     for c in cases:
         ident = replace(setup, model_params=prepared[c]['model'])
         for name in ESTIMATORS:
-            pts = _sweep_points(per, grids, c, name)
-            point = per_joint_point(pts, len(joints))
-            if point is None or (name != 'model_kf' and study.refused_reason(
-                    ident, name, point['gains'])):
-                continue
-            grids[(c, name)].append(dict(point, per_joint=True))
-            k = len(grids[(c, name)]) - 1
-            s = _with_gains(ident, name, point['gains'], point['correlation_time'])
-            for sd in range(seed, seed + seeds):
-                extra.append((('identified', c, name, k), s, name, sd, False, c))
+            for point in per_joint_points(_sweep_points(per, grids, c, name), len(joints)):
+                if name != 'model_kf' and study.refused_reason(ident, name, point['gains']):
+                    continue
+                grids[(c, name)].append(dict(point, per_joint=True))
+                k = len(grids[(c, name)]) - 1
+                s = _with_gains(ident, name, point['gains'], point['correlation_time'])
+                for sd in range(seed, seed + seeds):
+                    extra.append((('identified', c, name, k), s, name, sd, False, c))
     if extra:
         more = study.run_many(extra, jobs, quiet, 'identified (per joint)')
         for key, m, _ in more:

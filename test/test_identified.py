@@ -36,20 +36,23 @@ def test_judge_takes_the_best_other_estimator_per_joint():
     assert v['all'] is False
 
 
-def test_per_joint_point_takes_each_joints_best_of_the_usable_points_with_the_best_t():
+def test_per_joint_points_take_each_joints_best_of_the_usable_points_per_t():
     def point(gains, err, t=None, **kw):
         return dict({'gains': gains, 'correlation_time': t, 'pos_err_rms_deg': err,
                      'diverged_runs': 0, 'refused': '', 'saturated_fraction': 0.0}, **kw)
     pts = [point([1.0], [0.3, 0.1]), point([2.0], [0.2, 0.2]), point([4.0], [0.1, 0.5]),
            point([8.0], [0.05, 0.05], diverged_runs=1)]          # diverged: not usable
-    assert identified.per_joint_point(pts, 2) == {'gains': [4.0, 1.0], 'correlation_time': None}
+    assert identified.per_joint_points(pts, 2) == [{'gains': [4.0, 1.0],
+                                                    'correlation_time': None}]
     # one point best on every joint: nothing new
-    assert identified.per_joint_point(pts[1:3] + [point([3.0], [0.09, 0.1])], 2) is None
-    # model_kf: per-joint gains from the points of the best point's T only
+    assert identified.per_joint_points(pts[1:3] + [point([3.0], [0.09, 0.1])], 2) == []
+    # model_kf: per-joint gains from the points of one T at a time (T is one for all joints)
     mk = [point([1.0, 1.0], [0.2, 0.2], 1.0), point([5.0, 5.0], [0.1, 0.4], 1.0),
           point([9.0, 9.0], [0.01, 0.01], 10.0, saturated_fraction=1.0),
-          point([7.0, 7.0], [0.3, 0.15], 10.0)]
-    assert identified.per_joint_point(mk, 2) == {'gains': [5.0, 1.0], 'correlation_time': 1.0}
+          point([7.0, 7.0], [0.3, 0.15], 10.0), point([3.0, 3.0], [0.25, 0.3], 10.0)]
+    assert identified.per_joint_points(mk, 2) == [
+        {'gains': [5.0, 1.0], 'correlation_time': 1.0},
+        {'gains': [3.0, 7.0], 'correlation_time': 10.0}]
 
 
 def test_tuning_grid_is_around_the_documented_best_and_the_residual(tmp_path):
