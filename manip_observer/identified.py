@@ -273,9 +273,14 @@ def _sweep_points(per: Dict[tuple, List[dict]], grids: Dict[tuple, List[dict]], 
     return pts
 
 
+def _usable(points: List[dict]) -> List[dict]:
+    # the points a choice may take: none of their runs diverged, refused or saturated
+    return [p for p in points if p['diverged_runs'] == 0 and not p['refused']
+            and p['saturated_fraction'] <= study.SATURATION_MARK]
+
+
 def _choose(points: List[dict], metric: str) -> Optional[dict]:
-    ok = [p for p in points if p['diverged_runs'] == 0 and not p['refused']
-          and p['saturated_fraction'] <= study.SATURATION_MARK]
+    ok = _usable(points)
     if not ok:
         return None
     return min(ok, key=lambda p: float(np.mean(p[metric])))
@@ -295,8 +300,7 @@ def per_joint_points(points: List[dict], n: int, metric: str = 'pos_err_rms_deg'
     :param n: joints
     :returns: ``[{'gains': [per joint], 'correlation_time': T or None}, ...]``
     """
-    ok = [p for p in points if p['diverged_runs'] == 0 and not p['refused']
-          and p['saturated_fraction'] <= study.SATURATION_MARK]
+    ok = _usable(points)
     out = []
     for t in dict.fromkeys(p['correlation_time'] for p in ok):   # in the sweep's order
         same = [p for p in ok if p['correlation_time'] == t]
