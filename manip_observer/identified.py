@@ -497,6 +497,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                          'task_excitation_amplitude': TASK_EXCITATION_AMPLITUDE,
                          'ident_seed': IDENT_SEED,
                          'holdout': HOLDOUT, 'loop_estimator': LOOP_ESTIMATOR,
+                         'hold_compensation': bool(setup.hold_compensation),
                          'grid_steps': list(GRID_STEPS),
                          'model_kf_points': [list(p) for p in MODEL_KF_POINTS],
                          'share': SHARE,
@@ -526,6 +527,12 @@ def _excitation_text(settings: dict) -> str:
     return "the parameter file's excitation around the start"
 
 
+def _controller_text(settings: dict) -> str:
+    if settings.get('hold_compensation'):
+        return "eq. (6) with hold compensation (at the middle of each command's hold)"
+    return "eq. (6) as the paper's (on the latest measurement)"
+
+
 def identified_markdown(result: dict) -> str:
     """
     Return the study as Markdown: identification, closed loop, replay and the verdicts.
@@ -543,8 +550,8 @@ def identified_markdown(result: dict) -> str:
               f'{result["settings"]["ident_seed"]}, last '
               f'{100 * HOLDOUT:g} % held out); closed loop: quintic task, seeds '
               f'{result["seeds"][0]}..{result["seeds"][-1]}; replay: {SEEDS} held-out bags of '
-              f'the plant (seeds {result["replay_seeds"][0]}..{result["replay_seeds"][-1]}). '
-              f'Each cell {jn}.', '',
+              f'the plant (seeds {result["replay_seeds"][0]}..{result["replay_seeds"][-1]}); '
+              f'{_controller_text(result["settings"])}. Each cell {jn}.', '',
               '### Identification (torque residual RMS on the held-out part, N m)', '',
               '| case | URDF | identified | condition number | regularisation |',
               '|---|---|---|---|---|']
