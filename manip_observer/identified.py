@@ -32,6 +32,7 @@ other's mean, 2 standard errors of the paired per-seed difference); judged on tr
 
 import argparse
 from dataclasses import replace
+import math
 import multiprocessing
 from pathlib import Path
 import time
@@ -81,8 +82,15 @@ GRID_STEPS = (-2, -1, 0, 1, 2)
 #: coulomb case (hold-compensated loop) the shoulder's tracking falls with the factor up to
 #: there (3 seeds: 0.098 deg at 100, 0.064 at 1e5), the elbow's rises (0.025 to 0.043): the
 #: per-joint points (:func:`per_joint_points`) take each joint's own
+#: T = inf, a random walk (S from 2 rms^2 x 1 s): a static model error is absorbed whole, where
+#: the Gauss-Markov d's pull to 0 leaves a velocity bias at rest (PUMA mass_x0.7, hold
+#: compensation, 5 seeds: per-joint factors (1, 0.01) track to 0.072 / 0.020 deg at T = inf,
+#: 0.080 / 0.020 at T = 1 s, where the shoulder needed a factor of 1e3 and the elbow paid
+#: for it through the coupled covariance)
 MODEL_KF_POINTS = ((1.0, 0.001), (1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0),
-                   (1.0, 100.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (10.0, 10.0), (10.0, 100.0))
+                   (1.0, 100.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (10.0, 10.0), (10.0, 100.0),
+                   (math.inf, 0.001), (math.inf, 0.01), (math.inf, 0.1), (math.inf, 1.0),
+                   (math.inf, 10.0))
 #: the relative margin of "as good as"
 SHARE = 0.05
 
