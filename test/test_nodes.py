@@ -405,7 +405,8 @@ def test_controller_node_hold_compensation_evaluates_eq6_half_a_period_ahead(ros
     for cmd, des in zip(cmds, desired):
         t_des = stamp_to_seconds(des.header.stamp)    # the tick + 2 ms
         qd, qd_dot, qd_ddot = node.trajectory.sample(t_des)
-        span = t_des - t_meas
+        # from the receipt, capped at the lead + two sample periods (no later sample comes)
+        span = min(t_des - t_meas, 0.5 / 250.0 + 2.0 * node.sample_period)
         tau, _ = reference.compute(q + v * span + 0.5 * qd_ddot * span ** 2,
                                    v + qd_ddot * span, qd, qd_dot, qd_ddot)
         # times as float seconds since the epoch are 2.4e-7 s apart: K_p |v| 2.4e-7 < 1e-4 N m
