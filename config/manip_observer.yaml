@@ -51,6 +51,10 @@ controller:
     # command's hold (half a control period ahead), the measurement extrapolated to then by
     # the velocity estimate (README "Hold compensation")
     hold_compensation: false
+    # true: subtract the estimator's model error torque d^ (model_kf publishes it in the
+    # effort field of joint_states_estimated), capped at max_disturbance (default 0.2 x the
+    # effort limit); the other estimators have none (README "Disturbance feed-forward")
+    disturbance_feedforward: false
     kp: [100.0, 500.0]           # N m/rad, the paper's K_p
     # K_d: not given in the paper. Fixed before any result was looked at as the critically
     # damped value of the nominal error dynamics at q = 0 without friction, 2 sqrt(K_p H_ii(0)):

@@ -1,6 +1,6 @@
 """The computed-torque tracking controller of eq. (6), fed by any velocity estimate."""
 
-from typing import Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -76,22 +76,38 @@ def max_extrapolation(lead: float, sample_period: float) -> float:
     return lead + MAX_EXTRAPOLATED_SAMPLES * sample_period
 
 
+#: the disturbance feed-forward's default cap, as a share of each joint's effort limit
+DISTURBANCE_LIMIT_SHARE = 0.2
+
+
+def disturbance_limit(effort_limit: np.ndarray, share: float = DISTURBANCE_LIMIT_SHARE
+                      ) -> np.ndarray:
+    """Return the cap (N m per joint) of the disturbance feed-forward: ``share`` x the limit."""
+    return share * usable_limit(np.asarray(effort_limit, dtype=float))
+
+
 class ComputedTorqueController:
     """
     The computed-torque controller of eq. (6).
 
-        tau = H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) - K_d (v - q_d') - K_p (q - q_d)
+        tau = H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) - K_d (v - q_d') - K_p (q - q_d) - d^
 
-    with q the measured position and v the velocity estimate (observer or baseline).
+    with q the measured position and v the velocity estimate (observer or baseline). d^ is
+    the disturbance feed-forward: the model error torque that an estimator with a disturbance
+    state (``model_kf``) estimates, entering the arm as H v' + C v + F v + g = tau + d; it is
+    0 (eq. 6 as written) unless given, and limited to ``disturbance_limit`` per joint.
     """
 
-    def __init__(self, model: ArmModel, kp: Sequence[float], kd: Sequence[float]):
+    def __init__(self, model: ArmModel, kp: Sequence[float], kd: Sequence[float],
+                 max_disturbance: Optional[Sequence[float]] = None):
         """
         Create the controller.
 
         :param model: the arm
         :param kp: K_p per joint or one for all (N m/rad), > 0
         :param kd: K_d per joint or one for all (N m s/rad), >= 0
+        :param max_disturbance: N m per joint or one for all, >= 0: the cap of the disturbance
+            feed-forward (default :func:`disturbance_limit` of the URDF effort limits)
         """
         self.model = model.fork()
         self.kp = per_joint(kp, model.joint_names, 'kp')
@@ -101,6 +117,11 @@ class ComputedTorqueController:
         if np.any(self.kd < 0):
             raise ValueError('kd: must be >= 0')
         self._limit = usable_limit(self.model.effort_limit)  # N m, made once
+        self.max_disturbance = (disturbance_limit(self.model.effort_limit)
+                                if max_disturbance is None else
+                                per_joint(max_disturbance, model.joint_names, 'max_disturbance'))
+        if not all_true(self.max_disturbance >= 0.0):   # NaN fails too
+            raise ValueError('max_disturbance: must be >= 0')
 
     def feedforward(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
                     qd_ddot: np.ndarray) -> np.ndarray:
@@ -113,12 +134,18 @@ class ComputedTorqueController:
                 + m.gravity(q))
 
     def compute(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
-                qd_ddot: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+                qd_ddot: np.ndarray, disturbance: Optional[np.ndarray] = None
+                ) -> Tuple[np.ndarray, np.ndarray]:
         """
         Return the limited effort command and its feed-forward part (both N m).
 
+        :param disturbance: N m per joint, the estimated model error d^ to cancel (None: eq. 6
+            as written); limited to ``max_disturbance``, and part of the returned feed-forward
         :raises NonFiniteEffort: when the command is not finite (nothing must be sent then)
         """
         ff = self.feedforward(q, v, qd, qd_dot, qd_ddot)
+        if disturbance is not None:
+            cap = self.max_disturbance
+            ff = ff - np.minimum(np.maximum(disturbance, -cap), cap)   # a NaN stays: refused
         tau = ff - self.kd * (v - qd_dot) - self.kp * (q - qd)
         return _clamp(tau, self._limit), ff

@@ -30,7 +30,8 @@ from std_srvs.srv import Trigger
 
 from .config import controller_defaults, per_joint_or_default, PUMA_GAINS, PUMA_GOAL
 from .config import PUMA_KD, PUMA_KP
-from .controller import ComputedTorqueController, hold_lead, NonFiniteEffort
+from .controller import (ComputedTorqueController, disturbance_limit, hold_lead,
+                         NonFiniteEffort)
 from .estimators import FilteredDifferentiator
 from .model import per_joint
 from .monitors import SourceTracker
@@ -70,6 +71,14 @@ PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
               'ahead): the latest measurement and estimate carried to then with the desired '
               "acceleration, q_d at then; false: the paper's eq. (6) on the latest measurement",
               False),
+    ParamSpec('disturbance_feedforward', Parameter.Type.BOOL,
+              "cancel the estimator's model error torque: the effort field of "
+              'joint_states_estimated (model_kf publishes its disturbance estimate d^ there) '
+              'is subtracted from the command while tracking on fresh estimates; an estimate '
+              'without one is tracked by eq. (6) alone', False),
+    ParamSpec('max_disturbance', Parameter.Type.DOUBLE_ARRAY,
+              'N m per joint (or one for all), >= 0: the cap of the disturbance feed-forward',
+              default_doc='0.2 x the URDF effort limit'),
     ParamSpec('goal_position', Parameter.Type.DOUBLE_ARRAY,
               'rad per joint (or one for all), the end of the quintic move',
               default_doc='[1.0, 1.5] on the shipped PUMA URDF, the start position (hold) '
@@ -149,7 +158,14 @@ class ControllerNode(Node):
         kp_default, kd_default, goal_default = controller_defaults(arm)
         kp = per_joint_or_default(declare(self, spec['kp'], list(kp_default)), n, PUMA_KP)
         kd = per_joint_or_default(declare(self, spec['kd'], list(kd_default)), n, PUMA_KD)
-        self.controller = ComputedTorqueController(arm, kp or kp_default, kd or kd_default)
+        self.max_disturbance = declare(self, spec['max_disturbance'], (
+            disturbance_limit(arm.effort_limit)).tolist())
+        try:
+            self.controller = ComputedTorqueController(arm, kp or kp_default, kd or kd_default,
+                                                       self.max_disturbance)
+        except ValueError as exc:
+            raise ParamError(f'parameter {exc}') from None
+        self.max_disturbance = self.controller.max_disturbance.tolist()
         for name, used, given in (('kp', self.controller.kp, kp),
                                   ('kd', self.controller.kd, kd)):
             if given is None or list(given) != used.tolist():
@@ -174,7 +190,8 @@ class ControllerNode(Node):
                                     (DEFAULT_EFFORT_RATE * arm.effort_limit).tolist()),
             stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma,
             hold_gain_scale=declare(self, spec['hold_gain_scale']),
-            hold_lead=hold_lead(self.control_rate, declare(self, spec['hold_compensation'])))
+            hold_lead=hold_lead(self.control_rate, declare(self, spec['hold_compensation'])),
+            disturbance_feedforward=declare(self, spec['disturbance_feedforward']))
         if settings.input_timeout <= self.sample_period:
             raise ParamError(f'parameter input_timeout: {settings.input_timeout:g} s is not '
                              f'longer than one sample_period ({self.sample_period:.4g} s)')
@@ -256,7 +273,7 @@ class ControllerNode(Node):
                 kp = list(p.value or [])
             elif p.name == 'kd':
                 kd = list(p.value or [])
-        return ComputedTorqueController(self.arm, kp, kd)
+        return ComputedTorqueController(self.arm, kp, kd, self.max_disturbance)
 
     def _check_gains(self, controller: ComputedTorqueController) -> None:
         check_pd_gains(self.arm, controller.kp, controller.kd, self.control_rate)
@@ -296,8 +313,36 @@ class ControllerNode(Node):
         if not verdict.ok:
             self._reject('estimate_' + verdict.reason, verdict.detail)
             return
-        self.supervisor.on_estimate(ns_to_seconds(now_ns(self)), verdict.q)
+        d = None
+        if self.supervisor.s.disturbance_feedforward:
+            d = self._disturbance(msg)
+        self.supervisor.on_estimate(ns_to_seconds(now_ns(self)), verdict.q, d)
         self._log_transitions()
+
+    def _disturbance(self, msg: JointState) -> Optional[np.ndarray]:
+        """Return the estimate's effort field (d^, N m) in joint order, or None, counted."""
+        if len(msg.effort) == 0:
+            # an estimator without a disturbance state: eq. (6) alone, said once
+            if not self.rejected['disturbance_missing']:
+                self.get_logger().warn('disturbance_feedforward: joint_states_estimated has '
+                                       'no effort (is the estimator model_kf?); eq. (6) alone')
+            self.rejected['disturbance_missing'] += 1
+            return None
+        d = self._est.in_model_order(msg.name, msg.effort)
+        if d is None:
+            self._reject('disturbance_length', f'{len(msg.effort)} efforts for '
+                         f'{len(msg.name)} names')
+            return None
+        if not np.isfinite(d).all():
+            self._reject('disturbance_non_finite', 'an effort of joint_states_estimated is '
+                         'not finite')
+            return None
+        over = np.abs(d) > self.controller.max_disturbance
+        if over.any():
+            # finite but beyond the cap: limited (by the controller), and counted
+            self._reject('disturbance_capped', ', '.join(
+                f'{self.arm.joint_names[j]} {d[j]:.4g} N m' for j in np.flatnonzero(over)))
+        return d
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1

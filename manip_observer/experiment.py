@@ -63,6 +63,9 @@ class Setup:
     # eq. (6) at the middle of the command's hold: q and the velocity it is fed extrapolated
     # to then, q_d at then (controller_node's hold_compensation); False: the paper's eq. (6)
     hold_compensation: bool = False
+    # eq. (6) minus the estimator's model error torque d^ (model_kf's disturbance state), as
+    # controller_node's disturbance_feedforward; an estimator without one: eq. (6) alone
+    disturbance_feedforward: bool = False
     noise_stddev_deg: float = 0.0818    # degrees, the simulated sensor's sigma
     position_noise_stddev_deg: float = 0.0818  # degrees, the sigma the estimators assume
     sample_period: float = 1.0 / 150.0  # s, the Delta the gains are checked at
@@ -129,9 +132,10 @@ class Setup:
         if 'noise_stddev_deg' not in merged and 'position_noise_stddev_deg' in merged:
             kwargs['noise_stddev_deg'] = merged['position_noise_stddev_deg']  # it follows
         setup = cls(**kwargs)
-        if not isinstance(setup.hold_compensation, bool):
-            raise ConfigError(f'{path or "parameters"}: hold_compensation must be true or '
-                              f'false, got {setup.hold_compensation!r}')
+        for key in ('hold_compensation', 'disturbance_feedforward'):
+            if not isinstance(getattr(setup, key), bool):
+                raise ConfigError(f'{path or "parameters"}: {key} must be true or false, got '
+                                  f'{getattr(setup, key)!r}')
         try:
             setup.noise_stddev_deg = float(setup.noise_stddev_deg)
             setup.position_noise_stddev_deg = float(setup.position_noise_stddev_deg)
@@ -388,7 +392,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     rec_s: Dict[str, list] = {k: [] for k in ('t', 'qm', 'q', 'v', 've')}
     rec_c: Dict[str, list] = {k: [] for k in ('t', 'q', 'v', 'qd', 'vd', 'tau')}
     tau_applied = plant.holding_torque()   # the arm is held until the first command
-    q_meas = v_hat = v_ctrl = None
+    q_meas = v_hat = v_ctrl = d_hat = None
     t_meas = 0.0
     lead = hold_lead(setup.control_rate, setup.hold_compensation)   # s
     max_span = max_extrapolation(lead, setup.sample_period)          # s
@@ -404,6 +408,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             if est is not None:
                 spikes_reached += sensor.last_spikes   # a spike the validation let through
                 q_meas, v_hat, t_meas = est.q, est.v, t
+                d_hat = est.d if setup.disturbance_feedforward else None
                 # true_velocity, a reference: the controller gets what a perfect estimator
                 # would give it (the estimate is still recorded and scored)
                 v_ctrl = plant.v.copy() if setup.true_velocity else v_hat
@@ -424,7 +429,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
                 qd, vd, ad = traj.sample(t)
                 q_ctrl, v_use = q_meas, v_ctrl
             try:
-                tau, _ = ctrl.compute(q_ctrl, v_use, qd, vd, ad)
+                tau, _ = ctrl.compute(q_ctrl, v_use, qd, vd, ad, d_hat)
             except NonFiniteEffort:
                 diverged = True
                 break
@@ -789,6 +794,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              'extrapolated by the velocity fed to the controller, q_d half a '
                              "control period ahead (controller_node's hold_compensation; "
                              "default the paper's eq. 6, or the --params file's value)")
+    parser.add_argument('--disturbance-feedforward', action='store_true',
+                        help="eq. (6) minus model_kf's model error torque d^ (controller_node's "
+                             'disturbance_feedforward; other estimators: eq. 6 alone). The '
+                             'identified study runs model_kf both with and without it')
     parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
                         help='mismatch, identified: the plants to run (default all: '
                              f'{" ".join(mismatch.CASES)})')
@@ -826,6 +835,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     setup.true_velocity = bool(args.true_velocity)
     if args.hold_compensation:
         setup.hold_compensation = True
+    if args.disturbance_feedforward:
+        setup.disturbance_feedforward = True
     if args.model_params is not None:
         setup.model_params = args.model_params
     if setup.model_params:
@@ -882,7 +893,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         res = identified.identified_study(setup, cases, out, args.seed,
                                           args.seeds or identified.SEEDS, args.jobs,
                                           args.quiet, ident_excitation=args.ident_excitation,
-                                          best=best)
+                                          best=best,
+                                          feedforward=setup.disturbance_feedforward)
         if rule is not None:
             res['rule'] = rule   # the summary's first line, and metrics.json
         paths = write_study(res, out, not args.no_figures)

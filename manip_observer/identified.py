@@ -93,6 +93,10 @@ MODEL_KF_POINTS = ((1.0, 0.001), (1.0, 0.01), (1.0, 0.1), (1.0, 1.0), (1.0, 10.0
                    (math.inf, 10.0))
 #: the relative margin of "as good as"
 SHARE = 0.05
+#: the closed loop of ``model_kf`` with the disturbance feed-forward (the controller cancels its
+#: d^; ``disturbance_feedforward``), run with ``feedforward``: its own sweep over model_kf's
+#: grid, judged against the same others; in replay it is model_kf (no loop to close)
+FEEDFORWARD = 'model_kf_ff'
 
 BAG_TOPICS = (('/joint_states', 'sensor_msgs/msg/JointState'),
               ('/joint_states_true', 'sensor_msgs/msg/JointState'),
@@ -237,6 +241,18 @@ def _with_gains(setup, name: str, gains: Optional[List[float]],
     return out
 
 
+def _estimator(name: str) -> str:
+    # the estimator a closed-loop variant runs (FEEDFORWARD: model_kf)
+    return 'model_kf' if name == FEEDFORWARD else name
+
+
+def _loop_setup(setup, name: str, gains: Optional[List[float]],
+                correlation_time: Optional[float] = None):
+    # the closed loop of ``name`` (an estimator or FEEDFORWARD) at a point of its sweep
+    out = _with_gains(setup, _estimator(name), gains, correlation_time)
+    return replace(out, disturbance_feedforward=name == FEEDFORWARD)
+
+
 def _pool_map(func, items: list, jobs: int) -> list:
     if jobs <= 1 or len(items) <= 1:
         return [func(x) for x in items]
@@ -377,7 +393,8 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                      seed: int = 0, seeds: int = SEEDS, jobs: int = 2,
                      quiet: bool = False, ident_duration: float = IDENT_DURATION,
                      ident_excitation: str = 'task',
-                     best: Optional[Dict[str, float]] = None) -> dict:
+                     best: Optional[Dict[str, float]] = None,
+                     feedforward: bool = False) -> dict:
     """
     Run the study of the module text; the bags and models go under ``out/cases/CASE/``.
 
@@ -392,6 +409,9 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     :param ident_excitation: one of :data:`IDENT_EXCITATIONS`
     :param best: per estimator the gain the sweep is centred on and the URDF contrast runs at
         (default the documented best on the PUMA; another arm: :mod:`~.arms`' rule)
+    :param feedforward: also run :data:`FEEDFORWARD`, model_kf with the disturbance
+        feed-forward (``setup``'s own ``disturbance_feedforward`` is not used: every other
+        loop is eq. 6 without it)
     :raises ConfigError: on an unknown case, a setup in water or with a model file
     """
     from .mismatch import CASES
@@ -402,7 +422,8 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     if ident_excitation not in IDENT_EXCITATIONS:
         raise ConfigError(f'identification excitation: {ident_excitation!r} is not one of '
                           f'{", ".join(IDENT_EXCITATIONS)}')
-    setup = replace(setup, trajectory='quintic')
+    setup = replace(setup, trajectory='quintic', disturbance_feedforward=False)
+    loops = ESTIMATORS + ((FEEDFORWARD,) if feedforward else ())
     best = dict(study.documented_best() if best is None else best)
     folders = {c: Path(out) / 'cases' / c for c in cases}
     if not quiet:
@@ -415,16 +436,19 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     for c in cases:
         ident = replace(setup, model_params=prepared[c]['model'])
         arm = study._arm(ident)
-        for name in ESTIMATORS:
+        for name in loops:
+            est = _estimator(name)
             # a point the nodes' safety checks refuse is not run (filtered_diff's a = 190 1/s:
             # a Delta > 1 at 150 Hz); model_kf's checks do not depend on its S
-            grids[(c, name)] = [p for p in tuning_grid(name, arm, best)
-                                if name == 'model_kf'
+            grids[(c, name)] = [p for p in tuning_grid(est, arm, best)
+                                if est == 'model_kf'
                                 or not study.refused_reason(ident, name, p['gains'][0])]
             for k, point in enumerate(grids[(c, name)]):
-                s = _with_gains(ident, name, point['gains'], point['correlation_time'])
+                s = _loop_setup(ident, name, point['gains'], point['correlation_time'])
                 for sd in range(seed, seed + seeds):
-                    tasks.append((('identified', c, name, k), s, name, sd, False, c))
+                    tasks.append((('identified', c, name, k), s, est, sd, False, c))
+            if name == FEEDFORWARD:
+                continue   # no URDF contrast: model_kf's is there
             s = _with_gains(setup, name, [best[name]] if name in best else None)
             for sd in range(seed, seed + seeds):
                 tasks.append((('urdf', c, name, 0), s, name, sd, False, c))
@@ -441,15 +465,16 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     extra = []
     for c in cases:
         ident = replace(setup, model_params=prepared[c]['model'])
-        for name in ESTIMATORS:
+        for name in loops:
+            est = _estimator(name)
             for point in per_joint_points(_sweep_points(per, grids, c, name), len(joints)):
-                if name != 'model_kf' and study.refused_reason(ident, name, point['gains']):
+                if est != 'model_kf' and study.refused_reason(ident, name, point['gains']):
                     continue
                 grids[(c, name)].append(dict(point, per_joint=True))
                 k = len(grids[(c, name)]) - 1
-                s = _with_gains(ident, name, point['gains'], point['correlation_time'])
+                s = _loop_setup(ident, name, point['gains'], point['correlation_time'])
                 for sd in range(seed, seed + seeds):
-                    extra.append((('identified', c, name, k), s, name, sd, False, c))
+                    extra.append((('identified', c, name, k), s, est, sd, False, c))
     if extra:
         more = study.run_many(extra, jobs, quiet, 'identified (per joint)')
         for key, m, _ in more:
@@ -462,15 +487,18 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
         entry = {'identification': prepared[c], 'identified': {}, 'urdf': {},
                  'true_velocity': study._mean_over_seeds(per[('truth', c, LOOP_ESTIMATOR, 0)])}
         settings = []
-        for name in ESTIMATORS:
+        keep = ('gains', 'correlation_time', 'per_joint', 'pos_err_rms_deg', 'est_err_rms',
+                'dtau_rms', 'diverged_runs', 'saturated_fraction')
+        for name in loops:
             pts = _sweep_points(per, grids, c, name)
             loop = _choose(pts, 'pos_err_rms_deg') or pts[len(pts) // 2]
+            entry['identified'][name] = {'sweep': [{k: p[k] for k in keep} for p in pts],
+                                         'closed_loop': loop}
+            if name == FEEDFORWARD:
+                continue   # replayed as model_kf
             est = _choose(pts, 'est_err_rms') or loop
-            keep = ('gains', 'correlation_time', 'per_joint', 'pos_err_rms_deg', 'est_err_rms',
-                    'dtau_rms', 'diverged_runs', 'saturated_fraction')
-            entry['identified'][name] = {
-                'sweep': [{k: p[k] for k in keep} for p in pts], 'closed_loop': loop,
-                'replay_gains': est['gains'], 'replay_correlation_time': est['correlation_time']}
+            entry['identified'][name].update(replay_gains=est['gains'],
+                                             replay_correlation_time=est['correlation_time'])
             urdf = study._mean_over_seeds(per[('urdf', c, name, 0)])
             entry['urdf'][name] = {'closed_loop': urdf}
             settings.append((('identified', c, name),
@@ -493,12 +521,18 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
             replay = {n: np.array(e[n]['replay_per_bag'], dtype=float) for n in ESTIMATORS}
             entry[f'{model}_verdict'] = {'tracking': judge(loop, joints),
                                          'replay': judge(replay, joints)}
+            if FEEDFORWARD in e:
+                # against the same others (model_kf without the feed-forward is not one)
+                loop[FEEDFORWARD] = _per_seed(e[FEEDFORWARD]['closed_loop'], 'pos_err_rms_deg')
+                del loop['model_kf']
+                entry[f'{model}_verdict']['tracking_feedforward'] = judge(loop, joints,
+                                                                          FEEDFORWARD)
             entry[f'{model}_observer_vs_filtered_diff'] = observer_vs_baseline(
                 e['observer']['closed_loop']['per_seed'],
                 e['filtered_diff']['closed_loop']['per_seed'])
     return {'study': 'identified', 'seeds': list(range(seed, seed + seeds)),
             'replay_seeds': list(range(REPLAY_SEED, REPLAY_SEED + SEEDS)),
-            'joints': joints, 'estimators': list(ESTIMATORS),
+            'joints': joints, 'estimators': list(ESTIMATORS), 'loops': list(loops),
             'cases': {c: CASES[c].description for c in cases},
             'settings': {'ident_duration_s': ident_duration,
                          'ident_excitation': ident_excitation,
@@ -506,6 +540,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                          'ident_seed': IDENT_SEED,
                          'holdout': HOLDOUT, 'loop_estimator': LOOP_ESTIMATOR,
                          'hold_compensation': bool(setup.hold_compensation),
+                         'feedforward': bool(feedforward),
                          'grid_steps': list(GRID_STEPS),
                          'model_kf_points': [list(p) for p in MODEL_KF_POINTS],
                          'share': SHARE,
@@ -578,10 +613,13 @@ def identified_markdown(result: dict) -> str:
             # the true-velocity reference beside the identified model's closed loop
             truth = metric == 'tracking' and model == 'identified' and \
                 all('true_velocity' in result['data'][c] for c in result['cases'])
+            ff = metric == 'tracking' and model == 'identified' and \
+                FEEDFORWARD in result.get('loops', ())
             lines += ['', f'### {what}, {title}', '',
                       '| case | ' + ' | '.join(names) + ' | model_kf vs the best other |'
+                      + (' model_kf + d^ feed-forward | its verdict |' if ff else '')
                       + (' true velocity |' if truth else ''),
-                      '|---|' + '---|' * (len(names) + 1 + truth)]
+                      '|---|' + '---|' * (len(names) + 1 + 2 * ff + truth)]
             for c in result['cases']:
                 e = result['data'][c][model]
                 cells = []
@@ -589,20 +627,28 @@ def identified_markdown(result: dict) -> str:
                     vals = e[n]['closed_loop']['pos_err_rms_deg'] if metric == 'tracking' \
                         else e[n]['replay_est_err_rms']
                     cells.append(_cell(vals))
-                verdict = result['data'][c][f'{model}_verdict'][metric]
-                lines.append(f'| {c} | ' + ' | '.join(cells) + ' | '
-                             + _verdict_text(verdict, joints) + ' |'
-                             + (f' {_cell(result["data"][c]["true_velocity"]["pos_err_rms_deg"])}'
-                                ' |' if truth else ''))
+                verdicts = result['data'][c][f'{model}_verdict']
+                cells.append(_verdict_text(verdicts[metric], joints))
+                if ff:
+                    cells.append(_cell(e[FEEDFORWARD]['closed_loop']['pos_err_rms_deg']))
+                    cells.append(_verdict_text(verdicts['tracking_feedforward'], joints))
+                if truth:
+                    cells.append(_cell(result['data'][c]['true_velocity']['pos_err_rms_deg']))
+                lines.append(f'| {c} | ' + ' | '.join(cells) + ' |')
     lines += ['', '"ok": model_kf not worse than the best other estimator on that joint (in '
               f'brackets) by more than max({100 * SHARE:g} %, 2 standard errors of the paired '
               'per-seed difference); otherwise by how much it is worse. "true velocity": the '
               "same controller and identified model fed the simulated arm's true velocity "
-              '(`--true-velocity`), a reference, not an estimator.', '',
+              '(`--true-velocity`), a reference, not an estimator.'
+              + (' "model_kf + d^ feed-forward": the controller also cancels model_kf\'s '
+                 'disturbance estimate (`disturbance_feedforward`), its own sweep, judged '
+                 'against the same other estimators (which have no d^ to give).'
+                 if FEEDFORWARD in result.get('loops', ()) else ''), '',
               '### The observer against filtered_diff (closed-loop tracking, mean over joints)',
               '', '| case | URDF: ratio, seeds better | identified: ratio, seeds better |',
               '|---|---|---|']
     n_seeds = len(result['seeds'])
+    gain_names = list(result.get('loops', names))
     for c in result['cases']:
         d = result['data'][c]
         a, b = d['urdf_observer_vs_filtered_diff'], d['identified_observer_vs_filtered_diff']
@@ -613,22 +659,27 @@ def identified_markdown(result: dict) -> str:
               "the joints) of the per-case sweep and its per-joint point (each joint's gain "
               'from the point best on that joint, run as one more point); replay at the least '
               'closed-loop estimation error.', '',
-              '| case | ' + ' | '.join(names) + ' |', '|---|' + '---|' * len(names)]
+              '| case | ' + ' | '.join(gain_names) + ' |', '|---|' + '---|' * len(gain_names)]
     for c in result['cases']:
         e = result['data'][c]['identified']
         cells = []
-        for n in names:
+        for n in gain_names:
             loop = e[n]['closed_loop']
-            text = f'{_cell(loop["gains"])}{" (per joint)" if loop.get("per_joint") else ""}; ' \
-                f'{_cell(e[n]["replay_gains"])}'
+            text = f'{_cell(loop["gains"])}{" (per joint)" if loop.get("per_joint") else ""}'
+            if n != FEEDFORWARD:
+                text += f'; {_cell(e[n]["replay_gains"])}'
             if loop.get('correlation_time') is not None:
-                text += (f' (T {loop["correlation_time"]:g}; '
-                         f'{e[n]["replay_correlation_time"]:g} s)')
+                text += f' (T {loop["correlation_time"]:g}'
+                text += ' s)' if n == FEEDFORWARD else \
+                    f'; {e[n]["replay_correlation_time"]:g} s)'
             cells.append(text)
         lines.append(f'| {c} | ' + ' | '.join(cells) + ' |')
     summary = summary_counts(result)
     lines += ['', f'model_kf as good as the best other on every joint: tracking in '
-              f'{summary["tracking_all"]} of {summary["cases"]} cases, replay in '
+              f'{summary["tracking_all"]} of {summary["cases"]} cases'
+              + (f' ({summary["tracking_feedforward_all"]} with the d^ feed-forward)'
+                 if 'tracking_feedforward_all' in summary else '')
+              + f', replay in '
               f'{summary["replay_all"]}; the observer beats filtered_diff on every seed in '
               f'{summary["observer_wins_urdf"]} cases with the URDF, '
               f'{summary["observer_wins_identified"]} identified.']
@@ -642,7 +693,11 @@ def identified_markdown(result: dict) -> str:
 def summary_counts(result: dict) -> dict:
     """Return in how many cases each verdict holds (identified model)."""
     data = result['data']
-    return {'cases': len(data),
+    out = {}
+    if all('tracking_feedforward' in d['identified_verdict'] for d in data.values()) and data:
+        out['tracking_feedforward_all'] = sum(
+            d['identified_verdict']['tracking_feedforward']['all'] for d in data.values())
+    return {**out, 'cases': len(data),
             'tracking_all': sum(d['identified_verdict']['tracking']['all']
                                 for d in data.values()),
             'replay_all': sum(d['identified_verdict']['replay']['all'] for d in data.values()),
@@ -658,27 +713,32 @@ def identified_figure(result: dict, out: Path) -> Path:
     names = result['estimators']
     cases = list(result['cases'])
     fig, axes = plt.subplots(2, 1, figsize=(13, 8), sharex=True)
-    width = 0.8 / len(names)
+    loops = list(result.get('loops', names))
+    width = 0.8 / len(loops)
     x = np.arange(len(cases))
     for ax, metric, ylabel in ((axes[0], 'tracking', 'RMS tracking error (deg),\nclosed loop'),
                                (axes[1], 'replay', 'RMS estimation error (rad/s),\nreplay')):
-        for k, name in enumerate(names):
+        for k, name in enumerate(loops if metric == 'tracking' else names):
             vals, urdf = [], []
             for c in cases:
                 for model, into in (('identified', vals), ('urdf', urdf)):
+                    if name not in result['data'][c][model]:
+                        continue   # the feed-forward: the identified model only
                     e = result['data'][c][model][name]
                     v = e['closed_loop']['pos_err_rms_deg'] if metric == 'tracking' \
                         else e['replay_est_err_rms']
                     into.append(float(np.mean(v)))
-            pos = x + (k - (len(names) - 1) / 2) * width
-            ax.bar(pos, vals, width, label=f'{name} (identified)', color=f'C{k}')
-            ax.plot(pos, urdf, '_', color=f'C{k}', ms=10, mew=2)
+            pos = x + (k - (len(loops) - 1) / 2) * width
+            label = 'model_kf + d^ feed-forward' if name == FEEDFORWARD else name
+            ax.bar(pos, vals, width, label=f'{label} (identified)', color=f'C{k}')
+            if urdf:
+                ax.plot(pos, urdf, '_', color=f'C{k}', ms=10, mew=2)
         ax.set_yscale('log')
         ax.set_ylabel(ylabel + ', mean of joints')
         ax.grid(True, axis='y', which='both', lw=0.3)
     axes[1].set_xticks(x)
     axes[1].set_xticklabels(cases, rotation=30, ha='right', fontsize=8)
-    axes[0].legend(fontsize=8, ncol=len(names))
+    axes[0].legend(fontsize=8, ncol=len(loops))
     fig.suptitle('Mismatched plants after identification from an excitation bag: bars the '
                  "identified model (tuned per case), dashes the URDF's")
     p = study.save_figure(fig, Path(out) / 'identified_study.png')

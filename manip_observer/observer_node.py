@@ -42,7 +42,8 @@ SUMMARY = """\
 Joint-velocity estimator (node observer): subscribes joint_states (sensor_msgs/JointState,
 positions) and effort_controller/commands (std_msgs/Float64MultiArray, joints order), publishes
 joint_states_estimated (position = the measured position used, velocity = the estimate, same
-stamp as the measurement). Works with any serial-chain URDF; joints are matched by name."""
+stamp as the measurement; effort = model_kf's model error torque d^, empty for the other
+estimators). Works with any serial-chain URDF; joints are matched by name."""
 
 PARAMS = SHARED_PARAMS + GUARD_PARAMS + (
     ParamSpec('estimator', Parameter.Type.STRING,
@@ -221,7 +222,10 @@ class ObserverNode(Node):
             return
         if est.restart:
             self.get_logger().info(f'estimator restarted ({est.restart}) at {est.t:.6f} s')
-        self.pub.publish(joint_state(self.arm.joint_names, msg.header.stamp, est.q, est.v))
+        # effort: the model error torque d^ of an estimator that has one (model_kf), which the
+        # controller can cancel (its disturbance_feedforward); empty otherwise
+        self.pub.publish(joint_state(self.arm.joint_names, msg.header.stamp, est.q, est.v,
+                                     () if est.d is None else est.d))
         self.published += 1
         self.health.tick()
 

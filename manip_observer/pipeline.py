@@ -62,6 +62,9 @@ class Estimate:
     v: np.ndarray       # rad/s, the estimate
     restart: str = ''   # why the estimator started again at this sample, if it did
     flag: str = ''      # 'stale_effort' when the kinematic fallback gave it
+    # N m, the estimator's model error torque (model_kf); None without one, after a restart
+    # and from the kinematic fallback
+    d: Optional[np.ndarray] = None
 
 
 class EstimationPipeline:
@@ -312,7 +315,8 @@ class EstimationPipeline:
             self._history.append((stamp, q))
         if self.stuck.timeout > 0.0:  # off in the controller's pipeline
             self.stuck.update(stamp, q, v, tau)  # tau None: g(q), computed if it is needed
-        return Estimate(stamp, q, v, restart, 'stale_effort' if stale else '')
+        d = None if (restart or stale) else est.disturbance_torque
+        return Estimate(stamp, q, v, restart, 'stale_effort' if stale else '', d)
 
     def _restart_all(self, velocity: Optional[np.ndarray]) -> None:
         self.estimator.reset(velocity)

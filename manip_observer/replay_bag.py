@@ -284,7 +284,8 @@ def replay(args) -> dict:
                         estimated += 1
                         # the CDR written directly: rosbags' bytes (test/test_cdr.py)
                         writer.write(est_conn, m.timestamp, encode_joint_state(
-                            stamp_ns, joints, est.q, est.v, frame_id=js.frame_id))
+                            stamp_ns, joints, est.q, est.v, () if est.d is None else est.d,
+                            frame_id=js.frame_id))
                         if has_truth:
                             estimates[stamp_ns] = est.v
                     elif m.topic == TRUTH_TOPIC and has_truth:

@@ -64,6 +64,9 @@ class WatchdogSettings:
     # s: eq. (6) is evaluated this far ahead, on the measurement and velocity extrapolated to
     # then (controller.hold_lead: half a control period with hold_compensation); 0: off
     hold_lead: float = 0.0
+    # cancel the estimator's model error torque d^ (the estimate's effort field, model_kf)
+    # while tracking on fresh estimates; never while holding, braking or degraded
+    disturbance_feedforward: bool = False
 
 
 @dataclass
@@ -136,6 +139,7 @@ class Supervisor:
         self.trajectory: Optional[QuinticTrajectory] = None
         self.q: Optional[np.ndarray] = None       # rad, latest measurement
         self.v_est: Optional[np.ndarray] = None   # rad/s, latest estimate
+        self.d_est: Optional[np.ndarray] = None   # N m, its model error torque (model_kf)
         self.t_meas: Optional[float] = None       # s, receipt of the latest measurement
         self.t_est: Optional[float] = None
         self.tau_prev: Optional[np.ndarray] = None
@@ -172,14 +176,16 @@ class Supervisor:
             self.stuck.update(stamp, self.q, v_used, self.tau_prev)
         return True
 
-    def on_estimate(self, t: float, v: np.ndarray) -> None:
+    def on_estimate(self, t: float, v: np.ndarray, d: Optional[np.ndarray] = None) -> None:
         """
         Take a validated velocity estimate; the first one starts the move.
 
         :param t: s, its receipt time
         :param v: rad/s per joint
+        :param d: N m per joint, the estimator's model error torque (finite), or None
         """
         self.v_est = np.asarray(v, dtype=float)
+        self.d_est = None if d is None else np.asarray(d, dtype=float)
         self.t_est = t
         if self.mode == 'waiting' and self.q is not None:
             goal = self.q.copy() if self.goal is None else self.goal
@@ -306,7 +312,11 @@ class Supervisor:
         ctrl = self.controller
         if self.mode in HOLD_MODES and self.s.hold_gain_scale != 1.0:
             ctrl = self._hold_controller()
-        tau, ff = ctrl.compute(q, v, qd, vd, ad)
+        d = None
+        if (self.s.disturbance_feedforward and self.mode == 'tracking' and est_ok and meas_ok
+                and self.d_est is not None):
+            d = self.d_est
+        tau, ff = ctrl.compute(q, v, qd, vd, ad, d)
         tau = self._rate_limited(t, tau, q)
         self.tau_prev, self.t_prev = tau, t
         return Command(tau, qd, vd, ff, t_des - t)

@@ -146,6 +146,20 @@ class JointStateValidator:
         self._in_order = self._index.tolist() == list(range(len(key)))
         return self._index, ''
 
+    def in_model_order(self, names: Sequence[str], values: Sequence[float]
+                       ) -> Optional[np.ndarray]:
+        """
+        Return another field of a message (e.g. its effort) in model order, or None.
+
+        None when ``values`` does not hold one value per name or the names lack a joint.
+        """
+        if len(values) != len(names) or len(names) == 0:
+            return None
+        idx, _ = self._indices(names)
+        if idx is None:
+            return None
+        return np.asarray(values, dtype=float)[idx]
+
     def check(self, stamp: float, names: Sequence[str], positions: Sequence[float],
               received: Optional[float] = None) -> Verdict:
         """

@@ -28,6 +28,29 @@ def test_eq6_against_closed_forms(arm):
     np.testing.assert_allclose(tau, ref, atol=1e-9)
 
 
+def test_eq6_minus_the_disturbance_capped(arm):
+    # the disturbance feed-forward: eq. (6) - d^, d^ capped at max_disturbance (default 0.2 x
+    # the effort limit) and part of the feed-forward; a NaN is refused, not capped
+    ctrl = ComputedTorqueController(arm, KP, KD)
+    np.testing.assert_allclose(ctrl.max_disturbance, 0.2 * arm.effort_limit)
+    q, v = np.array([0.3, 0.4]), np.array([0.5, -0.2])
+    qd, vd, ad = np.array([0.31, 0.38]), np.array([0.45, -0.25]), np.array([1.0, -2.0])
+    tau0, ff0 = ctrl.compute(q, v, qd, vd, ad)
+    d = np.array([3.0, -1.5])
+    tau, ff = ctrl.compute(q, v, qd, vd, ad, d)
+    np.testing.assert_allclose(tau, tau0 - d, atol=1e-12)
+    np.testing.assert_allclose(ff, ff0 - d, atol=1e-12)
+    tau, _ = ctrl.compute(q, v, qd, vd, ad, np.array([1e6, -1e6]))   # finite, absurd
+    np.testing.assert_allclose(tau, tau0 - [1.0, -1.0] * ctrl.max_disturbance, atol=1e-9)
+    small = ComputedTorqueController(arm, KP, KD, max_disturbance=[0.5, 0.0])
+    np.testing.assert_allclose(small.compute(q, v, qd, vd, ad, d)[0], tau0 - [0.5, 0.0],
+                               atol=1e-12)
+    with pytest.raises(NonFiniteEffort):
+        ctrl.compute(q, v, qd, vd, ad, np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match='max_disturbance'):
+        ComputedTorqueController(arm, KP, KD, max_disturbance=[-1.0, 1.0])
+
+
 def test_effort_limits_after_rejecting_non_finite(arm):
     np.testing.assert_array_equal(limit_effort(np.array([500.0, -500.0]), arm.effort_limit),
                                   [186.4, -89.4])

@@ -165,10 +165,32 @@ def test_hold_compensation_removes_the_sample_and_hold_error():
     assert np.all(b < 0.7 * a), (a, b)
 
 
-def test_hold_compensation_must_be_a_boolean(tmp_path):
+@pytest.mark.parametrize('key', ['hold_compensation', 'disturbance_feedforward'])
+def test_controller_switches_must_be_booleans(tmp_path, key):
     path = tmp_path / 'p.yaml'
-    path.write_text('controller:\n  ros__parameters:\n    hold_compensation: 1\n')
-    with pytest.raises(ConfigError, match='hold_compensation'):
+    path.write_text(f'controller:\n  ros__parameters:\n    {key}: 1\n')
+    with pytest.raises(ConfigError, match=key):
         Setup.from_params(str(path))
-    path.write_text('controller:\n  ros__parameters:\n    hold_compensation: true\n')
-    assert Setup.from_params(str(path)).hold_compensation is True
+    path.write_text(f'controller:\n  ros__parameters:\n    {key}: true\n')
+    assert getattr(Setup.from_params(str(path)), key) is True
+
+
+def test_disturbance_feedforward_cancels_a_wrong_forearm_mass_for_model_kf_only():
+    # the forearm 1.5 x heavier than the model: the observer's loop tracks to 6.6 / 0.82 deg
+    # RMS, model_kf's (d a random walk) to 5.1 / 0.41; cancelling model_kf's d^ brings that
+    # to 0.90 / 0.16 (2 seeds, 6 s). An estimator without d^ runs eq. (6) alone, unchanged
+    from dataclasses import replace
+    setup = replace(Setup.from_params(), duration=6.0, plant_mass_scale=1.5,
+                    model_kf_correlation_time=float('inf'))
+
+    def tracking(estimator, ff):
+        runs = [simulate(replace(setup, disturbance_feedforward=ff), estimator, s)
+                for s in (0, 1)]
+        return runs, np.mean([r.metrics()['pos_err_rms_deg'] for r in runs], axis=0)
+
+    (obs, _), (obs_ff, _) = tracking('observer', False), tracking('observer', True)
+    for a, b in zip(obs, obs_ff):
+        np.testing.assert_array_equal(a.tau, b.tau)
+    (_, plain), (runs, cancelled) = tracking('model_kf', False), tracking('model_kf', True)
+    assert not any(r.diverged for r in runs)
+    assert np.all(cancelled < 0.5 * plain), (plain, cancelled)

@@ -78,7 +78,7 @@ def test_study_smoke_identifies_replays_and_judges(tmp_path):
     setup = Setup.from_params()
     setup.duration = 2.0
     res = identified.identified_study(setup, ['water'], tmp_path, seeds=2, jobs=2, quiet=True,
-                                      ident_duration=10.0)
+                                      ident_duration=10.0, feedforward=True)
     d = res['data']['water']
     ident = d['identification']
     arm = load_arm(model_params=ident['model'])
@@ -97,8 +97,19 @@ def test_study_smoke_identifies_replays_and_judges(tmp_path):
         for metric in ('tracking', 'replay'):
             assert set(d[f'{model}_verdict'][metric]) == {'shoulder', 'elbow', 'all'}
     assert len(d['identified']['model_kf']['sweep']) == len(identified.MODEL_KF_POINTS)
+    # the feed-forward variant: model_kf's grid in its own closed loops, judged against the
+    # others without model_kf, and not replayed (replay has no loop to close)
+    ff = d['identified'][identified.FEEDFORWARD]
+    assert len(ff['sweep']) >= len(identified.MODEL_KF_POINTS)
+    assert 'replay_gains' not in ff and identified.FEEDFORWARD not in d['urdf']
+    assert ff['sweep'][0]['pos_err_rms_deg'] != d['identified']['model_kf']['sweep'][0][
+        'pos_err_rms_deg']   # the same points, another controller
+    verdict = d['identified_verdict']['tracking_feedforward']
+    assert {verdict[j]['best_other'] for j in ('shoulder', 'elbow')} <= {
+        'observer', 'filtered_diff', 'kalman'}
     text = identified.identified_markdown(res)
     assert '| water |' in text and 'model_kf vs the best other' in text
+    assert 'model_kf + d^ feed-forward' in text and 'with the d^ feed-forward' in text
     # the true-velocity reference: run on the same seeds, beside the identified closed loop
     assert len(d['true_velocity']['per_seed']) == 2 and ' true velocity |' in text
     assert identified.identified_figure(res, tmp_path).is_file()

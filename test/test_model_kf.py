@@ -236,3 +236,32 @@ def test_linearisation_is_the_predictions_jacobian_joints_coupled(arm, arm_name)
     jv = np.stack([(predict(h * e, d) - predict(-h * e, d)) / (2 * h) for e in np.eye(n)],
                   axis=1)
     np.testing.assert_allclose(a[:2 * n, n:2 * n], jv, rtol=1e-4, atol=1e-9)
+
+
+def test_the_disturbance_torque_reaches_the_pipelines_estimate_only_from_the_model(arm):
+    # the controller's feed-forward takes d^ from the estimate: N m from model_kf with its
+    # dynamics on; None from the others, from model_kf without dynamics (d is then rad/s^2),
+    # and from the kinematic fallback when the effort is stale
+    from manip_observer.pipeline import EstimationPipeline, Guards
+    push = np.array([5.0, -2.0])
+    names = arm.joint_names
+    walk = {'correlation_time': float('inf')}   # a static model error: no pull towards 0
+    for name, options, has in (('model_kf', walk, True), ('model_kf', {'dynamics': False}, False),
+                               ('observer', {}, False), ('kalman', {}, False)):
+        pipe = EstimationPipeline(arm, name, options=options,
+                                  guards=Guards(effort_timeout=0.05))
+        q0 = np.array([0.2, 0.3])
+        tau = arm.gravity(q0) - push    # at rest: a torque of +push the model lacks holds it
+        ests = []
+        for i in range(300):
+            t = i / 150.0
+            pipe.add_effort(t, tau)
+            ests.append(pipe.add_joint_state(t, names, q0))
+        assert (ests[-1].d is not None) == has, (name, options)
+        if has:
+            np.testing.assert_allclose(ests[-1].d, push, rtol=0.05)
+            np.testing.assert_array_equal(ests[-1].d, pipe.estimator.disturbance)
+        # the effort stops: the fallback's estimates carry none
+        stale = [pipe.add_joint_state(2.0 + i / 150.0, names, q0) for i in range(1, 20)]
+        assert stale[-1].flag == ('stale_effort' if pipe.estimator.needs_effort else ''), name
+        assert stale[-1].d is None

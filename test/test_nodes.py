@@ -263,6 +263,9 @@ def test_observer_node_equals_the_pipeline_fed_the_same_messages(ros, estimator)
         assert stamp_to_seconds(msg.header.stamp) == est.t
         np.testing.assert_array_equal(msg.position, est.q)
         np.testing.assert_array_equal(msg.velocity, est.v)
+        # effort: model_kf's disturbance estimate d^ (N m), empty for the others
+        np.testing.assert_array_equal(msg.effort, [] if est.d is None else est.d)
+    assert (estimator == 'model_kf') == any(len(m.effort) for m in out)
     assert finite(out, 'velocity') and finite(out, 'position')
     assert np.any(np.abs([m.velocity for m in out]) > 0.05)  # the estimates are not trivial
     assert node.pipeline.rejected == ref.rejected == {
@@ -416,6 +419,48 @@ def test_controller_node_hold_compensation_evaluates_eq6_half_a_period_ahead(ros
             np.asarray(cmd.data) - reference.compute(q, v, *node.trajectory.sample(
                 t_des - 0.002))[0]))))
     assert moved > 1.0   # N m: not eq. (6) on the held measurement
+
+
+def test_controller_node_cancels_the_estimates_disturbance_capped_and_counted(ros):
+    # disturbance_feedforward: eq. (6) minus the estimate's effort field (model_kf's d^), in
+    # joint order; an absurd d^ is capped at max_disturbance, a non-finite one or none is not
+    # used; all counted
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
+        disturbance_feedforward=True)))
+    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+    desired = ros.collect(JointState, 'desired_joint_states')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    q, v = np.array([0.2, -0.3]), np.array([0.5, -0.4])
+    cap = 0.2 * node.arm.effort_limit
+    np.testing.assert_allclose(node.controller.max_disturbance, cap)
+    reference = ComputedTorqueController(node.arm, [100.0, 500.0], [55.0, 48.0])
+    stamp = ros.tester.get_clock().now().to_msg()
+    pub_js.publish(joint_state(['shoulder', 'elbow'], stamp, q))
+    assert ros.spin_until(lambda: node.q is not None, 5.0)
+
+    def commands_with(effort, used):
+        """Send an estimate whose effort is ``effort`` (elbow first); check d^ = ``used``."""
+        start = len(desired)
+        pub_est.publish(joint_state(['elbow', 'shoulder'], ros.tester.get_clock().now().to_msg(),
+                                    q[::-1], v[::-1], effort))
+        assert ros.spin_until(lambda: len(desired) >= start + 20, 5.0)
+        assert ros.spin_until(lambda: len(cmds) >= len(desired), 1.0)
+        for cmd, des in list(zip(cmds, desired))[start + 2:]:   # past the estimate's receipt
+            tau, ff = reference.compute(q, v, *node.trajectory.sample(
+                stamp_to_seconds(des.header.stamp)), used)
+            np.testing.assert_allclose(cmd.data, tau, rtol=0.0, atol=1e-9)
+            np.testing.assert_allclose(des.effort, ff, rtol=0.0, atol=1e-9)
+
+    commands_with([-3.0, 2.0], np.array([2.0, -3.0]))
+    commands_with([0.0, 1e6], np.array([cap[0], 0.0]))   # finite, absurd: capped
+    assert node.rejected['disturbance_capped'] >= 1
+    commands_with([float('nan'), 1.0], None)
+    assert node.rejected['disturbance_non_finite'] == 1
+    commands_with([], None)                                 # e.g. the observer: eq. (6) alone
+    assert node.rejected['disturbance_missing'] == 1
+    assert finite(cmds, 'data')
 
 
 def test_controller_node_rejects_bad_inputs_and_never_sends_non_finite(ros):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 KILL = 2.5  # s, mid-move (the move runs from 1 s to 4 s)
+RANDOM_WALK = {'correlation_time': float('inf')}   # model_kf's d: no pull towards 0
 
 
 @pytest.fixture(scope='module')
@@ -20,11 +21,11 @@ def arm():
 
 
 def closed_loop(arm, *, est_until=None, meas_until=None, stuck_at=None, duration=7.0,
-                settings=None):
-    """Run plant, potentiometer, observer pipeline and the supervised eq. (6); return a log."""
-    plant = Plant(arm, np.zeros(2), physics_rate=1500.0)
+                settings=None, estimator='observer', extra_torque=None, options=None):
+    """Run plant, potentiometer, estimation pipeline and the supervised eq. (6); return a log."""
+    plant = Plant(arm, np.zeros(2), physics_rate=1500.0, extra_torque=extra_torque)
     sensor = Potentiometer(2, 0.0818, seed=0)
-    pipe = EstimationPipeline(arm, 'observer')
+    pipe = EstimationPipeline(arm, estimator, options=options)
     sup = Supervisor(arm, ComputedTorqueController(arm, [100.0, 500.0], [55.0, 48.0]),
                      np.array([1.0, 1.5]), 1.0, 3.0, settings)
     tau = arm.gravity(plant.q)
@@ -40,7 +41,7 @@ def closed_loop(arm, *, est_until=None, meas_until=None, stuck_at=None, duration
             sup.on_measurement(t, t, arm.joint_names, qm)
             est = pipe.add_joint_state(t, arm.joint_names, qm)
             if est is not None and (est_until is None or t < est_until):
-                sup.on_estimate(t, est.v)
+                sup.on_estimate(t, est.v, est.d)
         if k % 6 == 0:
             cmd = sup.tick(t)
             if cmd is not None:
@@ -163,3 +164,52 @@ def test_hold_compensation_does_not_carry_an_old_measurement_past_two_samples(ar
     np.testing.assert_allclose(cmd.tau, expected, rtol=1e-12)
     far = ctrl.compute(q + v * 0.052, v, qd, vd, ad)[0]
     assert np.max(np.abs(far - cmd.tau)) > 1.0
+
+
+def test_disturbance_feedforward_cancels_an_unmodelled_torque(arm):
+    # a constant torque the model lacks (20 / -15 N m: a payload's moment, a miscalibrated
+    # offset; model_kf's d a random walk, T = inf, the setting for a static model error):
+    # eq. (6) alone leaves K_p e = d at rest (0.2 / 0.03 rad); cancelling model_kf's d^ takes
+    # that error away
+    push = np.array([20.0, -15.0])
+
+    def torque(q, v):
+        return push
+
+    ends = {}
+    for ff in (False, True):
+        sup, log = closed_loop(arm, estimator='model_kf', extra_torque=torque, duration=6.0,
+                               options=RANDOM_WALK,
+                               settings=WatchdogSettings(disturbance_feedforward=ff))
+        ends[ff] = np.abs(log[-1][2] - np.array([1.0, 1.5]))   # rad, at rest after the move
+        assert sup.mode == 'tracking'
+        np.testing.assert_allclose(sup.d_est, push, rtol=0.1)   # d: the torque the model lacks
+    np.testing.assert_allclose(ends[False], np.abs(push) / np.array([100.0, 500.0]), rtol=0.1)
+    assert np.all(ends[True] < 0.05 * ends[False])
+
+
+def test_disturbance_feedforward_is_used_only_while_tracking_on_fresh_estimates(arm):
+    # two watchdogs fed the same inputs, one with the feed-forward: their commands differ by
+    # exactly -d^ while tracking, and not at all once the estimates stop (holding)
+    d = np.array([12.0, -3.0])   # N m, under the caps (0.2 x the effort limits: 19.5, 5.4)
+    sups = [Supervisor(arm, ComputedTorqueController(arm, [100.0, 500.0], [55.0, 48.0]),
+                       None, 0.0, 1.0,   # hold the first position: no saturation
+                       WatchdogSettings(disturbance_feedforward=ff, max_effort_rate=[1e12]))
+            for ff in (False, True)]
+    q, v = np.array([0.1, 0.2]), np.array([0.03, -0.01])
+    modes = []
+    for k in range(100):
+        t = k * 0.004
+        for sup in sups:
+            sup.on_measurement(t, t, arm.joint_names, q + v * t)
+            if t < 0.2:
+                sup.on_estimate(t, v, d)
+        plain, cancelled = (sup.tick(t) for sup in sups)
+        modes.append(sups[1].mode)
+        if sups[1].mode == 'tracking':
+            free = np.all(np.abs([plain.tau, cancelled.tau]) < arm.effort_limit, axis=0)
+            assert free.all(), f'saturated at {t} s: not a test of the law'
+            np.testing.assert_allclose(cancelled.tau - plain.tau, -d, atol=1e-9)
+        else:
+            np.testing.assert_array_equal(cancelled.tau, plain.tau)
+    assert modes[0] == 'tracking' and modes[-1] == 'holding'

@@ -134,6 +134,16 @@ class VelocityEstimator(ABC):
         """Return whether a first sample has been taken."""
         return self.t_prev is not None
 
+    @property
+    def disturbance_torque(self) -> Optional[np.ndarray]:
+        """
+        Return the estimated model error torque d^ (N m per joint), or None without one.
+
+        Only an estimator with a disturbance state in N m has one (``model_kf`` with its
+        dynamics on); the controller can cancel it (``disturbance_feedforward``).
+        """
+        return None
+
     def reset(self, velocity: Optional[Sequence[float]] = None) -> None:
         """
         Forget the state: the next sample starts the estimator again.

@@ -323,3 +323,8 @@ class ModelKalmanFilter(VelocityEstimator):
     def disturbance(self) -> np.ndarray:
         """Return the disturbance estimate d^ (N m; rad/s^2 with the model off)."""
         return self.x[:, 2].copy() if self.initialised else np.zeros(self.n)
+
+    @property
+    def disturbance_torque(self) -> Optional[np.ndarray]:
+        """Return d^ (N m) with the dynamics on; None with them off (d is then rad/s^2)."""
+        return self.disturbance if self.use_model else None
