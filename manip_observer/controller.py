@@ -71,6 +71,25 @@ def extrapolated_state(q: np.ndarray, v: np.ndarray, a: np.ndarray, span: float,
     return q + v * span + (0.5 * span * span) * a, v + a * span
 
 
+def eq6_inputs(sample, t: float, lead: float, q: np.ndarray, v: np.ndarray, t_meas: float,
+               max_span: float) -> tuple:
+    """
+    Return (t_d, q_d, q_d', q_d'', q, v): what eq. (6) is evaluated on at tick ``t``.
+
+    With hold compensation (``lead`` > 0) the desired state at t_d = t + lead and the
+    measurement ``q`` (received at ``t_meas``) and its velocity ``v`` carried there by
+    :func:`extrapolated_state`; without (``lead`` 0) the desired state at ``t`` and ``q``, ``v``
+    as they are. The one step the controller node's watchdog and the offline loop share.
+
+    :param sample: ``sample(t) -> (q_d, q_d', q_d'')`` of the desired trajectory
+    """
+    t_des = t + lead
+    qd, vd, ad = sample(t_des)
+    if lead:
+        q, v = extrapolated_state(q, v, ad, t_des - t_meas, max_span)
+    return t_des, qd, vd, ad, q, v
+
+
 def max_extrapolation(lead: float, sample_period: float) -> float:
     """Return the longest span (s) of :func:`extrapolated_state` for ``lead`` and the sensor."""
     return lead + MAX_EXTRAPOLATED_SAMPLES * sample_period

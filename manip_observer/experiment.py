@@ -27,7 +27,7 @@ from . import cli
 from .blas import one_blas_thread
 from .config import (ConfigError, estimator_options, gains_key, load_arm, load_params,
                      node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
-from .controller import (ComputedTorqueController, extrapolated_state, hold_lead,
+from .controller import (ComputedTorqueController, eq6_inputs, hold_lead,
                          max_extrapolation, NonFiniteEffort)
 from .hydro import HydroParams, SEA_WATER_DENSITY
 from .model import ArmModel, ModelError, per_joint
@@ -420,14 +420,9 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             rec_s['v'].append(plant.v.copy())
             rec_s['ve'].append(v_hat.copy() if v_hat is not None else np.full(n, np.nan))
         if k % every_control == 0 and traj is not None:
-            if lead:
-                # the measurement and the desired state at the middle of the command's hold
-                qd, vd, ad = traj.sample(t + lead)
-                q_ctrl, v_use = extrapolated_state(q_meas, v_ctrl, ad, t + lead - t_meas,
-                                                   max_span)
-            else:
-                qd, vd, ad = traj.sample(t)
-                q_ctrl, v_use = q_meas, v_ctrl
+            # with hold compensation: at the middle of the command's hold
+            _, qd, vd, ad, q_ctrl, v_use = eq6_inputs(traj.sample, t, lead, q_meas, v_ctrl,
+                                                      t_meas, max_span)
             try:
                 tau, _ = ctrl.compute(q_ctrl, v_use, qd, vd, ad, d_hat)
             except NonFiniteEffort:

@@ -28,7 +28,7 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .controller import (ComputedTorqueController, extrapolated_state, limit_effort,
+from .controller import (ComputedTorqueController, eq6_inputs, limit_effort,
                          max_extrapolation)
 from .estimators import NOMINAL_PERIOD
 from .model import ArmModel, per_joint
@@ -302,13 +302,12 @@ class Supervisor:
             elif est_ok and self.mode in ('holding', 'degraded'):
                 self._replan(t, v)
                 self._enter(t, 'tracking', 'joint_states_estimated fresh again')
-        t_des = t + lead if lead and meas_ok else t
-        qd, vd, ad = self._desired_state(t_des)
         self._v_used = v
-        if t_des != t:
-            # hold compensation: measurement, estimate and desired state at the middle of the
-            # hold; not carried further than two samples past the lead (samples lost)
-            q, v = extrapolated_state(q, v, ad, t_des - self.t_meas, self._max_span)
+        # hold compensation (while the measurements are fresh): measurement, estimate and
+        # desired state at the middle of the hold; not carried further than two samples past
+        # the lead (samples lost)
+        t_des, qd, vd, ad, q, v = eq6_inputs(self._desired_state, t, lead if meas_ok else 0.0,
+                                             q, v, self.t_meas, self._max_span)
         ctrl = self.controller
         if self.mode in HOLD_MODES and self.s.hold_gain_scale != 1.0:
             ctrl = self._hold_controller()
