@@ -6,7 +6,9 @@ The trajectory-tracking controller of eq. (6) as a node.
 q is the latest ``joint_states`` measurement, v the latest ``joint_states_estimated`` velocity
 (held between estimates). The controller starts on the first estimate: the rest-to-rest quintic
 move runs from the measured position then to ``goal_position``, starting ``move_start`` seconds
-later. Commands are limited to the URDF effort limits; a non-finite one is never sent.
+later. Commands are limited to the URDF effort limits; a non-finite one is never sent. With
+``disturbance_feedforward`` the estimate's ``effort`` field (model_kf's model error torque d^)
+is subtracted while tracking on fresh estimates, capped at ``max_disturbance``.
 
 A watchdog (:mod:`manip_observer.supervisor`) ages both inputs by their receipt time: a stale
 estimate makes the controller hold (or continue on its own filtered differentiation), stale
