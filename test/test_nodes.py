@@ -384,16 +384,27 @@ def test_controller_node_commands_eq6_limited_in_joint_order(ros):
     assert 0.8 * 0.004 < np.mean(np.diff(stamps)) < 1.2 * 0.004
 
 
+def controller_in_loop(ros, **overrides):
+    """
+    Start a controller node whose move starts 50 ms after the first estimate.
+
+    Its watchdog's time-out and rate limit are lifted (one measurement drives it). Returns
+    the node, its collected commands and desired states, and publishers of joint_states and
+    joint_states_estimated.
+    """
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
+        **overrides)))
+    return (node, ros.collect(Float64MultiArray, 'effort_controller/commands'),
+            ros.collect(JointState, 'desired_joint_states'),
+            ros.publisher(JointState, 'joint_states'),
+            ros.publisher(JointState, 'joint_states_estimated'))
+
+
 def test_controller_node_hold_compensation_evaluates_eq6_half_a_period_ahead(ros):
     # hold_compensation: q_d at the middle of the 4 ms hold (desired_joint_states stamped
     # there), the measurement and estimate carried to that time with the desired acceleration
-    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
-        hold_compensation=True)))
-    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
-    desired = ros.collect(JointState, 'desired_joint_states')
-    pub_js = ros.publisher(JointState, 'joint_states')
-    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    node, cmds, desired, pub_js, pub_est = controller_in_loop(ros, hold_compensation=True)
     q, v = np.array([0.2, -0.3]), np.array([0.5, -0.4])
     stamp = ros.tester.get_clock().now().to_msg()
     pub_js.publish(joint_state(['shoulder', 'elbow'], stamp, q))
@@ -425,13 +436,8 @@ def test_controller_node_cancels_the_estimates_disturbance_capped_and_counted(ro
     # disturbance_feedforward: eq. (6) minus the estimate's effort field (model_kf's d^), in
     # joint order; an absurd d^ is capped at max_disturbance, a non-finite one or none is not
     # used; all counted
-    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
-        disturbance_feedforward=True)))
-    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
-    desired = ros.collect(JointState, 'desired_joint_states')
-    pub_js = ros.publisher(JointState, 'joint_states')
-    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    node, cmds, desired, pub_js, pub_est = controller_in_loop(ros,
+                                                              disturbance_feedforward=True)
     q, v = np.array([0.2, -0.3]), np.array([0.5, -0.4])
     cap = 0.2 * node.arm.effort_limit
     np.testing.assert_allclose(node.controller.max_disturbance, cap)
