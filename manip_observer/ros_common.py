@@ -9,6 +9,7 @@ stamps as float seconds, and the common ``main()`` of every node.
 
 import array
 from dataclasses import dataclass
+import faulthandler
 import os
 import signal
 import sys
@@ -469,6 +470,11 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
                argv, bad_input=(ModelError, ConfigError, ParamError))
 
 
+#: s a node's teardown (executor, nodes, context) may take after its spin ended; below
+#: launch.sh's NODE_STOP_WAIT (5 s), so that the tracebacks reach the node's log
+TEARDOWN_TIMEOUT = 4.0
+
+
 def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str,
               argv: List[str], executor: str = 'single',
               own_args: Optional[Callable[[List[str]], None]] = None) -> int:
@@ -539,11 +545,19 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
             if rclpy.ok():
                 raise
     finally:
-        if spinner is not None:
-            spinner.shutdown()
-        for node in reversed(nodes):
-            node.destroy_node()
-        rclpy.try_shutdown()
+        # a teardown that hangs (seen once: sim_arm_node after its final log line, a DDS
+        # shutdown hang) must not leave the process running: after TEARDOWN_TIMEOUT every
+        # thread's traceback goes to stderr and the process exits 1 (faulthandler's watchdog
+        # runs without the GIL, so a call that holds it cannot stop it)
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True)
+        try:
+            if spinner is not None:
+                spinner.shutdown()
+            for node in reversed(nodes):
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            faulthandler.cancel_dump_traceback_later()
     return EXIT_OK
 
 

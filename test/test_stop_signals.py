@@ -1,5 +1,6 @@
 """
-A stop signal always stops a node cleanly (exit 0), whenever it lands (issue 12, item C).
+A stop signal always stops a node cleanly (exit 0), whenever it lands (issue 12, item C); a
+teardown that hangs is cut after ``TEARDOWN_TIMEOUT`` with the threads' tracebacks (exit 1).
 
 Seen under load: observer_node exited 1 on SIGINT with pybind11's "Unable to convert call
 argument". rclpy's signal thread had shut the context down, which ended ``spin``; Python's
@@ -116,3 +117,46 @@ def test_sigint_at_random_moments_always_exits_0(tmp_path):
             os.killpg(arm.pid, signal.SIGKILL)
             arm.wait(timeout=10)
     assert not failures, '\n'.join(failures)
+
+
+# A node whose teardown hangs (as a DDS shutdown can): the process must still end, with the
+# threads' tracebacks saying where it hung.
+HANGER = """
+import os, signal, sys, time
+from rclpy.node import Node
+from manip_observer.ros_common import run_node
+
+
+class Hanger(Node):
+    def __init__(self):
+        super().__init__('hanger')
+        self.timer = self.create_timer(0.05, self._stop)
+
+    def _stop(self):
+        self.timer.cancel()
+        os.kill(os.getpid(), signal.SIGINT)
+
+    def destroy_node(self):
+        sys.stderr.write('teardown started\\n')
+        sys.stderr.flush()
+        time.sleep(60.0)   # the hang
+        super().destroy_node()
+
+
+sys.exit(run_node('hanger', Hanger, 'a test node', (), []))
+"""
+
+
+def test_a_teardown_that_hangs_is_cut_with_the_tracebacks(tmp_path):
+    from manip_observer.ros_common import TEARDOWN_TIMEOUT
+    script = tmp_path / 'hanger.py'
+    script.write_text(HANGER)
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=RUN_TIMEOUT, cwd=ROOT)
+    took = time.monotonic() - t0
+    assert 'teardown started' in proc.stderr
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert took < 30.0          # not the 60 s hang (start-up included)
+    assert TEARDOWN_TIMEOUT == 4.0 and 'Timeout (0:00:04)!' in proc.stderr   # faulthandler's
+    assert 'in destroy_node' in proc.stderr   # where it hung
