@@ -467,6 +467,9 @@ def test_controller_node_cancels_the_estimates_disturbance_capped_and_counted(ro
     commands_with([], None)                                 # e.g. the observer: eq. (6) alone
     assert node.rejected['disturbance_missing'] == 1
     assert finite(cmds, 'data')
+    # a cap that is no cap is refused at start
+    with pytest.raises(ParamError, match='max_disturbance: must be >= 0'):
+        ControllerNode(context=ros.context, parameter_overrides=params(max_disturbance=[-1.0]))
 
 
 def test_controller_node_rejects_bad_inputs_and_never_sends_non_finite(ros):
