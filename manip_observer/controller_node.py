@@ -160,14 +160,13 @@ class ControllerNode(Node):
         kp_default, kd_default, goal_default = controller_defaults(arm)
         kp = per_joint_or_default(declare(self, spec['kp'], list(kp_default)), n, PUMA_KP)
         kd = per_joint_or_default(declare(self, spec['kd'], list(kd_default)), n, PUMA_KD)
-        self.max_disturbance = declare(self, spec['max_disturbance'], (
-            disturbance_limit(arm.effort_limit)).tolist())
+        max_disturbance = declare(self, spec['max_disturbance'],
+                                  disturbance_limit(arm.effort_limit).tolist())
         try:
             self.controller = ComputedTorqueController(arm, kp or kp_default, kd or kd_default,
-                                                       self.max_disturbance)
+                                                       max_disturbance)
         except ValueError as exc:
             raise ParamError(f'parameter {exc}') from None
-        self.max_disturbance = self.controller.max_disturbance.tolist()
         for name, used, given in (('kp', self.controller.kp, kp),
                                   ('kd', self.controller.kd, kd)):
             if given is None or list(given) != used.tolist():
@@ -275,7 +274,7 @@ class ControllerNode(Node):
                 kp = list(p.value or [])
             elif p.name == 'kd':
                 kd = list(p.value or [])
-        return ComputedTorqueController(self.arm, kp, kd, self.max_disturbance)
+        return ComputedTorqueController(self.arm, kp, kd, self.controller.max_disturbance)
 
     def _check_gains(self, controller: ComputedTorqueController) -> None:
         check_pd_gains(self.arm, controller.kp, controller.kd, self.control_rate)

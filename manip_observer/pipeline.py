@@ -221,12 +221,12 @@ class EstimationPipeline:
         idx, _ = self.validator._indices(names)
         if idx is None:
             return None
-        n_eff = 0 if effort is None else len(effort)
-        if n_eff != len(names):
-            self._reject('effort_missing', f'{n_eff} effort values for {len(names)} joints '
-                         '(effort_source joint_states)')
+        effort = () if effort is None else effort
+        tau = self.validator.in_model_order(names, effort)
+        if tau is None:   # not one value per name
+            self._reject('effort_missing', f'{len(effort)} effort values for {len(names)} '
+                         'joints (effort_source joint_states)')
             return ''
-        tau = np.asarray(effort, dtype=float)[idx]
         if not np.isfinite(tau).all():
             self._reject('effort_non_finite', 'joint_states effort with non-finite values')
             return ''
