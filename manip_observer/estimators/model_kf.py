@@ -283,6 +283,7 @@ class ModelKalmanFilter(VelocityEstimator):
         else:
             third_var = START_ACCELERATION_VAR
         self.x, p = start_state(q, self.estimate, self.sigma, third_var, v_var)
+        self._acc_last = np.zeros(self.n)   # rad/s^2, the last prediction's acceleration
         # the full covariance, blocks q, v, d: diagonal at a start
         self._pf = np.diag(np.concatenate([p[:, 0, 0], p[:, 1, 1], p[:, 2, 2]]))
 
@@ -294,7 +295,13 @@ class ModelKalmanFilter(VelocityEstimator):
         if self.use_model:
             if tau is None:
                 tau = self.model.gravity(q_hat)  # no command yet: the arm is held
-            acc = self.model.psi(q_hat, v_hat, tau + d_hat)   # psi + H^-1 d, one aba
+            # psi + H^-1 d at the interval's middle, the state carried there on the last
+            # interval's acceleration (one aba)
+            a_last = self._acc_last
+            half = 0.5 * delta
+            acc = self.model.psi(q_hat + half * (v_hat + 0.5 * half * a_last),
+                                 v_hat + half * a_last, tau + d_hat)
+            self._acc_last = acc
         else:
             acc = d_hat
         pred = np.empty_like(x)
