@@ -205,7 +205,8 @@ def test_first_start_from_rest_carries_no_differentiated_noise(arm):
 
 @pytest.mark.parametrize('arm_name', ['puma', 'panda'])
 def test_linearisation_is_the_predictions_jacobian_joints_coupled(arm, arm_name):
-    # A's v and d columns against central differences of the prediction map (one aba each):
+    # A's v and d columns against central differences of the prediction map at the interval's
+    # start, A's linearisation point (one aba each; the filter evaluates psi half a period on):
     # the joints couple through H^-1, and the filter's A must say so, in the model's joint
     # order. On the Panda H^-1's off-diagonal terms are not small
     from test_any_arm import PANDA, PANDA_ARM
@@ -265,3 +266,31 @@ def test_the_disturbance_torque_reaches_the_pipelines_estimate_only_from_the_mod
         stale = [pipe.add_joint_state(2.0 + i / 150.0, names, q0) for i in range(1, 20)]
         assert stale[-1].flag == ('stale_effort' if pipe.estimator.needs_effort else ''), name
         assert stale[-1].d is None
+
+
+def test_an_exact_model_on_a_moving_arm_leaves_no_disturbance(arm):
+    # noise-free samples of the model itself, moving at up to 1.25 rad/s: the disturbance
+    # estimate must stay near 0 (the controller's feed-forward sends it to the arm). With the
+    # acceleration taken at the interval's start, g(q) and C(q, v) lagged half a period and d^
+    # reached 0.28 / 0.066 N m here; at its middle, 0.003 / 0.0003
+    from manip_observer.pipeline import EstimationPipeline
+    from manip_observer.plant import Plant
+    q0 = np.array([0.2, 0.2])
+    plant = Plant(arm, q0, np.zeros(2), 1500.0)
+    pipe = EstimationPipeline(arm, 'model_kf', options={'correlation_time': float('inf')})
+    push = 5.0 * np.diag(arm.inertia(q0))     # N m, a sine effort of 5 rad/s^2 per joint
+    d, speed = [], []
+    for k in range(3 * 1500 + 1):
+        t = k / 1500.0
+        if k % 10 == 0:
+            est = pipe.add_joint_state(t, arm.joint_names, plant.q)
+            if t > 1.0:
+                d.append(est.d)
+                speed.append(np.abs(plant.v))
+        tau = arm.gravity(plant.q) + push * np.sin(2.0 * t + np.arange(2))
+        pipe.add_effort(t, tau)
+        plant.step(tau)
+    worst = np.abs(d).max(axis=0)
+    print(f'exact model, moving: max |d^| {worst} N m, max speed {np.max(speed, axis=0)} rad/s')
+    assert np.max(speed) > 1.0
+    assert np.all(worst < 0.02)
