@@ -11,8 +11,11 @@ spectral density S (the gains, N^2 m^2 / s per joint): a first-order Gauss-Marko
 stationary variance is S T / 2. The measurement is q with white noise of sigma
 ``position_noise_stddev_deg``.
 
-Prediction over the measured Delta (from the stamps): one ``pin.aba`` call,
-a = psi(q^, v^, tau + d^) = psi + H^-1 d, held over the interval:
+Prediction over the measured Delta (from the stamps): one ``pin.aba`` call at the interval's
+middle, the state carried there on the last prediction's acceleration a_-,
+a = psi(q^ + Delta/2 (v^ + a_- Delta/4), v^ + a_- Delta/2, tau + d^) = psi + H^-1 d, held over
+the interval (at the start instead, g(q) and C(q, v) lag half a period, and d^ takes the lag
+up as a model error: 0.28 N m on the moving PUMA with an exact model):
 
     q <- q + v Delta + a Delta^2 / 2,   v <- v + a Delta,   d <- exp(-Delta / T) d
 
