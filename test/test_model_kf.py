@@ -90,7 +90,7 @@ def test_a_joint_whose_model_is_wrong_stays_near_the_kinematic_filter(arm):
 @pytest.mark.parametrize('case', ['mass x1.3', 'friction x2'])
 def test_a_wrong_plant_leaves_it_no_worse_than_the_kinematic_filter_or_the_observer(arm, case):
     # measured (rad/s, shoulder/elbow): forearm mass x1.3: observer 0.051/0.066, kinematic
-    # 0.030/0.027, model_kf 0.014/0.013; friction x2: 0.034/0.047, 0.030/0.027, 0.011/0.012
+    # 0.030/0.027, model_kf 0.013/0.013; friction x2: 0.034/0.047, 0.030/0.027, 0.011/0.012
     if case == 'mass x1.3':
         plant = scaled_last_link(arm, 1.3)
     else:
