@@ -178,7 +178,7 @@ def test_controller_switches_must_be_booleans(tmp_path, key):
 def test_disturbance_feedforward_cancels_a_wrong_forearm_mass_for_model_kf_only():
     # the forearm 1.5 x heavier than the model: the observer's loop tracks to 6.6 / 0.82 deg
     # RMS, model_kf's (d a random walk) to 5.1 / 0.41; cancelling model_kf's d^ brings that
-    # to 0.90 / 0.16 (2 seeds, 6 s). An estimator without d^ runs eq. (6) alone, unchanged
+    # to 0.92 / 0.17 (2 seeds, 6 s). An estimator without d^ runs eq. (6) alone, unchanged
     from dataclasses import replace
     setup = replace(Setup.from_params(), duration=6.0, plant_mass_scale=1.5,
                     model_kf_correlation_time=float('inf'))
@@ -194,3 +194,34 @@ def test_disturbance_feedforward_cancels_a_wrong_forearm_mass_for_model_kf_only(
     (_, plain), (runs, cancelled) = tracking('model_kf', False), tracking('model_kf', True)
     assert not any(r.diverged for r in runs)
     assert np.all(cancelled < 0.5 * plain), (plain, cancelled)
+
+
+def test_disturbance_feedforward_with_an_exact_model_costs_the_panda_little():
+    # the Panda under the any-arm rule, its exact model: d^ has nothing to cancel, only its
+    # error to add. The rule's gains leave joints 1 and 3 turning together at 0.87 rad/s with
+    # a damping ratio of 0.09, so a d^ that lags the motion shows there first. Measured (2
+    # seeds, 3 s, S = M_j^2 rad^2/s^5 per joint, deg RMS): joints 1 / 3 0.040 / 0.099 without
+    # the feed-forward, 0.035 / 0.074 with it, the other joints at most 1.25x. With the
+    # prediction's acceleration at the interval's start (before 80ae2f1): 0.059 / 0.116 and
+    # 0.165 / 0.260, 2.8x / 2.2x
+    from dataclasses import replace
+    from manip_observer import arms
+    from manip_observer.study import _arm
+    from test_any_arm import PANDA, PANDA_ARM
+    base = replace(Setup(), urdf_path=str(PANDA), joints=PANDA_ARM, hold_compensation=True,
+                   duration=3.0)
+    setups, rule = arms.arm_setups(base, _arm(base), ['model_kf'])
+    setup = replace(setups['model_kf'],
+                    model_kf_gains=(np.array(rule['effective_inertia']) ** 2).tolist())
+
+    def tracking(ff):
+        runs = [simulate(replace(setup, disturbance_feedforward=ff), 'model_kf', s)
+                for s in (0, 1)]
+        assert not any(r.diverged for r in runs)
+        return np.mean([r.metrics()['pos_err_rms_deg'] for r in runs], axis=0)
+
+    plain, cancelled = tracking(False), tracking(True)
+    ratio = cancelled / plain
+    print(f'Panda, exact model: without {plain}, with the feed-forward {cancelled} deg')
+    assert np.all(ratio[[0, 2]] < 1.2), ratio
+    assert np.all(ratio < 1.5), ratio
