@@ -37,7 +37,9 @@ NAMES = ['shoulder', 'elbow']
 MID_MOVE_SPEED = 0.5   # rad/s of the elbow's q_d' (peak 1.875 x 1.5 / 3 = 0.94; less re-planned)
 EXTRA = {}
 START_TIMEOUT = 40.0   # s for three processes to start and close the loop
-SETTLE = 3.0           # s after the kill in which the arm must come to rest
+SETTLE = 3.0           # s after the kill in which the arm comes to rest on an idle machine
+SETTLE_MAX = 10.0      # s the test waits for it on a loaded one (CI's stalls slow the fallback)
+REST_SAMPLES = 75      # the last 0.5 s of samples, in which the arm must be at rest
 
 
 class Loop:
@@ -147,19 +149,29 @@ def test_observer_killed_mid_move_the_arm_comes_to_rest_near_the_held_position(r
     loop.kill('observer_node')
     n_kill = len(loop.true)
     q_kill = np.array(loop.true[-1].position)
-    ros.spin_for(SETTLE)
+    t_kill = time.monotonic()
+
+    def at_rest() -> bool:
+        # at rest: what moves is the noise of the fallback velocity through K_d (~1 N m)
+        if len(loop._raw['joint_states_true'][2]) - n_kill < SETTLE * 150:
+            return False   # not before SETTLE s of samples (nothing decoded until then)
+        last = loop.true[n_kill:][-REST_SAMPLES:]
+        speed = np.sqrt(np.mean(np.square([m.velocity for m in last]), axis=0))
+        spread = np.degrees(np.ptp([m.position for m in last], axis=0))
+        return bool(np.all(speed < 0.1) and np.all(spread < 0.3))
+
+    rested = ros.spin_until(at_rest, SETTLE_MAX)
     after = np.array([m.position for m in loop.true[n_kill:]])
     speeds = np.array([m.velocity for m in loop.true[n_kill:]])
     held = np.array(loop.desired[-1].position)       # where the controller holds the arm
     moved = np.degrees(np.max(np.abs(after - q_kill), axis=0))
     off = np.degrees(np.abs(after[-1] - held))
-    print(f'observer killed: moved {moved} deg, rests {off} deg from the held position')
-    assert len(after) > 100, loop.log_text()
+    print(f'observer killed: moved {moved} deg, rests {off} deg from the held position, at '
+          f'rest after {time.monotonic() - t_kill:.1f} s ({rested})')
+    assert rested, (np.sqrt(np.mean(speeds[-REST_SAMPLES:] ** 2, axis=0)),
+                    np.degrees(np.ptp(after[-REST_SAMPLES:], axis=0)), loop.log_text())
     assert np.all(moved < 15.0), (moved, loop.log_text())
     assert np.all(off < 0.5), (off, loop.log_text())
-    # at rest: what moves is the noise of the fallback velocity through K_d (~1 N m)
-    assert np.all(np.sqrt(np.mean(speeds[-75:] ** 2, axis=0)) < 0.1)
-    assert np.all(np.degrees(np.ptp(after[-75:], axis=0)) < 0.3)
     # without the watchdog the shoulder settles 19-21 deg off, here it is held: the desired
     # state stopped (q_d' = 0) instead of running on to the goal
     np.testing.assert_allclose(loop.desired[-1].velocity, 0.0, atol=1e-9)

@@ -533,20 +533,22 @@ def test_three_nodes_track_the_trajectory(ros):
     yaml = str(ROOT / 'config' / 'manip_observer.yaml')
     from_file = ['--ros-args', '--params-file', yaml]
     # one executor runs all three: on a loaded machine a stall past the 0.1 s command time-out
-    # would lock the arm (test_faults covers that); here only tracking is measured
+    # would lock the arm, and one past the controller's 0.05 s input time-out would brake it
+    # (test_faults and test_supervisor cover both); here only tracking is measured (a stall of
+    # 0.25 s in CI beside a study braked it, re-planned, and left 1.8 deg RMS)
     sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
         '-p', 'sim_arm:command_timeout:=0.5']))
     obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file))
     ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
-        '-p', 'move_start:=0.3', '-p', 'move_duration:=3.0']))
+        '-p', 'move_start:=0.3', '-p', 'move_duration:=3.0', '-p', 'input_timeout:=0.5']))
     true = ros.collect(JointState, 'joint_states_true')
     est = ros.collect(JointState, 'joint_states_estimated')
     desired = ros.collect(JointState, 'desired_joint_states')
     assert ros.spin_until(lambda: ctl.trajectory is not None, 10.0)
     first = ctl.trajectory  # a stall of the loaded machine may make the watchdog re-plan
-    end = first.t_end + 0.2
-    assert ros.spin_until(
-        lambda: true and stamp_to_seconds(true[-1].header.stamp) > end, 8.0)
+    # to the end of the plan in force (a re-plan ends later)
+    assert ros.spin_until(lambda: true and stamp_to_seconds(true[-1].header.stamp)
+                          > ctl.trajectory.t_end + 0.2, 8.0)
     assert ros.spin_until(lambda: len(est) >= len(true) - 2, 1.0)
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in true}
     t0 = first.t0
