@@ -503,6 +503,10 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
         raise BadInput(f'unrecognized arguments: {" ".join(own)} (see --help)')
     ros_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
     stops = StopSignals()  # before rclpy.init, which chains its handlers to these
+    # SIGUSR1 writes every thread's traceback to stderr and the node runs on: a node that
+    # hangs anywhere (start-up, spin, teardown) can say where (faulthandler's handler is C's,
+    # so it answers while the main thread waits inside rcl)
+    faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     try:
         use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
         rclpy.init(args=[prog] + ros_args)

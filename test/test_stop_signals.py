@@ -61,12 +61,31 @@ sys.exit(run_node('racer', Racer, 'a test node', (), []))
 """
 
 
+def run_child(cmd):
+    """
+    Run a node's process to its end (bounded by RUN_TIMEOUT) and return it with its output.
+
+    One that has not ended by then is asked for its threads' tracebacks (SIGUSR1, which every
+    node answers) before it is killed, and the test fails with them: where it hung.
+    """
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=RUN_TIMEOUT)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=10)
+        pytest.fail(f'{cmd[-1]} still running after {RUN_TIMEOUT} s; its threads:\n{err[-4000:]}')
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
 @pytest.mark.parametrize('where', ['before', 'after'])
 def test_sigint_during_the_teardown_still_exits_0(tmp_path, where):
     script = tmp_path / 'racer.py'
     script.write_text(RACER)
-    proc = subprocess.run([sys.executable, str(script), where], capture_output=True, text=True,
-                          timeout=RUN_TIMEOUT, cwd=ROOT)
+    proc = run_child([sys.executable, str(script), where])
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert 'teardown complete' in proc.stderr
     assert 'Traceback' not in proc.stderr and 'error' not in proc.stderr
@@ -152,11 +171,43 @@ def test_a_teardown_that_hangs_is_cut_with_the_tracebacks(tmp_path):
     script = tmp_path / 'hanger.py'
     script.write_text(HANGER)
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                          timeout=RUN_TIMEOUT, cwd=ROOT)
+    proc = run_child([sys.executable, str(script)])
     took = time.monotonic() - t0
     assert 'teardown started' in proc.stderr
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert took < 30.0          # not the 60 s hang (start-up included)
     assert TEARDOWN_TIMEOUT == 4.0 and 'Timeout (0:00:04)!' in proc.stderr   # faulthandler's
     assert 'in destroy_node' in proc.stderr   # where it hung
+
+
+def test_sigusr1_prints_where_a_running_node_is_and_it_runs_on(tmp_path):
+    # a node that hangs anywhere can be asked where: SIGUSR1 writes every thread's traceback
+    # (faulthandler) and the node goes on; without the handler SIGUSR1 ends the process
+    params = ROOT / 'config' / 'manip_observer.yaml'
+    log = tmp_path / 'observer.log'
+    with log.open('w') as out:
+        proc = subprocess.Popen([str(BIN / 'observer_node'), '--ros-args', '--params-file',
+                                 str(params)], stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while 'estimator observer' not in log.read_text():  # its start-up line
+            assert proc.poll() is None, log.read_text()[-2000:]
+            assert time.monotonic() < deadline, 'observer_node did not start'
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGUSR1)
+        while 'most recent call first' not in log.read_text():
+            assert proc.poll() is None, log.read_text()[-2000:]
+            assert time.monotonic() < deadline, 'no traceback after SIGUSR1'
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert proc.poll() is None, log.read_text()[-2000:]   # it runs on
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=STOP_TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    text = log.read_text()
+    assert proc.returncode == 0, text[-2000:]
+    assert 'in spin' in text, text[-3000:]   # where the main thread was: the executor's spin
