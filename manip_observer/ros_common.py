@@ -457,7 +457,8 @@ def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
 
     ``-h``/``--help`` before ``--ros-args`` prints the usage and returns 0; any other
     argument outside ``--ros-args`` is bad usage. A bad parameter or URDF gives one line on
-    stderr and exit 2. SIGINT, SIGTERM and SIGHUP stop the node: exit 0.
+    stderr and exit 2. SIGINT, SIGTERM and SIGHUP stop the node: exit 0. SIGUSR1 writes every
+    thread's traceback to stderr, and the node runs on.
 
     :param prog: the executable's name, the prefix of every message
     :param node_factory: builds the node (after ``rclpy.init``)
