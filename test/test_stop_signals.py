@@ -91,6 +91,23 @@ def test_sigint_during_the_teardown_still_exits_0(tmp_path, where):
     assert 'Traceback' not in proc.stderr and 'error' not in proc.stderr
 
 
+def start_observer(log: Path) -> subprocess.Popen:
+    """Start an observer_node on the package's parameter file, its output to ``log``."""
+    with log.open('w') as out:
+        return subprocess.Popen([str(BIN / 'observer_node'), '--ros-args', '--params-file',
+                                 str(ROOT / 'config' / 'manip_observer.yaml')], stdout=out,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_for_log(proc: subprocess.Popen, log: Path, text: str, what: str) -> None:
+    """Wait (at most RUN_TIMEOUT) until ``text`` is in ``log``, the process still running."""
+    deadline = time.monotonic() + RUN_TIMEOUT
+    while text not in log.read_text():
+        assert proc.poll() is None, log.read_text()[-2000:]
+        assert time.monotonic() < deadline, what
+        time.sleep(0.05)
+
+
 def test_sigint_at_random_moments_always_exits_0(tmp_path):
     """SIGINT to an observer_node fed by a sim arm, at random moments after it started."""
     params = ROOT / 'config' / 'manip_observer.yaml'
@@ -103,17 +120,9 @@ def test_sigint_at_random_moments_always_exits_0(tmp_path):
     try:
         for run in range(5):
             log = tmp_path / f'observer{run}.log'
-            with log.open('w') as out:
-                proc = subprocess.Popen([str(BIN / 'observer_node'), '--ros-args',
-                                         '--params-file', str(params)],
-                                        stdout=out, stderr=subprocess.STDOUT,
-                                        start_new_session=True)
+            proc = start_observer(log)
             try:
-                deadline = time.monotonic() + RUN_TIMEOUT
-                while 'estimator observer' not in log.read_text():  # its start-up line
-                    assert proc.poll() is None, log.read_text()[-2000:]
-                    assert time.monotonic() < deadline, 'observer_node did not start'
-                    time.sleep(0.05)
+                wait_for_log(proc, log, 'estimator observer', 'observer_node did not start')
                 time.sleep(rng.uniform(0.0, 1.0))  # the random moment (not a wait for state)
                 proc.send_signal(signal.SIGINT)
                 try:
@@ -183,23 +192,12 @@ def test_a_teardown_that_hangs_is_cut_with_the_tracebacks(tmp_path):
 def test_sigusr1_prints_where_a_running_node_is_and_it_runs_on(tmp_path):
     # a node that hangs anywhere can be asked where: SIGUSR1 writes every thread's traceback
     # (faulthandler) and the node goes on; without the handler SIGUSR1 ends the process
-    params = ROOT / 'config' / 'manip_observer.yaml'
     log = tmp_path / 'observer.log'
-    with log.open('w') as out:
-        proc = subprocess.Popen([str(BIN / 'observer_node'), '--ros-args', '--params-file',
-                                 str(params)], stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+    proc = start_observer(log)
     try:
-        deadline = time.monotonic() + RUN_TIMEOUT
-        while 'estimator observer' not in log.read_text():  # its start-up line
-            assert proc.poll() is None, log.read_text()[-2000:]
-            assert time.monotonic() < deadline, 'observer_node did not start'
-            time.sleep(0.05)
+        wait_for_log(proc, log, 'estimator observer', 'observer_node did not start')
         proc.send_signal(signal.SIGUSR1)
-        while 'most recent call first' not in log.read_text():
-            assert proc.poll() is None, log.read_text()[-2000:]
-            assert time.monotonic() < deadline, 'no traceback after SIGUSR1'
-            time.sleep(0.05)
+        wait_for_log(proc, log, 'most recent call first', 'no traceback after SIGUSR1')
         time.sleep(0.5)
         assert proc.poll() is None, log.read_text()[-2000:]   # it runs on
         proc.send_signal(signal.SIGINT)
