@@ -549,12 +549,17 @@ def test_three_nodes_track_the_trajectory(ros):
     # to the end of the plan in force (a re-plan ends later)
     assert ros.spin_until(lambda: true and stamp_to_seconds(true[-1].header.stamp)
                           > ctl.trajectory.t_end + 0.2, 8.0)
+    end = ctl.trajectory.t_end + 0.2
     assert ros.spin_until(lambda: len(est) >= len(true) - 2, 1.0)
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in true}
     t0 = first.t0
     pairs = [(by_stamp[stamp_to_ns(e.header.stamp)], e) for e in est
              if stamp_to_ns(e.header.stamp) in by_stamp
-             and stamp_to_seconds(e.header.stamp) >= t0]
+             and t0 <= stamp_to_seconds(e.header.stamp) <= end]
+    # the final position once the arm is at rest: a stall late in the move (0.13 s in a CI
+    # run, the observer restarted) leaves it still settling 0.2 s after the plan's end
+    settled = ros.spin_until(lambda: np.all(np.abs(true[-1].velocity) < 0.02), 3.0)
+    final_deg = np.degrees(np.abs(np.array(true[-1].position) - [1.0, 1.5]))
     assert len(pairs) > 0.9 * 150 * 3.2
     t = np.array([stamp_to_seconds(m.header.stamp) for m, _ in pairs])
     q = np.array([m.position for m, _ in pairs])
@@ -567,7 +572,6 @@ def test_three_nodes_track_the_trajectory(ros):
     est_rms = np.sqrt(np.mean((v_hat - v) ** 2, axis=0))
     pos_rms_deg = np.degrees(np.sqrt(np.mean((q - q_d) ** 2, axis=0)))
     pos_max_deg = np.degrees(np.max(np.abs(q - q_d), axis=0))
-    final_deg = np.degrees(np.abs(q[-1] - [1.0, 1.5]))
     stats = sim.timing_stats()
     ctl_period = np.diff([stamp_to_seconds(d.header.stamp) for d in desired])
     print(f'controller period mean {np.mean(ctl_period) * 1e3:.3f} ms, max '
@@ -583,7 +587,7 @@ def test_three_nodes_track_the_trajectory(ros):
     assert np.all(est_rms < 0.06), est_rms
     assert np.all(pos_rms_deg < 0.75), pos_rms_deg
     assert np.all(pos_max_deg < 4.0), pos_max_deg
-    assert np.all(final_deg < 0.5), final_deg
+    assert settled and np.all(final_deg < 0.5), (settled, final_deg)
     assert 0.9 / 150.0 < stats['mean_period'] < 1.4 / 150.0, stats  # the rate, as above
 
 
