@@ -175,6 +175,13 @@ def test_controller_switches_must_be_booleans(tmp_path, key):
     assert getattr(Setup.from_params(str(path)), key) is True
 
 
+def feedforward_tracking(setup, estimator, ff):
+    """Return the runs of seeds 0 and 1 with the feed-forward ``ff``, and their mean tracking."""
+    from dataclasses import replace
+    runs = [simulate(replace(setup, disturbance_feedforward=ff), estimator, s) for s in (0, 1)]
+    return runs, np.mean([r.metrics()['pos_err_rms_deg'] for r in runs], axis=0)
+
+
 def test_disturbance_feedforward_cancels_a_wrong_forearm_mass_for_model_kf_only():
     # the forearm 1.5 x heavier than the model: the observer's loop tracks to 6.6 / 0.82 deg
     # RMS, model_kf's (d a random walk) to 5.1 / 0.41; cancelling model_kf's d^ brings that
@@ -182,16 +189,12 @@ def test_disturbance_feedforward_cancels_a_wrong_forearm_mass_for_model_kf_only(
     from dataclasses import replace
     setup = replace(Setup.from_params(), duration=6.0, plant_mass_scale=1.5,
                     model_kf_correlation_time=float('inf'))
-
-    def tracking(estimator, ff):
-        runs = [simulate(replace(setup, disturbance_feedforward=ff), estimator, s)
-                for s in (0, 1)]
-        return runs, np.mean([r.metrics()['pos_err_rms_deg'] for r in runs], axis=0)
-
-    (obs, _), (obs_ff, _) = tracking('observer', False), tracking('observer', True)
+    (obs, _), (obs_ff, _) = (feedforward_tracking(setup, 'observer', False),
+                             feedforward_tracking(setup, 'observer', True))
     for a, b in zip(obs, obs_ff):
         np.testing.assert_array_equal(a.tau, b.tau)
-    (_, plain), (runs, cancelled) = tracking('model_kf', False), tracking('model_kf', True)
+    (_, plain), (runs, cancelled) = (feedforward_tracking(setup, 'model_kf', False),
+                                     feedforward_tracking(setup, 'model_kf', True))
     assert not any(r.diverged for r in runs)
     assert np.all(cancelled < 0.5 * plain), (plain, cancelled)
 
@@ -213,14 +216,9 @@ def test_disturbance_feedforward_with_an_exact_model_costs_the_panda_little():
     setups, rule = arms.arm_setups(base, _arm(base), ['model_kf'])
     setup = replace(setups['model_kf'],
                     model_kf_gains=(np.array(rule['effective_inertia']) ** 2).tolist())
-
-    def tracking(ff):
-        runs = [simulate(replace(setup, disturbance_feedforward=ff), 'model_kf', s)
-                for s in (0, 1)]
-        assert not any(r.diverged for r in runs)
-        return np.mean([r.metrics()['pos_err_rms_deg'] for r in runs], axis=0)
-
-    plain, cancelled = tracking(False), tracking(True)
+    (runs, plain), (runs_ff, cancelled) = (feedforward_tracking(setup, 'model_kf', False),
+                                           feedforward_tracking(setup, 'model_kf', True))
+    assert not any(r.diverged for r in runs + runs_ff)
     ratio = cancelled / plain
     print(f'Panda, exact model: without {plain}, with the feed-forward {cancelled} deg')
     assert np.all(ratio[[0, 2]] < 1.2), ratio
