@@ -16,7 +16,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from manip_observer.controller_node import ControllerNode
 from manip_observer.observer_node import ObserverNode
-from manip_observer.ros_common import joint_state, ParamError
+from manip_observer.ros_common import joint_state, ParamError, stamp_to_seconds
 from manip_observer.safety import SafetyError
 from manip_observer.sim_arm_node import SimArmNode
 import numpy as np
@@ -146,10 +146,19 @@ def loop(ros, tmp_path):
 def test_observer_killed_mid_move_the_arm_comes_to_rest_near_the_held_position(ros, loop):
     loop.wait_moving()
     assert loop.true, {k: len(v[2]) for k, v in loop._raw.items()}
+    seen = len(loop.true)
+    stamp_kill = time.time()   # the sim arm stamps its samples on this clock
     loop.kill('observer_node')
-    n_kill = len(loop.true)
-    q_kill = np.array(loop.true[-1].position)
     t_kill = time.monotonic()
+    # the arm's state at the kill by the samples' stamps, not by what the monitor has taken in
+    # so far: a busy test process lags the arm (in the whole suite here the last sample taken
+    # at the kill was far enough back to add 6-8 deg of motion from before the kill)
+    assert ros.spin_until(lambda: stamp_to_seconds(loop.true[-1].header.stamp) > stamp_kill,
+                          10.0)
+    n_kill = next(i for i, m in enumerate(loop.true)
+                  if stamp_to_seconds(m.header.stamp) > stamp_kill)
+    q_kill = np.array(loop.true[n_kill - 1].position)
+    print(f'monitor lag at the kill: {n_kill - seen} samples')
 
     def at_rest() -> bool:
         # at rest: what moves is the noise of the fallback velocity through K_d (~1 N m)
