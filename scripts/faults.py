@@ -139,7 +139,7 @@ def no_fault(ros, sim, obs, ctl):
 
 
 def absurd_effort(ros, sim, obs, ctl):
-    obs._on_command(Float64MultiArray(data=[1e6, 1e6]))
+    obs._on_command([1e6, 1e6])
 
 
 def glitches(ros, sim, obs, ctl):

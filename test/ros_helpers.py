@@ -3,9 +3,9 @@
 import time
 from typing import Callable, List
 
+from manip_observer.ros.executor import LeanExecutor
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -17,7 +17,7 @@ class Harness:
         """Initialise a fresh context with its own executor and a tester node."""
         self.context = Context()
         rclpy.init(context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = LeanExecutor(context=self.context)   # the nodes' own executor
         self.tester = Node('tester', context=self.context)
         self.executor.add_node(self.tester)
         self.nodes: List[Node] = [self.tester]

@@ -2,7 +2,7 @@
 
 from manip_observer.bag.bagfile import float64_multi_array, joint_state, serialize, typestore
 from manip_observer.bag.cdr import (decode_float64_multi_array, decode_joint_state,
-                                    encode_joint_state)
+                                    encode_float64_multi_array, encode_joint_state)
 import numpy as np
 import pytest
 
@@ -78,6 +78,16 @@ def test_decode_float64_multi_array_matches_rosbags():
         raw = serialize(msg, F64)
         ref = store.deserialize_cdr(raw, F64)
         assert decode_float64_multi_array(raw).tobytes() == np.asarray(ref.data).tobytes()
+
+
+def test_encode_float64_multi_array_is_byte_identical_to_rosbags():
+    rng = np.random.default_rng(11)
+    for n in (0, 1, 2, 3, 7, 64):
+        data = rng.normal(size=n) * 10.0 ** rng.integers(-3, 4)
+        raw = encode_float64_multi_array(data)
+        assert raw == serialize(float64_multi_array(data), F64)
+        assert decode_float64_multi_array(raw).tobytes() == data.tobytes()
+    assert encode_float64_multi_array([1, 2]) == encode_float64_multi_array([1.0, 2.0])
 
 
 @pytest.mark.parametrize('cut', [1, 3, 5, 9, 20])

@@ -272,7 +272,7 @@ def test_absurd_effort_into_the_observer_is_clamped(ros):
     true = ros.collect(JointState, 'joint_states_true')
     assert ros.spin_until(lambda: ctl.trajectory is not None and len(est) > 60, 20.0)
     n = len(est)
-    obs._on_command(Float64MultiArray(data=[1e6, 1e6]))   # as if the controller had sent it
+    obs._on_command([1e6, 1e6])   # as if the controller had sent it
     assert ros.spin_until(lambda: len(est) > n + 75, 10.0)
     v = np.array([m.velocity for m in est[n:]])
     v_true = np.array([m.velocity for m in true[-75:]])

@@ -1,5 +1,5 @@
 """
-The replay's CDR fast path: JointState and Float64MultiArray read into arrays, JointState written.
+CDR fast path of the replay and the nodes: JointState and Float64MultiArray read and written.
 
 ROS 2 stores a message as CDR (XCDR1): a 4-byte encapsulation header (``00 01 00 00`` for
 little endian), then the fields in order, each primitive aligned to its size counted from the
@@ -12,11 +12,12 @@ not empty, as rosbags writes it), padding bytes zero. The layouts read and writt
     std_msgs/Float64MultiArray  MultiArrayLayout (MultiArrayDimension[] dim: string label,
                                 uint32 size, uint32 stride; uint32 data_offset), float64[] data
 
-:func:`encode_joint_state` gives the bytes rosbags' ``serialize_cdr`` gives (tested byte for
-byte). The decoders return None for anything they do not read themselves (big-endian data,
-a malformed or truncated message, text that is not UTF-8, more than 3 bytes after the last
-field): the caller then decodes with rosbags, which also raises the error a bad message
-deserves. No ROS, no rosbags import.
+:func:`encode_joint_state` and :func:`encode_float64_multi_array` give the bytes rosbags'
+``serialize_cdr`` gives (tested byte for byte), which are also the bytes FastDDS puts on the
+wire for the same message (padding zeroed). The decoders return None for anything they do not
+read themselves (big-endian data, a malformed or truncated message, text that is not UTF-8,
+more than 3 bytes after the last field): the caller then decodes with rosbags (or rclpy), which
+also raises the error a bad message deserves. No ROS, no rosbags import.
 """
 
 from functools import lru_cache
@@ -207,5 +208,22 @@ def encode_joint_state(t_ns: int, names: Sequence[str], position: Sequence[float
     return bytes(out)
 
 
+def encode_float64_multi_array(data: Sequence[float]) -> bytes:
+    """
+    Return a Float64MultiArray's little-endian CDR with an empty layout (what the nodes send).
+
+    :param data: the values
+    """
+    values = np.asarray(data, dtype=_F64).ravel()
+    out = bytearray(CDR_LE)
+    out += _U32.pack(0)            # layout.dim: none
+    out += _U32.pack(0)            # layout.data_offset
+    out += _U32.pack(values.size)
+    if values.size:
+        _pad(out, 8)
+        out += values.tobytes()
+    return bytes(out)
+
+
 __all__ = ['CDR_LE', 'JointStateData', 'decode_float64_multi_array', 'decode_joint_state',
-           'encode_joint_state']
+           'encode_float64_multi_array', 'encode_joint_state']

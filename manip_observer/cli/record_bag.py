@@ -10,6 +10,7 @@ from ..bag.bagfile import BagError
 from ..bag.recording import DEFAULT_COMMIT_PERIOD
 from ..config.paths import use_package_dds_profile
 from ..exits import BadInput, die_with_parent, EXIT_FAILURE, EXIT_OK, Parser, run
+from ..ros.executor import LeanExecutor
 from ..ros.recorder import (announce_ready, BagSink, make_recorder_class, message_class, PROG,
                             SPIN_PERIOD, split_topic)
 
@@ -95,7 +96,6 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     die_with_parent()  # under launch.sh: SIGTERM (close the bag) when launch.sh dies
 
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     context = rclpy.context.Context()
@@ -114,7 +114,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             node = make_recorder_class()(topics, sink, wait_for=wait_for, context=context)
         except KeyError as exc:  # a given type without a definition
             raise BadInput(str(exc.args[0])) from None
-        executor = SingleThreadedExecutor(context=context)
+        executor = LeanExecutor(context=context)
         executor.add_node(node)
         start = time.monotonic()
         deadline = None if args.duration is None else start + args.duration

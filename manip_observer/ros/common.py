@@ -12,7 +12,7 @@ import faulthandler
 import os
 import signal
 import sys
-from typing import Any, Callable, List, Optional, Sequence
+from typing import Any, Callable, List, NamedTuple, Optional, Sequence
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -23,9 +23,13 @@ from rclpy.exceptions import (InvalidParameterTypeException, ParameterException,
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 
+from .executor import LeanExecutor
 from ..bag.bagfile import stamp_to_ns
+from ..bag.cdr import decode_float64_multi_array, decode_joint_state
 from ..config.params import ConfigError, load_arm
 from ..config.paths import use_package_dds_profile
 from ..config.tables import check, GUARDS, Param, ParamError, SHARED
@@ -225,6 +229,100 @@ def joint_state(names: Sequence[str], stamp: Time, position: Sequence[float] = (
     return msg
 
 
+class Stamp(NamedTuple):
+    """A received header stamp (the fields of ``builtin_interfaces/Time``)."""
+
+    sec: int
+    nanosec: int
+
+
+class Header(NamedTuple):
+    """A received header (the fields of ``std_msgs/Header``)."""
+
+    stamp: Stamp
+    frame_id: str
+
+
+class ReceivedJointState(NamedTuple):
+    """
+    A JointState read from its CDR: the fields of the message the nodes use, arrays as numpy.
+
+    The loop's streams are taken raw and read by :mod:`manip_observer.bag.cdr` (a third of the
+    cost of rclpy's conversion to a message object); the nodes' callbacks read it as they
+    would the message.
+    """
+
+    header: Header
+    name: List[str]
+    position: Any   # np.ndarray, read-only
+    velocity: Any
+    effort: Any
+
+
+def read_joint_state(raw: bytes) -> Optional[ReceivedJointState]:
+    """
+    Return the JointState serialized in ``raw``; None when no reader can read it.
+
+    Little-endian CDR goes through the package's decoder; anything else it declines (big
+    endian, say) through rclpy's deserializer.
+    """
+    data = decode_joint_state(raw)
+    if data is not None:
+        return ReceivedJointState(Header(Stamp(data.sec, data.nanosec), data.frame_id),
+                                  data.name, data.position, data.velocity, data.effort)
+    try:
+        msg = deserialize_message(raw, JointState)
+    except Exception:  # noqa: B902 - rclpy raises plain exceptions on bad CDR
+        return None
+    stamp = msg.header.stamp
+    return ReceivedJointState(Header(Stamp(stamp.sec, stamp.nanosec), msg.header.frame_id),
+                              list(msg.name), msg.position, msg.velocity, msg.effort)
+
+
+def read_float64_array(raw: bytes) -> Optional[Any]:
+    """Return the data (float64 array) of the Float64MultiArray in ``raw``; None if unreadable."""
+    data = decode_float64_multi_array(raw)
+    if data is not None:
+        return data
+    try:
+        return deserialize_message(raw, Float64MultiArray).data
+    except Exception:  # noqa: B902 - rclpy raises plain exceptions on bad CDR
+        return None
+
+
+def raw_subscription(node: Node, msg_type: type, topic: str, callback: Callable, qos: Any,
+                     on_unreadable: Callable[[str], None], with_info: bool = False):
+    """
+    Subscribe ``topic`` raw and hand ``callback`` the message read from its bytes.
+
+    :param node: the subscribing node
+    :param msg_type: ``JointState`` or ``Float64MultiArray``
+    :param topic: the topic
+    :param callback: takes the message (:class:`ReceivedJointState` or the float64 data), and
+        the message info when ``with_info``
+    :param qos: the subscription's QoS
+    :param on_unreadable: called with the topic for bytes no reader can read (counted there)
+    :param with_info: pass the message info (publication sequence numbers) on
+    """
+    read = read_joint_state if msg_type is JointState else read_float64_array
+
+    if with_info:
+        def on_raw(raw: bytes, info: dict) -> None:
+            msg = read(raw)
+            if msg is None:
+                on_unreadable(topic)
+            else:
+                callback(msg, info)
+    else:
+        def on_raw(raw: bytes) -> None:
+            msg = read(raw)
+            if msg is None:
+                on_unreadable(topic)
+            else:
+                callback(msg)
+    return node.create_subscription(msg_type, topic, on_raw, qos, raw=True)
+
+
 def log_final(node: Node, text: str) -> None:
     """
     Log a closing line (e.g. statistics at shutdown) through the node's logger.
@@ -328,14 +426,16 @@ def usage(prog: str, summary: str, specs: Sequence[Param]) -> str:
 
 
 #: the executors a process of nodes can spin on (``run_composed --executor``)
-EXECUTORS = ('single', 'multi', 'events')
+EXECUTORS = ('lean', 'single', 'multi', 'events')
 
 
 def make_executor(kind: str):
     """
     Return a new executor of ``kind`` (one of :data:`EXECUTORS`) on the default context.
 
-    ``single`` is rclpy's SingleThreadedExecutor (what ``rclpy.spin`` uses), ``multi`` its
+    ``lean`` is the package's :class:`~manip_observer.ros.executor.LeanExecutor` (one
+    thread, one wait per wake-up: the nodes' default), ``single`` rclpy's
+    SingleThreadedExecutor (what ``rclpy.spin`` uses), ``multi`` its
     MultiThreadedExecutor (a thread per core; the callbacks of a node's default group still
     run one at a time) and ``events`` Jazzy's ``rclpy.experimental.EventsExecutor`` (for
     measurements only: in rclpy 7.1.6 its spin outlives a context shut down by a stop signal,
@@ -345,6 +445,8 @@ def make_executor(kind: str):
     :raises BadInput: on an unknown name
     """
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    if kind == 'lean':
+        return LeanExecutor()
     if kind == 'single':
         return SingleThreadedExecutor()
     if kind == 'multi':
@@ -405,7 +507,7 @@ TEARDOWN_TIMEOUT = 4.0
 
 
 def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str,
-              argv: List[str], executor: str = 'single',
+              argv: List[str], executor: str = 'lean',
               own_args: Optional[Callable[[List[str]], None]] = None) -> int:
     """
     Build nodes in one process and spin them on one executor until a stop signal.
@@ -498,5 +600,6 @@ __all__ = ['ERROR', 'EXECUTORS', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 
            'WARN', 'die_with_parent',
            'declare_guards', 'declare', 'declare_shared', 'load_arm_from_params', 'log_final',
            'ns_to_seconds', 'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns',
-           'joint_state', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals',
+           'joint_state', 'raw_subscription', 'read_float64_array', 'read_joint_state',
+           'ReceivedJointState', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals',
            'stream_qos']

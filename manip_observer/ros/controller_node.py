@@ -32,10 +32,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 
-from .common import (declare, declare_guards, declare_shared, ERROR, Health, joint_state,
+from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp, OK,
-                     ParamError, QOS_DEPTH, run_node, stamp_to_ns, stamp_to_seconds, stream_qos,
-                     WARN)
+                     ParamError, QOS_DEPTH, raw_subscription, ReceivedJointState, run_node,
+                     stamp_to_ns, stamp_to_seconds, stream_qos, WARN)
+from ..bag.cdr import encode_float64_multi_array, encode_joint_state
 from ..config.params import (controller_defaults, LIVE_KD, LIVE_KP, per_joint_or_default,
                              PUMA_GAINS, PUMA_GOAL)
 from ..config.tables import NODES
@@ -168,10 +169,11 @@ class ControllerNode(Node):
         self.pub_cmd = self.create_publisher(
             Float64MultiArray, 'effort_controller/commands', stream_qos())
         self.pub_des = self.create_publisher(JointState, 'desired_joint_states', QOS_DEPTH)
-        self.sub_js = self.create_subscription(
-            JointState, 'joint_states', self._on_joint_state, stream_qos())
-        self.sub_est = self.create_subscription(
-            JointState, 'joint_states_estimated', self._on_estimate, stream_qos())
+        # the streams raw, read and written by the package's CDR code: no message objects
+        self.sub_js = raw_subscription(self, JointState, 'joint_states', self._on_joint_state,
+                                       stream_qos(), self._unreadable, with_info=True)
+        self.sub_est = raw_subscription(self, JointState, 'joint_states_estimated',
+                                        self._on_estimate, stream_qos(), self._unreadable)
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         timer_period = 1.0 / self.control_rate  # seconds
         self.lockstep = declare(self, spec['lockstep'])
@@ -247,7 +249,7 @@ class ControllerNode(Node):
                                    f'kd {self.controller.kd.tolist()}')
 
     # -- messages ------------------------------------------------------------------------------
-    def _on_joint_state(self, msg: JointState, info: dict) -> None:
+    def _on_joint_state(self, msg: ReceivedJointState, info: dict) -> None:
         t = ns_to_seconds(now_ns(self))
         if self.lockstep:
             t = stamp_to_seconds(msg.header.stamp)   # received when it was sampled
@@ -267,7 +269,7 @@ class ControllerNode(Node):
             reason, _, detail = sup.measure.last_rejection.partition(' ')
             self._reject('joint_states_' + reason, detail.strip('()'))
 
-    def _on_estimate(self, msg: JointState) -> None:
+    def _on_estimate(self, msg: ReceivedJointState) -> None:
         verdict = self._est.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.velocity)
         if not verdict.ok:
             self._reject('estimate_' + verdict.reason, verdict.detail)
@@ -283,7 +285,7 @@ class ControllerNode(Node):
             self._run_due_ticks()
         self._log_transitions()
 
-    def _disturbance(self, msg: JointState) -> Optional[np.ndarray]:
+    def _disturbance(self, msg: ReceivedJointState) -> Optional[np.ndarray]:
         """Return the estimate's effort field (d^, N m) in joint order, or None, counted."""
         if len(msg.effort) == 0:
             # an estimator without a disturbance state: eq. (6) alone, said once
@@ -307,6 +309,10 @@ class ControllerNode(Node):
             self._reject('disturbance_capped', ', '.join(
                 f'{self.arm.joint_names[j]} {d[j]:.4g} N m' for j in np.flatnonzero(over)))
         return d
+
+    def _unreadable(self, topic: str) -> None:
+        self._reject(f'{topic.strip("/").replace("/", "_")}_unreadable',
+                     'bytes no CDR reader takes')
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1
@@ -393,11 +399,10 @@ class ControllerNode(Node):
                 ages.append(t_tick - stamp)
         if cmd is None:
             return False  # not started, or a latched fault: nothing is commanded
-        self.pub_cmd.publish(Float64MultiArray(data=cmd.tau.tolist()))
+        self.pub_cmd.publish(encode_float64_multi_array(cmd.tau))
         # stamped at the time qd is for (later than now by the hold compensation's lead)
-        self.pub_des.publish(joint_state(self.arm.joint_names,
-                                         ns_to_stamp(t_ns + int(round(cmd.lead * 1e9))),
-                                         cmd.qd, cmd.vd, cmd.ff))
+        self.pub_des.publish(encode_joint_state(t_ns + int(round(cmd.lead * 1e9)),
+                                                self.arm.joint_names, cmd.qd, cmd.vd, cmd.ff))
         self.published += 1
         self.health.tick()
         return True

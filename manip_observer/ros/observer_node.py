@@ -24,9 +24,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from .common import (declare, declare_guards, declare_shared, ERROR, Health, joint_state,
+from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, QOS_DEPTH,
-                     run_node, stamp_to_seconds, stream_qos, WARN)
+                     raw_subscription, ReceivedJointState, run_node, stamp_to_ns,
+                     stamp_to_seconds, stream_qos, WARN)
+from ..bag.cdr import encode_joint_state
 from ..config.params import (controller_defaults, estimator_options, GAINS_KEY, gains_key, LIVE_KD,
                              LIVE_KP, MODEL_KF_OPTIONS, per_joint_or_default, PUMA_GAINS)
 from ..config.tables import NODES
@@ -119,12 +121,13 @@ class ObserverNode(Node):
             self.sub_ack = self.create_subscription(Header, 'lockstep/ack', self._on_ack,
                                                     QOS_DEPTH)
         self.pub = self.create_publisher(JointState, 'joint_states_estimated', stream_qos())
-        self.sub_js = self.create_subscription(
-            JointState, 'joint_states', self._on_joint_state, stream_qos())
+        # the streams raw, read and written by the package's CDR code: no message objects
+        self.sub_js = raw_subscription(self, JointState, 'joint_states', self._on_joint_state,
+                                       stream_qos(), self._unreadable, with_info=True)
         self.sub_cmd = None
         if self.effort_source == 'command':
-            self.sub_cmd = self.create_subscription(
-                Float64MultiArray, 'effort_controller/commands', self._on_command, stream_qos())
+            self.sub_cmd = raw_subscription(self, Float64MultiArray, 'effort_controller/commands',
+                                            self._on_command, stream_qos(), self._unreadable)
         # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
         self.effort_times: deque = deque(maxlen=10000)
         self.health = Health(self, 1.0 / self.sample_period, self._health)
@@ -186,12 +189,17 @@ class ObserverNode(Node):
             self._samples.popleft()
             self._take_joint_state(msg, info)
 
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _on_command(self, data) -> None:
+        """Take an effort command's data (N m, joint order)."""
         if self.lockstep:
-            self._cmds.append(list(msg.data))
+            self._cmds.append(list(data))
             self._match_commands()
             return
-        self._add_effort(ns_to_seconds(now_ns(self)), msg.data)
+        self._add_effort(ns_to_seconds(now_ns(self)), data)
+
+    def _unreadable(self, topic: str) -> None:
+        self.pipeline.reject('unreadable', f'{topic}: bytes no CDR reader takes')
+        self._warn_rejected()
 
     def _add_effort(self, t: float, data) -> None:
         if self.pipeline.add_effort(t, data):
@@ -199,14 +207,14 @@ class ObserverNode(Node):
         else:
             self._warn_rejected()
 
-    def _on_joint_state(self, msg: JointState, info: dict) -> None:
+    def _on_joint_state(self, msg: ReceivedJointState, info: dict) -> None:
         if self.lockstep:
             self._samples.append((msg, info))
             self._drain_samples()
             return
         self._take_joint_state(msg, info)
 
-    def _take_joint_state(self, msg: JointState, info: dict) -> None:
+    def _take_joint_state(self, msg: ReceivedJointState, info: dict) -> None:
         received = ns_to_seconds(now_ns(self))
         doubled = self.sources.update(received, info.get('publication_sequence_number'),
                                       msg.name)
@@ -222,8 +230,8 @@ class ObserverNode(Node):
             self.get_logger().info(f'estimator restarted ({est.restart}) at {est.t:.6f} s')
         # effort: the model error torque d^ of an estimator that has one (model_kf), which the
         # controller can cancel (its disturbance_feedforward); empty otherwise
-        self.pub.publish(joint_state(self.arm.joint_names, msg.header.stamp, est.q, est.v,
-                                     () if est.d is None else est.d))
+        self.pub.publish(encode_joint_state(stamp_to_ns(msg.header.stamp), self.arm.joint_names,
+                                            est.q, est.v, () if est.d is None else est.d))
         self.published += 1
         self.health.tick()
 

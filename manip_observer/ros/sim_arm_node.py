@@ -29,9 +29,10 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from .common import (declare, declare_shared, ERROR, Health, joint_state, load_arm_from_params,
-                     log_final, now_ns, ns_to_stamp, OK, ParamError, QOS_DEPTH, run_node,
+from .common import (declare, declare_shared, ERROR, Health, load_arm_from_params, log_final,
+                     now_ns, ns_to_stamp, OK, ParamError, QOS_DEPTH, raw_subscription, run_node,
                      stamp_to_ns, stream_qos, WARN)
+from ..bag.cdr import encode_joint_state
 from ..config.params import per_joint_or_default, PUMA_INITIAL
 from ..config.tables import NODES
 from ..core.controller import limit_effort
@@ -193,8 +194,8 @@ class SimArmNode(Node):
 
         self.pub_meas = self.create_publisher(JointState, 'joint_states', stream_qos())
         self.pub_true = self.create_publisher(JointState, 'joint_states_true', QOS_DEPTH)
-        self.sub_cmd = self.create_subscription(
-            Float64MultiArray, 'effort_controller/commands', self._on_command, stream_qos())
+        self.sub_cmd = raw_subscription(self, Float64MultiArray, 'effort_controller/commands',
+                                        self._on_command, stream_qos(), self._unreadable)
         timer_period = 1.0 / publish_rate  # seconds
         self.timing = TimingStats(timer_period)
         self.lockstep = declare(self, spec['lockstep'])
@@ -222,11 +223,12 @@ class SimArmNode(Node):
         return self.step_time_ns(i * self.steps_per_sample)
 
     # -- callbacks -----------------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _on_command(self, data) -> None:
+        """Take an effort command's data (N m, joint order)."""
         t = self._now_ns if self.lockstep else now_ns(self)
         if self.lockstep:
             self._commands_received += 1
-        verdict = check_effort(msg.data, self.arm.nv)
+        verdict = check_effort(data, self.arm.nv)
         if not verdict.ok:
             self._reject(verdict.reason, f'{verdict.detail} ignored; the previous command holds')
             return
@@ -351,6 +353,10 @@ class SimArmNode(Node):
             k_end -= 1
         self._integrate_to(k_end)
 
+    def _unreadable(self, topic: str) -> None:
+        self._reject('unreadable', f'{topic}: bytes no CDR reader takes; the previous command '
+                     'holds')
+
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
         self.get_logger().warn(f'{message} ({sum(self.rejected.values())} rejected so far)',
@@ -454,11 +460,12 @@ class SimArmNode(Node):
         return OK, 'running', values
 
     def _publish(self, stamp_ns: int) -> None:
-        stamp = ns_to_stamp(stamp_ns)
+        # serialized by the package's CDR encoder: the bytes rclpy would send, at a third of
+        # its cost
         names = self.arm.joint_names
         q = self.plant.q
-        self.pub_meas.publish(joint_state(names, stamp, self.sensor.measure(q)))
-        self.pub_true.publish(joint_state(names, stamp, q, self.plant.v, self.applied))
+        self.pub_meas.publish(encode_joint_state(stamp_ns, names, self.sensor.measure(q)))
+        self.pub_true.publish(encode_joint_state(stamp_ns, names, q, self.plant.v, self.applied))
 
     # -- reporting -----------------------------------------------------------------------------
     def timing_stats(self) -> dict:

@@ -177,7 +177,8 @@ class EstimationPipeline:
             before = self.model.gravity(self.estimator.q_prev)
         return self.effort.mean(t0, t1, before=before)
 
-    def _reject(self, reason: str, detail: str) -> None:
+    def reject(self, reason: str, detail: str) -> None:
+        """Count a rejection of ``reason`` and say why in :attr:`last_rejection`."""
         self.validator.rejected[reason] += 1
         self.last_rejection = f'{reason} ({detail})'
 
@@ -231,11 +232,11 @@ class EstimationPipeline:
         effort = () if effort is None else effort
         tau = self.validator.in_model_order(names, effort)
         if tau is None:   # not one value per name
-            self._reject('effort_missing', f'{len(effort)} effort values for {len(names)} '
-                         'joints (effort_source joint_states)')
+            self.reject('effort_missing', f'{len(effort)} effort values for {len(names)} '
+                        'joints (effort_source joint_states)')
             return ''
         if not np.isfinite(tau).all():
-            self._reject('effort_non_finite', 'joint_states effort with non-finite values')
+            self.reject('effort_non_finite', 'joint_states effort with non-finite values')
             return ''
         return tau
 
@@ -280,7 +281,7 @@ class EstimationPipeline:
         gate = self._gate(stamp, q)
         if gate == 'outlier':
             dev = np.abs(q - est.q_prev)
-            self._reject('outlier', f'{float(np.max(dev)):.4g} rad from the prediction')
+            self.reject('outlier', f'{float(np.max(dev)):.4g} rad from the prediction')
             return None
         if gate == 'reacquired':
             # a run of consistent samples: the arm did move; start again on them

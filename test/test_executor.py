@@ -1,0 +1,141 @@
+"""The nodes' LeanExecutor: what rclpy's executor does for them, in one wait per wake-up."""
+
+import time
+
+from manip_observer.bag.cdr import encode_joint_state
+from manip_observer.ros.common import joint_state, ns_to_stamp, raw_subscription
+from manip_observer.ros.executor import LeanExecutor
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+
+@pytest.fixture
+def lean():
+    """Yield (context, executor, node) on a fresh context; everything destroyed afterwards."""
+    context = Context()
+    rclpy.init(context=context)
+    executor = LeanExecutor(context=context)
+    node = Node('lean_test', context=context)
+    executor.add_node(node)
+    try:
+        yield context, executor, node
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def spin_until(executor, condition, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    return condition()
+
+
+def test_messages_raw_and_typed_with_info_timers_and_order(lean):
+    _, executor, node = lean
+    names = ('shoulder', 'elbow')
+    raw_got, typed_got, infos, ticks = [], [], [], []
+
+    def on_raw(raw, info):
+        raw_got.append(raw)
+        infos.append(info)
+
+    node.create_subscription(JointState, 'js', on_raw, 10, raw=True)
+    node.create_subscription(JointState, 'js', typed_got.append, 10)
+    pub = node.create_publisher(JointState, 'js', 10)
+    node.create_timer(0.01, lambda: ticks.append(time.monotonic()))
+    assert spin_until(executor, lambda: pub.get_subscription_count() == 2)
+    pub.publish(joint_state(names, ns_to_stamp(5), [0.1, 0.2], [0.3, 0.4]))
+    pub.publish(encode_joint_state(6, names, [0.5, 0.6]))   # pre-serialized
+    assert spin_until(executor, lambda: len(raw_got) == 2 and len(typed_got) == 2)
+    # the same bytes on the wire from the message and from the package's encoder
+    assert raw_got[0] == encode_joint_state(5, names, [0.1, 0.2], [0.3, 0.4])
+    assert raw_got[1] == encode_joint_state(6, names, [0.5, 0.6])
+    assert [m.header.stamp.nanosec for m in typed_got] == [5, 6]
+    assert list(typed_got[1].position) == [0.5, 0.6]
+    assert [i['publication_sequence_number'] for i in infos] == [1, 2]
+    assert spin_until(executor, lambda: len(ticks) >= 5)
+
+
+def test_raw_subscription_reads_and_counts_the_unreadable(lean):
+    _, executor, node = lean
+    got, bad = [], []
+    raw_subscription(node, JointState, 'js', got.append, 10, bad.append)
+    pub = node.create_publisher(JointState, 'js', 10)
+    assert spin_until(executor, lambda: pub.get_subscription_count() == 1)
+    pub.publish(encode_joint_state(7_000_000_123, ('a', 'b'), [1.0, 2.0], [3.0, 4.0], [5.0, 6.0]))
+    pub.publish(b'\x00\x01\x00\x00\x07')    # bytes no reader takes
+    assert spin_until(executor, lambda: got and bad)
+    msg = got[0]
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 123)
+    assert msg.name == ['a', 'b']
+    assert msg.position.tolist() == [1.0, 2.0] and msg.effort.tolist() == [5.0, 6.0]
+    assert bad == ['js']
+
+
+def test_services_clients_and_futures(lean):
+    _, executor, node = lean
+    calls = []
+
+    def on_call(request, response):
+        calls.append(request)
+        response.success, response.message = True, 'done'
+        return response
+
+    node.create_service(Trigger, 'go', on_call)
+    client = node.create_client(Trigger, 'go')
+    assert spin_until(executor, client.service_is_ready)
+    future = client.call_async(Trigger.Request())
+    executor.spin_until_future_complete(future, timeout_sec=5.0)
+    assert future.done() and future.result().message == 'done'
+    assert len(calls) == 1
+
+
+def test_entities_destroyed_by_a_callback_are_skipped(lean):
+    _, executor, node = lean
+    fired = []
+    later = node.create_timer(0.001, lambda: fired.append('later'))
+
+    def first():
+        fired.append('first')
+        node.destroy_timer(later)      # ready in the same wake-up, perhaps: skipped, no error
+        node.destroy_timer(timer)
+
+    timer = node.create_timer(0.001, first)
+    time.sleep(0.01)   # both timers due before the first wait
+    assert spin_until(executor, lambda: 'first' in fired)
+    executor.spin_once(timeout_sec=0.02)
+    assert fired.count('first') == 1 and 'later' not in fired[fired.index('first'):]
+
+
+def test_a_timeout_returns_and_a_shutdown_ends_spin(lean):
+    context, executor, node = lean
+    start = time.monotonic()
+    executor.spin_once(timeout_sec=0.05)   # nothing to do
+    assert time.monotonic() - start < 2.0
+    node.create_timer(0.02, lambda: context.shutdown())
+    executor.spin()   # returns: the timer shuts the context down after 20 ms
+    assert not context.ok()
+    with pytest.raises(ExternalShutdownException):
+        executor.spin_once(timeout_sec=0.05)
+
+
+def test_a_suspending_coroutine_callback_is_refused(lean):
+    _, executor, node = lean
+
+    class Suspend:
+        def __await__(self):
+            yield   # gives control back to an event loop the executor does not have
+
+    async def suspends():
+        await Suspend()
+
+    node.create_timer(0.001, suspends)
+    with pytest.raises(RuntimeError, match='does not await'):
+        spin_until(executor, lambda: False, timeout=2.0)
