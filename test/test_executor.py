@@ -139,3 +139,23 @@ def test_a_suspending_coroutine_callback_is_refused(lean):
     node.create_timer(0.001, suspends)
     with pytest.raises(RuntimeError, match='does not await'):
         spin_until(executor, lambda: False, timeout=2.0)
+
+
+def test_a_node_added_or_removed_while_spinning_is_waited_on_or_not(lean):
+    context, executor, node = lean
+    pub = node.create_publisher(JointState, 'js', 10)
+    got = []
+    executor.spin_once(timeout_sec=0.01)   # the executor has read its entities
+    other = Node('lean_other', context=context)
+    try:
+        other.create_subscription(JointState, 'js', got.append, 10)   # before it is added
+        executor.add_node(other)
+        assert spin_until(executor, lambda: pub.get_subscription_count() == 1)
+        pub.publish(encode_joint_state(1, ('a',), [1.0]))
+        assert spin_until(executor, lambda: len(got) == 1)
+        executor.remove_node(other)
+        pub.publish(encode_joint_state(2, ('a',), [2.0]))
+        executor.spin_once(timeout_sec=0.1)
+        assert len(got) == 1   # not this executor's node any more
+    finally:
+        other.destroy_node()

@@ -11,8 +11,8 @@ from ..bag.recording import DEFAULT_COMMIT_PERIOD
 from ..config.paths import use_package_dds_profile
 from ..exits import BadInput, die_with_parent, EXIT_FAILURE, EXIT_OK, Parser, run
 from ..ros.executor import LeanExecutor
-from ..ros.recorder import (announce_ready, BagSink, make_recorder_class, message_class, PROG,
-                            SPIN_PERIOD, split_topic)
+from ..ros.recorder import (announce_ready, BagSink, BATCH_PERIOD, make_recorder_class,
+                            message_class, PROG, SPIN_PERIOD, split_topic)
 
 STORAGES = ('sqlite3', 'mcap')
 USAGE = """\
@@ -114,7 +114,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             node = make_recorder_class()(topics, sink, wait_for=wait_for, context=context)
         except KeyError as exc:  # a given type without a definition
             raise BadInput(str(exc.args[0])) from None
-        executor = LeanExecutor(context=context)
+        executor = LeanExecutor(context=context, drain=True)   # every queued message at once
         executor.add_node(node)
         start = time.monotonic()
         deadline = None if args.duration is None else start + args.duration
@@ -125,8 +125,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             if node.ready and not announced:
                 announced = True
                 announce_ready(args.ready_file)
+            woke = time.monotonic()
             executor.spin_once(timeout_sec=SPIN_PERIOD)
             sink.tick()
+            time.sleep(max(0.0, BATCH_PERIOD - (time.monotonic() - woke)))
         elapsed = time.monotonic() - start
         node.close()
         reason = ('duration' if stop['signal'] is None

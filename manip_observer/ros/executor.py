@@ -14,10 +14,14 @@ What it does not do: run callbacks in parallel or in callback groups of their ow
 thread: every callback runs to its end before the next), or await coroutines (a callback
 whose coroutine suspends raises RuntimeError). The package's nodes use plain callbacks only.
 Tasks (``create_task``, a Future's done callbacks) run at the start of each wake-up.
+
+With ``drain=True`` a ready subscription gives every message queued on it (up to
+:data:`MAX_TAKE`) at each wake-up: the recorder's mode, which then waits only every few tens of
+milliseconds and takes its 1000 messages a second in batches.
 """
 
 import inspect
-from typing import Callable, List, Optional
+from typing import Callable, Optional
 
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import (ConditionReachedException, Executor, ExternalShutdownException,
@@ -28,8 +32,22 @@ from rclpy.timer import Timer
 from rclpy.utilities import timeout_sec_to_nsec
 
 
+#: the most messages one ready subscription gives at a wake-up in ``drain`` mode
+MAX_TAKE = 1000
+
+
 class LeanExecutor(Executor):
     """Run a process's nodes in the calling thread with one wait set per wake-up."""
+
+    def __init__(self, *, context=None, drain: bool = False):
+        """
+        Create the executor.
+
+        :param context: the context (default: rclpy's default context)
+        :param drain: take every queued message of a ready subscription, not only one
+        """
+        super().__init__(context=context)
+        self.drain = drain
 
     def spin_once(self, timeout_sec: Optional[float] = None) -> None:
         """Wait up to ``timeout_sec`` (None: forever) and run what is ready."""
@@ -62,6 +80,30 @@ class LeanExecutor(Executor):
                 self._tasks = [t for t in self._tasks if not (t[0].done() or t[0].cancelled())]
         return ran
 
+    def add_node(self, node) -> bool:
+        """Add ``node``: its entities are waited on from the next wake-up."""
+        self._table = None
+        return super().add_node(node)
+
+    def remove_node(self, node) -> None:
+        """Remove ``node``: its entities are no longer waited on."""
+        self._table = None
+        super().remove_node(node)
+
+    def wake(self) -> None:
+        """Wake the executor; the nodes' entities are read again (one was created or destroyed)."""
+        self._table = None
+        super().wake()
+
+    def _entities(self) -> '_Table':
+        # rclpy wakes the executor whenever a node creates or destroys an entity: the table of
+        # what to wait on is built again only then
+        table = getattr(self, '_table', None)
+        if table is None:
+            table = self._table = _Table(self.get_nodes(), [self._guard, self._sigint_gc],
+                                         self._context)
+        return table
+
     def _wait_and_run(self, timeout_sec, condition: Callable[[], bool]) -> None:
         if self._is_shutdown:
             raise ShutdownException()
@@ -71,74 +113,43 @@ class LeanExecutor(Executor):
             return
         timeout = getattr(timeout_sec, 'timeout', timeout_sec)  # a TimeoutObject's seconds
         timeout_nsec = timeout_sec_to_nsec(timeout)
-        nodes = self.get_nodes()
-        subs: List[Subscription] = [s for n in nodes for s in n.subscriptions]
-        timers: List[Timer] = [t for n in nodes for t in n.timers]
-        clients = [c for n in nodes for c in n.clients]
-        services = [s for n in nodes for s in n.services]
-        guards = [g for n in nodes for g in n.guards]
-        waitables = [w for n in nodes for w in n.waitables]
-        own = [self._guard, self._sigint_gc]
-        events = 0
-        counts = [0, 0, 0, 0, 0]
-        for w in waitables:
-            entities = w.get_num_entities()
-            counts[0] += entities.num_subscriptions
-            counts[1] += entities.num_guard_conditions
-            counts[2] += entities.num_timers
-            counts[3] += entities.num_clients
-            counts[4] += entities.num_services
-            events += entities.num_events
-        wait_set = _rclpy.WaitSet(len(subs) + counts[0], len(guards) + len(own) + counts[1],
-                                  len(timers) + counts[2], len(clients) + counts[3],
-                                  len(services) + counts[4], events, self._context.handle)
-        wait_set.clear_entities()
-        added = []
-        for kind, entities in (('subscription', subs), ('timer', timers), ('client', clients),
-                               ('service', services), ('guard_condition', guards + own)):
-            add = getattr(wait_set, f'add_{kind}')
-            for entity in entities:
-                try:
-                    add(entity.handle)
-                    added.append(entity)
-                except InvalidHandle:
-                    pass   # destroyed since the lists were read
-        for w in waitables:
-            w.add_to_wait_set(wait_set)
+        table = self._entities()
+        wait_set = table.wait_set()
         wait_set.wait(timeout_nsec)
         if self._is_shutdown:
             raise ShutdownException()
         if not self._context.ok():
             raise ExternalShutdownException()
-        ready = {kind: set(wait_set.get_ready_entities(kind)) for kind in (
-            'subscription', 'guard_condition', 'timer', 'client', 'service')}
-        ready_waitables = [w for w in waitables if w.is_ready(wait_set)]
+        ready = {kind: wait_set.get_ready_entities(kind) for kind in _KINDS}
+        ready_waitables = [w for w in table.waitables if w.is_ready(wait_set)]
         del wait_set
         ran = False
-        for tmr in timers:
-            ran |= self._run_timer(tmr, ready['timer'])
-        for sub in subs:
-            ran |= self._run_subscription(sub, ready['subscription'])
-        for gc in guards:
-            if _pointer(gc) in ready['guard_condition'] and gc.callback is not None:
+        by_pointer = table.by_pointer
+        for tmr in _in_order(ready['timer'], by_pointer):
+            ran |= self._run_timer(tmr)
+        for sub in _in_order(ready['subscription'], by_pointer):
+            ran |= self._run_subscription(sub)
+        for gc in _in_order(ready['guard_condition'], by_pointer):
+            if gc.callback is not None:
                 self._call(gc.callback)
                 ran = True
-        for client in clients:
-            ran |= self._run_client(client, ready['client'])
-        for srv in services:
-            ran |= self._run_service(srv, ready['service'])
+        for client in _in_order(ready['client'], by_pointer):
+            ran |= self._run_client(client)
+        for srv in _in_order(ready['service'], by_pointer):
+            ran |= self._run_service(srv)
         for w in ready_waitables:
             self._call(w.execute, w.take_data())
             ran = True
         if not ran and timeout_nsec >= 0 and not any(
-                _pointer(g) in ready['guard_condition'] for g in own):
+                p in table.own for p in ready['guard_condition']):
             raise TimeoutException()
 
     # -- one entity each; an entity destroyed by an earlier callback is skipped -----------------
-    def _run_timer(self, tmr: Timer, ready: set) -> bool:
+    def _run_timer(self, tmr: Timer) -> bool:
         try:
             with tmr.handle:
-                if tmr.handle.pointer not in ready or not tmr.handle.is_timer_ready():
+                # rclpy's check too: a cancelled timer can be reported ready
+                if not tmr.handle.is_timer_ready():
                     return False
                 tmr.handle.call_timer()
         except InvalidHandle:
@@ -146,27 +157,25 @@ class LeanExecutor(Executor):
         self._call(tmr.callback)
         return True
 
-    def _run_subscription(self, sub: Subscription, ready: set) -> bool:
-        try:
-            with sub.handle:
-                if sub.handle.pointer not in ready:
-                    return False
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-        except InvalidHandle:
-            return False
-        if taken is None:
-            return False
-        if sub._callback_type is Subscription.CallbackType.MessageOnly:
-            self._call(sub.callback, taken[0])
-        else:
-            self._call(sub.callback, *taken)
+    def _run_subscription(self, sub: Subscription) -> bool:
+        with_info = sub._callback_type is not Subscription.CallbackType.MessageOnly
+        for count in range(MAX_TAKE if self.drain else 1):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except InvalidHandle:
+                return count > 0
+            if taken is None:
+                return count > 0
+            if with_info:
+                self._call(sub.callback, *taken)
+            else:
+                self._call(sub.callback, taken[0])
         return True
 
-    def _run_client(self, client, ready: set) -> bool:
+    def _run_client(self, client) -> bool:
         try:
             with client.handle:
-                if client.handle.pointer not in ready:
-                    return False
                 header, response = client.handle.take_response(client.srv_type.Response)
         except InvalidHandle:
             return False
@@ -180,11 +189,9 @@ class LeanExecutor(Executor):
         future.set_result(response)
         return True
 
-    def _run_service(self, srv, ready: set) -> bool:
+    def _run_service(self, srv) -> bool:
         try:
             with srv.handle:
-                if srv.handle.pointer not in ready:
-                    return False
                 request, header = srv.handle.service_take_request(srv.srv_type.Request)
         except InvalidHandle:
             return False
@@ -208,11 +215,74 @@ class LeanExecutor(Executor):
         return result
 
 
-def _pointer(entity) -> int:
-    try:
-        return entity.handle.pointer
-    except InvalidHandle:
-        return -1
+_KINDS = ('subscription', 'guard_condition', 'timer', 'client', 'service')
 
 
-__all__ = ['LeanExecutor']
+class _Table:
+    """What a wait waits on: the nodes' entities, their handles, and each one by pointer."""
+
+    def __init__(self, nodes, own_guards, context):
+        self.context = context
+        self.handles = {kind: [] for kind in _KINDS}
+        self.by_pointer = {}
+        entities = {
+            'subscription': [s for n in nodes for s in n.subscriptions],
+            'timer': [t for n in nodes for t in n.timers],
+            'client': [c for n in nodes for c in n.clients],
+            'service': [s for n in nodes for s in n.services],
+            'guard_condition': [g for n in nodes for g in n.guards] + own_guards,
+        }
+        for kind, found in entities.items():
+            for entity in found:
+                try:
+                    handle = entity.handle
+                    pointer = handle.pointer
+                except InvalidHandle:
+                    continue   # destroyed since the lists were read
+                self.handles[kind].append(handle)
+                self.by_pointer[pointer] = entity
+        self.own = set()
+        for gc in own_guards:
+            try:
+                self.own.add(gc.handle.pointer)
+            except InvalidHandle:
+                pass
+        self.waitables = [w for n in nodes for w in n.waitables]
+        counts = [len(self.handles[k]) for k in ('subscription', 'guard_condition', 'timer',
+                                                 'client', 'service')] + [0]
+        for w in self.waitables:
+            e = w.get_num_entities()
+            for i, extra in enumerate((e.num_subscriptions, e.num_guard_conditions, e.num_timers,
+                                       e.num_clients, e.num_services, e.num_events)):
+                counts[i] += extra
+        self.counts = tuple(counts)
+
+    def wait_set(self):
+        """Return a wait set holding every entity (built anew: rcl's wait set is one-shot)."""
+        wait_set = _rclpy.WaitSet(*self.counts, self.context.handle)
+        wait_set.clear_entities()
+        handles = self.handles
+        for handle in handles['subscription']:
+            wait_set.add_subscription(handle)
+        for handle in handles['timer']:
+            wait_set.add_timer(handle)
+        for handle in handles['client']:
+            wait_set.add_client(handle)
+        for handle in handles['service']:
+            wait_set.add_service(handle)
+        for handle in handles['guard_condition']:
+            wait_set.add_guard_condition(handle)
+        for w in self.waitables:
+            w.add_to_wait_set(wait_set)
+        return wait_set
+
+
+def _in_order(pointers, by_pointer):
+    """Yield the entities of ``pointers`` (ready ones, in the wait set's order)."""
+    for pointer in pointers:
+        entity = by_pointer.get(pointer)
+        if entity is not None:
+            yield entity
+
+
+__all__ = ['LeanExecutor', 'MAX_TAKE']

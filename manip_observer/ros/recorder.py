@@ -33,6 +33,9 @@ DISCOVERY_PERIOD = 0.1  # seconds between polls of the ROS graph for the request
 READY_LINE = 'record_bag: ready'  # printed (stdout) once every topic to wait for is subscribed
 DISCOVERY_WARN_AFTER = 5.0  # seconds: warn once about a topic that has no publisher yet
 SPIN_PERIOD = 0.05  # seconds: longest wait before a stop request or the deadline is seen
+# seconds: the recorder takes its messages in batches at most this often (each wake-up of an
+# executor costs about what a message does; the queues hold QOS_DEPTH messages per topic)
+BATCH_PERIOD = 0.02
 
 
 def split_topic(arg: str) -> Tuple[str, Optional[str]]:
