@@ -17,7 +17,7 @@ estimate, it reads each process's user + system time from /proc and prints:
   copy of the same samples (measurement -> relay publish): what the observer adds to a bare
   node's receipt and publish.
 
-Usage: ``benchmarks/suite_cpu.py [--composed] [--window S] [--settle S] [--runs N]``
+Usage: ``benchmarks/suite_cpu.py [--composed] [--window S] [--settle S] [--runs N] [--quick]``
 """
 
 import argparse
@@ -158,7 +158,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument('--settle', type=float, default=2.0,
                    help='s after the first estimate before the window (%(default)s)')
     p.add_argument('--runs', type=int, default=1, help='(%(default)s)')
+    p.add_argument('--quick', action='store_true', help='a 1 s window 0.5 s in (a smoke run)')
     args = p.parse_args(argv)
+    if args.quick:
+        args.window, args.settle = 1.0, 0.5
     if args.window <= 0 or args.settle < 0 or args.runs < 1:
         p.error('--window must be > 0, --settle >= 0, --runs >= 1')
     env = dict(os.environ)

@@ -285,9 +285,9 @@ if [ ! -f "$LOG_DIR/record_bag.ready" ]; then
 fi
 if [ "$COMPOSED" = 1 ]; then
   # the arm is built with the others: all of them only once the recorder is ready
-  # the single-threaded executor: the multi-threaded one stalled the sim arm's timer by up to
-  # 0.85 s and failed the run even on a quiet machine (README, "Composed: one process")
-  COMPOSED_ARGS=(--executor single)
+  # the nodes' single-threaded LeanExecutor: the multi-threaded one stalled the sim arm's timer
+  # by up to 0.85 s and failed the run even on a quiet machine (docs/performance.md)
+  COMPOSED_ARGS=(--executor lean)
   if [ "$NO_SIM" = 1 ]; then COMPOSED_ARGS+=(--no-sim); fi
   SIM_WAIT=()
   if [ "$NO_SIM" = 0 ]; then SIM_WAIT=(-p sim_arm:wait_for_subscribers:=3); fi

@@ -18,6 +18,8 @@ BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
     ('live_latency.py --floor', ['| measurement -> estimate', '| commands (receipt)',
                                  '| observer_node', '| bare hop (stamp', '| observer callback',
                                  '| observer: arm publish -> its publish']),
+    ('suite_cpu.py', ['| bare_relay ', '| observer_node ', '| record_bag ', '| the suite ',
+                      '| measurement -> relay publish']),
 ])
 def test_benchmark_runs(script, expected, tmp_path):
     script, *extra = script.split()

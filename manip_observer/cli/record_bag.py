@@ -128,7 +128,11 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             woke = time.monotonic()
             executor.spin_once(timeout_sec=SPIN_PERIOD)
             sink.tick()
-            time.sleep(max(0.0, BATCH_PERIOD - (time.monotonic() - woke)))
+            if node.batched:
+                time.sleep(max(0.0, BATCH_PERIOD - (time.monotonic() - woke)))
+        if context.ok():
+            # what arrived since the last batch is in the subscriptions' queues: take it
+            executor.spin_once(timeout_sec=0.0)
         elapsed = time.monotonic() - start
         node.close()
         reason = ('duration' if stop['signal'] is None

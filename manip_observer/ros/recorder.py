@@ -178,6 +178,11 @@ def make_recorder_class():
             self.failed: Dict[str, str] = {}
             self._raw_subs = {}
             self._bag_connections = {}
+            # On the system clock a message is logged at its reception by the middleware
+            # (its message info's received_timestamp, as rosbag2 logs it): the same time
+            # however late the recorder takes it, so that it may take its messages in batches.
+            # On simulated time, at the clock's time when it is taken, one at a time.
+            self.batched = not self.get_parameter('use_sim_time').value
             self._warned = set()
             self._started = time.monotonic()
             self.closed = False
@@ -260,8 +265,10 @@ def make_recorder_class():
             self.ready = True
 
         def _callback(self, topic: str):
-            def on_message(data: bytes):
-                stamp_ns = self.get_clock().now().nanoseconds
+            def on_message(data: bytes, info: dict):
+                stamp_ns = info.get('received_timestamp', 0) if self.batched else 0
+                if stamp_ns <= 0:
+                    stamp_ns = self.get_clock().now().nanoseconds
                 self.received[topic] += 1
                 if self.closed:
                     return

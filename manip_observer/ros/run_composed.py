@@ -22,8 +22,8 @@ from ..exits import BadInput, EXIT_OK, Parser, run
 PROG = 'run_composed'
 
 
-#: the executor of the composed process (see the README's Performance section for why)
-DEFAULT_EXECUTOR = 'single'
+#: the executor of the composed process: the nodes' own (docs/performance.md)
+DEFAULT_EXECUTOR = 'lean'
 
 
 #: (module, node class) in the order they are built: the arm last, as launch.sh starts it
@@ -36,7 +36,8 @@ nodes, parameters and topics as sim_arm_node, observer_node and controller_node)
 
 options:
   -h, --help         this text
-  --executor E       {' | '.join(EXECUTORS)}: rclpy's SingleThreadedExecutor,
+  --executor E       {' | '.join(EXECUTORS)}: the package's LeanExecutor (one thread, one
+                     wait per wake-up), rclpy's SingleThreadedExecutor,
                      MultiThreadedExecutor or the experimental EventsExecutor (default
                      {DEFAULT_EXECUTOR}; events is for measurements only: with rclpy 7.1.6
                      it does not stop on a signal, the process needs SIGKILL)
