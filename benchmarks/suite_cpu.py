@@ -17,7 +17,7 @@ estimate, it reads each process's user + system time from /proc and prints:
   copy of the same samples (measurement -> relay publish): what the observer adds to a bare
   node's receipt and publish.
 
-Usage: ``benchmarks/suite_cpu.py [--composed] [--window S] [--settle S] [--runs N] [--quick]``
+Usage: ``benchmarks/suite_cpu.py [--composed] [--params FILE] [--window S] [--settle S] [--runs N] [--quick]``
 """
 
 import argparse
@@ -79,6 +79,8 @@ def one_run(args, env: Dict[str, str], run_dir: Path) -> dict:
               '--record', str(run_dir / 'bag')]
     if args.composed:
         launch.append('--composed')
+    if args.params:
+        launch += ['--params', args.params]
     log = open(run_dir / 'launch.log', 'w')
     procs = {'launch': subprocess.Popen(launch, env=env, stdout=log, stderr=subprocess.STDOUT,
                                         start_new_session=True),
@@ -154,6 +156,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``--runs`` times; print the CPU table and the latency table of each; return 0."""
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     p.add_argument('--composed', action='store_true', help='the nodes in one process')
+    p.add_argument('--params', help="launch.sh's parameter file (default: the package's)")
     p.add_argument('--window', type=float, default=6.0, help='s measured (%(default)s)')
     p.add_argument('--settle', type=float, default=2.0,
                    help='s after the first estimate before the window (%(default)s)')

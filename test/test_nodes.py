@@ -391,6 +391,47 @@ def test_controller_node_commands_eq6_limited_in_joint_order(ros):
     assert 0.8 * 0.004 < np.mean(np.diff(stamps)) < 1.2 * 0.004
 
 
+def test_controller_node_on_estimates_steps_on_each_estimate_then_on_its_timer(ros):
+    node, cmds, desired, pub_js, pub_est = controller_in_loop(ros, control_trigger='estimate')
+    assert node.loop_rate == pytest.approx(150.0)
+    names, q, v = ['shoulder', 'elbow'], [0.2, -0.3], [0.0, 0.0]
+    t0 = ros.tester.get_clock().now().nanoseconds
+    period = int(1e9 / 150)
+    for i in range(20):
+        stamp = ns_to_stamp(t0 + i * period)
+        pub_js.publish(joint_state(names, stamp, q))
+        assert ros.spin_until(lambda: node.q is not None, 5.0)
+        before, published = node._last_event_tick, node.published
+        pub_est.publish(joint_state(names, stamp, q, v))
+        # the estimate's own step, in its callback (a timer step would not set the mark)
+        assert ros.spin_until(lambda: node._last_event_tick != before, 5.0)
+        assert node.published > published
+    assert ros.spin_until(lambda: len(cmds) >= 20, 2.0)
+    # no more estimates: the timer steps on at control_rate (the watchdog holds the arm)
+    n = node.published
+    assert ros.spin_until(lambda: node.published > n + 10, 2.0)
+
+
+def test_controller_node_refuses_the_estimate_of_a_long_superseded_sample(ros):
+    node, cmds, _, pub_js, pub_est = controller_in_loop(ros)
+    names, q = ['shoulder', 'elbow'], [0.2, -0.3]
+    now = ros.tester.get_clock().now().nanoseconds
+    pub_js.publish(joint_state(names, ns_to_stamp(now), q))
+    assert ros.spin_until(lambda: node.q is not None, 5.0)
+    # input_timeout is 10 s here: an estimate 11 s behind the latest sample, delivered now
+    pub_est.publish(joint_state(names, ns_to_stamp(now - 11 * 10**9), q, [1.0, 1.0]))
+    assert ros.spin_until(lambda: node.rejected['estimate_stale'] == 1, 5.0)
+    assert node.trajectory is None and node.supervisor.mode == 'waiting'
+    pub_est.publish(joint_state(names, ns_to_stamp(now), q, [0.0, 0.0]))   # its own estimate
+    assert ros.spin_until(lambda: node.trajectory is not None, 5.0)
+
+
+def test_controller_node_refuses_the_estimate_trigger_in_lockstep(ros):
+    with pytest.raises(ParamError, match='control_trigger estimate: not with lockstep'):
+        ControllerNode(context=ros.context, parameter_overrides=params(
+            control_trigger='estimate', lockstep=True))
+
+
 def controller_in_loop(ros, **overrides):
     """
     Start a controller node whose move starts 50 ms after the first estimate.

@@ -342,6 +342,11 @@ CONTROLLER = (
           'config/paper.yaml); otherwise 2 zeta m w, zeta = 0.8'),
     Param('control_rate', 'double', 'Hz, the control loop rate', 250.0,
           low=1.0, high=10000.0),
+    Param('control_trigger', 'string',
+          'what starts a control step: timer (every 1/control_rate s) or estimate (on each '
+          'accepted estimate, as soon as it arrives; the timer then runs only when no estimate '
+          'came for 1.5 sample periods: holds, stale inputs). Not with lockstep', 'timer',
+          choices=('timer', 'estimate')),
     Param('hold_compensation', 'bool',
           "evaluate eq. (6) at the middle of the command's hold (half a control period "
           'ahead): the latest measurement and estimate carried to then with the desired '

@@ -102,6 +102,8 @@ class ControllerNode(Node):
                 # make the parameter say what is used (e.g. the PUMA's values on another arm)
                 self.set_parameters([Parameter(name, Parameter.Type.DOUBLE_ARRAY, used.tolist())])
         self.control_rate = declare(self, spec['control_rate'])
+        self.trigger = declare(self, spec['control_trigger'])
+        self._last_event_tick: Optional[int] = None   # ns, the latest estimate-driven step
         goal = per_joint_or_default(declare(self, spec['goal_position'], list(goal_default)), n,
                                     PUMA_GOAL)
         self.goal: Optional[np.ndarray] = None
@@ -110,6 +112,9 @@ class ControllerNode(Node):
         self.move_start = declare(self, spec['move_start'])
         self.move_duration = declare(self, spec['move_duration'])
         self.sample_period = declare_shared(self, 'sample_period')  # s
+        # Hz at which commands change: the timer's, or the estimates' (one step per sample)
+        self.loop_rate = (self.control_rate if self.trigger == 'timer'
+                          else 1.0 / self.sample_period)
         sigma = math.radians(declare_shared(self, 'position_noise_stddev_deg'))  # rad
         self.sigma = sigma
         settings = WatchdogSettings(
@@ -120,7 +125,7 @@ class ControllerNode(Node):
                                     (DEFAULT_EFFORT_RATE * arm.effort_limit).tolist()),
             stuck_timeout=declare(self, spec['stuck_timeout']), noise_stddev=sigma,
             hold_gain_scale=declare(self, spec['hold_gain_scale']),
-            hold_lead=hold_lead(self.control_rate, declare(self, spec['hold_compensation'])),
+            hold_lead=hold_lead(self.loop_rate, declare(self, spec['hold_compensation'])),
             disturbance_feedforward=declare(self, spec['disturbance_feedforward']),
             **{k: declare(self, spec[k]) for k in RUNAWAY_KEYS})
         self.max_loop_delay = declare_shared(self, 'max_loop_delay')  # s
@@ -177,6 +182,9 @@ class ControllerNode(Node):
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         timer_period = 1.0 / self.control_rate  # seconds
         self.lockstep = declare(self, spec['lockstep'])
+        if self.lockstep and self.trigger != 'timer':
+            raise ParamError('parameter control_trigger estimate: not with lockstep (the '
+                             "lockstep arm stops its clock at the controller's timer ticks)")
         if self.lockstep:
             # ticks on the lockstep arm's /clock: each tick at its own time, acknowledged
             self._next_tick: Optional[int] = None   # ns
@@ -185,16 +193,21 @@ class ControllerNode(Node):
             self.pub_ack = self.create_publisher(Header, 'lockstep/ack', QOS_DEPTH)
             self.sub_clock = self.create_subscription(ClockMsg, '/clock', self._on_clock,
                                                       QOS_DEPTH)
+        elif self.trigger == 'estimate':
+            # the timer steps only while no estimate drives the loop (holds, stale inputs)
+            self.timer = self.create_timer(timer_period, self._on_quiet_tick)
         else:
             self.timer = self.create_timer(timer_period, self._on_tick)
         graph_period = 0.1  # seconds between checks of the effort topic's publishers
         self.graph_timer = self.create_timer(graph_period, self._check_publishers)
-        self.health = Health(self, self.control_rate, self._health)
+        self.health = Health(self, self.loop_rate, self._health)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
             f'{arm.source}: joints {", ".join(arm.joint_names)}; kp {self.controller.kp.tolist()}'
-            f', kd {self.controller.kd.tolist()}, {self.control_rate:g} Hz')
+            f', kd {self.controller.kd.tolist()}, '
+            + (f'{self.control_rate:g} Hz' if self.trigger == 'timer'
+               else 'a step on each estimate'))
 
     def _excitation(self, q_start: np.ndarray, t0: float):
         try:
@@ -218,11 +231,12 @@ class ControllerNode(Node):
         return ComputedTorqueController(self.arm, kp, kd, self.controller.max_disturbance)
 
     def _check_gains(self, controller: ComputedTorqueController) -> None:
-        check_pd_gains(self.arm, controller.kp, controller.kd, self.control_rate)
+        check_pd_gains(self.arm, controller.kp, controller.kd, self.loop_rate)
         check_estimate_noise(self.arm, self._fallback, controller.kd, self.sigma,
                              self.sample_period)
-        # the loops this node closes on its own filtered differentiation: holding (at
-        # hold_gain_scale) and, with on_stale_estimate continue, tracking on it
+        # the loops this node closes on its own filtered differentiation, on its timer (at
+        # control_rate whatever the trigger): holding (at hold_gain_scale) and, with
+        # on_stale_estimate continue, tracking on it
         s = self._settings   # the supervisor's own (it is built after the first check)
         loops = [('holding on the fallback filtered_diff', s.hold_gain_scale)]
         if s.on_stale_estimate == 'continue':
@@ -274,16 +288,34 @@ class ControllerNode(Node):
         if not verdict.ok:
             self._reject('estimate_' + verdict.reason, verdict.detail)
             return
+        stamp = stamp_to_seconds(msg.header.stamp)
+        latest = self._stamps[0]
+        if latest is not None and stamp < latest - self.supervisor.s.input_timeout:
+            # the estimate of a sample long superseded (delivered late, or replayed): it must
+            # not count as fresh, nor start a re-plan from a stale velocity
+            self._reject('estimate_stale', f'its sample is {latest - stamp:.3f} s older than '
+                         'the latest joint_states')
+            return
         d = None
         if self.supervisor.s.disturbance_feedforward:
             d = self._disturbance(msg)
-        stamp = stamp_to_seconds(msg.header.stamp)
-        self.supervisor.on_estimate(stamp if self.lockstep else ns_to_seconds(now_ns(self)),
+        t_ns = now_ns(self)
+        self.supervisor.on_estimate(stamp if self.lockstep else ns_to_seconds(t_ns),
                                     verdict.q, d)
         self._stamps[1] = stamp
         if self.lockstep:
             self._run_due_ticks()
+        elif self.trigger == 'estimate':
+            self._last_event_tick = t_ns
+            self._on_tick(t_ns)
         self._log_transitions()
+
+    def _on_quiet_tick(self) -> None:
+        t_ns = now_ns(self)
+        last = self._last_event_tick
+        if last is not None and t_ns - last < 1.5e9 * self.sample_period:
+            return   # the estimates drive the loop
+        self._on_tick(t_ns)
 
     def _disturbance(self, msg: ReceivedJointState) -> Optional[np.ndarray]:
         """Return the estimate's effort field (d^, N m) in joint order, or None, counted."""
