@@ -426,10 +426,10 @@ def test_controller_node_refuses_the_estimate_of_a_long_superseded_sample(ros):
     assert ros.spin_until(lambda: node.trajectory is not None, 5.0)
 
 
-def test_controller_node_refuses_the_estimate_trigger_in_lockstep(ros):
-    with pytest.raises(ParamError, match='control_trigger estimate: not with lockstep'):
-        ControllerNode(context=ros.context, parameter_overrides=params(
-            control_trigger='estimate', lockstep=True))
+def test_controller_node_in_lockstep_steps_on_the_clock_whatever_the_trigger(ros):
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        control_trigger='estimate', lockstep=True)))
+    assert node.trigger == 'timer' and node.loop_rate == node.control_rate == 250.0
 
 
 def controller_in_loop(ros, **overrides):

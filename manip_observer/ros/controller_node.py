@@ -183,8 +183,12 @@ class ControllerNode(Node):
         timer_period = 1.0 / self.control_rate  # seconds
         self.lockstep = declare(self, spec['lockstep'])
         if self.lockstep and self.trigger != 'timer':
-            raise ParamError('parameter control_trigger estimate: not with lockstep (the '
-                             "lockstep arm stops its clock at the controller's timer ticks)")
+            # the lockstep arm stops its clock at the ticks of control_rate: they are the steps
+            self.get_logger().info('lockstep: a control step at each tick of the clock at '
+                                   f'{self.control_rate:g} Hz (control_trigger {self.trigger} '
+                                   'is for wall-clock runs)')
+            self.trigger = 'timer'
+            self.loop_rate = self.control_rate
         if self.lockstep:
             # ticks on the lockstep arm's /clock: each tick at its own time, acknowledged
             self._next_tick: Optional[int] = None   # ns
