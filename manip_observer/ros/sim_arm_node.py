@@ -196,6 +196,12 @@ class SimArmNode(Node):
         self.pub_true = self.create_publisher(JointState, 'joint_states_true', QOS_DEPTH)
         self.sub_cmd = raw_subscription(self, Float64MultiArray, 'effort_controller/commands',
                                         self._on_command, stream_qos(), self._unreadable)
+        # an outside torque on the joints (a test input: a push, a current, a collision), added
+        # to the actuators' effort from its receipt on, until the next one ([] ends it)
+        self.disturbance = np.zeros(n)   # N m, joint order
+        self.sub_disturbance = raw_subscription(
+            self, Float64MultiArray, '~/disturbance_effort', self._on_disturbance, QOS_DEPTH,
+            self._unreadable)
         timer_period = 1.0 / publish_rate  # seconds
         self.timing = TimingStats(timer_period)
         self.lockstep = declare(self, spec['lockstep'])
@@ -353,6 +359,20 @@ class SimArmNode(Node):
             k_end -= 1
         self._integrate_to(k_end)
 
+    def _on_disturbance(self, data) -> None:
+        """Take an outside torque (N m, joint order; empty: none)."""
+        if len(data) == 0:
+            data = np.zeros(self.arm.nv)
+        verdict = check_effort(data, self.arm.nv)
+        if not verdict.ok:
+            self._reject('disturbance_' + verdict.reason, f'{verdict.detail} (disturbance) '
+                         'ignored; the previous one holds')
+            return
+        if self.started:
+            self._integrate_ahead(self._now_ns if self.lockstep else now_ns(self))
+        self.disturbance = np.array(verdict.q, dtype=float)
+        self.events['disturbance'] += 1
+
     def _unreadable(self, topic: str) -> None:
         self._reject('unreadable', f'{topic}: bytes no CDR reader takes; the previous command '
                      'holds')
@@ -416,8 +436,8 @@ class SimArmNode(Node):
             else:
                 if self.locked:
                     tau = np.zeros_like(tau)
-                plant.step(tau)
-                self.applied = tau
+                plant.step(tau + self.disturbance)
+                self.applied = tau   # the actuators' effort (the disturbance is not theirs)
             self._step += 1
 
     def _why_not_commanded(self, t_k: int) -> str:
