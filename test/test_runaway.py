@@ -1,5 +1,6 @@
 """The runaway guard (manip_observer.runtime.supervisor): a loop running away is damped."""
 
+from manip_observer.config.params import LIVE_KD, LIVE_KP
 from manip_observer.core.controller import ComputedTorqueController
 from manip_observer.core.plant import Plant
 from manip_observer.estimators import make_estimator
@@ -78,3 +79,34 @@ def test_the_trip_that_latches_the_fault_stops_the_commands(arm):
     sent, sup = _run(arm, WatchdogSettings(runaway_trips=1))
     assert sup.mode == 'fault' and 'runaway' in sup.reason
     assert sup.tick(10.0) is None
+
+
+def test_a_legitimate_move_and_its_re_plans_never_trip_the_guard(arm):
+    # the live gains on the observer: the move, the estimate lost for 0.2 s at its fastest
+    # (hold: a stop), then back (a re-plan to the goal), and lost again at the end
+    rate = 1500
+    goal = np.array([1.0, 1.5])
+    sup = Supervisor(arm, ComputedTorqueController(arm, LIVE_KP, LIVE_KD), goal, 0.2, 3.0,
+                     WatchdogSettings())
+    est = make_estimator('observer', arm, [20.0, 30.0])
+    plant = Plant(arm, np.zeros(2), physics_rate=float(rate))
+    cmd, sent, modes = arm.gravity(plant.q), [], set()
+    for k in range(int(9.0 * rate)):
+        t = k / rate
+        if k % 10 == 0:
+            q = plant.q.copy()
+            sup.on_measurement(t, t, arm.joint_names, q)
+            v = est.update(t, q, cmd)
+            if not (1.7 <= t < 1.9 or 5.0 <= t < 5.3):   # the estimate lost twice
+                sup.on_estimate(t, v)
+        if k % 6 == 0:
+            c = sup.tick(t)
+            modes.add(sup.mode)
+            if c is not None:
+                cmd = c.tau
+                sent.append(c.tau)
+        plant.step(cmd)
+    assert 'holding' in modes                      # the loss was seen, a stop and a re-plan
+    assert sup.trips == 0 and 'damped' not in modes, sup.log
+    assert np.degrees(np.max(np.abs(plant.q - goal))) < 0.5 and sup.mode == 'tracking'
+    assert not np.any(np.abs(np.array(sent)) >= 0.99 * arm.effort_limit)
