@@ -52,7 +52,7 @@ controller:
     # estimate: a step on each estimate as it arrives (the timer, at control_rate, only while
     #   none comes: holds, stale inputs); timer: every 1/control_rate s. On estimates the
     #   elbow tracks twice as close live (docs/performance.md "Control on each estimate");
-    #   a lockstep run steps on its clock's ticks, at control_rate
+    #   a lockstep run steps on its clock's ticks, at control_rate, either way
     control_trigger: estimate
     control_rate: 250.0          # Hz
     # false: eq. (6) as the paper, on the latest measurement. true: at the middle of each

@@ -452,9 +452,11 @@ def controller_in_loop(ros, **overrides):
 
 
 def test_controller_node_hold_compensation_evaluates_eq6_half_a_period_ahead(ros):
-    # hold_compensation: q_d at the middle of the 4 ms hold (desired_joint_states stamped
-    # there), the measurement and estimate carried to that time with the desired acceleration
-    node, cmds, desired, pub_js, pub_est = controller_in_loop(ros, hold_compensation=True)
+    # hold_compensation: q_d at the middle of the 4 ms hold of the 250 Hz timer's steps
+    # (desired_joint_states stamped there), the measurement and estimate carried to that time
+    # with the desired acceleration
+    node, cmds, desired, pub_js, pub_est = controller_in_loop(ros, hold_compensation=True,
+                                                              control_trigger='timer')
     q, v = np.array([0.2, -0.3]), np.array([0.5, -0.4])
     stamp = ros.tester.get_clock().now().to_msg()
     pub_js.publish(joint_state(['shoulder', 'elbow'], stamp, q))

@@ -345,7 +345,8 @@ CONTROLLER = (
     Param('control_trigger', 'string',
           'what starts a control step: timer (every 1/control_rate s) or estimate (on each '
           'accepted estimate, as soon as it arrives; the timer then runs only when no estimate '
-          'came for 1.5 sample periods: holds, stale inputs). With lockstep: the timer', 'timer',
+          'came for 1.5 sample periods: holds, stale inputs). With lockstep: the timer',
+          'estimate',
           choices=('timer', 'estimate')),
     Param('hold_compensation', 'bool',
           "evaluate eq. (6) at the middle of the command's hold (half a control period "
