@@ -118,9 +118,10 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
     # the commands carry no stamp: their rate is the controller's own count over time, from
     # its diagnostics (the recorder's receipt times run fast after a stall, see summarize)
-    # one command per estimate (control_trigger estimate)
+    # one command per estimate (control_trigger estimate), from the first estimate on
     assert 135.0 <= summary['nodes']['/controller']['mean_rate_hz'] <= 165.0
-    assert topics['/effort_controller/commands']['count'] >= 4 * 150
+    assert (topics['/effort_controller/commands']['count']
+            >= topics['/joint_states_estimated']['count'] - 5)
     assert 135.0 <= topics['/desired_joint_states']['rate_hz'] <= 165.0
     # 6 s minus start-up: at least 4 s of measurements
     assert topics['/joint_states']['count'] >= 4 * 150

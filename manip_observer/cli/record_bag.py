@@ -126,10 +126,15 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                 announced = True
                 announce_ready(args.ready_file)
             woke = time.monotonic()
-            executor.spin_once(timeout_sec=SPIN_PERIOD)
+            # never past the deadline: the bag holds what arrived within --duration
+            until = woke + SPIN_PERIOD if deadline is None else min(woke + SPIN_PERIOD, deadline)
+            executor.spin_once(timeout_sec=max(0.0, until - woke))
             sink.tick()
             if node.batched:
-                time.sleep(max(0.0, BATCH_PERIOD - (time.monotonic() - woke)))
+                batch_end = woke + BATCH_PERIOD
+                if deadline is not None:
+                    batch_end = min(batch_end, deadline)
+                time.sleep(max(0.0, batch_end - time.monotonic()))
         if context.ok():
             # what arrived since the last batch is in the subscriptions' queues: take it
             executor.spin_once(timeout_sec=0.0)
