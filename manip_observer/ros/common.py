@@ -593,6 +593,11 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
             rclpy.try_shutdown()
         finally:
             faulthandler.cancel_dump_traceback_later()
+    # the watchdog again for the interpreter's own exit, where the middleware's participant is
+    # finalized: a hang there (seen once, after a node's closing line) then ends the process
+    # within TEARDOWN_TIMEOUT with every thread's traceback instead of waiting for SIGTERM;
+    # a normal exit takes the watchdog thread with it
+    faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT, exit=True)
     return EXIT_OK
 
 

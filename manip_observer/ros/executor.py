@@ -90,6 +90,11 @@ class LeanExecutor(Executor):
         self._table = None
         super().remove_node(node)
 
+    def shutdown(self, timeout_sec=None) -> bool:
+        """Stop, and let go of the entities' handles (as rclpy's executor keeps none)."""
+        self._table = None
+        return super().shutdown(timeout_sec)
+
     def wake(self) -> None:
         """Wake the executor; the nodes' entities are read again (one was created or destroyed)."""
         self._table = None
