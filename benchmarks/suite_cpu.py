@@ -17,7 +17,8 @@ estimate, it reads each process's user + system time from /proc and prints:
   copy of the same samples (measurement -> relay publish): what the observer adds to a bare
   node's receipt and publish.
 
-Usage: ``benchmarks/suite_cpu.py [--composed] [--params FILE] [--window S] [--settle S] [--runs N] [--quick]``
+Usage: ``benchmarks/suite_cpu.py [--composed] [--params FILE] [--window S] [--settle S]
+[--runs N] [--quick]``
 """
 
 import argparse
@@ -32,8 +33,7 @@ import time
 from typing import Dict, List, Optional, Sequence
 
 from common import machine_line, ROOT, table
-from live_latency import close_probe, cpu_seconds, probe_node, spin_until
-import numpy as np
+from live_latency import close_probe, cpu_seconds, percentiles, probe_node, spin_until
 
 RELAY = 'bare_relay'
 #: launch.sh's processes, by the program their command line runs
@@ -143,15 +143,6 @@ def one_run(args, env: Dict[str, str], run_dir: Path) -> dict:
             'est': latency('est'), 'relay': latency('relay')}
 
 
-def ms(values: List[float]) -> List[str]:
-    """Return count, p50, p99 and max of ``values`` (s) as ms strings."""
-    if not values:
-        return ['0', '-', '-', '-']
-    arr = np.asarray(values) * 1e3
-    return [str(arr.size), f'{np.percentile(arr, 50):.2f}', f'{np.percentile(arr, 99):.2f}',
-            f'{arr.max():.2f}']
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``--runs`` times; print the CPU table and the latency table of each; return 0."""
     p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
@@ -189,8 +180,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(table(['process', '% of one core', 'x the bare relay'], rows))
         print('\nmeasurement -> publish (ms), same samples, same window')
         print(table(['path', 'n', 'p50', 'p99', 'max'],
-                    [['measurement -> estimate (observer)', *ms(res['est'])],
-                     ['measurement -> relay publish', *ms(res['relay'])]]))
+                    [['measurement -> estimate (observer)', *percentiles(res['est'])],
+                     ['measurement -> relay publish', *percentiles(res['relay'])]]))
     return 0
 
 
