@@ -4,7 +4,6 @@ import closed_forms as cf
 from estimator_runs import wrong_start_errors
 from manip_observer.core.model import ModelError
 from manip_observer.core.plant import Plant
-from manip_observer.core.safety import worst_damping_rate
 from manip_observer.estimators import FilteredDifferentiator, make_estimator, ReducedOrderObserver
 from manip_observer.runtime.pipeline import EstimationPipeline
 import numpy as np
@@ -28,8 +27,26 @@ def test_observer_first_steps_equal_hand_computation(arm):
         d = ts[i] - ts[i - 1]
         psi = np.linalg.solve(cf.H(qs[i - 1]),
                               tau - cf.C(qs[i - 1], x) @ x - cf.F @ x - cf.g(qs[i - 1]))
-        x = x + K * (qs[i] - qs[i - 1]) + d * (psi - K * x)
+        step = K * (qs[i] - qs[i - 1]) + d * (psi - K * x)
+        # the friction's damping implicit: (I + Delta H^-1 F)^-1 step
+        x = x + np.linalg.solve(np.eye(2) + d * np.linalg.solve(cf.H(qs[i - 1]), cf.F), step)
         np.testing.assert_allclose(obs.update(ts[i], qs[i], taus[i]), x, rtol=0, atol=1e-12)
+
+
+def test_without_friction_the_step_is_eq_5_as_printed(arm):
+    frictionless = arm.fork()
+    frictionless.F = np.zeros(2)
+    K = np.array([20.0, 30.0])
+    obs = ReducedOrderObserver(frictionless, K)
+    ts = [0.0, 0.0066, 0.0135]
+    qs = [np.array([0.1, 0.2]), np.array([0.103, 0.195]), np.array([0.108, 0.19])]
+    tau = np.array([40.0, 5.0])
+    x = np.zeros(2)
+    obs.update(ts[0], qs[0])
+    for i in range(1, 3):
+        psi = frictionless.psi(qs[i - 1], x, tau)
+        x = x + K * (qs[i] - qs[i - 1]) + (ts[i] - ts[i - 1]) * (psi - K * x)
+        np.testing.assert_array_equal(obs.update(ts[i], qs[i], tau), x)
 
 
 def test_no_command_means_held_arm_gravity(arm):
@@ -52,14 +69,16 @@ def test_exact_model_at_rest_estimate_stays_zero(arm):
 
 def test_wrong_start_decays_at_rate_k_plus_hinv_f(arm):
     # arm at rest and held (tau = g): the error dynamics (4) is x' = -(K + H^-1 (C + F)) x;
-    # from a small wrong estimate it must follow the linear discrete prediction
+    # from a small wrong estimate it must follow the linear discrete prediction, the friction
+    # implicit: x(i) = (I + Delta H^-1 F)^-1 (I - Delta K) x(i-1)
     K = np.array([20.0, 30.0])
     obs = ReducedOrderObserver(arm, K)
     q = np.array([0.2, 0.5])
     obs.update(0.0, q, arm.gravity(q))
     x0 = np.array([0.02, -0.03])
     obs.estimate = x0.copy()
-    A = np.eye(2) - DELTA * (np.diag(K) + np.linalg.solve(cf.H(q), cf.F))
+    A = np.linalg.solve(np.eye(2) + DELTA * np.linalg.solve(cf.H(q), cf.F),
+                        np.eye(2) - DELTA * np.diag(K))
     pred = x0.copy()
     errs = []
     for i in range(1, 31):
@@ -109,16 +128,12 @@ def test_wrong_start_on_moving_arm_decays_to_the_floor(arm):
 
 
 def test_gains_breaking_discrete_stability_refused(arm):
-    hinv_f0 = np.abs(np.diag(np.linalg.solve(arm.inertia(np.zeros(2)), np.diag(arm.F))))
-    worst = worst_damping_rate(arm)
-    # the worst H^-1 F over the joint range, not the neutral one, bounds the rate
-    assert np.all(worst >= hinv_f0 - 1e-12) and np.any(worst > hinv_f0 * 1.01)
-    # (K + worst H^-1 F) Delta <= 1: just outside refused, just inside accepted
-    k = 1.0 / DELTA - worst[0]
+    # K Delta <= 1: just outside refused, just inside accepted (the friction is implicit)
+    k = 1.0 / DELTA
     with pytest.raises(ModelError, match=r'rate x sample_period = 1\S* > 1 on joint shoulder'):
         ReducedOrderObserver(arm, [k + 0.01, 30.0])
     ReducedOrderObserver(arm, [k - 0.01, 30.0])
-    # K = 290 keeps (K + H^-1 F) Delta below the law's bound of 2 at q = 0; its noise is 2.3 rad/s
+    # K = 290 keeps K Delta below the law's bound of 2; its noise is 2.3 rad/s
     with pytest.raises(ModelError, match='keep the rate below 150'):
         ReducedOrderObserver(arm, [290.0, 30.0])
     with pytest.raises(ModelError, match='filtered_diff gains'):

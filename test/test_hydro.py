@@ -124,10 +124,10 @@ def test_no_water_is_bit_identical_to_the_dry_simulation():
     # the dry simulate()'s reference figures (this platform, seed 3, 2 s): water terms of zero
     # change no bit of them
     before = {
-        'observer': {'pos_err_rms_deg': [0.03991419714728187, 0.04722558489409883],
-                     'vel_err_rms': [0.004800243134172944, 0.02401551646053754],
-                     'est_err_rms': [0.030880847245920637, 0.044793095005273516],
-                     'dtau_rms': [2.099042926226302, 3.6950491675367303]},
+        'observer': {'pos_err_rms_deg': [0.04034926344523122, 0.047634025666503016],
+                     'vel_err_rms': [0.004774327596795434, 0.023843157841910902],
+                     'est_err_rms': [0.03008464782651172, 0.04347940873263559],
+                     'dtau_rms': [2.0459997440264415, 3.6023847338905446]},
         'filtered_diff': {'pos_err_rms_deg': [0.22763807268213698, 0.12362297945671018],
                           'vel_err_rms': [0.010739021122946852, 0.04236072737725284],
                           'est_err_rms': [0.035508114672682646, 0.057388321688770845],

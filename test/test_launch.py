@@ -123,8 +123,10 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert (topics['/effort_controller/commands']['count']
             >= topics['/joint_states_estimated']['count'] - 5)
     assert 135.0 <= topics['/desired_joint_states']['rate_hz'] <= 165.0
-    # 6 s minus start-up: at least 4 s of measurements
-    assert topics['/joint_states']['count'] >= 4 * 150
+    # 6 s minus start-up, which takes 1-2 s on an idle 2-core machine and up to 3 s beside
+    # other work (imports of Pinocchio and rclpy in four processes): at least 3 s of
+    # measurements; the rate checks above find holes in them
+    assert topics['/joint_states']['count'] >= 3 * 150
 
     # the desired trajectory moved (so the errors below are those of a moving arm)
     with BagReader(bag) as reader:

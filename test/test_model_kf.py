@@ -105,11 +105,8 @@ def test_noise_gain_from_the_steady_state_gain_matches_a_still_arm(arm):
 
 
 def test_safety_checks_cover_it(arm):
-    # the prediction's explicit friction step: (H^-1 F) Delta <= 1 at the worst pose
-    with pytest.raises(ModelError, match='model_kf friction'):
-        make_estimator('model_kf', arm, period=1.0)
-    make_estimator('model_kf', arm, period=1.0, unsafe=True)
-    make_estimator('model_kf', arm, period=1.0, dynamics=False)   # no model, no friction step
+    # the friction is integrated exactly: any sample period is accepted
+    make_estimator('model_kf', arm, period=1.0)
     # the noise torque through K_d: a very large S makes the filter pass the noise through
     loud = make_estimator('model_kf', arm, [1.0e9])
     with pytest.raises(SafetyError, match='noise torque'):

@@ -202,6 +202,11 @@ class ArmModel:
         self.net_weight = None if not np.any(w) else w.copy()
 
     @property
+    def linear_friction(self) -> bool:
+        """Return whether the friction is F v alone (no Coulomb term, no offset)."""
+        return self._linear_friction
+
+    @property
     def linear_dynamics(self) -> bool:
         """Return whether the model is the URDF's alone: friction F v, no net weight."""
         return self._linear_friction and self.net_weight is None
@@ -266,6 +271,13 @@ class ArmModel:
         if self._linear_friction:
             return self.F * v
         return self.F * v + self.coulomb * np.tanh(v / self.coulomb_velocity) + self.offset
+
+    def friction_derivative(self, v: np.ndarray) -> np.ndarray:
+        """Return d f / d v at ``v`` per joint, F + F_c / v_s sech^2(v / v_s) (N m s/rad)."""
+        if self._linear_friction:
+            return self.F.copy()
+        vs = self.coulomb_velocity
+        return self.F + self.coulomb / vs / np.cosh(v / vs) ** 2
 
     def friction_slope(self) -> np.ndarray:
         """Return the largest d f / d v per joint, F + F_c / v_s (N m s/rad), at v = 0."""

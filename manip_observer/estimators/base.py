@@ -16,7 +16,7 @@ import numpy as np
 from ..core.model import ArmModel, ModelError, per_joint
 from ..core.sensor import NOMINAL_NOISE_STDDEV_DEG
 
-#: discrete stability margin: (K + H^-1 F) * Delta must stay below this (2 is the bound)
+#: the explicit laws diverge where a rate times Delta reaches this (the checks keep it at 1)
 STABILITY_BOUND = 2.0
 #: the sample interval the gains are checked against by default (s), 150 Hz
 NOMINAL_PERIOD = 1.0 / 150.0
@@ -214,3 +214,50 @@ def measured_noise_gain(est: VelocityEstimator, period: float, samples: int = 20
     for i in range(samples):
         out[i] = clone.update(i * period, q0 + noise[i], tau)
     return np.std(out[samples // 10:], axis=0) / sigma
+
+
+#: the Newton iterations of :func:`implicit_friction_step` past its first, linearised step
+FRICTION_NEWTON_STEPS = 3
+
+
+def implicit_friction_step(model: ArmModel, h: np.ndarray, x: np.ndarray, step: np.ndarray,
+                           delta: float) -> np.ndarray:
+    """
+    Return the increment d of a velocity x whose friction is taken implicitly.
+
+    ``step`` is an explicit Euler increment of x holding -Delta H^-1 f(x); the returned d solves
+    H d + Delta [f(x + d) - f(x)] = H step, i.e. the friction evaluated at the step's end
+    (backward Euler on the friction, the rest of the step explicit). It is stable for any
+    friction over inertia: the light wrist of a real arm has 10^2-10^3 1/s, where the explicit
+    step diverges past 2 / Delta. The first try is the step linearised with the friction's
+    slope at rest, D = F + F_c / v_s: (H + Delta D)^-1 H step, exact for a viscous friction and
+    a contraction for any friction of slope at most D. With a Coulomb term, Newton iterations
+    (H + Delta diag(f'(x + d))) then solve the equation, each kept only if it lowers the
+    residual (a Newton step on tanh alone can overshoot).
+
+    :param model: the arm (its friction f, f' and slope at rest)
+    :param h: H at the step's configuration (kg m^2)
+    :param x: the velocity at the step's start (rad/s)
+    :param step: the explicit increment (rad/s)
+    :param delta: the step (s)
+    :returns: the increment (rad/s)
+    """
+    rhs = h @ step
+    d = np.linalg.solve(h + np.diag(delta * model.friction_slope()), rhs)
+    if model.linear_friction:
+        return d
+    f0 = model.friction(x)
+    residual = h @ d + delta * (model.friction(x + d) - f0) - rhs
+    size = float(np.linalg.norm(residual))
+    tol = 1e-12 * (float(np.linalg.norm(rhs)) + 1e-300)
+    for _ in range(FRICTION_NEWTON_STEPS):
+        if size <= tol:
+            break
+        trial = d - np.linalg.solve(h + np.diag(delta * model.friction_derivative(x + d)),
+                                    residual)
+        r_trial = h @ trial + delta * (model.friction(x + trial) - f0) - rhs
+        s_trial = float(np.linalg.norm(r_trial))
+        if not s_trial < size:
+            break
+        d, residual, size = trial, r_trial, s_trial
+    return d

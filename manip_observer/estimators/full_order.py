@@ -12,17 +12,20 @@ position error e = q - z1,
 Its error dynamics are second order. The gain here is a bandwidth w (1/s) per joint, placed
 as L_D = 2 w and k_P = H(q) w^2, so that the linearised error of an exact model at rest has
 both poles at -w (critically damped); then H^-1 k_P e = w^2 e and one ``psi`` (``pin.aba``)
-call per step does the model part. Discretised by explicit Euler over the measured Delta
-from the previous sample; the estimate at t(i) is v(i) = z2(i) + L_D [q(i) - z1(i)].
+call per step does the model part. Discretised by Euler over the measured Delta from the
+previous sample, the friction taken implicitly as in the reduced-order observer
+(:func:`~.base.implicit_friction_step` on z2's increment Delta [psi + w^2 e]: stable for any
+friction over inertia; without friction the explicit step). The estimate at
+t(i) is v(i) = z2(i) + L_D [q(i) - z1(i)].
 """
 
 from typing import Optional
 
 import numpy as np
 
-from .base import VelocityEstimator
+from .base import implicit_friction_step, VelocityEstimator
 from ..core.model import ModelError
-from ..core.safety import check_rate, worst_damping_rate
+from ..core.safety import check_rate
 
 
 class FullOrderObserver(VelocityEstimator):
@@ -40,8 +43,9 @@ class FullOrderObserver(VelocityEstimator):
         """
         Return the one-step matrix of the linearised error [e1, e2] at rest, neutral q.
 
-        e1' = e2 - L_D e1 and e2' = -H^-1 F (e2 - L_D e1) - w^2 e1 (exact model), by explicit
-        Euler over ``period``.
+        e1' = e2 - L_D e1 and e2' = -H^-1 D (e2 - L_D e1) - w^2 e1 (exact model), by the
+        estimator's step over ``period``: e1 by explicit Euler, e2's increment through
+        M = (I + period H^-1 D)^-1 (the implicit friction damping).
 
         :param k: the bandwidth w per joint (1/s)
         :param period: the sample interval (s)
@@ -50,15 +54,14 @@ class FullOrderObserver(VelocityEstimator):
         q0 = np.clip(np.zeros(n), self.model.lower_limit, self.model.upper_limit)
         hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.friction_slope()))
         ld, lp = np.diag(2.0 * k), np.diag(k**2)
-        a = np.block([[-ld, np.eye(n)], [hinv_f @ ld - lp, -hinv_f]])
-        return np.eye(2 * n) + period * a
+        m = np.linalg.inv(np.eye(n) + period * hinv_f)
+        return np.block([[np.eye(n) - period * ld, period * np.eye(n)],
+                         [period * m @ (hinv_f @ ld - lp), m]])
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
-        # as the observer's: (w + worst H^-1 F) Delta <= 1, the error decays without
-        # alternating sign; then the Euler step's spectral radius at rest must be below 1
-        if getattr(self, '_worst_damping', None) is None:
-            self._worst_damping = worst_damping_rate(self.model)
-        check_rate('full_order gains (w + H^-1 F)', self.model, k + self._worst_damping, period)
+        # as the observer's: w Delta <= 1 (the friction's damping is implicit); then the
+        # step's spectral radius at rest must be below 1
+        check_rate('full_order gains (w)', self.model, k, period)
         radius = float(np.max(np.abs(np.linalg.eigvals(self.error_matrix(k, period)))))
         if radius >= 1.0:
             raise ModelError(f'full_order gains: the discrete error dynamics at Delta = '
@@ -78,5 +81,10 @@ class FullOrderObserver(VelocityEstimator):
             tau = self.model.gravity(q_prev)
         psi = self.model.psi(q_prev, v, tau)
         self.z1 = self.z1 + delta * v
-        self.z2 = self.z2 + delta * (psi + w**2 * e)
+        step = delta * (psi + w**2 * e)
+        if np.any(self.model.friction_slope() > 0.0):
+            # the friction at the step's end: z2 moves the velocity estimate one for one
+            step = implicit_friction_step(self.model, self.model.inertia(q_prev), v, step,
+                                          delta)
+        self.z2 = self.z2 + step
         self.estimate = self.z2 + 2.0 * w * (q - self.z1)

@@ -19,14 +19,30 @@ up as a model error: 0.28 N m on the moving PUMA with an exact model):
 
     q <- q + v Delta + a Delta^2 / 2,   v <- v + a Delta,   d <- exp(-Delta / T) d
 
+The friction's damping is integrated exactly: with C = H^-1 diag(f'(v_m)), f' the friction's
+slope (``friction_derivative``) at the middle's v_m = v^ + a_- Delta/2, the velocity over the
+interval follows v' = a - C (v - v_m), the friction linearised about v_m, whose solution from
+v^ is
+
+    v <- v^ + Delta phi1(-Delta C) (a + C a_- Delta/2),
+    q <- q^ + v^ Delta + Delta^2 phi2(-Delta C) (a + C a_- Delta/2)
+
+phi1(z) = (e^z - 1) / z and phi2(z) = (e^z - 1 - z) / z^2 (an exponential integrator, computed
+from the eigenvalues of C, which are real and >= 0). It is stable for any friction over inertia
+(a real arm's wrist has 10^2-10^3 1/s, past 1 / Delta at 150 Hz, where the explicit step
+diverges), second order like the midpoint step, and without friction (C = 0) it is that step.
+
 Covariance (linearised, over all joints: the state's 3n entries in blocks q, v, d): with
 B = H^-1(q^) (``pin.computeMinverse``, the joints coupled through its off-diagonal terms) and
-C = B diag(f') (``friction_slope``; the Coriolis terms' and g's Jacobians neglected),
+C = B diag(f') (f' at v_m, at rest for the steady state; the Coriolis terms' and g's Jacobians
+neglected),
 
-    A = [[I, Delta I - C Delta^2 / 2, B Delta^2 / 2], [0, I - C Delta, B Delta],
+    A = [[I, Delta I - Delta^2 phi2 C, Delta^2 phi2 B], [0, exp(-Delta C), Delta phi1 B],
          [0, 0, exp(-Delta / T) I]]
-    Q = Q1 (x) [[B S B', B S], [S B', S]]  (block (i, j) of the 3 x 3 pattern: Q1_ij times
-        B S B' for q and v pairs, B S with d, S = diag(gains) for d with d)
+    with phi1 = phi1(-Delta C), phi2 = phi2(-Delta C) (I and I / 2 without friction); B' =
+    phi1 B below
+    Q = Q1 (x) [[B' S B'^T, B' S], [S B'^T, S]]  (block (i, j) of the 3 x 3 pattern: Q1_ij
+        times B' S B'^T for q and v pairs, B' S with d, S = diag(gains) for d with d)
 
 Q1 the white-jerk process noise of :mod:`.kalman` at unit density (the random-walk value,
 exact for T = inf and to first order in Delta / T otherwise). The measurement is q of every
@@ -50,7 +66,6 @@ from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
 from .kalman import process_noise, START_ACCELERATION_VAR, start_state, START_VELOCITY_VAR
 from ..core.model import ModelError
-from ..core.safety import check_rate, worst_damping_rate
 
 #: s, the disturbance's default correlation time: a model error that follows the motion (a
 #: mass or friction error) changes on the trajectory's time scale, about a second here
@@ -130,6 +145,7 @@ class ModelKalmanFilter(VelocityEstimator):
         self.correlation_time = tau_c if self.use_model else math.inf  # s
         self.needs_effort = self.use_model
         self._slope = self.model.friction_slope() if self.use_model else np.zeros(self.n)
+        self._stiff = bool(np.any(self._slope > 0.0))
         # for H^-1 from computeMinverse's upper triangle, in the model's joint order
         self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))
         perm = np.asarray(self.model._perm)
@@ -154,18 +170,17 @@ class ModelKalmanFilter(VelocityEstimator):
         return disturbance_density(rms, self.correlation_time)
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
-        # the filter is stable for any S > 0; the prediction's explicit friction step is
-        # checked like the observer's: (H^-1 F) Delta <= 1 at the worst configuration
-        if not self.use_model:
-            return
-        if getattr(self, '_worst_damping', None) is None:
-            self._worst_damping = worst_damping_rate(self.model)
-        check_rate('model_kf friction damping (H^-1 F)', self.model, self._worst_damping,
-                   period)
+        # the filter is stable for any S > 0, and its prediction for any friction (implicit)
+        return
 
     # -- linearisation ------------------------------------------------------------------------
-    def _input_gains(self, q: np.ndarray) -> tuple:
-        """Return B = H^-1(q) (n, n; 1/(kg m^2)) and C = B diag(f') (n, n; 1/s)."""
+    def _input_gains(self, q: np.ndarray, slope: Optional[np.ndarray] = None) -> tuple:
+        """
+        Return B = H^-1(q) (n, n; 1/(kg m^2)) and C = B diag(f') (n, n; 1/s).
+
+        :param q: the configuration (rad)
+        :param slope: f' per joint (N m s/rad); default the friction's slope at rest
+        """
         if not self.use_model:
             return np.eye(self.n), np.zeros((self.n, self.n))
         arm = self.model
@@ -174,13 +189,52 @@ class ModelKalmanFilter(VelocityEstimator):
         bm = np.where(self._upper, minv, minv.T)
         if self._order is not None:
             bm = bm[self._order][:, self._order]
-        return bm, bm * self._slope
+        return bm, bm * (self._slope if slope is None else slope)
+
+    def _phi(self, delta: float, bm: np.ndarray, slope: np.ndarray) -> Optional[tuple]:
+        """
+        Return phi1(-Delta C) and phi2(-Delta C) for C = B diag(slope); None without friction.
+
+        B = R R' (Cholesky) makes C = R (R' diag(f') R) R^-1 similar to a symmetric matrix
+        with eigenvalues >= 0: f(C) = U f(lambda) U^-1 with U = R W, W its eigenvectors.
+        """
+        if not self._stiff:
+            return None
+        r = np.linalg.cholesky(bm)
+        lam, w = np.linalg.eigh(r.T @ (slope[:, None] * r))
+        x = delta * np.maximum(lam, 0.0)
+        small = x < 1e-4
+        safe = np.where(small, 1.0, x)
+        phi1 = np.where(small, 1.0 - x / 2.0 + x * x / 6.0, -np.expm1(-safe) / safe)
+        phi2 = np.where(small, 0.5 - x / 6.0 + x * x / 24.0,
+                        (np.expm1(-safe) + safe) / (safe * safe))
+        u = r @ w
+        u_inv = w.T @ np.linalg.inv(r)
+        return (u * phi1) @ u_inv, (u * phi2) @ u_inv
+
+    @staticmethod
+    def _rows(bm: np.ndarray, cm: np.ndarray, phi: Optional[tuple]) -> tuple:
+        """Return the transition's B and C of the v row, then of the q row (see the module)."""
+        if phi is None:
+            return bm, cm, bm, cm
+        p1, p2 = phi
+        return p1 @ bm, p1 @ cm, 2.0 * p2 @ bm, 2.0 * p2 @ cm
 
     def _decay(self, delta: float) -> float:
         return math.exp(-delta / self.correlation_time)
 
-    def _matrices(self, delta: float, bm: np.ndarray, cm: np.ndarray) -> tuple:
-        """Return A and Q (3n, 3n; blocks q, v, d) over ``delta`` for B and C."""
+    def _matrices(self, delta: float, bm: np.ndarray, cm: np.ndarray,
+                  bq: Optional[np.ndarray] = None, cq: Optional[np.ndarray] = None) -> tuple:
+        """
+        Return A and Q (3n, 3n; blocks q, v, d) over ``delta``.
+
+        :param bm: the v row's B (and Q's)
+        :param cm: the v row's C
+        :param bq: the q row's B (default ``bm``)
+        :param cq: the q row's C (default ``cm``)
+        """
+        bq = bm if bq is None else bq
+        cq = cm if cq is None else cq
         n = self.n
         cached = getattr(self, '_cache', None)
         # the stamps repeat the same Delta up to rounding (1e-12 relative): keep the last
@@ -195,10 +249,10 @@ class ModelKalmanFilter(VelocityEstimator):
                       delta * np.eye(n), np.eye(n))
             self._cache = cached
         delta, a, q1_top, q1_side, q, delta_eye, eye = cached
-        a[:n, n:2 * n] = delta_eye - (0.5 * delta * delta) * cm
+        a[:n, n:2 * n] = delta_eye - (0.5 * delta * delta) * cq
         a[n:2 * n, n:2 * n] = eye - delta * cm
         a[n:2 * n, 2 * n:] = delta * bm
-        a[:n, 2 * n:] = (0.5 * delta) * a[n:2 * n, 2 * n:]
+        a[:n, 2 * n:] = (0.5 * delta * delta) * bq
         # the white noise w of d through B: block (i, j) of the 3 x 3 pattern is Q1_ij times
         # B S B' (i, j in q, v), B S (i in q, v; j = d) or S (both d)
         bs = bm * self.gains
@@ -229,8 +283,9 @@ class ModelKalmanFilter(VelocityEstimator):
         n = self.n
         q0 = np.clip(np.zeros(n), self.model.lower_limit, self.model.upper_limit)
         bm, cm = self._input_gains(q0)
+        rows = self._rows(bm, cm, self._phi(period, bm, self._slope))
         self._cache = None   # the cache holds the running Delta's matrices
-        a, q = self._matrices(period, bm, cm)
+        a, q = self._matrices(period, *rows)
         a, q = a.copy(), q.copy()
         self._cache = None
         # in the state [q, v, B d] (all kinematic units) the Riccati and Lyapunov equations are
@@ -294,24 +349,34 @@ class ModelKalmanFilter(VelocityEstimator):
         n = self.n
         x = self.x
         q_hat, v_hat, d_hat = x[:, 0], x[:, 1], x[:, 2]
-        bm, cm = self._input_gains(q_hat)
+        a_last = self._acc_last
+        half = 0.5 * delta
+        v_mid = v_hat + half * a_last
+        # the friction's slope at the middle's velocity: its Coulomb part varies steeply
+        slope = self.model.friction_derivative(v_mid) if self._stiff else None
+        bm, cm = self._input_gains(q_hat, slope)
+        phi = self._phi(delta, bm, slope) if slope is not None else None
+        q_acc = None
         if self.use_model:
             if tau is None:
                 tau = self.model.gravity(q_hat)  # no command yet: the arm is held
             # psi + H^-1 d at the interval's middle, the state carried there on the last
             # interval's acceleration (one aba)
-            a_last = self._acc_last
-            half = 0.5 * delta
-            acc = self.model.psi(q_hat + half * (v_hat + 0.5 * half * a_last),
-                                 v_hat + half * a_last, tau + d_hat)
+            acc = self.model.psi(q_hat + half * (v_hat + 0.5 * half * a_last), v_mid,
+                                 tau + d_hat)
+            if phi is not None:
+                # the friction linearised about the middle's velocity, integrated exactly
+                acc_m = acc + half * (cm @ a_last)
+                acc, q_acc = phi[0] @ acc_m, 2.0 * phi[1] @ acc_m
             self._acc_last = acc
         else:
             acc = d_hat
+        q_acc = acc if q_acc is None else q_acc
         pred = np.empty_like(x)
-        pred[:, 0] = q_hat + v_hat * delta + 0.5 * acc * delta**2
+        pred[:, 0] = q_hat + v_hat * delta + 0.5 * q_acc * delta**2
         pred[:, 1] = v_hat + acc * delta
         pred[:, 2] = d_hat * self._decay(delta)
-        a, q_noise = self._matrices(delta, bm, cm)
+        a, q_noise = self._matrices(delta, *self._rows(bm, cm, phi))
         p = a @ self._pf @ a.T + q_noise
         # the positions are measured, H = [I 0 0], R = sigma^2 I: R diagonal, so the joints'
         # measurements are taken one after the other (the same update as all at once)

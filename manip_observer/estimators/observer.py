@@ -4,8 +4,8 @@ from typing import Optional
 
 import numpy as np
 
-from .base import VelocityEstimator
-from ..core.safety import check_rate, worst_damping_rate
+from .base import implicit_friction_step, VelocityEstimator
+from ..core.safety import check_rate
 
 
 class ReducedOrderObserver(VelocityEstimator):
@@ -16,6 +16,17 @@ class ReducedOrderObserver(VelocityEstimator):
         psi(i-1) = H^-1(q(i-1)) [tau(i-1) - C(q(i-1), x(i-1)) x(i-1) - F x(i-1) - g(q(i-1))]
 
     with Delta = t(i) - t(i-1) measured from the stamps; x(0) = 0 (or the restart velocity).
+
+    The friction is taken implicitly (:func:`~.base.implicit_friction_step`): the increment
+    d = x(i) - x(i-1) solves
+
+        H d + Delta [f(x(i)) - f(x(i-1))] = H (K [q(i) - q(i-1)] + Delta [psi(i-1) - K x(i-1)])
+
+    where the law's explicit form leaves the friction's damping at 1 - Delta H^-1 f' per step:
+    unstable past 2 on a light joint with stiff friction, a real arm's wrist. With a viscous
+    friction F, d = (I + Delta H^-1 F)^-1 (...), and the error of an exact model decays by
+    (1 - K Delta) / (1 + h Delta) per step, h of H^-1 F, for any h >= 0. Without friction the
+    step is the law's explicit one.
     """
 
     name = 'observer'
@@ -35,25 +46,25 @@ class ReducedOrderObserver(VelocityEstimator):
         return np.abs(np.diag(hinv_f))
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
-        # (K + H^-1 F) Delta <= 1 with the worst friction damping over the joint range: the
-        # error decays without alternating sign (the law itself diverges at 2)
-        if getattr(self, '_worst_damping', None) is None:
-            self._worst_damping = worst_damping_rate(self.model)
-        check_rate('observer gains (K + H^-1 F)', self.model, k + self._worst_damping, period)
+        # K Delta <= 1: the error decays without alternating sign (the law diverges at 2); the
+        # friction's damping is implicit and needs no bound
+        check_rate('observer gains (K)', self.model, k, period)
 
     def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
         """
         Return sigma_v / sigma_q at rest (1/s per joint), from the linearised discrete law.
 
-        At rest, x(i) = p x(i-1) + K [n(i) - n(i-1)] with p = 1 - (K + h) Delta, h the diagonal
-        of H^-1 F (the noise through g(q) is neglected): Var x = K^2 sigma^2 2 / (1 + p), i.e.
-        K sqrt(2 / (2 - (K + h) Delta)) -- the filter's K sqrt(2 / (2 - K Delta)) when h = 0.
+        At rest, x(i) = p x(i-1) + b [n(i) - n(i-1)] with p = (1 - K Delta) / (1 + h Delta) and
+        b = K / (1 + h Delta), h the diagonal of H^-1 D at the neutral configuration (the noise
+        through g(q) is neglected): Var x = b^2 sigma^2 2 / (1 + p), i.e.
+        K sqrt(2 / ((1 + h Delta) (2 + (h - K) Delta))) -- the filter's K sqrt(2 / (2 - K Delta))
+        when h = 0.
 
         :param period: the sample interval (s); default the estimator's ``period``
         """
         period = self.period if period is None else float(period)
-        c = (self.gains + self._friction_rate()) * period
-        return self.gains * np.sqrt(2.0 / (2.0 - c))
+        h = self._friction_rate() * period
+        return self.gains * np.sqrt(2.0 / ((1.0 + h) * (2.0 + h - self.gains * period)))
 
     def _step(self, delta: float, q: np.ndarray, tau: Optional[np.ndarray]) -> None:
         x = self.estimate
@@ -61,4 +72,16 @@ class ReducedOrderObserver(VelocityEstimator):
         if tau is None:
             tau = self.model.gravity(q_prev)
         psi = self.model.psi(q_prev, x, tau)
-        self.estimate = x + self.gains * (q - q_prev) + delta * (psi - self.gains * x)
+        slope = self._slope
+        if slope is None:
+            self.estimate = x + self.gains * (q - q_prev) + delta * (psi - self.gains * x)
+            return
+        step = self.gains * (q - q_prev) + delta * (psi - self.gains * x)
+        self.estimate = x + implicit_friction_step(self.model, self.model.inertia(q_prev), x,
+                                                   step, delta)
+
+    @property
+    def _slope(self) -> Optional[np.ndarray]:
+        """Return D, the friction's slope at rest (N m s/rad per joint); None without friction."""
+        slope = self.model.friction_slope()
+        return slope if np.any(slope > 0.0) else None
