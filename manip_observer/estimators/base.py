@@ -243,7 +243,9 @@ def implicit_friction_step(model: ArmModel, h: np.ndarray, x: np.ndarray, step: 
     :returns: the increment (rad/s)
     """
     rhs = h @ step
-    d = np.linalg.solve(h + np.diag(delta * model.friction_slope()), rhs)
+    lhs = h.copy()
+    lhs.flat[::h.shape[0] + 1] += delta * model.friction_slope()
+    d = np.linalg.solve(lhs, rhs)
     if model.linear_friction:
         return d
     f0 = model.friction(x)

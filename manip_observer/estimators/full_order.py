@@ -58,6 +58,10 @@ class FullOrderObserver(VelocityEstimator):
         return np.block([[np.eye(n) - period * ld, period * np.eye(n)],
                          [period * m @ (hinv_f @ ld - lp), m]])
 
+    def _configure(self) -> None:
+        # the model is fixed for the estimator's life: whether its step has friction to solve
+        self._frictional = bool(np.any(self.model.friction_slope() > 0.0))
+
     def _check_stability(self, k: np.ndarray, period: float) -> None:
         # as the observer's: w Delta <= 1 (the friction's damping is implicit); then the
         # step's spectral radius at rest must be below 1
@@ -82,7 +86,7 @@ class FullOrderObserver(VelocityEstimator):
         psi = self.model.psi(q_prev, v, tau)
         self.z1 = self.z1 + delta * v
         step = delta * (psi + w**2 * e)
-        if np.any(self.model.friction_slope() > 0.0):
+        if self._frictional:
             # the friction at the step's end: z2 moves the velocity estimate one for one
             step = implicit_friction_step(self.model, self.model.inertia(q_prev), v, step,
                                           delta)

@@ -45,6 +45,10 @@ class ReducedOrderObserver(VelocityEstimator):
         hinv_f = np.linalg.solve(self.model.inertia(q0), np.diag(self.model.friction_slope()))
         return np.abs(np.diag(hinv_f))
 
+    def _configure(self) -> None:
+        # the model is fixed for the estimator's life: whether its step has friction to solve
+        self._frictional = bool(np.any(self.model.friction_slope() > 0.0))
+
     def _check_stability(self, k: np.ndarray, period: float) -> None:
         # K Delta <= 1: the error decays without alternating sign (the law diverges at 2); the
         # friction's damping is implicit and needs no bound
@@ -72,16 +76,9 @@ class ReducedOrderObserver(VelocityEstimator):
         if tau is None:
             tau = self.model.gravity(q_prev)
         psi = self.model.psi(q_prev, x, tau)
-        slope = self._slope
-        if slope is None:
+        if not self._frictional:
             self.estimate = x + self.gains * (q - q_prev) + delta * (psi - self.gains * x)
             return
         step = self.gains * (q - q_prev) + delta * (psi - self.gains * x)
         self.estimate = x + implicit_friction_step(self.model, self.model.inertia(q_prev), x,
                                                    step, delta)
-
-    @property
-    def _slope(self) -> Optional[np.ndarray]:
-        """Return D, the friction's slope at rest (N m s/rad per joint); None without friction."""
-        slope = self.model.friction_slope()
-        return slope if np.any(slope > 0.0) else None
