@@ -40,6 +40,7 @@ setup(
             'play_bag = manip_observer.cli.play_bag:main',
             'run_experiment = manip_observer.cli.run_experiment:main',
             'identify_model = manip_observer.cli.identify_model:main',
+            'tune_estimator = manip_observer.cli.tune_estimator:main',
             'run_composed = manip_observer.ros.run_composed:main',
         ],
     },
