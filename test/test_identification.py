@@ -304,6 +304,24 @@ def test_net_weight_round_trip(tmp_path):
     assert np.max(np.abs(back.gravity(q) - load_arm().gravity(q))) > 1.0
 
 
+def test_sigmoid_friction_round_trip_and_format(tmp_path):
+    from manip_observer.core.model_file import FORMAT, model_document, write_model_file
+    arm = load_arm()
+    arm.set_sigmoid_friction([0.5, 0.8], [5.0, 9.0], [0.04, -0.03])
+    path = tmp_path / 'MODEL.yaml'
+    doc = model_document(arm)
+    assert doc['format'] == FORMAT and doc['friction']['sigmoid']['phi2'] == [5.0, 9.0]
+    write_model_file(path, doc)
+    back = load_arm(model_params=str(path))
+    v = np.array([0.3, -0.7])
+    np.testing.assert_array_equal(back.friction(v), arm.friction(v))
+    # a format-1 file cannot hold the sigmoid: refused in one line
+    doc['format'] = 'manip_observer_model/1'
+    write_model_file(path, doc)
+    with pytest.raises(ModelError, match='friction.sigmoid: needs format'):
+        load_arm(model_params=str(path))
+
+
 @pytest.mark.parametrize('case', ['heavy_noise', 'poor_excitation'])
 def test_stays_physical_under_noise_and_poor_excitation(case):
     true = true_puma()

@@ -24,7 +24,7 @@ def states(n=20, seed=3):
 def test_every_case_builds_and_leaves_the_nominal_model_alone(arm):
     q, v = states(1)
     h0, g0 = arm.inertia(q[0]), arm.gravity(q[0])
-    for name in mismatch.CASES:
+    for name in mismatch.DEFAULT_CASES:
         plant = mismatch.plant_for(name, arm)
         assert plant.name == name and plant.arm.joint_names == arm.joint_names
     np.testing.assert_array_equal(arm.inertia(q[0]), h0)

@@ -2,9 +2,10 @@
 
 import functools
 
-from manip_observer.core.model import ArmModel
+from manip_observer.core.model import ArmModel, ModelError
 from manip_observer.core.plant import Plant
 from manip_observer.estimators import make_estimator
+from manip_observer.offline.mismatch import published_friction
 import numpy as np
 import pytest
 
@@ -89,3 +90,23 @@ def test_the_explicit_law_diverges_on_the_same_wrist():
             worst = max(worst, float(np.abs(x - plant.v)[0]))
         plant.step(tau)
     assert not worst < 10.0 * V0          # diverged (or NaN)
+
+
+def test_the_sigmoid_friction_its_slope_and_its_bound():
+    arm = wrist(VISCOUS)
+    arm.set_sigmoid_friction([0.30301], [17.133], [-0.021047])   # Gaz et al.'s joint 6
+    v = np.linspace(-1.0, 1.0, 2001)
+    f = np.array([arm.friction(np.array([x]))[0] for x in v])
+    assert arm.friction(np.zeros(1))[0] == pytest.approx(0.0, abs=1e-15)   # zero at rest
+    numeric = np.gradient(f, v)
+    exact = np.array([arm.friction_derivative(np.array([x]))[0] for x in v])
+    np.testing.assert_allclose(numeric[1:-1], exact[1:-1], rtol=0, atol=2e-4)
+    assert np.max(exact) <= arm.friction_slope()[0] + 1e-12            # the bound holds
+    assert np.max(exact) == pytest.approx(arm.friction_slope()[0], rel=1e-4)
+    assert not arm.linear_friction
+
+
+def test_the_published_panda_friction_is_for_the_panda_only():
+    # the gaz_friction case builds on a Panda; on another arm it is refused in one line
+    with pytest.raises(ModelError, match='published friction gaz_panda: for joints panda_joint1'):
+        published_friction(wrist(VISCOUS), 'gaz_panda')

@@ -11,9 +11,8 @@ from .. import exits
 from ..config.params import ConfigError, load_arm
 from ..core.model import ModelError
 from ..core.trajectory import TRAJECTORIES
-from ..offline import mismatch
 from ..offline.closed_loop import ESTIMATOR_NAMES, Setup
-from ..offline.mismatch import CASES
+from ..offline.mismatch import CASES, DEFAULT_CASES
 from ..offline.report import summary_markdown, write_results
 from ..offline.runs import default_jobs, run_experiment
 from ..studies import arms, identified
@@ -86,8 +85,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              'disturbance_feedforward; other estimators: eq. 6 alone). The '
                              'identified study runs model_kf both with and without it')
     parser.add_argument('--cases', nargs='+', metavar='CASE', default=None,
-                        help='mismatch, identified: the plants to run (default all: '
-                             f'{" ".join(mismatch.CASES)})')
+                        help='mismatch, identified: the plants to run (default: '
+                             f'{" ".join(DEFAULT_CASES)}; also: '
+                             f'{" ".join(c for c in CASES if c not in DEFAULT_CASES)}, on '
+                             'the arm its friction was published for)')
     parser.add_argument('--yaml-gains', action='store_true',
                         help="mismatch: each estimator at the parameter file's gains (e.g. the "
                              "paper's K = a = 20, 30) instead of the sweep's best")
@@ -172,7 +173,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             if args.cases and 'water' in args.cases:
                 raise exits.BadInput('--cases water: not with --urdf (config/underwater.yaml '
                                      "holds the PUMA links' buoyancy and drag)")
-            cases = args.cases or [c for c in CASES if c != 'water']
+            cases = args.cases or [c for c in DEFAULT_CASES if c != 'water']
             setup, rule = arms.arm_base_setup(setup, urdf_arm, identified.ESTIMATORS,
                                               args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
             best = rule['estimator_gains']

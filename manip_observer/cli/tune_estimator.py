@@ -1,6 +1,7 @@
 """``tune_estimator``: per-joint gains for every estimator from a bag, the best one written."""
 
 import argparse
+import json
 import math
 from pathlib import Path
 import sys
@@ -24,7 +25,8 @@ PROG = 'tune_estimator'
 USAGE = ('%(prog)s BAG -o PARAMS.yaml [--estimators NAME...] [--urdf PATH] [--joints J...]\n'
          '       [--model-params MODEL.yaml] [--params YAML] '
          '[--effort-source command|joint_states]\n'
-         '       [--joint-states-topic T] [--effort-topic T] [--compare-window S]')
+         '       [--joint-states-topic T] [--effort-topic T] [--compare-window S]\n'
+         '       [--report FILE.json]')
 
 
 def build_parser() -> exits.Parser:
@@ -57,6 +59,8 @@ def build_parser() -> exits.Parser:
                    help='effort commands (default: %(default)s)')
     p.add_argument('--compare-window', metavar='S', type=float, default=compare.WINDOW,
                    help="s, half-width of the hidden samples' fit (default: %(default)s)")
+    p.add_argument('--report', metavar='FILE.json',
+                   help="write every estimator's tuned gains and criteria as JSON")
     return p
 
 
@@ -165,6 +169,14 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                      '(rad/s)\n')
     sys.stdout.write(format_result(result, joints, reported))
     write_params(output, args.params, result, joints, period, args.model_params)
+    if args.report:
+        report = {'input': str(args.input), 'joints': list(joints), 'sample_period': period,
+                  'sigma': sigma, 'ranking': result['ranking'], 'best': result['best'],
+                  'estimators': result['estimators'], 'est_err_rms_truth': reported}
+        try:
+            Path(args.report).write_text(json.dumps(report, indent=2) + '\n')
+        except OSError as exc:
+            raise exits.BadInput(f'{args.report}: cannot write ({exc.strerror})') from None
     sys.stdout.write(f'wrote {output}: estimator {result["best"]}\n')
     return exits.EXIT_OK
 

@@ -164,6 +164,8 @@ class Hydrodynamics:
         arm = ArmModel(model, names, f'{dry.source} (in water)')
         arm.F = dry.F.copy()
         arm.set_friction(dry.F, dry.coulomb, dry.coulomb_velocity, dry.offset)
+        if dry.sigmoid is not None:
+            arm.set_sigmoid_friction(*dry.sigmoid)
         arm.effort_limit = dry.effort_limit.copy()
         arm.rotor_inertia = dry.rotor_inertia
         self.arm = arm

@@ -6,8 +6,10 @@ Manipulator dynamics of eq. (1) from a URDF, through Pinocchio.
 H includes the rotor inertia (``model.armature``); f is the joint friction, which no Pinocchio
 algorithm applies, so it is added here: with the URDF alone f(q') = F q', F the URDF's viscous
 damping; with an identified model (``MODEL.yaml``, :mod:`manip_observer.core.model_file`)
-f(q') = F q' + F_c tanh(q'/v_s) + offset, and g(q) also holds a per-link net-weight term (an
-arm in water: buoyancy moves the gravity moments, not the inertia). Every vector is in the order
+f(q') = F q' + F_c tanh(q'/v_s) + offset (+ the shifted sigmoid of Gaz et al. 2019,
+phi1 / (1 + exp(-phi2 (q' + phi3))) - phi1 / (1 + exp(-phi2 phi3)), when one is set), and g(q)
+also holds a per-link net-weight term (an arm in water: buoyancy moves the gravity moments, not
+the inertia). Every vector is in the order
 of ``ArmModel.joint_names`` (the ``joints`` parameter when it is given, URDF order otherwise).
 """
 
@@ -64,6 +66,8 @@ class ArmModel:
         self.coulomb_velocity = np.full(self.nv, 0.01)  # rad/s, v_s of tanh(v / v_s)
         self.offset = np.zeros(self.nv)                 # N m
         self.net_weight: Optional[np.ndarray] = None    # (nv, 4): per link m, m c (kg, kg m)
+        #: (3, nv): phi1 (N m), phi2 (s/rad), phi3 (rad/s) of the shifted sigmoid; None: none
+        self.sigmoid: Optional[np.ndarray] = None
         self._linear_friction = True
         #: N m per joint: the identification's held-out torque residual RMS (None: URDF values)
         self.torque_residual_rms: Optional[np.ndarray] = None
@@ -151,6 +155,7 @@ class ArmModel:
         self.coulomb_velocity = other.coulomb_velocity.copy()
         self.offset = other.offset.copy()
         self.net_weight = None if other.net_weight is None else other.net_weight.copy()
+        self.sigmoid = None if other.sigmoid is None else other.sigmoid.copy()
         self._linear_friction = other._linear_friction
         self.torque_residual_rms = (None if other.torque_residual_rms is None
                                     else np.array(other.torque_residual_rms, dtype=float))
@@ -179,7 +184,33 @@ class ArmModel:
         if not np.all(vs > 0.0):
             raise ModelError('friction: coulomb_velocity must be > 0 rad/s')
         self.F, self.coulomb, self.coulomb_velocity, self.offset = f, fc, vs, off
-        self._linear_friction = not (np.any(fc != 0.0) or np.any(off != 0.0))
+        self._update_linearity()
+
+    def set_sigmoid_friction(self, phi1: Sequence[float], phi2: Sequence[float],
+                             phi3: Sequence[float]) -> None:
+        """
+        Add the shifted sigmoid of Gaz et al. (2019) to the friction, per joint.
+
+            f_s(v) = phi1 / (1 + exp(-phi2 (v + phi3))) - phi1 / (1 + exp(-phi2 phi3))
+
+        zero at rest, a Coulomb-like step of height phi1 of slope phi1 phi2 / 4 at v = -phi3.
+
+        :param phi1: N m, >= 0
+        :param phi2: s/rad, >= 0
+        :param phi3: rad/s
+        :raises ModelError: on a wrong count, a non-finite or a negative phi1 or phi2
+        """
+        names = self.joint_names
+        p = np.array([per_joint(phi1, names, 'phi1'), per_joint(phi2, names, 'phi2'),
+                      per_joint(phi3, names, 'phi3')])
+        if np.any(p[:2] < 0.0):
+            raise ModelError('friction sigmoid: phi1 and phi2 must be >= 0')
+        self.sigmoid = p if np.any(p[0] * p[1] != 0.0) else None
+        self._update_linearity()
+
+    def _update_linearity(self) -> None:
+        self._linear_friction = not (np.any(self.coulomb != 0.0) or np.any(self.offset != 0.0)
+                                     or self.sigmoid is not None)
 
     def set_net_weight(self, net_weight: Optional[np.ndarray]) -> None:
         """
@@ -267,23 +298,40 @@ class ArmModel:
         return g
 
     def friction(self, v: np.ndarray) -> np.ndarray:
-        """Return f(v) = F v + F_c tanh(v / v_s) + offset (N m); F v with the URDF alone."""
+        """Return f(v) = F v + F_c tanh(v / v_s) + offset (+ f_s(v)) (N m); F v with the URDF."""
         if self._linear_friction:
             return self.F * v
-        return self.F * v + self.coulomb * np.tanh(v / self.coulomb_velocity) + self.offset
+        f = self.F * v + self.coulomb * np.tanh(v / self.coulomb_velocity) + self.offset
+        if self.sigmoid is not None:
+            p1, p2, p3 = self.sigmoid
+            f = f + p1 * (_logistic(p2 * (v + p3)) - _logistic(p2 * p3))
+        return f
 
     def friction_derivative(self, v: np.ndarray) -> np.ndarray:
         """Return d f / d v at ``v`` per joint, F + F_c / v_s sech^2(v / v_s) (N m s/rad)."""
         if self._linear_friction:
             return self.F.copy()
         vs = self.coulomb_velocity
-        return self.F + self.coulomb / vs / np.cosh(v / vs) ** 2
+        d = self.F + self.coulomb / vs / np.cosh(v / vs) ** 2
+        if self.sigmoid is not None:
+            p1, p2, p3 = self.sigmoid
+            s = _logistic(p2 * (v + p3))
+            d = d + p1 * p2 * s * (1.0 - s)
+        return d
 
     def friction_slope(self) -> np.ndarray:
-        """Return the largest d f / d v per joint, F + F_c / v_s (N m s/rad), at v = 0."""
+        """
+        Return the largest d f / d v per joint (N m s/rad): F + F_c / v_s (+ phi1 phi2 / 4).
+
+        The tanh's slope is largest at v = 0, the sigmoid's at v = -phi3; their sum bounds f'
+        everywhere (what the implicit friction steps need).
+        """
         if self._linear_friction:
             return self.F.copy()
-        return self.F + self.coulomb / self.coulomb_velocity
+        slope = self.F + self.coulomb / self.coulomb_velocity
+        if self.sigmoid is not None:
+            slope = slope + 0.25 * self.sigmoid[0] * self.sigmoid[1]
+        return slope
 
     def configurations(self, count: int = 64, seed: int = 0) -> np.ndarray:
         """
@@ -324,6 +372,11 @@ class ArmModel:
         if self.net_weight is not None:
             tau = tau + self.net_weight_torque(q)
         return tau
+
+
+def _logistic(x: np.ndarray) -> np.ndarray:
+    """Return 1 / (1 + exp(-x)), without overflow for large |x|."""
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
 
 
 def per_joint(values: Optional[Sequence[float]], joints: Sequence[str], name: str,

@@ -9,7 +9,7 @@ line (:class:`~manip_observer.core.model.ModelError`).
 
 Layout (SI units; every per-joint list in the order of ``joints``)::
 
-    format: manip_observer_model/1
+    format: manip_observer_model/2           # /1: the same without friction.sigmoid
     joints: [shoulder, elbow]
     links:                # the body each joint moves (fixed and locked children merged),
       shoulder:           # in that joint's frame
@@ -22,6 +22,10 @@ Layout (SI units; every per-joint list in the order of ``joints``)::
       coulomb: [0.0, 0.0]                   # N m
       coulomb_velocity: [0.05, 0.05]        # rad/s, v_s of tanh(v / v_s)
       offset: [0.0, 0.0]                    # N m
+      sigmoid:            # optional (format 2): Gaz et al.'s shifted sigmoid, per joint
+        phi1: [0.0, 0.0]                    # N m
+        phi2: [0.0, 0.0]                    # s/rad
+        phi3: [0.0, 0.0]                    # rad/s
     net_weight:           # optional: per link m, m cx, m cy, m cz (kg, kg m), gravity only
       shoulder: [0.0, 0.0, 0.0, 0.0]
     torque_residual_rms: [0.5, 0.2]         # N m per joint, held-out, identified model
@@ -38,7 +42,9 @@ import yaml
 
 from .model import ArmModel, ModelError
 
-FORMAT = 'manip_observer_model/1'
+FORMAT = 'manip_observer_model/2'
+#: the formats read: /1 has no friction.sigmoid (a /2 file without one is the same file)
+FORMATS = ('manip_observer_model/1', FORMAT)
 
 
 #: kg m^2: an inertia eigenvalue or triangle-inequality slack below -this is not physical
@@ -114,7 +120,7 @@ def read_model_file(path: 'str | Path') -> dict:
         doc = yaml.safe_load(text)
     except yaml.YAMLError:
         raise ModelError(f'{path}: model file is not valid YAML') from None
-    if not isinstance(doc, dict) or doc.get('format') != FORMAT:
+    if not isinstance(doc, dict) or doc.get('format') not in FORMATS:
         raise ModelError(f'{path}: not a model file of identify_model (no "format: {FORMAT}")')
     joints = doc.get('joints')
     if not isinstance(joints, list) or not joints or not all(isinstance(j, str) for j in joints):
@@ -166,6 +172,11 @@ def apply_model_file(arm: ArmModel, path: 'str | Path') -> ArmModel:
     coulomb = _list(fr, 'coulomb', fw, n, required=False) or [0.0] * n
     vs = _list(fr, 'coulomb_velocity', fw, n, required=False) or [0.01] * n
     offset = _list(fr, 'offset', fw, n, required=False) or [0.0] * n
+    sigmoid = fr.get('sigmoid')
+    if sigmoid is not None:
+        if doc['format'] != FORMAT or not isinstance(sigmoid, dict):
+            raise ModelError(f'{fw}.sigmoid: needs format {FORMAT} and phi1, phi2, phi3 lists')
+        sigmoid = [_list(sigmoid, key, f'{fw}.sigmoid', n) for key in ('phi1', 'phi2', 'phi3')]
     if min(ri) < 0.0:
         raise ModelError(f'{where}: rotor_inertia must be >= 0')
     net = doc.get('net_weight')
@@ -186,6 +197,8 @@ def apply_model_file(arm: ArmModel, path: 'str | Path') -> ArmModel:
         arm.set_friction(np.asarray(viscous)[file_order], np.asarray(coulomb)[file_order],
                          np.asarray(vs)[file_order], np.asarray(offset)[file_order])
         arm.set_net_weight(net_rows)
+        if sigmoid is not None:
+            arm.set_sigmoid_friction(*(np.asarray(row)[file_order] for row in sigmoid))
     except ModelError as exc:
         raise ModelError(f'{where}: {exc}') from None
     for name, inertia in zip(arm.joint_names, inertias):
@@ -219,6 +232,9 @@ def model_document(arm: ArmModel, extra: Optional[dict] = None) -> dict:
             'offset': [float(x) for x in arm.offset],
         },
     }
+    if arm.sigmoid is not None:
+        doc['friction']['sigmoid'] = {key: [float(x) for x in row]
+                                      for key, row in zip(('phi1', 'phi2', 'phi3'), arm.sigmoid)}
     if arm.net_weight is not None:
         doc['net_weight'] = {name: [float(x) for x in row]
                              for name, row in zip(arm.joint_names, arm.net_weight)}

@@ -144,8 +144,10 @@ class ModelKalmanFilter(VelocityEstimator):
         # without the model d is an acceleration that does not decay: the kinematic filter
         self.correlation_time = tau_c if self.use_model else math.inf  # s
         self.needs_effort = self.use_model
-        self._slope = self.model.friction_slope() if self.use_model else np.zeros(self.n)
-        self._stiff = bool(np.any(self._slope > 0.0))
+        # f' at rest (the steady state's), and whether the prediction has friction to integrate
+        self._slope = (self.model.friction_derivative(np.zeros(self.n)) if self.use_model
+                       else np.zeros(self.n))
+        self._stiff = self.use_model and bool(np.any(self.model.friction_slope() > 0.0))
         # for H^-1 from computeMinverse's upper triangle, in the model's joint order
         self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))
         perm = np.asarray(self.model._perm)

@@ -68,6 +68,9 @@ class PlantCase:
     :param coulomb_fraction: Coulomb level F_c,j = this x F_j x :data:`COULOMB_REFERENCE_SPEED`
     :param rotor_scale: the rotor inertia times this (>= 0)
     :param water: the arm in sea water (``config/underwater.yaml``)
+    :param published_friction: a name of :data:`PUBLISHED_FRICTION`: the plant's friction is
+        that published identified friction instead of the nominal's (the arm's joints must be
+        the ones it was published for)
     """
 
     description: str
@@ -78,6 +81,23 @@ class PlantCase:
     coulomb_fraction: float = 0.0
     rotor_scale: float = 1.0
     water: bool = False
+    published_friction: str = ''
+
+
+#: published identified joint friction: name -> (joints, phi1 (N m), phi2 (s/rad), phi3 (rad/s))
+#: of the shifted sigmoid phi1 / (1 + exp(-phi2 (v + phi3))) - phi1 / (1 + exp(-phi2 phi3)).
+#: ``gaz_panda``: the Franka Emika Panda, C. Gaz, M. Cognetti, A. Oliva, P. Robuffo Giordano,
+#: A. De Luca, "Dynamic Identification of the Franka Emika Panda Robot With Retrieval of
+#: Feasible Parameters Using Penalty-Based Optimization", IEEE RA-L 4(4), 2019 (the values of
+#: the authors' published model, FrankaEmikaPandaDynModel). Its slope at rest is 1.3-1.5
+#: N m s/rad on joints 6 and 7, whose effective inertia is a few 10^-3 kg m^2. (The same
+#: paper's identified link inertias are those of example-robot-data's panda.urdf.)
+PUBLISHED_FRICTION: Dict[str, tuple] = {
+    'gaz_panda': (tuple(f'panda_joint{i}' for i in range(1, 8)),
+                  (0.54615, 0.87224, 0.64068, 1.2794, 0.83904, 0.30301, 0.56489),
+                  (5.1181, 9.0657, 10.136, 5.5903, 8.3469, 17.133, 10.336),
+                  (0.039533, 0.025882, -0.04607, 0.036194, 0.026226, -0.021047, 0.0035526)),
+}
 
 
 def _mass_case(scale: float) -> PlantCase:
@@ -99,6 +119,9 @@ CASES: Dict[str, PlantCase] = {
                          coulomb_fraction=COULOMB_FRACTION),
     'rotor_x0.5': PlantCase('rotor inertia x0.5', rotor_scale=0.5),
     'rotor_x1.5': PlantCase('rotor inertia x1.5', rotor_scale=1.5),
+    'gaz_friction': PlantCase("the Panda's published identified friction (Gaz et al. 2019: "
+                              'a shifted sigmoid per joint, no viscous term); Panda only',
+                              published_friction='gaz_panda'),
     'water': PlantCase('in sea water (config/underwater.yaml: buoyancy, added mass, drag)',
                        water=True),
 }
@@ -269,12 +292,43 @@ def plant_for(case: 'str | PlantCase', nominal: ArmModel,
         arm = scale_friction(arm, spec.friction_scale)
     if spec.rotor_scale != 1.0:
         arm = scale_rotor_inertia(arm, spec.rotor_scale)
+    if spec.published_friction:
+        arm = published_friction(arm, spec.published_friction)
     extra = CoulombFriction(coulomb_level(nominal, spec.coulomb_fraction)) \
         if spec.coulomb_fraction else None
     hydro = (water or underwater_params()) if spec.water else None
     return MismatchedPlant(name, spec, arm, hydro, extra)
 
 
-__all__ = ['CASES', 'PlantCase', 'MismatchedPlant', 'CoulombFriction', 'plant_for',
+#: the cases a study runs by default: those that apply to any arm (a published friction is
+#: for the arm it was published for, run when named)
+DEFAULT_CASES = tuple(name for name, case in CASES.items() if not case.published_friction)
+
+
+def published_friction(arm: ArmModel, name: str) -> ArmModel:
+    """
+    Return a fork of ``arm`` whose friction is the published one ``name`` alone.
+
+    :param arm: the nominal model; its joints must be those the friction was published for
+    :param name: a key of :data:`PUBLISHED_FRICTION`
+    :raises ModelError: on an unknown name or other joints
+    """
+    if name not in PUBLISHED_FRICTION:
+        raise ModelError(f'published friction: unknown {name!r} '
+                         f'(known: {", ".join(PUBLISHED_FRICTION)})')
+    joints, phi1, phi2, phi3 = PUBLISHED_FRICTION[name]
+    if sorted(arm.joint_names) != sorted(joints):
+        raise ModelError(f'published friction {name}: for joints {", ".join(joints)}; the model '
+                         f'has {", ".join(arm.joint_names)}')
+    order = [joints.index(j) for j in arm.joint_names]
+    out = arm.fork()
+    out.rotor_inertia = np.asarray(arm.rotor_inertia, dtype=float).copy()
+    out.set_friction(np.zeros(arm.nv))
+    out.set_sigmoid_friction(*(np.asarray(p)[order] for p in (phi1, phi2, phi3)))
+    return out
+
+
+__all__ = ['CASES', 'DEFAULT_CASES', 'PlantCase', 'MismatchedPlant', 'CoulombFriction',
+           'plant_for',
            'scale_links', 'with_payload', 'scale_friction', 'scale_rotor_inertia',
-           'coulomb_level', 'underwater_params']
+           'coulomb_level', 'underwater_params', 'PUBLISHED_FRICTION', 'published_friction']

@@ -18,7 +18,7 @@ from ..config.params import ConfigError, gains_key
 from ..core.model import ModelError, per_joint
 from ..estimators import ESTIMATORS, make_estimator
 from ..offline.closed_loop import check_setup, controller_for
-from ..offline.mismatch import CASES
+from ..offline.mismatch import CASES, DEFAULT_CASES
 from ..offline.report import pyplot, save_figure
 from ..offline.runs import cached_arm, run_many
 
@@ -387,11 +387,11 @@ def mismatch_cases(setup, cases: Optional[Sequence[str]], study: str) -> List[st
     Return the mismatch cases a study runs, checked, and check that its setup is dry.
 
     :param setup: the experiment (its hydrodynamic keys must be unset: the water is a case)
-    :param cases: case names (default all, in :data:`~.mismatch.CASES` order)
+    :param cases: case names (default :data:`~.mismatch.DEFAULT_CASES`)
     :param study: the study's name, for the error
     :raises ConfigError: on an unknown case or a setup already in water
     """
-    cases = list(cases or CASES)
+    cases = list(cases or DEFAULT_CASES)
     unknown = [c for c in cases if c not in CASES]
     if unknown:
         raise ConfigError(f'--cases: unknown {", ".join(unknown)} (known: {", ".join(CASES)})')
@@ -414,7 +414,7 @@ def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[fl
     :param setup: the experiment (dry: its hydrodynamic keys unset)
     :param estimators: the estimators
     :param best: gain per estimator (one for all joints); None or missing: the setup's own
-    :param cases: case names (default all, in :data:`~.mismatch.CASES` order)
+    :param cases: case names (default :data:`~.mismatch.DEFAULT_CASES`)
     :param seed: the first seed
     :param seeds: seeds per case
     :param jobs: processes
