@@ -1,9 +1,7 @@
-"""Batch closed-loop runs over seeds, in parallel processes, and their aggregation."""
+"""Batch closed-loop runs over seeds (here, in processes or on a cluster) and their aggregation."""
 
 from dataclasses import replace
-import multiprocessing
 import os
-import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -11,8 +9,14 @@ import numpy as np
 
 from .closed_loop import ESTIMATOR_NAMES, METRIC_KEYS, Run, Setup, simulate
 from .mismatch import plant_for
+from .pool import Progress, resumable_map, TaskStore
 from ..config.params import ConfigError, load_arm
 
+#: the closed-loop runs' stage in a study's :class:`~.pool.TaskStore`
+RUN_STAGE = 'closed_loop'
+
+# per process, one model per setup for every task the process runs (one at a time:
+# manip_observer.offline.pool); a task's result does not depend on what ran before it
 _ARMS: Dict[tuple, object] = {}
 _PLANTS: Dict[tuple, object] = {}
 
@@ -61,32 +65,35 @@ def run_one(task: tuple) -> Tuple[tuple, dict, object]:
 
 
 def run_many(tasks: Sequence[tuple], jobs: int = 2, quiet: bool = False,
-             label: str = 'run') -> List[Tuple[tuple, dict, object]]:
+             label: str = 'run', cluster=None,
+             store: Optional[TaskStore] = None) -> List[Tuple[tuple, dict, object]]:
     """
-    Run the tasks of :func:`run_one`, in ``jobs`` processes, with a progress bar on a terminal.
+    Run the tasks of :func:`run_one` (see :func:`~.pool.map_tasks`), with a progress bar.
 
-    :param tasks: (key, Setup, estimator, seed, keep_run) each
+    :param tasks: (key, Setup, estimator, seed, keep_run[, mismatch case]) each
     :param jobs: processes (1: in this process)
     :param quiet: no progress output
     :param label: what the progress lines call a task
+    :param cluster: None, or a :class:`~.pool.Cluster` (or its address) to run them on
+    :param store: the study's finished tasks: each run's metrics are written as it finishes,
+        and those already there are not run again (a task that keeps its Run always runs)
     :returns: the results in the order of ``tasks``
     """
     progress = Progress(len(tasks), quiet)
-    out: List[Tuple[tuple, dict, object]] = []
+
+    def finished(i: int, result) -> None:
+        progress.step(f'{label} {_key_text(result[0])} seed {tasks[i][3]}')
+
+    def stored(count: int) -> None:
+        progress.skip(count, f'{label}: {count} runs from {store.path}')
+
     try:
-        if jobs <= 1 or len(tasks) <= 1:
-            for task in tasks:
-                out.append(run_one(task))
-                progress.step(f'{label} {_key_text(task[0])} seed {task[3]}')
-        else:
-            ctx = multiprocessing.get_context('fork')
-            with ctx.Pool(min(jobs, len(tasks))) as pool:
-                for result in pool.imap(run_one, tasks, chunksize=1):
-                    out.append(result)
-                    progress.step(f'{label} {_key_text(result[0])}')
+        return resumable_map(run_one, tasks, RUN_STAGE, jobs, cluster, store, finished, stored,
+                             encode=lambda task, result: result[1],
+                             decode=lambda task, m: (task[0], dict(m), None),
+                             identity=lambda task: None if task[4] else task[:4] + task[5:])
     finally:
         progress.close()
-    return out
 
 
 def _key_text(key) -> str:
@@ -114,37 +121,9 @@ def _aggregate(per_seed: List[dict]) -> dict:
     return out
 
 
-class Progress:
-    """A progress bar on a terminal, one line per phase otherwise."""
-
-    def __init__(self, total: int, quiet: bool = False):
-        self.total = total
-        self.done = 0
-        self.quiet = quiet
-        self.bar = None
-        if not quiet and sys.stderr.isatty():
-            try:
-                from tqdm import tqdm
-                self.bar = tqdm(total=total, unit='run', file=sys.stderr)
-            except ImportError:
-                self.bar = None
-
-    def step(self, label: str) -> None:
-        self.done += 1
-        if self.bar is not None:
-            self.bar.set_postfix_str(label)
-            self.bar.update(1)
-        elif not self.quiet:
-            sys.stderr.write(f'run_experiment: [{self.done}/{self.total}] {label}\n')
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
                    quiet: bool = False, estimators: Sequence[str] = ESTIMATOR_NAMES,
-                   jobs: int = 1) -> dict:
+                   jobs: int = 1, cluster=None, store: Optional[TaskStore] = None) -> dict:
     """
     Run the estimators over seeds ``seed .. seed + seeds - 1`` and return the metrics.
 
@@ -154,6 +133,8 @@ def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
     :param quiet: no progress output
     :param estimators: which estimators (default the paper's two)
     :param jobs: parallel processes
+    :param cluster: None, or a :class:`~.pool.Cluster` (or its address) to run on
+    :param store: the study's finished tasks (:func:`run_many`)
     :returns: ``{estimator: aggregated metrics, 'claims': ..., 'setup': ...}`` and the runs of the
         first seed under ``'_runs'`` (not serialised); ``claims`` needs both paper estimators
     """
@@ -162,11 +143,12 @@ def run_experiment(setup: Setup, seed: int = 0, seeds: Optional[int] = None,
         raise ConfigError(f'seeds: must be >= 1, got {seeds}')
     arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, setup.model_params)
     return run_seeds({name: setup for name in estimators}, arm.joint_names, seed, seeds,
-                     jobs, quiet)
+                     jobs, quiet, cluster, store)
 
 
 def run_seeds(setups: Dict[str, Setup], joints: Sequence[str], seed: int, seeds: int,
-              jobs: int = 1, quiet: bool = False) -> dict:
+              jobs: int = 1, quiet: bool = False, cluster=None,
+              store: Optional[TaskStore] = None) -> dict:
     """
     Run each estimator on its setup over seeds ``seed .. seed + seeds - 1``; aggregate them.
 
@@ -176,6 +158,8 @@ def run_seeds(setups: Dict[str, Setup], joints: Sequence[str], seed: int, seeds:
     :param seeds: how many seeds
     :param jobs: parallel processes
     :param quiet: no progress output
+    :param cluster: None, or a :class:`~.pool.Cluster` (or its address) to run on
+    :param store: the study's finished tasks (:func:`run_many`)
     :returns: the form of :func:`run_experiment`; ``setup`` is the first estimator's
     """
     names = list(setups)
@@ -184,7 +168,7 @@ def run_seeds(setups: Dict[str, Setup], joints: Sequence[str], seed: int, seeds:
     per: Dict[str, List[dict]] = {name: [] for name in names}
     first_runs: Dict[str, Run] = {}
     seconds = []
-    for name, m, run in run_many(tasks, jobs, quiet, 'seed'):
+    for name, m, run in run_many(tasks, jobs, quiet, 'seed', cluster, store):
         seconds.append(m.pop('run_seconds'))   # timing is not a result: kept apart
         per[name].append(m)
         if run is not None:

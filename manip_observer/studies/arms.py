@@ -41,6 +41,7 @@ from ..core.safety import acceleration_limit
 from ..core.trajectory import time_scaled
 from ..estimators import make_estimator
 from ..offline.closed_loop import check_setup, controller_for
+from ..offline.pool import TaskStore
 from ..offline.runs import cached_arm, run_seeds
 
 
@@ -175,7 +176,8 @@ def arm_base_setup(setup, arm: ArmModel, estimators: Sequence[str],
 
 
 def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,
-            omega: float = PUMA_LOOP_BANDWIDTH, jobs: int = 1, quiet: bool = False) -> dict:
+            omega: float = PUMA_LOOP_BANDWIDTH, jobs: int = 1, quiet: bool = False,
+            cluster=None, store: Optional[TaskStore] = None) -> dict:
     """
     Run the estimator comparison on ``setup``'s arm with the rule's gains.
 
@@ -186,6 +188,8 @@ def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,
     :param omega: rad/s, the loop bandwidth
     :param jobs: processes
     :param quiet: no progress output
+    :param cluster: None, or a :class:`~manip_observer.offline.pool.Cluster` to run on
+    :param store: the study's finished runs (:func:`~manip_observer.offline.runs.run_many`)
     :returns: the form of :func:`manip_observer.offline.runs.run_experiment` (its summary table
         applies), with ``rule`` beside it
     :raises ModelError: when the package's checks refuse the rule's settings (SafetyError)
@@ -197,7 +201,7 @@ def compare(setup, estimators: Sequence[str], seed: int = 0, seeds: int = 5,
                              **s.options_for(name))
         check_setup(s, arm, est, controller_for(s, arm),
                     per_joint(s.goal_position, arm.joint_names, 'goal_position'))
-    result = run_seeds(setups, arm.joint_names, seed, seeds, jobs, quiet)
+    result = run_seeds(setups, arm.joint_names, seed, seeds, jobs, quiet, cluster, store)
     result['rule'] = rule
     return result
 

@@ -33,8 +33,8 @@ other's mean, 2 standard errors of the paired per-seed difference); judged on tr
 import argparse
 from dataclasses import replace
 import math
-import multiprocessing
 from pathlib import Path
+import shutil
 import time
 from typing import Dict, List, Optional, Sequence
 
@@ -51,6 +51,7 @@ from ..ident.dataset import read_recording
 from ..ident.identification import identify
 from ..offline.closed_loop import simulate
 from ..offline.mismatch import CASES
+from ..offline.pool import resumable_map, TaskStore
 from ..offline.replay import read_events, truth_rms
 from ..offline.report import pyplot, save_figure
 from ..offline.runs import cached_arm, cached_plant, run_many
@@ -282,12 +283,9 @@ def _loop_setup(setup, name: str, gains: Optional[List[float]],
     return replace(out, disturbance_feedforward=name == FEEDFORWARD)
 
 
-def _pool_map(func, items: list, jobs: int) -> list:
-    if jobs <= 1 or len(items) <= 1:
-        return [func(x) for x in items]
-    ctx = multiprocessing.get_context('fork')
-    with ctx.Pool(min(jobs, len(items))) as pool:
-        return pool.map(func, items, chunksize=1)
+#: the identification and replay stages' names in a study's TaskStore
+IDENT_STAGE = 'identification'
+REPLAY_STAGE = 'replay'
 
 
 def _replay_case(task: tuple) -> list:
@@ -421,7 +419,8 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                      quiet: bool = False, ident_duration: float = IDENT_DURATION,
                      ident_excitation: str = 'task',
                      best: Optional[Dict[str, float]] = None,
-                     feedforward: bool = False) -> dict:
+                     feedforward: bool = False, cluster=None,
+                     store: Optional[TaskStore] = None) -> dict:
     """
     Run the study of the module text; the bags and models go under ``out/cases/CASE/``.
 
@@ -439,6 +438,11 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     :param feedforward: also run :data:`FEEDFORWARD`, model_kf with the disturbance
         feed-forward (``setup``'s own ``disturbance_feedforward`` is not used: every other
         loop is eq. 6 without it)
+    :param cluster: None, or a :class:`~manip_observer.offline.pool.Cluster` to run every
+        stage on (its workers write and read ``out`` at the same path)
+    :param store: the study's finished tasks: identifications, closed-loop runs and replays
+        found there are not run again (a resumed case's identification starts its folder
+        afresh)
     :raises ConfigError: on an unknown case, a setup in water or with a model file
     """
     t_start = time.perf_counter()
@@ -455,7 +459,12 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
     if not quiet:
         print(f'identifying {len(cases)} plants ...', flush=True)
     work = [(setup, c, str(folders[c]), ident_duration, ident_excitation) for c in cases]
-    prepared = {p['case']: p for p in _pool_map(prepare_case, work, jobs)}
+    if store is not None and store.resume:
+        for item in work:
+            if store.get(IDENT_STAGE, item) is None and Path(item[2]).exists():
+                shutil.rmtree(item[2])   # what a killed identification left: its bags unclosed
+    prepared = {p['case']: p for p in resumable_map(prepare_case, work, IDENT_STAGE, jobs,
+                                                    cluster, store)}
     joints = cached_arm(setup).joint_names
     tasks = []
     grids: Dict[tuple, List[List[float]]] = {}
@@ -483,7 +492,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                     true_velocity=True)
         for sd in range(seed, seed + seeds):
             tasks.append((('truth', c, LOOP_ESTIMATOR, 0), s, LOOP_ESTIMATOR, sd, False, c))
-    results = run_many(tasks, jobs, quiet, 'identified')
+    results = run_many(tasks, jobs, quiet, 'identified', cluster, store)
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
         per.setdefault(key, []).append(m)
@@ -502,7 +511,7 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
                 for sd in range(seed, seed + seeds):
                     extra.append((('identified', c, name, k), s, est, sd, False, c))
     if extra:
-        more = run_many(extra, jobs, quiet, 'identified (per joint)')
+        more = run_many(extra, jobs, quiet, 'identified (per joint)', cluster, store)
         for key, m, _ in more:
             per.setdefault(key, []).append(m)
         results = list(results) + list(more)
@@ -536,7 +545,9 @@ def identified_study(setup, cases: Optional[Sequence[str]] = None, out: Path = P
         data[c] = entry
     if not quiet:
         print(f'replaying the held-out bags of {len(replay_tasks)} plants ...', flush=True)
-    for replayed in _pool_map(_replay_case, replay_tasks, jobs):
+    replays = resumable_map(_replay_case, replay_tasks, REPLAY_STAGE, jobs, cluster, store,
+                            decode=lambda task, stored: [(tuple(k), v) for k, v in stored])
+    for replayed in replays:
         for (model, c, name), rms in replayed:
             data[c][model][name]['replay_est_err_rms'] = np.mean(rms, axis=0).tolist()
             data[c][model][name]['replay_per_bag'] = rms

@@ -19,6 +19,7 @@ from ..core.model import ModelError, per_joint
 from ..estimators import ESTIMATORS, make_estimator
 from ..offline.closed_loop import check_setup, controller_for
 from ..offline.mismatch import CASES
+from ..offline.pool import TaskStore
 from ..offline.report import pyplot, save_figure
 from ..offline.runs import cached_arm, run_many
 
@@ -112,7 +113,8 @@ def run_timing(results) -> dict:
 
 
 def sweep(setup, estimators: Sequence[str], seed: int = 0, seeds: int = STUDY_SEEDS,
-          points: int = 10, jobs: int = 2, quiet: bool = False) -> dict:
+          points: int = 10, jobs: int = 2, quiet: bool = False, cluster=None,
+          store: Optional[TaskStore] = None) -> dict:
     """
     Sweep each estimator's gain over :data:`SWEEPS` and return the metrics per point.
 
@@ -128,6 +130,8 @@ def sweep(setup, estimators: Sequence[str], seed: int = 0, seeds: int = STUDY_SE
     :param points: gains per estimator, spread log-evenly over the sweep's range
     :param jobs: processes
     :param quiet: no progress output
+    :param cluster: None, or a :class:`~manip_observer.offline.pool.Cluster` to run on
+    :param store: the study's finished runs (:func:`~manip_observer.offline.runs.run_many`)
     """
     tasks = []
     plan: Dict[str, List[dict]] = {}
@@ -145,7 +149,7 @@ def sweep(setup, estimators: Sequence[str], seed: int = 0, seeds: int = STUDY_SE
             s = set_gain(replace(setup, allow_unsafe_gains=bool(reason)), name, gain)
             for k in range(seed, seed + seeds):
                 tasks.append(((name, float(gain)), s, name, k, False))
-    results = run_many(tasks, jobs, quiet, 'sweep')
+    results = run_many(tasks, jobs, quiet, 'sweep', cluster, store)
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
         per.setdefault(key, []).append(m)
@@ -183,7 +187,7 @@ def best_point(points: List[dict]) -> Optional[dict]:
 
 def noise_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float]],
                 seed: int = 0, seeds: int = STUDY_SEEDS, jobs: int = 2,
-                quiet: bool = False) -> dict:
+                quiet: bool = False, cluster=None, store: Optional[TaskStore] = None) -> dict:
     """
     Run each estimator at its ``best`` gain under every noise case of :data:`NOISE_CASES`.
 
@@ -194,6 +198,8 @@ def noise_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float
     :param seeds: seeds per case
     :param jobs: processes
     :param quiet: no progress output
+    :param cluster: None, or a :class:`~manip_observer.offline.pool.Cluster` to run on
+    :param store: the study's finished runs (:func:`~manip_observer.offline.runs.run_many`)
     """
     tasks = []
     for name in estimators:
@@ -202,7 +208,7 @@ def noise_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float
             s = replace(base, **overrides)
             for k in range(seed, seed + seeds):
                 tasks.append(((name, label), s, name, k, False))
-    results = run_many(tasks, jobs, quiet, 'noise')
+    results = run_many(tasks, jobs, quiet, 'noise', cluster, store)
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
         per.setdefault(key, []).append(m)
@@ -403,7 +409,8 @@ def mismatch_cases(setup, cases: Optional[Sequence[str]], study: str) -> List[st
 
 def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[float]],
                    cases: Optional[Sequence[str]] = None, seed: int = 0,
-                   seeds: int = STUDY_SEEDS, jobs: int = 2, quiet: bool = False) -> dict:
+                   seeds: int = STUDY_SEEDS, jobs: int = 2, quiet: bool = False,
+                   cluster=None, store: Optional[TaskStore] = None) -> dict:
     """
     Run each estimator at its ``best`` gain on every plant of :data:`~.mismatch.CASES`.
 
@@ -419,6 +426,8 @@ def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[fl
     :param seeds: seeds per case
     :param jobs: processes
     :param quiet: no progress output
+    :param cluster: None, or a :class:`~manip_observer.offline.pool.Cluster` to run on
+    :param store: the study's finished runs (:func:`~manip_observer.offline.runs.run_many`)
     :raises ConfigError: on an unknown case or a setup already in water
     """
     cases = mismatch_cases(setup, cases, 'mismatch')
@@ -428,7 +437,7 @@ def mismatch_study(setup, estimators: Sequence[str], best: Dict[str, Optional[fl
         for case in cases:
             for k in range(seed, seed + seeds):
                 tasks.append(((name, case), base, name, k, False, case))
-    results = run_many(tasks, jobs, quiet, 'mismatch')
+    results = run_many(tasks, jobs, quiet, 'mismatch', cluster, store)
     per: Dict[tuple, List[dict]] = {}
     for key, m, _ in results:
         per.setdefault(key, []).append(m)
