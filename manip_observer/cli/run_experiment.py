@@ -1,10 +1,11 @@
 """``run_experiment``: the offline closed loop of the paper and its studies."""
 
+import contextlib
 import json
 from pathlib import Path
 import sys
 import time
-from typing import Dict, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 
 from .. import exits
@@ -14,6 +15,7 @@ from ..core.trajectory import TRAJECTORIES
 from ..offline import mismatch
 from ..offline.closed_loop import ESTIMATOR_NAMES, Setup
 from ..offline.mismatch import CASES
+from ..offline.pool import Cluster, STORE_NAME, TaskStore
 from ..offline.report import summary_markdown, write_results
 from ..offline.runs import default_jobs, run_experiment
 from ..studies import arms, identified
@@ -29,6 +31,83 @@ def _best_gains(path: Path) -> Dict[str, Optional[float]]:
         return {name: (d['best'] or {}).get('gain') for name, d in data['estimators'].items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         raise exits.BadInput(f'--best-from {path}: not a readable sweep metrics.json') from None
+
+
+def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
+           store: TaskStore) -> Tuple[List[Path], str]:
+    """
+    Run the study ``args`` names; return the files written and the summary text.
+
+    :param args: the parsed command line
+    :param setup: the experiment
+    :param urdf_arm: with ``--urdf``, its model
+    :param out: the output folder
+    :param cluster: None, or the Dask cluster every stage runs on
+    :param store: the study's finished tasks
+    """
+    if args.study == 'identified':
+        cases, best, rule = args.cases, None, None
+        if args.urdf is not None:
+            cases = args.cases or [c for c in CASES if c != 'water']
+            setup, rule = arms.arm_base_setup(setup, urdf_arm, identified.ESTIMATORS,
+                                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
+            best = rule['estimator_gains']
+        res = identified.identified_study(setup, cases, out, args.seed,
+                                          args.seeds or identified.SEEDS, args.jobs,
+                                          args.quiet, ident_excitation=args.ident_excitation,
+                                          best=best,
+                                          feedforward=setup.disturbance_feedforward,
+                                          cluster=cluster, store=store)
+        if rule is not None:
+            res['rule'] = rule   # the summary's first line, and metrics.json
+        paths = write_study(res, out, not args.no_figures)
+        text = identified.identified_markdown(res)
+    elif args.urdf is not None:
+        names = check_estimators(args.estimators or list(SWEEPS))
+        result = arms.compare(setup, names, args.seed, args.seeds or STUDY_SEEDS,
+                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH, args.jobs, args.quiet,
+                              cluster, store)
+        paths = write_results(result, out, with_figures=not args.no_figures)
+        text = arms.rule_markdown(result) + '\n' + summary_markdown(result)
+        paths[1].write_text(text)
+    elif args.study == 'mismatch':
+        names = check_estimators(args.estimators or list(SWEEPS))
+        best = {} if args.yaml_gains else documented_best()
+        if args.best_from:
+            best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
+                         if g is not None})
+        res = mismatch_study(setup, names, best, args.cases, args.seed,
+                             args.seeds or STUDY_SEEDS, args.jobs, args.quiet, cluster, store)
+        paths = write_study(res, out, not args.no_figures)
+        text = mismatch_markdown(res)
+    elif args.study == 'paper':
+        names = check_estimators(args.estimators or ESTIMATOR_NAMES)
+        result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,
+                                estimators=names, jobs=args.jobs, cluster=cluster,
+                                store=store)
+        paths = write_results(result, out, with_figures=not args.no_figures)
+        text = summary_markdown(result)
+    else:
+        names = check_estimators(args.estimators or list(SWEEPS))
+        seeds = args.seeds or STUDY_SEEDS
+        paths, text = [], ''
+        best: Dict[str, Optional[float]] = {}
+        if args.best_from:
+            best = _best_gains(Path(args.best_from))
+        if args.study in ('sweep', 'all'):
+            res = sweep(setup, names, args.seed, seeds, args.points, args.jobs, args.quiet,
+                        cluster, store)
+            where = out / 'sweep' if args.study == 'all' else out
+            paths += write_study(res, where, not args.no_figures)
+            text += sweep_markdown(res)
+            best = {n: (d['best'] or {}).get('gain') for n, d in res['estimators'].items()}
+        if args.study in ('noise', 'all'):
+            res = noise_study(setup, names, best, args.seed, seeds, args.jobs, args.quiet,
+                              cluster, store)
+            where = out / 'noise' if args.study == 'all' else out
+            paths += write_study(res, where, not args.no_figures)
+            text += noise_markdown(res)
+    return paths, text
 
 
 def _main(argv: Optional[Sequence[str]]) -> int:
@@ -115,6 +194,14 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              "parameter file's model_params, '' = the URDF's values)")
     parser.add_argument('--jobs', type=int, default=default_jobs(),
                         help='parallel processes (default: %(default)s)')
+    parser.add_argument('--cluster', metavar='ADDRESS|local', default=None,
+                        help='run every stage on a Dask cluster: the scheduler at ADDRESS '
+                             '(tcp://HOST:8786; workers with --nthreads 1 that read the paths '
+                             'given here), or local: a LocalCluster of --jobs workers (needs '
+                             "dask.distributed, the 'cluster' extra)")
+    parser.add_argument('--resume', action='store_true',
+                        help=f'take the runs a killed study finished from DIR/{STORE_NAME} '
+                             '(written as each task finishes) instead of running them again')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
     parser.add_argument('--quiet', action='store_true', help='no progress output')
     args = parser.parse_args(argv)
@@ -157,7 +244,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     if args.study == 'identified' and args.model_params:
         raise exits.BadInput('--model-params: not with --study identified (it identifies its own '
                              'models)')
+    if args.estimators:
+        check_estimators(args.estimators)   # before a cluster starts
     t0 = time.monotonic()
+    urdf_arm = None
     if args.urdf is not None:
         if not args.urdf:
             raise exits.BadInput('--urdf: empty path')
@@ -166,66 +256,26 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         setup.rotor_inertia = None
         # a bad URDF or joint list: one line, exit 2
         urdf_arm = load_arm(setup.urdf_path, setup.joints)
-    if args.study == 'identified':
-        cases, best, rule = args.cases, None, None
-        if args.urdf is not None:
-            if args.cases and 'water' in args.cases:
-                raise exits.BadInput('--cases water: not with --urdf (config/underwater.yaml '
-                                     "holds the PUMA links' buoyancy and drag)")
-            cases = args.cases or [c for c in CASES if c != 'water']
-            setup, rule = arms.arm_base_setup(setup, urdf_arm, identified.ESTIMATORS,
-                                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
-            best = rule['estimator_gains']
-        res = identified.identified_study(setup, cases, out, args.seed,
-                                          args.seeds or identified.SEEDS, args.jobs,
-                                          args.quiet, ident_excitation=args.ident_excitation,
-                                          best=best,
-                                          feedforward=setup.disturbance_feedforward)
-        if rule is not None:
-            res['rule'] = rule   # the summary's first line, and metrics.json
-        paths = write_study(res, out, not args.no_figures)
-        text = identified.identified_markdown(res)
-    elif args.urdf is not None:
-        names = check_estimators(args.estimators or list(SWEEPS))
-        result = arms.compare(setup, names, args.seed, args.seeds or STUDY_SEEDS,
-                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH, args.jobs, args.quiet)
-        paths = write_results(result, out, with_figures=not args.no_figures)
-        text = arms.rule_markdown(result) + '\n' + summary_markdown(result)
-        paths[1].write_text(text)
-    elif args.study == 'mismatch':
-        names = check_estimators(args.estimators or list(SWEEPS))
-        best = {} if args.yaml_gains else documented_best()
-        if args.best_from:
-            best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
-                         if g is not None})
-        res = mismatch_study(setup, names, best, args.cases, args.seed,
-                             args.seeds or STUDY_SEEDS, args.jobs, args.quiet)
-        paths = write_study(res, out, not args.no_figures)
-        text = mismatch_markdown(res)
-    elif args.study == 'paper':
-        names = check_estimators(args.estimators or ESTIMATOR_NAMES)
-        result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,
-                                estimators=names, jobs=args.jobs)
-        paths = write_results(result, out, with_figures=not args.no_figures)
-        text = summary_markdown(result)
-    else:
-        names = check_estimators(args.estimators or list(SWEEPS))
-        seeds = args.seeds or STUDY_SEEDS
-        paths, text = [], ''
-        best: Dict[str, Optional[float]] = {}
-        if args.best_from:
-            best = _best_gains(Path(args.best_from))
-        if args.study in ('sweep', 'all'):
-            res = sweep(setup, names, args.seed, seeds, args.points, args.jobs, args.quiet)
-            where = out / 'sweep' if args.study == 'all' else out
-            paths += write_study(res, where, not args.no_figures)
-            text += sweep_markdown(res)
-            best = {n: (d['best'] or {}).get('gain') for n, d in res['estimators'].items()}
-        if args.study in ('noise', 'all'):
-            res = noise_study(setup, names, best, args.seed, seeds, args.jobs, args.quiet)
-            where = out / 'noise' if args.study == 'all' else out
-            paths += write_study(res, where, not args.no_figures)
-            text += noise_markdown(res)
+    if args.study == 'identified' and args.urdf is not None and args.cases \
+            and 'water' in args.cases:
+        raise exits.BadInput('--cases water: not with --urdf (config/underwater.yaml '
+                             "holds the PUMA links' buoyancy and drag)")
+    if args.cluster is not None and not args.cluster:
+        raise exits.BadInput('--cluster: empty address (tcp://HOST:PORT, or local)')
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise exits.BadInput(f'--out {out}: cannot create ({exc.strerror})') from None
+    with contextlib.ExitStack() as stack:
+        store = stack.enter_context(TaskStore(out, args.resume))
+        cluster = None
+        if args.cluster is not None:
+            cluster = stack.enter_context(Cluster(args.cluster, args.jobs))
+            # the workers read the model files and write the identified study's bags and
+            # models under --out, each at the path this process names
+            cluster.check_paths(read=[setup.urdf_path, setup.model_params],
+                                write=[out] if args.study == 'identified' else [])
+        paths, text = _study(args, setup, urdf_arm, out, cluster, store)
     if not args.quiet:
         sys.stdout.write(text)
         sys.stdout.write(f'\nwrote {", ".join(str(p) for p in paths)} '
