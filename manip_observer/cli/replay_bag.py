@@ -1,5 +1,7 @@
 """``replay_bag``: the command line of :mod:`manip_observer.offline.replay`."""
 
+import argparse
+import contextlib
 import json
 from pathlib import Path
 import sys
@@ -12,15 +14,20 @@ from ..config.params import ConfigError
 from ..core.model import ModelError
 from ..estimators import ESTIMATORS
 from ..offline import compare
+from ..offline.fleet import compare_one, find_bags, fleet_paths, format_overall, over_bags, \
+    overall_ranking
+from ..offline.pool import Cluster
 from ..offline.replay import (compare_bag, ESTIMATED_TOPIC, format_counts, format_ranking,
                               format_summary, PROG, replay, write_report)
+from ..offline.runs import default_jobs
 from ..runtime.pipeline import EFFORT_SOURCES
 
 USAGE = ('%(prog)s INPUT_BAG -o OUTPUT_BAG [--estimator NAME] [--gains G...] [--params YAML]\n'
          '       [--urdf PATH] [--joints J...] [--rotor-inertia I...] [--joint-states-topic T]\n'
          '       [--effort-topic T] [--report FILE.json] [--model-params MODEL.yaml]\n'
          '       [--effort-source command|joint_states]\n'
-         '       %(prog)s INPUT_BAG --compare NAME... [--compare-window S] [options above]')
+         '       %(prog)s INPUT_BAG... --compare NAME... [--compare-window S]\n'
+         '       [--jobs J] [--cluster ADDRESS|local] [options above]')
 
 
 def build_parser() -> exits.Parser:
@@ -31,8 +38,9 @@ def build_parser() -> exits.Parser:
                     'mcap) and write a sqlite3 bag with the input topics and '
                     f'{ESTIMATED_TOPIC}. Defaults come from the parameter file (observer '
                     'section and shared keys).')
-    p.add_argument('input', metavar='INPUT_BAG', help='the bag to replay (directory, .db3 or '
-                   '.mcap)')
+    p.add_argument('input', metavar='INPUT_BAG', nargs='+',
+                   help='the bag to replay (directory, .db3 or .mcap); with --compare, several '
+                        'bags or folders of bags (a fleet: a table per bag and one over all)')
     p.add_argument('-o', '--output', metavar='OUTPUT_BAG',
                    help='the bag to write (sqlite3); must not exist (not with --compare)')
     p.add_argument('--estimator', metavar='NAME',
@@ -70,10 +78,42 @@ def build_parser() -> exits.Parser:
     p.add_argument('--model-params', metavar='MODEL.yaml',
                    help="an identified model (identify_model); default the parameter file's "
                         "model_params, '' = the URDF's values")
+    p.add_argument('--jobs', type=int, default=default_jobs(),
+                   help='--compare over several bags: processes, one bag each '
+                        '(default: %(default)s)')
+    p.add_argument('--cluster', metavar='ADDRESS|local', default=None,
+                   help='--compare over several bags: on a Dask cluster, the scheduler at '
+                        'ADDRESS (tcp://HOST:8786), or local: a LocalCluster of --jobs workers; '
+                        'the workers read the bags and files at the paths given')
     p.add_argument('--effort-source', choices=EFFORT_SOURCES,
                    help="the effort the model uses: the effort topic (command) or joint_states' "
                         "effort field (default: the parameter file's effort_source, command)")
     return p
+
+
+def _fleet(args, bags) -> int:
+    # one task per bag (compare_one), the tables in the bags' order, then the one over all
+    if args.jobs < 1:
+        raise exits.BadInput(f'--jobs: must be >= 1, got {args.jobs}')
+    if args.cluster is not None and not args.cluster:
+        raise exits.BadInput('--cluster: empty address (tcp://HOST:PORT, or local)')
+    if not args.compare_window > 0.0:
+        raise exits.BadInput(f'--compare-window: must be > 0 s, got {args.compare_window}')
+    shared = argparse.Namespace(**{k: v for k, v in vars(args).items()
+                                   if k not in ('input', 'jobs', 'cluster')})
+    with contextlib.ExitStack() as stack:
+        cluster = None
+        if args.cluster is not None:
+            cluster = stack.enter_context(Cluster(args.cluster, args.jobs))
+            cluster.check_paths(read=fleet_paths(bags, args))
+        rankings = over_bags(compare_one, bags, shared, args.jobs, cluster)
+    overall = overall_ranking(rankings)
+    for ranking in rankings:
+        sys.stdout.write(format_ranking(ranking) + '\n')
+    sys.stdout.write(format_overall(overall))
+    if args.report:
+        write_report(args.report, {'bags': rankings, 'overall': overall})
+    return exits.EXIT_OK
 
 
 def _main(argv: Optional[Sequence[str]]) -> int:
@@ -82,11 +122,19 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     if args.compare:
         if args.output:
             raise exits.BadInput('-o/--output: no bag is written with --compare')
+        bags = find_bags(args.input)
+        if len(args.input) > 1 or len(bags) > 1 or bags[0] != Path(args.input[0]):
+            return _fleet(args, bags)
+        args.input = args.input[0]
         ranking = compare_bag(args)
         sys.stdout.write(format_ranking(ranking))
         if args.report:
             write_report(args.report, {'compare': ranking})
         return exits.EXIT_OK
+    if len(args.input) > 1:
+        raise exits.BadInput(f'INPUT_BAG: one bag to replay, got {len(args.input)} (several '
+                             'bags or a folder of bags: with --compare)')
+    args.input = args.input[0]
     if not args.output:
         raise exits.BadInput('-o/--output: required (the bag to write), unless --compare')
     summary = replay(args)
