@@ -30,6 +30,9 @@
   <exec_depend>pinocchio</exec_depend>
   <!-- Without a rosdep key, installed from PyPI (requirements.txt): rosbags (bag files
        without rosbag2), example-robot-data (the UR5 and Panda URDFs of the studies). -->
+  <!-- Optional, without a rosdep key: dask and distributed from PyPI (setup.py's 'cluster'
+       extra, pip install 'dask[distributed]'), for the cluster option of run_experiment
+       and replay_bag only. -->
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

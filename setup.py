@@ -23,6 +23,8 @@ setup(
         ('share/' + package_name + '/config', sorted(glob('config/*'))),
     ],
     install_requires=['setuptools'] + _requirements(),
+    # --cluster (run_experiment, replay_bag --compare) only; dask is imported only with it
+    extras_require={'cluster': ['dask[distributed]>=2024.1']},
     zip_safe=True,
     maintainer='manip_observer maintainers',
     maintainer_email='maintainers@manip-observer.org',
