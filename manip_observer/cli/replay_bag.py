@@ -104,7 +104,7 @@ def _fleet(args, bags) -> int:
     with contextlib.ExitStack() as stack:
         cluster = None
         if args.cluster is not None:
-            cluster = stack.enter_context(Cluster(args.cluster, args.jobs))
+            cluster = stack.enter_context(Cluster(args.cluster, args.jobs, prog=PROG))
             cluster.check_paths(read=fleet_paths(bags, args))
         rankings = over_bags(compare_one, bags, shared, args.jobs, cluster)
     overall = overall_ranking(rankings)

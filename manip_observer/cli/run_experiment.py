@@ -270,7 +270,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         store = stack.enter_context(TaskStore(out, args.resume))
         cluster = None
         if args.cluster is not None:
-            cluster = stack.enter_context(Cluster(args.cluster, args.jobs))
+            cluster = stack.enter_context(Cluster(args.cluster, args.jobs, prog='run_experiment'))
             # the workers read the model files and write the identified study's bags and
             # models under --out, each at the path this process names
             cluster.check_paths(read=[setup.urdf_path, setup.model_params],

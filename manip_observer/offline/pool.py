@@ -75,7 +75,8 @@ class Cluster:
     machine that has the package and sees the paths the tasks name (docs/cluster.md).
     """
 
-    def __init__(self, address: str, workers: int = 1, timeout: float = CONNECT_TIMEOUT):
+    def __init__(self, address: str, workers: int = 1, timeout: float = CONNECT_TIMEOUT,
+                 prog: str = ''):
         """
         Connect to the scheduler at ``address``, or start a LocalCluster for ``local``.
 
@@ -84,6 +85,7 @@ class Cluster:
         :param workers: the LocalCluster's worker processes (one thread each); unused with an
             address
         :param timeout: s, the wait for the scheduler and for its first worker
+        :param prog: the prefix of a warning line on stderr
         :raises exits.BadInput: dask missing, no scheduler at the address, or no worker joined
         """
         distributed = _import_distributed()
@@ -114,8 +116,9 @@ class Cluster:
         busy = {w: n for w, n in self.client.nthreads().items() if n > 1}
         if busy:
             worker, n = next(iter(busy.items()))
-            sys.stderr.write(f'--cluster {address}: worker {worker} has {n} threads; its tasks '
-                             'run one at a time (start workers with --nthreads 1)\n')
+            sys.stderr.write(f'{prog}{": " if prog else ""}--cluster {address}: warning: worker '
+                             f'{worker} has {n} threads; '
+                             'its tasks run one at a time (start workers with --nthreads 1)\n')
 
     def __enter__(self) -> 'Cluster':
         """Return the cluster."""
@@ -133,10 +136,6 @@ class Cluster:
         if self._local is not None:
             self._local.close()
             self._local = None
-
-    def workers(self) -> int:
-        """Return the workers connected now."""
-        return len(self.client.nthreads())
 
     def run(self, func: Callable, items: Sequence,
             on_result: Optional[Callable[[int, object], None]] = None) -> list:
