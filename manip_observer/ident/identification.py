@@ -93,6 +93,13 @@ FIT_TOLERANCE = 1e-9
 COST_TOLERANCE = 1e-15
 
 
+#: a solve that used its whole budget is continued once for as many evaluations (the final
+#: fit only); a relative cost change below this over them ends it as converged: it moves along
+#: directions the data leave free (7-joint Panda: 3e-7 to 7e-6 over 3000 more evaluations,
+#: the held-out residual unchanged to 1e-4 N m)
+STALL_TOLERANCE = 1e-4
+
+
 #: the inertial parameters' names, Pinocchio's order (inertia about the joint origin)
 INERTIAL_NAMES = ('m', 'mcx', 'mcy', 'mcz', 'Ixx', 'Ixy', 'Iyy', 'Ixz', 'Iyz', 'Izz')
 JOINT_TERMS = ('armature', 'viscous', 'coulomb', 'offset')
@@ -434,12 +441,12 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     """
     path = [w for w in sorted(REGULARISATION_CANDIDATES, reverse=True) if w > regularisation]
     return fit_path(W, tau, reg, prior, path + [regularisation], reference,
-                    max_nfev)[regularisation]
+                    max_nfev, settle=True)[regularisation]
 
 
 def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
              weights: Sequence[float], reference: Optional[np.ndarray] = None,
-             max_nfev: int = 300) -> Dict[float, Fit]:
+             max_nfev: int = 300, settle: bool = False) -> Dict[float, Fit]:
     """
     Fit a physically consistent theta to tau = W theta at each weight of the pull to ``prior``.
 
@@ -459,6 +466,7 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
     :param weights: the weights of the pull toward the prior, each > 0, in the order solved
     :param reference: per parameter, the data-free floor of r_k
     :param max_nfev: the solver's evaluation budget (per weight)
+    :param settle: a solve that used its budget is continued once (:data:`STALL_TOLERANCE`)
     :returns: weight -> :class:`Fit`
     """
     n = reg.n
@@ -550,18 +558,31 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
         # optimum's links are far from physical (PUMA rotor_x0.5 of the hold-compensated
         # study: 2.5 N m held-out on the shoulder from the other two, the truth's 0.76)
         starts.append(np.concatenate([links0, np.maximum(theta[nl:], lb[nl:])]))
-        sol = None
-        for start in starts:
+        def solve(start):
             with np.errstate(all='ignore'):
                 # the trust-region's own trial steps may overflow or divide by zero; it
                 # rejects them (their warnings would only clutter stderr)
-                trial = optimize.least_squares(residual, start, jac=jacobian,
-                                               bounds=(lb, np.full(x0.size, np.inf)),
-                                               method='trf', x_scale='jac',
-                                               xtol=FIT_TOLERANCE, ftol=COST_TOLERANCE,
-                                               gtol=FIT_TOLERANCE, max_nfev=max_nfev)
+                return optimize.least_squares(residual, start, jac=jacobian,
+                                              bounds=(lb, np.full(x0.size, np.inf)),
+                                              method='trf', x_scale='jac',
+                                              xtol=FIT_TOLERANCE, ftol=COST_TOLERANCE,
+                                              gtol=FIT_TOLERANCE, max_nfev=max_nfev)
+
+        sol = None
+        for start in starts:
+            trial = solve(start)
             if sol is None or trial.cost < sol.cost:
                 sol = trial
+        success, message = bool(sol.success), str(sol.message)
+        if settle and not sol.success and sol.status == 0:
+            more = solve(sol.x)
+            change = (sol.cost - more.cost) / max(sol.cost, 1e-300)
+            if more.cost <= sol.cost:
+                sol = more
+            if more.success or change < STALL_TOLERANCE:
+                success = True
+                message = (f'converged: the cost changed by {change:.1e} relative over '
+                           f'{more.nfev} more evaluations')
         x = sol.x
         theta = theta_of(x)
         for k in range(n):
@@ -569,7 +590,7 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
             # at physical_link's floor, so that the model passes the physical check
             if not is_physical(theta[10 * k:10 * k + 10]):
                 theta[10 * k:10 * k + 10] = physical_link(theta[10 * k:10 * k + 10])
-        out[weight] = Fit(theta, float(sol.cost), bool(sol.success), str(sol.message))
+        out[weight] = Fit(theta, float(sol.cost), success, message)
     return out
 
 
