@@ -19,6 +19,7 @@ from ..config.paths import default_urdf
 from ..core.model import ModelError
 from ..core.model_file import model_document, write_model_file, write_urdf
 from ..ident.dataset import EFFORT_SOURCES, read_recording
+from ..ident.friction import FRICTION_MODELS
 from ..ident.identification import (DEFAULT_COULOMB_VELOCITY, DEFAULT_CUTOFF, IdentificationError,
                                     identify, POOR_EXCITATION, REGULARISATION_CANDIDATES)
 
@@ -32,6 +33,7 @@ OFFSET_HINT = 10.0
 USAGE = ('%(prog)s BAG -o MODEL.yaml [--urdf PATH] [--joints J...] [--holdout FRACTION]\n'
          '       [--effort-source command|joint_states] [--params YAML] [--urdf-out FILE]\n'
          '       [--cutoff HZ] [--coulomb-velocity V] [--net-weight] [--no-offset]\n'
+         '       [--friction-models MODEL...]\n'
          '       [--regularisation W]')
 
 
@@ -76,8 +78,15 @@ def build_parser() -> exits.Parser:
                         'effort (default: %(default)s Hz)')
     p.add_argument('--coulomb-velocity', metavar='V', type=float,
                    default=DEFAULT_COULOMB_VELOCITY,
-                   help='rad/s, v_s of the smooth Coulomb friction tanh(v/v_s) '
-                        '(default: %(default)s)')
+                   help='rad/s, v_s of the smooth Coulomb friction tanh(v/v_s) of the '
+                        "rigid-body fit (default: %(default)s); the friction models' fits "
+                        'then fit their own per joint')
+    p.add_argument('--friction-models', metavar='MODEL', nargs='*',
+                   choices=list(FRICTION_MODELS), default=list(FRICTION_MODELS),
+                   help='per joint, the friction model chosen by held-out residual after the '
+                        'rigid-body fit, among these (default: all: '
+                        f'{" ".join(FRICTION_MODELS)}); none given: the fit\'s viscous + '
+                        'Coulomb at --coulomb-velocity')
     p.add_argument('--net-weight', action='store_true',
                    help='also fit a per-link net weight (an arm in water: buoyancy)')
     p.add_argument('--no-offset', action='store_true',
@@ -121,7 +130,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     try:
         res = identify(prior, t, q, tau, holdout=args.holdout, cutoff=args.cutoff,
                        coulomb_velocity=args.coulomb_velocity, net_weight=args.net_weight,
-                       regularisation=args.regularisation, offset=not args.no_offset)
+                       regularisation=args.regularisation, offset=not args.no_offset,
+                       friction_models=args.friction_models)
     except IdentificationError as exc:
         raise exits.BadInput(f'{args.bag}: {exc}') from None
     sm = res.smoothed
@@ -145,6 +155,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         'poor_excitation': bool(res.poor_excitation),
         'poor_excitation_threshold': POOR_EXCITATION,
         'torque_residual_rms_urdf': [float(x) for x in res.residual_rms_prior],
+        'friction_models': {f.joint: {'chosen': f.chosen, 'slope_at_rest': f.slope_at_rest,
+                                      'heldout_rms': f.heldout_rms}
+                            for f in res.friction_fits},
         'base_parameters': {'names': list(res.base.names),
                             'identified': [float(x) for x in res.base_values],
                             'urdf': [float(x) for x in res.base_prior]},
@@ -169,8 +182,18 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         lines.append(f'  {name:12s} {res.residual_rms_prior[k]:14.4g} '
                      f'{res.residual_rms[k]:11.4g}')
     arm = res.arm
+    if res.friction_fits:
+        models = list(res.friction_fits[0].heldout_rms)
+        lines.append('  friction per joint, held-out RMS (N m) of each model; the chosen one '
+                     'and its slope at rest (N m s/rad):')
+        lines.append(f'    {"joint":12s} ' + ' '.join(f'{m:>9s}' for m in models)
+                     + f' {"chosen":>9s} {"slope":>8s}')
+        for f in res.friction_fits:
+            lines.append(f'    {f.joint:12s} '
+                         + ' '.join(f'{f.heldout_rms[m]:9.4g}' for m in models)
+                         + f' {f.chosen:>9s} {f.slope_at_rest:8.3g}')
     lines += [f'  rotor inertia {_fmt(arm.rotor_inertia)} kg m^2; viscous {_fmt(arm.F)} '
-              f'N m s/rad; coulomb {_fmt(arm.coulomb)} N m (v_s {args.coulomb_velocity:g} '
+              f'N m s/rad; coulomb {_fmt(arm.coulomb)} N m (v_s {_fmt(arm.coulomb_velocity)} '
               f'rad/s); offset {_fmt(arm.offset)} N m',
               f'  base parameters ({len(res.base.names)}): identified (URDF)']
     for name, v, v0 in zip(res.base.names, res.base_values, res.base_prior):

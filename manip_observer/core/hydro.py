@@ -166,6 +166,8 @@ class Hydrodynamics:
         arm.set_friction(dry.F, dry.coulomb, dry.coulomb_velocity, dry.offset)
         if dry.sigmoid is not None:
             arm.set_sigmoid_friction(*dry.sigmoid)
+        if dry.stribeck is not None:
+            arm.set_stribeck_friction(*dry.stribeck)
         arm.effort_limit = dry.effort_limit.copy()
         arm.rotor_inertia = dry.rotor_inertia
         self.arm = arm

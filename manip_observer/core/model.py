@@ -68,6 +68,8 @@ class ArmModel:
         self.net_weight: Optional[np.ndarray] = None    # (nv, 4): per link m, m c (kg, kg m)
         #: (3, nv): phi1 (N m), phi2 (s/rad), phi3 (rad/s) of the shifted sigmoid; None: none
         self.sigmoid: Optional[np.ndarray] = None
+        #: (2, nv): the Stribeck excess F_e (N m) and velocity v_st (rad/s); None: none
+        self.stribeck: Optional[np.ndarray] = None
         self._linear_friction = True
         #: N m per joint: the identification's held-out torque residual RMS (None: URDF values)
         self.torque_residual_rms: Optional[np.ndarray] = None
@@ -156,6 +158,7 @@ class ArmModel:
         self.offset = other.offset.copy()
         self.net_weight = None if other.net_weight is None else other.net_weight.copy()
         self.sigmoid = None if other.sigmoid is None else other.sigmoid.copy()
+        self.stribeck = None if other.stribeck is None else other.stribeck.copy()
         self._linear_friction = other._linear_friction
         self.torque_residual_rms = (None if other.torque_residual_rms is None
                                     else np.array(other.torque_residual_rms, dtype=float))
@@ -208,9 +211,27 @@ class ArmModel:
         self.sigmoid = p if np.any(p[0] * p[1] != 0.0) else None
         self._update_linearity()
 
+    def set_stribeck_friction(self, excess: Sequence[float], velocity: Sequence[float]) -> None:
+        """
+        Add a Stribeck term to the Coulomb friction: F_e exp(-(v / v_st)^2) tanh(v / v_s).
+
+        The breakaway friction at rest is F_c + F_e, falling to F_c above v_st.
+
+        :param excess: F_e, N m, >= 0
+        :param velocity: v_st, rad/s, > 0
+        :raises ModelError: on a wrong count, a non-finite or an out-of-range value
+        """
+        names = self.joint_names
+        p = np.array([per_joint(excess, names, 'stribeck excess'),
+                      per_joint(velocity, names, 'stribeck velocity')])
+        if np.any(p[0] < 0.0) or not np.all(p[1] > 0.0):
+            raise ModelError('friction stribeck: excess must be >= 0 and velocity > 0 rad/s')
+        self.stribeck = p if np.any(p[0] != 0.0) else None
+        self._update_linearity()
+
     def _update_linearity(self) -> None:
         self._linear_friction = not (np.any(self.coulomb != 0.0) or np.any(self.offset != 0.0)
-                                     or self.sigmoid is not None)
+                                     or self.sigmoid is not None or self.stribeck is not None)
 
     def set_net_weight(self, net_weight: Optional[np.ndarray]) -> None:
         """
@@ -302,6 +323,9 @@ class ArmModel:
         if self._linear_friction:
             return self.F * v
         f = self.F * v + self.coulomb * np.tanh(v / self.coulomb_velocity) + self.offset
+        if self.stribeck is not None:
+            fe, vst = self.stribeck
+            f = f + fe * np.exp(-(v / vst) ** 2) * np.tanh(v / self.coulomb_velocity)
         if self.sigmoid is not None:
             p1, p2, p3 = self.sigmoid
             f = f + p1 * (_logistic(p2 * (v + p3)) - _logistic(p2 * p3))
@@ -313,6 +337,11 @@ class ArmModel:
             return self.F.copy()
         vs = self.coulomb_velocity
         d = self.F + self.coulomb / vs / np.cosh(v / vs) ** 2
+        if self.stribeck is not None:
+            fe, vst = self.stribeck
+            e = np.exp(-(v / vst) ** 2)
+            d = d + fe * e * (1.0 / vs / np.cosh(v / vs) ** 2
+                              - 2.0 * v / vst ** 2 * np.tanh(v / vs))
         if self.sigmoid is not None:
             p1, p2, p3 = self.sigmoid
             s = _logistic(p2 * (v + p3))
@@ -321,7 +350,7 @@ class ArmModel:
 
     def friction_slope(self) -> np.ndarray:
         """
-        Return the largest d f / d v per joint (N m s/rad): F + F_c / v_s (+ phi1 phi2 / 4).
+        Return the largest d f / d v per joint (N m s/rad): F + (F_c + F_e) / v_s + phi1 phi2 / 4.
 
         The tanh's slope is largest at v = 0, the sigmoid's at v = -phi3; their sum bounds f'
         everywhere (what the implicit friction steps need).
@@ -329,6 +358,8 @@ class ArmModel:
         if self._linear_friction:
             return self.F.copy()
         slope = self.F + self.coulomb / self.coulomb_velocity
+        if self.stribeck is not None:
+            slope = slope + self.stribeck[0] / self.coulomb_velocity   # its slope is largest at 0
         if self.sigmoid is not None:
             slope = slope + 0.25 * self.sigmoid[0] * self.sigmoid[1]
         return slope

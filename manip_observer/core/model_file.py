@@ -22,6 +22,9 @@ Layout (SI units; every per-joint list in the order of ``joints``)::
       coulomb: [0.0, 0.0]                   # N m
       coulomb_velocity: [0.05, 0.05]        # rad/s, v_s of tanh(v / v_s)
       offset: [0.0, 0.0]                    # N m
+      stribeck:           # optional (format 2): F_e exp(-(v / v_st)^2) tanh(v / v_s)
+        excess: [0.0, 0.0]                  # N m, F_e
+        velocity: [0.1, 0.1]                # rad/s, v_st
       sigmoid:            # optional (format 2): Gaz et al.'s shifted sigmoid, per joint
         phi1: [0.0, 0.0]                    # N m
         phi2: [0.0, 0.0]                    # s/rad
@@ -177,6 +180,11 @@ def apply_model_file(arm: ArmModel, path: 'str | Path') -> ArmModel:
         if doc['format'] != FORMAT or not isinstance(sigmoid, dict):
             raise ModelError(f'{fw}.sigmoid: needs format {FORMAT} and phi1, phi2, phi3 lists')
         sigmoid = [_list(sigmoid, key, f'{fw}.sigmoid', n) for key in ('phi1', 'phi2', 'phi3')]
+    stribeck = fr.get('stribeck')
+    if stribeck is not None:
+        if doc['format'] != FORMAT or not isinstance(stribeck, dict):
+            raise ModelError(f'{fw}.stribeck: needs format {FORMAT} and excess, velocity lists')
+        stribeck = [_list(stribeck, key, f'{fw}.stribeck', n) for key in ('excess', 'velocity')]
     if min(ri) < 0.0:
         raise ModelError(f'{where}: rotor_inertia must be >= 0')
     net = doc.get('net_weight')
@@ -199,6 +207,8 @@ def apply_model_file(arm: ArmModel, path: 'str | Path') -> ArmModel:
         arm.set_net_weight(net_rows)
         if sigmoid is not None:
             arm.set_sigmoid_friction(*(np.asarray(row)[file_order] for row in sigmoid))
+        if stribeck is not None:
+            arm.set_stribeck_friction(*(np.asarray(row)[file_order] for row in stribeck))
     except ModelError as exc:
         raise ModelError(f'{where}: {exc}') from None
     for name, inertia in zip(arm.joint_names, inertias):
@@ -232,6 +242,9 @@ def model_document(arm: ArmModel, extra: Optional[dict] = None) -> dict:
             'offset': [float(x) for x in arm.offset],
         },
     }
+    if arm.stribeck is not None:
+        doc['friction']['stribeck'] = {key: [float(x) for x in row]
+                                       for key, row in zip(('excess', 'velocity'), arm.stribeck)}
     if arm.sigmoid is not None:
         doc['friction']['sigmoid'] = {key: [float(x) for x in row]
                                       for key, row in zip(('phi1', 'phi2', 'phi3'), arm.sigmoid)}
@@ -262,6 +275,7 @@ def write_model_file(path: 'str | Path', doc: dict) -> None:
 
 #: what a URDF has no field for, named in the comment and the message of :func:`write_urdf`
 URDF_CANNOT_HOLD = ('rotor inertia (armature)', 'smooth Coulomb friction and its v_s',
+                    'the Stribeck and sigmoid friction terms',
                     'the friction offset', 'the net weight (buoyancy)')
 
 

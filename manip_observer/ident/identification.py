@@ -53,6 +53,7 @@ import numpy as np
 import pinocchio as pin
 from scipy import linalg, optimize, signal
 
+from . import friction
 from ..core.model import ArmModel, ModelError
 from ..core.model_file import physical_problem
 
@@ -558,6 +559,7 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
         # optimum's links are far from physical (PUMA rotor_x0.5 of the hold-compensated
         # study: 2.5 N m held-out on the shoulder from the other two, the truth's 0.76)
         starts.append(np.concatenate([links0, np.maximum(theta[nl:], lb[nl:])]))
+
         def solve(start):
             with np.errstate(all='ignore'):
                 # the trust-region's own trial steps may overflow or divide by zero; it
@@ -622,6 +624,8 @@ class Identification:
     regularisation: float = 0.0     # the weight used
     validation: dict = field(default_factory=dict)  # weight -> validation score (chosen: auto)
     condition_number_without_offset: float = 0.0    # the same with the offsets' columns left out
+    #: per joint, the friction models' fits and the choice (empty: the fit's own friction)
+    friction_fits: list = field(default_factory=list)
 
 
 def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
@@ -658,7 +662,8 @@ def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior:
 def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
              holdout: float = 0.3, cutoff: float = DEFAULT_CUTOFF,
              coulomb_velocity: Optional[Sequence[float]] = None, net_weight: bool = False,
-             regularisation: Optional[float] = None, offset: bool = True) -> Identification:
+             regularisation: Optional[float] = None, offset: bool = True,
+             friction_models: Sequence[str] = ()) -> Identification:
     """
     Identify the model of ``prior``'s arm from positions and efforts (see the module text).
 
@@ -674,6 +679,9 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
     :param offset: fit a constant offset per joint (False: held at the prior's, e.g. when the
         effort is the command the arm applies exactly: over a narrow range of motion an
         offset trades against the gravity moments)
+    :param friction_models: per joint, the friction model chosen among these by held-out
+        residual after the rigid-body fit (:mod:`manip_observer.ident.friction`); empty: the
+        fit's viscous + Coulomb with ``coulomb_velocity``
     :raises IdentificationError: on too little data or a bad setting
     """
     if not 0.0 <= holdout <= 0.9:
@@ -711,11 +719,19 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
         W_hold, tau_hold = W_fit, tau_fit
     rms = residual_rms(W_hold, tau_hold, result.theta)
     rms0 = residual_rms(W_hold, tau_hold, theta0)
+    fits: list = []
+    if friction_models:
+        unknown = [m for m in friction_models if m not in friction.FRICTION_MODELS]
+        if unknown:
+            raise IdentificationError(f'friction models: unknown {", ".join(unknown)} (known: '
+                                      f'{", ".join(friction.FRICTION_MODELS)})')
+        fits = friction.select(arm, sm.q, sm.v, sm.a, sm.tau, split, friction_models, offset)
+        rms = np.array([f.heldout_rms[f.chosen] for f in fits])
     arm.torque_residual_rms = rms
     return Identification(arm, reg, base, result.theta, theta0, base.values(result.theta),
                           base.values(theta0), cond, not cond <= POOR_EXCITATION, rms, rms0,
                           split, N - split, sm, result, regularisation, scores,
-                          cond_no_offset)
+                          cond_no_offset, fits)
 
 
 def check_physical(arm: ArmModel) -> str:
