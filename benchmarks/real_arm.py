@@ -115,7 +115,13 @@ def main() -> int:
     t0 = time.perf_counter()
     text = tool('identify_model', train, '-o', model, '--urdf', urdf, '--joints', *JOINTS)
     print(f'# identify_model ({time.perf_counter() - t0:.1f} s):')
-    print('\n'.join('  ' + line for line in text.strip().splitlines()[:12]))
+    # the residual and friction tables, not the base parameters
+
+    def shown(line: str) -> bool:
+        head = line.split()[0] if line.split() else ''
+        return not line.startswith('    ') or head == 'joint' or head in JOINTS
+
+    print('\n'.join('  ' + line for line in text.strip().splitlines() if shown(line)))
     tuned = out / 'tuned.yaml'
     t0 = time.perf_counter()
     text = tool('tune_estimator', train, '-o', tuned, '--urdf', urdf, '--joints', *JOINTS,
