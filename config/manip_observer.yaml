@@ -69,6 +69,9 @@ controller:
     kp: [100.0, 120.0]           # N m/rad
     kd: [55.0, 18.0]             # N m s/rad
     goal_position: [1.0, 1.5]    # rad: the end of the rest-to-rest quintic move
+    # ~/joint_trajectory goals: a goal for some of the joints only is refused unless true
+    allow_partial_joints_goal: false
+    goal_effort_share: 0.8       # of the URDF effort limits a goal's path may need
     move_start: 1.0              # s after the first estimate
     move_duration: 3.0           # s
     trajectory: quintic          # quintic | excitation (identification: Fourier series below)

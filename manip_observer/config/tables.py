@@ -19,7 +19,7 @@ from ..core.validation import DEFAULT_MAX_GAP
 from ..estimators import ESTIMATORS, NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD
 from ..runtime.loop_margin import MAX_LOOP_DELAY
 from ..runtime.pipeline import EFFORT_SOURCES, Guards
-from ..runtime.supervisor import ON_STALE, WatchdogSettings
+from ..runtime.supervisor import GOAL_EFFORT_SHARE, ON_STALE, WatchdogSettings
 
 #: the parameter types, as ``ros2 param describe`` names them
 TYPES = ('bool', 'integer', 'double', 'string', 'double[]', 'string[]', 'integer[]')
@@ -362,9 +362,18 @@ CONTROLLER = (
           'N m per joint (or one for all), >= 0: the cap of the disturbance feed-forward',
           default_doc='0.2 x the URDF effort limit'),
     Param('goal_position', 'double[]',
-          'rad per joint (or one for all), the end of the quintic move',
+          'rad per joint (or one for all), the end of the quintic move; set while running, '
+          'a move to it from the present desired state (refused outside the limits)',
+          read_only=False,
           default_doc='[1.0, 1.5] on the shipped PUMA URDF, the start position (hold) '
           'otherwise'),
+    Param('allow_partial_joints_goal', 'bool',
+          '~/joint_trajectory: take a goal for a subset of the joints (the others continue '
+          'what they were doing); false: refuse it', False, read_only=False),
+    Param('goal_effort_share', 'double',
+          "the share of the URDF effort limits a goal's inverse dynamics (gravity and "
+          'friction included) may need along its path; the rest is left to the feedback',
+          GOAL_EFFORT_SHARE, low=0.05, high=1.0),
     Param('move_start', 'double',
           's after the first estimate at which the move starts', 1.0, low=0.0, high=3600.0),
     Param('move_duration', 'double', 's, duration T of the quintic move', 3.0,

@@ -16,6 +16,12 @@ measurements or a stuck sensor make it brake for ``hold_timeout`` and then stop 
 ``~/reset`` (std_srvs/Trigger). A second publisher on the effort topic holds the arm; a joint that
 two sources publish on ``joint_states`` is flagged and only its first source used. The node's
 status goes to ``/diagnostics`` every second.
+
+Goals while it runs: ``~/joint_trajectory`` (trajectory_msgs/JointTrajectory; joints by name,
+points through which a C^2 path runs from the desired state in force, an empty one a smooth
+stop; :mod:`manip_observer.core.goals`) and ``goal_position`` set as a parameter. A goal that
+is malformed or leaves the limits is refused whole: one log line with the reason, counted, the
+latest refusal on ``/diagnostics``, the arm going on as before.
 """
 
 from collections import Counter
@@ -31,6 +37,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
 
 from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp, OK,
@@ -42,6 +49,7 @@ from ..config.params import (controller_defaults, LIVE_KD, LIVE_KP, per_joint_or
 from ..config.tables import NODES
 from ..core.controller import (ComputedTorqueController, disturbance_limit, hold_lead,
                                NonFiniteEffort)
+from ..core.goals import GoalError, parse_goal
 from ..core.model import per_joint
 from ..core.monitors import SourceTracker
 from ..core.safety import check_estimate_noise, check_pd_gains, check_within_limits
@@ -158,9 +166,13 @@ class ControllerNode(Node):
             limit_share=declare(self, spec['excitation_limit_share']),
             coefficients=coefficients)
         factory = self._excitation if self.trajectory_kind == 'excitation' else None
+        self.allow_partial = declare(self, spec['allow_partial_joints_goal'])
         self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
                                      self.move_duration, settings, self.fallback_gains,
-                                     guards, self.sample_period, trajectory_factory=factory)
+                                     guards, self.sample_period, trajectory_factory=factory,
+                                     goal_effort_share=declare(self, spec['goal_effort_share']))
+        self.goals: Counter = Counter()   # goals accepted and refused
+        self.last_refusal = ''   # the latest refusal's line
         self._est = JointStateValidator(arm.joint_names, MAX_BACKWARD)
         self.sources = SourceTracker(arm.joint_names)
         self.rejected: Counter = Counter()
@@ -180,6 +192,8 @@ class ControllerNode(Node):
         self.sub_est = raw_subscription(self, JointState, 'joint_states_estimated',
                                         self._on_estimate, stream_qos(), self._unreadable)
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
+        self.sub_goal = self.create_subscription(JointTrajectory, '~/joint_trajectory',
+                                                 self._on_trajectory, QOS_DEPTH)
         timer_period = 1.0 / self.control_rate  # seconds
         self.lockstep = declare(self, spec['lockstep'])
         if self.lockstep and self.trigger != 'timer':
@@ -255,11 +269,36 @@ class ControllerNode(Node):
         try:
             if any(p.name in ('kp', 'kd') for p in params):
                 self._check_gains(self._gains_after(params))
-        except (ValueError, TypeError) as exc:  # ModelError is a ValueError
+            for p in params:
+                if p.name == 'goal_position':
+                    # last: the move starts once every other value is taken
+                    self._goal_position(p.value)
+        except (ValueError, TypeError) as exc:  # ModelError, GoalError are ValueErrors
             return SetParametersResult(successful=False, reason=str(exc).splitlines()[0])
         return SetParametersResult(successful=True)
 
+    def _goal_position(self, value) -> None:
+        """Start a move to a goal_position set while running; raise ValueError to refuse it."""
+        n = self.arm.nv
+        values = list(value or [])
+        q = per_joint(values * n if len(values) == 1 else values, self.arm.joint_names,
+                      'goal_position')
+        try:
+            check_within_limits('goal_position', self.arm, q)
+            what = self.supervisor.submit_position(ns_to_seconds(now_ns(self)), q)
+        except GoalError as exc:
+            self._refuse_goal(f'goal_position: {exc}')
+            raise
+        except ValueError as exc:
+            self._refuse_goal(str(exc))
+            raise
+        self.goals['accepted'] += 1
+        self.get_logger().info(f'goal_position {q.tolist()}: {what}')
+
     def _apply_parameters(self, params) -> None:
+        for p in params:
+            if p.name == 'allow_partial_joints_goal':
+                self.allow_partial = p.value
         if any(p.name in ('kp', 'kd') for p in params):
             self.controller = self._gains_after(params)
             self.supervisor.controller = self.controller
@@ -357,6 +396,9 @@ class ControllerNode(Node):
 
     def _log_transitions(self) -> None:
         sup = self.supervisor
+        for note in sup.notes:
+            self._refuse_goal(note)
+        sup.notes.clear()
         for _, old, new, why in sup.log[self._logged:]:
             text = f'{old} -> {new}: {why}'
             # one call site per severity: rclpy refuses a site whose severity changes
@@ -381,6 +423,33 @@ class ControllerNode(Node):
         elif count <= 1 and sup.external_hold:
             self.get_logger().info(f'{self.pub_cmd.topic_name}: the other publisher is gone')
             sup.external_hold = ''
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        t = ns_to_seconds(now_ns(self))
+        stamp = stamp_to_seconds(msg.header.stamp)
+        start = stamp if stamp > 0.0 else None   # zero: now
+        try:
+            if msg.points:
+                goal = parse_goal(self.arm.joint_names, list(msg.joint_names), [
+                    (p.positions, p.velocities, p.accelerations,
+                     p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec)
+                    for p in msg.points], self.allow_partial)
+                what = self.supervisor.submit(t, goal, start)
+                text = (f'{len(msg.points)} points over {goal.duration:.3f} s of '
+                        f'{", ".join(msg.joint_names)}: {what}')
+            else:
+                what = self.supervisor.submit(t, None, start)
+                text = f'empty: a stop, {what}'
+        except GoalError as exc:
+            self._refuse_goal(f'joint_trajectory: {exc}')
+            return
+        self.goals['accepted'] += 1
+        self.get_logger().info(f'joint_trajectory accepted ({text})')
+
+    def _refuse_goal(self, why: str) -> None:
+        self.goals['refused'] += 1
+        self.last_refusal = why
+        self.get_logger().warn(f'{why}: refused ({self.goals["refused"]} so far)')
 
     def _on_reset(self, request, response):
         done, message = self.supervisor.reset(ns_to_seconds(now_ns(self)))
@@ -451,7 +520,9 @@ class ControllerNode(Node):
                                   ('estimate_age_s', sup.t_est))}
         values = dict(age, mode=sup.mode, commands=self.published,
                       rejected=dict(self.rejected), transitions=dict(sup.transitions),
-                      runaway_trips=sup.trips)
+                      runaway_trips=sup.trips, goals_accepted=self.goals['accepted'],
+                      goals_refused=self.goals['refused'],
+                      last_goal_refusal=self.last_refusal or 'none')
         for name, ages in zip(('sample_age', 'estimate_age'), self._ages):
             if ages:
                 p50, p99 = np.percentile(ages, [50.0, 99.0]) * 1e3

@@ -27,6 +27,12 @@ receipt time):
 When fresh data returns, the move is re-planned from the arm's state (q, v, 0) to the goal,
 time-scaled to the URDF velocity limits and half the effort limits. Every command's change
 is limited to ``max_effort_rate``.
+
+Goals given while the arm runs (:meth:`Supervisor.submit`: a joint trajectory, a position, or
+none for a stop) replace the trajectory from its desired state at their start time, checked
+against the limits by :mod:`manip_observer.core.goals`; they are taken while the controller
+follows the user's move (tracking or degraded), and refused while it waits for its first
+estimate or holds the arm. The goal of the re-plans is where the latest goal ends.
 """
 
 from collections import Counter, deque
@@ -37,6 +43,7 @@ import numpy as np
 
 from .pipeline import EstimationPipeline, Guards
 from ..core.controller import ComputedTorqueController, eq6_inputs, limit_effort, max_extrapolation
+from ..core.goals import check_goal, GoalError, JointGoal, Limits, rest_goal
 from ..core.model import ArmModel, per_joint
 from ..core.monitors import StuckDetector
 from ..core.safety import acceleration_limit
@@ -56,6 +63,12 @@ ON_STALE = ('hold', 'continue')
 
 #: 1/s: the default max_effort_rate is this many effort limits per second
 DEFAULT_EFFORT_RATE = 50.0
+
+
+#: the share of the URDF effort limits a goal's feed-forward may take (the rest is feedback's)
+GOAL_EFFORT_SHARE = 0.8
+#: modes in which goals are taken
+GOAL_MODES = ('tracking', 'degraded')
 
 
 #: s, a longer gap between measurements restarts the fallback filter
@@ -180,7 +193,8 @@ class Supervisor:
                  settings: Optional[WatchdogSettings] = None,
                  fallback_gains: Optional[Sequence[float]] = None,
                  guards: Optional[Guards] = None, period: float = NOMINAL_PERIOD,
-                 trajectory_factory: Optional[Callable] = None):
+                 trajectory_factory: Optional[Callable] = None,
+                 goal_effort_share: float = GOAL_EFFORT_SHARE):
         """
         Create the watchdog.
 
@@ -197,6 +211,7 @@ class Supervisor:
         :param trajectory_factory: ``f(q_start, t0)`` giving the trajectory to run from the
             first estimate on (e.g. the excitation); default the quintic move to ``goal``. A
             re-plan (a reset, fresh inputs after a stop) goes to ``goal`` (None: holds)
+        :param goal_effort_share: the share of the effort limits a submitted goal may need
         """
         self.arm = arm.fork()
         self.controller = controller
@@ -242,6 +257,9 @@ class Supervisor:
         self._v_used: Optional[np.ndarray] = None
         self._hold: tuple = (None, None)   # (controller, its scaled copy for the hold modes)
         self._max_span = max_extrapolation(s.hold_lead, period)   # s, hold compensation's
+        self.goal_limits = Limits.of(arm, goal_effort_share)
+        self.pending: Optional[Tuple[float, Optional[JointGoal]]] = None   # (start s, goal)
+        self.notes: List[str] = []   # goals dropped at their start (for the node's log)
         self.runaway = RunawayGuard(arm.effort_limit, s)
         self.trips = 0            # runaway trips since the start (or the last reset)
         self._calm_since = 0.0    # s, the last sign of a runaway while damped
@@ -312,6 +330,82 @@ class Supervisor:
         self._enter(t, 'tracking', 'reset')
         return True, "fault cleared; re-planned from the arm's state"
 
+    # -- goals ---------------------------------------------------------------------------------
+    def _refuse_in_mode(self) -> None:
+        if self.mode == 'waiting':
+            raise GoalError('no desired state yet (waiting for the first estimate)')
+        if self.mode not in GOAL_MODES:
+            raise GoalError(f'the watchdog holds the arm ({self.mode}: {self.reason})')
+
+    def submit(self, t: float, goal: Optional[JointGoal], t_start: Optional[float] = None) -> str:
+        """
+        Take a goal: a trajectory from the desired state at its start, or a stop (None).
+
+        It replaces the trajectory in force (and any goal still to start) at ``t_start``;
+        until then the arm goes on as before.
+
+        :param t: s, now
+        :param goal: the checked goal (:func:`~manip_observer.core.goals.parse_goal`), or None
+            for a smooth stop where the desired state is
+        :param t_start: s, when it starts (None or past: now)
+        :returns: what was accepted, one line
+        :raises GoalError: when it is refused (the arm goes on as before)
+        """
+        self._refuse_in_mode()
+        start = t if t_start is None or t_start < t else float(t_start)
+        traj = self._goal_trajectory(start, goal)   # checked now, so a refusal is immediate
+        if start > t:
+            self.pending = (start, goal)
+            return f'starts in {start - t:.3f} s'
+        self.pending = None
+        self._install(traj)
+        return 'started'
+
+    def submit_position(self, t: float, q: np.ndarray) -> str:
+        """
+        Take a goal position: a move from the present desired state to rest at ``q``.
+
+        Its duration is the longer of ``move_duration`` and the shortest time-scaled move
+        within the URDF velocity limits and half the effort limits.
+
+        :param t: s, now
+        :param q: rad per joint
+        :returns: what was accepted, one line
+        :raises GoalError: when it is refused
+        """
+        self._refuse_in_mode()
+        qd, vd, _ = self._desired_state(t)
+        duration = time_scaled(qd, np.asarray(q, dtype=float), t, self.v_max, self.a_max, vd,
+                               min_duration=self.move_duration).duration
+        self.submit(t, rest_goal(self.arm.joint_names, q, duration))
+        return f'a move of {duration:.3f} s'
+
+    def _goal_trajectory(self, start: float, goal: Optional[JointGoal]):
+        state = self._desired_state(start)
+        if goal is None:
+            return stopping(*state, start, self.a_max, self.s.min_stop_duration)
+        return check_goal(self.arm, goal, start, state, self.goal_limits, self.a_max,
+                          self.trajectory)
+
+    def _install(self, traj) -> None:
+        self.trajectory = traj
+        self.goal = np.array(traj.q_goal, dtype=float)   # where re-plans go
+
+    def _start_pending(self, t: float) -> None:
+        start, goal = self.pending
+        if t < start:
+            return
+        self.pending = None
+        if self.mode not in GOAL_MODES:
+            self.notes.append(f'the goal due at {start:.3f} s dropped: the watchdog holds the '
+                              f'arm ({self.mode}: {self.reason})')
+            return
+        try:
+            self._install(self._goal_trajectory(start, goal))
+        except GoalError as exc:
+            # the trajectory was re-planned since the goal was taken: from there it does not fit
+            self.notes.append(f'the goal due at {start:.3f} s dropped: {exc}')
+
     # -- the tick ------------------------------------------------------------------------------
     def _fresh(self, t_in: Optional[float], t: float) -> bool:
         return t_in is not None and t - t_in <= self.s.input_timeout
@@ -357,6 +451,8 @@ class Supervisor:
         """
         if self.mode in ('waiting', 'fault'):
             return None
+        if self.pending is not None:
+            self._start_pending(t)
         meas_ok = self._fresh(self.t_meas, t) and not self.stuck.stuck
         lead = self.s.hold_lead
         est_ok = self._fresh(self.t_est, t)

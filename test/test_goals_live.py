@@ -1,0 +1,134 @@
+"""Goals at run time on the live nodes: the three in lockstep, one run for every check."""
+
+from pathlib import Path
+
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray
+from manip_observer.ros.common import stamp_to_seconds
+from manip_observer.ros.controller_node import ControllerNode
+from manip_observer.ros.observer_node import ObserverNode
+from manip_observer.ros.sim_arm_node import SimArmNode
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+pytestmark = pytest.mark.timeout(240)
+
+ROOT = Path(__file__).resolve().parent.parent
+WAIT = 60.0   # s of wall time for a few s of simulated time: lockstep goes as fast as it can
+
+
+def trajectory(names, rows) -> JointTrajectory:
+    """Return a goal: joint names and (positions, time_from_start in s) rows."""
+    msg = JointTrajectory(joint_names=list(names))
+    for q, t in rows:
+        ns = int(round(t * 1e9))
+        msg.points.append(JointTrajectoryPoint(
+            positions=[float(x) for x in q],
+            time_from_start=Duration(sec=ns // 10**9, nanosec=ns % 10**9)))
+    return msg
+
+
+class Run:
+    """The three nodes in lockstep on the shipped parameter file, and what the tester sees."""
+
+    def __init__(self, ros):
+        """Start the nodes; the start-up move runs 0.3 s after the first estimate for 3 s."""
+        self.ros = ros
+        from_file = ['--ros-args', '--params-file', str(ROOT / 'config' / 'manip_observer.yaml'),
+                     '-p', 'use_sim_time:=true']
+        self.sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
+            '-p', 'sim_arm:lockstep:=true']))
+        self.obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file + [
+            '-p', 'observer:lockstep:=true']))
+        self.ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
+            '-p', 'move_start:=0.3', '-p', 'move_duration:=3.0',
+            '-p', 'controller:lockstep:=true']))
+        self.true = ros.collect(JointState, 'joint_states_true')
+        self.cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+        self.diag = ros.collect(DiagnosticArray, '/diagnostics')
+        self.goal = ros.publisher(JointTrajectory, 'controller/joint_trajectory')
+
+    def now(self) -> float:
+        """Return the simulated time of the latest sample (s)."""
+        return stamp_to_seconds(self.true[-1].header.stamp) if self.true else 0.0
+
+    def until(self, t: float) -> None:
+        """Run until the arm has sampled simulated time ``t`` (s)."""
+        assert self.ros.spin_until(lambda: self.now() >= t, WAIT), (t, self.now())
+
+    def q_at(self, t: float) -> np.ndarray:
+        """Return the true position sampled nearest to ``t`` (rad)."""
+        stamps = np.array([stamp_to_seconds(m.header.stamp) for m in self.true])
+        return np.array(self.true[int(np.argmin(np.abs(stamps - t)))].position)
+
+    def q(self) -> np.ndarray:
+        """Return the latest true position (rad)."""
+        return np.array(self.true[-1].position)
+
+
+def deg(x) -> float:
+    return float(np.degrees(np.max(np.abs(x))))
+
+
+def test_goals_on_the_live_loop(ros):
+    run = Run(ros)
+    ctl = run.ctl
+    assert ros.spin_until(lambda: ctl.trajectory is not None, 10.0)
+    run.until(ctl.trajectory.t_end + 0.5)
+    assert deg(run.q() - [1.0, 1.5]) < 0.5   # the start-up move, as launch.sh runs it
+
+    # five bad goals: each refused whole with one reason, the arm going on as before
+    q_before, n_cmds = run.q(), len(run.cmds)
+    names = ['elbow', 'shoulder']
+    bad = [trajectory(names, [([0.9, float('nan')], 2.0)]),
+           trajectory(['elbow', 'wrist'], [([0.9, 0.6], 2.0)]),
+           trajectory(names, [([0.9, 4.0], 2.0)]),
+           trajectory(names, [([0.9, 0.6], 2.0), ([0.5, 0.2], 2.0)]),
+           trajectory(names, [([0.9, 0.6, 0.1], 2.0)])]
+    for i, msg in enumerate(bad):
+        run.goal.publish(msg)
+        assert ros.spin_until(lambda: ctl.goals['refused'] == i + 1, 10.0), i
+    assert '3 positions for 2 joints' in ctl.last_refusal
+    run.until(run.now() + 0.5)
+    assert deg(run.q() - q_before) < 0.5
+    assert len(run.cmds) > n_cmds + 100 and ctl.supervisor.mode == 'tracking'
+    assert not ctl.goals['accepted']
+    # the latest refusal on /diagnostics
+    assert ros.spin_until(lambda: any(
+        kv.key == 'last_goal_refusal' and '3 positions' in kv.value
+        for a in run.diag for s in a.status for kv in s.values), WAIT)
+
+    # the goal of the issue: joints in another order, two points, feasible as given
+    run.goal.publish(trajectory(names, [([0.9, 0.6], 2.0), ([0.5, 0.2], 4.0)]))
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 1, 10.0)
+    t0 = ctl.trajectory.t0
+    assert ctl.trajectory.t_end == pytest.approx(t0 + 4.0)   # not time-scaled
+    run.until(t0 + 6.0)
+    first, last = deg(run.q_at(t0 + 2.0) - [0.6, 0.9]), deg(run.q() - [0.2, 0.5])
+    print(f'goal: first point within {first:.3f} deg, the end {last:.3f} deg 2 s after it')
+    assert first < 2.0 and last < 0.5
+
+    # goal_position while running: a move from the present desired state; outside: refused
+    result = ctl.set_parameters([Parameter('goal_position', value=[4.0, 0.0])])[0]
+    assert not result.successful and 'outside its URDF limits' in result.reason
+    assert ctl.set_parameters([Parameter('goal_position', value=[0.8, 1.0])])[0].successful
+    assert ctl.goals['accepted'] == 2
+    run.until(ctl.trajectory.t_end + 1.0)
+    assert deg(run.q() - [0.8, 1.0]) < 0.5
+
+    # an empty goal during a move: a smooth stop where the desired state is
+    run.goal.publish(trajectory(names, [([1.2, 0.4], 3.0)]))
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 3, 10.0)
+    run.until(ctl.trajectory.t0 + 1.0)
+    run.goal.publish(JointTrajectory())
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 4, 10.0)
+    stop = ctl.trajectory
+    assert stop.t_end < stop.t0 + 1.0
+    run.until(stop.t_end + 0.5)
+    assert deg(run.q() - stop.q_goal) < 0.5 and deg(run.true[-1].velocity) < 1.0
+    assert not ctl.rejected and not run.obs.pipeline.rejected and not run.sim.rejected
+    assert ctl.supervisor.trips == 0 and not ctl.supervisor.log[1:]
