@@ -4,6 +4,8 @@ from pathlib import Path
 
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from manip_observer.ros.common import stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
 from manip_observer.ros.observer_node import ObserverNode
@@ -49,6 +51,9 @@ class Run:
             '-p', 'controller:lockstep:=true']))
         self.true = ros.collect(JointState, 'joint_states_true')
         self.cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+        self.desired = ros.collect(JointState, 'desired_joint_states')
+        self.change = ros.tester.create_client(ChangeState, 'controller/change_state')
+        self.get = ros.tester.create_client(GetState, 'controller/get_state')
         self.diag = ros.collect(DiagnosticArray, '/diagnostics')
         self.goal = ros.publisher(JointTrajectory, 'controller/joint_trajectory')
 
@@ -64,6 +69,26 @@ class Run:
         """Return the true position sampled nearest to ``t`` (rad)."""
         stamps = np.array([stamp_to_seconds(m.header.stamp) for m in self.true])
         return np.array(self.true[int(np.argmin(np.abs(stamps - t)))].position)
+
+    def call(self, client, request):
+        """Call a service of the controller and return its response (bounded wait)."""
+        assert self.ros.spin_until(client.service_is_ready, 10.0)
+        future = client.call_async(request)
+        assert self.ros.spin_until(future.done, 10.0)
+        return future.result()
+
+    def transition(self, label: str) -> bool:
+        """Ask the controller for a lifecycle transition; return whether it was made."""
+        return self.call(self.change, ChangeState.Request(
+            transition=Transition(label=label))).success
+
+    def state(self) -> str:
+        """Return the controller's lifecycle state, by ~/get_state."""
+        return self.call(self.get, GetState.Request()).current_state.label
+
+    def last_command_time(self) -> float:
+        """Return the simulated time of the latest command (its desired state's stamp, s)."""
+        return stamp_to_seconds(self.desired[-1].header.stamp)
 
     def q(self) -> np.ndarray:
         """Return the latest true position (rad)."""
@@ -132,3 +157,85 @@ def test_goals_on_the_live_loop(ros):
     assert deg(run.q() - stop.q_goal) < 0.5 and deg(run.true[-1].velocity) < 1.0
     assert not ctl.rejected and not run.obs.pipeline.rejected and not run.sim.rejected
     assert ctl.supervisor.trips == 0 and not ctl.supervisor.log[1:]
+
+    # the managed controller: deactivate at rest, then no command 0.2 s later
+    assert run.state() == 'active'
+    assert run.transition('deactivate') and run.state() == 'inactive'
+    t_off = run.now()
+    run.until(t_off + 0.2)
+    n_cmds, q_off = len(run.cmds), run.q()
+    run.until(t_off + 1.2)   # an inactive controller still acknowledges the lockstep ticks
+    assert len(run.cmds) == n_cmds and run.last_command_time() < t_off + 0.2
+    # goals and parameter changes refused while inactive, with the reason
+    run.goal.publish(trajectory(names, [([1.5, 1.0], 3.0)]))
+    assert ros.spin_until(lambda: 'inactive' in ctl.last_refusal, 10.0)
+    result = ctl.set_parameters([Parameter('goal_position', value=[1.0, 1.5])])[0]
+    assert not result.successful and 'inactive' in result.reason
+    # an impossible transition: refused, the node in its state
+    assert not run.transition('deactivate') and run.state() == 'inactive'
+
+    # activate: commands again within 0.5 s, holding where the arm is (under 1 deg of motion)
+    t_on, n_desired = run.now(), len(run.desired)
+    assert run.transition('activate') and run.state() == 'active'
+    assert ros.spin_until(lambda: len(run.desired) > n_desired, WAIT)
+    first = stamp_to_seconds(run.desired[n_desired].header.stamp) - t_on
+    run.until(t_on + 1.0)
+    held = deg(run.q() - q_off)
+    print(f'activated: commands from {first:.3f} s, moved {held:.3f} deg')
+    assert first < 0.5
+    assert held < 1.0
+
+    # deactivate mid-move: the arm brought to rest before the commands end
+    run.goal.publish(trajectory(names, [([1.5, 1.0], 3.0)]))
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 5, 10.0)
+    run.until(ctl.trajectory.t0 + 1.5)
+    assert np.max(np.abs(run.true[-1].velocity)) > 0.2   # moving
+    assert run.transition('deactivate') and run.state() == 'inactive'
+    assert ros.spin_until(lambda: ctl._stopping is None, WAIT)
+    t_last = run.last_command_time()
+    run.until(t_last + 0.5)
+    stamps = np.array([stamp_to_seconds(m.header.stamp) for m in run.true])
+    at_end = run.true[int(np.argmin(np.abs(stamps - t_last)))]
+    print(f'deactivated mid-move: commands ended at {np.abs(at_end.velocity)} rad/s')
+    assert np.max(np.abs(at_end.velocity)) < 0.05
+    assert deg(run.q() - at_end.position) < 0.5   # and it stays there
+
+    # cleanup, configure and activate again: holding where the arm is, not the start-up move
+    assert run.transition('cleanup') and run.state() == 'unconfigured'
+    assert run.transition('configure') and run.state() == 'inactive'
+    assert run.transition('activate') and run.state() == 'active'
+    n_cmds, t_on, q_on = len(run.cmds), run.now(), run.q()
+    assert ros.spin_until(lambda: len(run.cmds) > n_cmds + 200, WAIT)
+    assert deg(run.q() - q_on) < 1.0 and ctl.supervisor.mode == 'tracking'
+    assert run.transition('shutdown') and run.state() == 'finalized'
+
+
+def test_a_managed_controller_without_autostart_waits_and_a_bad_configure_is_refused(ros):
+    from manip_observer.ros.common import ParamError
+    with pytest.raises(ParamError, match='kp'):   # autostart: the constructor says it, once
+        ControllerNode(context=ros.context, parameter_overrides=[
+            Parameter('kp', value=[-1.0, 1.0])])
+    ctl = ros.add(ControllerNode(context=ros.context, parameter_overrides=[
+        Parameter('autostart', value=False), Parameter('kp', value=[-1.0, 1.0])]))
+    assert ctl._state_label() == 'unconfigured' and ctl.supervisor is None
+    change = ros.tester.create_client(ChangeState, 'controller/change_state')
+    assert ros.spin_until(change.service_is_ready, 10.0)
+
+    def call(label):
+        future = change.call_async(ChangeState.Request(transition=Transition(label=label)))
+        assert ros.spin_until(future.done, 10.0)
+        return future.result().success
+
+    # configure refuses the gains and leaves nothing behind; activate is not a transition here
+    n_subs = len(list(ctl.subscriptions))
+    assert not call('configure') and ctl._state_label() == 'unconfigured'
+    assert len(list(ctl.subscriptions)) == n_subs and 'kp' in str(ctl._configure_error)
+    assert not call('activate') and ctl._state_label() == 'unconfigured'
+    # unconfigured, a parameter is set for the next configure; inactive, it is refused
+    assert ctl.set_parameters([Parameter('kp', value=[100.0, 120.0])])[0].successful
+    assert call('configure') and ctl._state_label() == 'inactive'
+    result = ctl.set_parameters([Parameter('kp', value=[90.0, 120.0])])[0]
+    assert not result.successful and 'inactive' in result.reason
+    assert call('activate') and ctl._state_label() == 'active'
+    assert ctl.set_parameters([Parameter('kp', value=[90.0, 120.0])])[0].successful
+    np.testing.assert_array_equal(ctl.controller.kp, [90.0, 120.0])

@@ -331,6 +331,9 @@ OBSERVER = (
 
 #: controller_node's own parameters
 CONTROLLER = (
+    Param('autostart', 'bool',
+          'configure and activate at start (a managed node: ~/change_state, ~/get_state); '
+          'false: it waits unconfigured for configure and activate', True),
     Param('kp', 'double[]',
           'N m/rad per joint (or one for all), K_p of eq. (6), > 0', read_only=False,
           default_doc="[100.0, 120.0] on the shipped PUMA URDF (the paper's [100, 500] leave "

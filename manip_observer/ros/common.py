@@ -127,6 +127,8 @@ def declare(node: Node, spec: Param, default: Any = None) -> Any:
     """
     Declare one parameter with its descriptor and return its value (None when unset).
 
+    A parameter the node has already declared (a managed node configured again) is read.
+
     :param node: the node
     :param spec: the parameter
     :param default: overrides ``spec.default`` (e.g. a default worked out from the arm)
@@ -142,8 +144,9 @@ def declare(node: Node, spec: Param, default: Any = None) -> Any:
     elif spec.kind == 'double' and value is not None:
         value = float(value)
     try:
-        node.declare_parameter(spec.name, ROS_TYPES[spec.kind] if value is None else value,
-                               descriptor(spec))
+        if not node.has_parameter(spec.name):
+            node.declare_parameter(spec.name, ROS_TYPES[spec.kind] if value is None else value,
+                                   descriptor(spec))
         result = node.get_parameter(spec.name).value
     except ParameterUninitializedException:
         return None

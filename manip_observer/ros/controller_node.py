@@ -22,6 +22,16 @@ points through which a C^2 path runs from the desired state in force, an empty o
 stop; :mod:`manip_observer.core.goals`) and ``goal_position`` set as a parameter. A goal that
 is malformed or leaves the limits is refused whole: one log line with the reason, counted, the
 latest refusal on ``/diagnostics``, the arm going on as before.
+
+A managed (lifecycle) node, ``~/change_state`` and ``~/get_state``: configure reads the URDF
+and the parameters and checks them; activate holds the measured position (the rate limiter
+starting afresh) and follows goals (the first activation: the start-up move on the first
+estimate); deactivate brings the arm to rest under the watchdog and then sends nothing (a
+forward effort controller keeps its last command: stopping mid-move is no stop), cleanup
+undoes configure. ``autostart`` goes to active by itself. While inactive, goals and parameter
+changes are refused with the reason, and a lockstep controller still acknowledges every tick
+(in every state: the arm's clock waits for it). The command publisher is a plain one, not a
+lifecycle publisher: commands go on after deactivate until the arm is at rest.
 """
 
 from collections import Counter
@@ -31,7 +41,7 @@ from typing import Optional
 
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -43,6 +53,7 @@ from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp, OK,
                      ParamError, QOS_DEPTH, raw_subscription, ReceivedJointState, run_node,
                      stamp_to_ns, stamp_to_seconds, stream_qos, WARN)
+from .managed import destroy_entities, entities, lifecycle_service
 from ..bag.cdr import encode_float64_multi_array, encode_joint_state
 from ..config.params import (controller_defaults, LIVE_KD, LIVE_KP, per_joint_or_default,
                              PUMA_GAINS, PUMA_GOAL)
@@ -57,8 +68,10 @@ from ..core.trajectory import (excitation, excitation_coefficients, ExcitationEr
                                ExcitationSettings, QuinticTrajectory)
 from ..core.validation import JointStateValidator
 from ..estimators import FilteredDifferentiator
+from ..exits import first_line
 from ..runtime.loop_margin import check_delay_margin
-from ..runtime.supervisor import DEFAULT_EFFORT_RATE, HOLD_MODES, Supervisor, WatchdogSettings
+from ..runtime.supervisor import (DEFAULT_EFFORT_RATE, GOAL_MODES, HOLD_MODES, Supervisor,
+                                  WatchdogSettings)
 
 PROG = 'controller_node'
 SUMMARY = """\
@@ -66,9 +79,13 @@ Computed-torque trajectory tracking, eq. (6) (node controller): joint_states (me
 joint_states_estimated (velocity estimate) in; effort_controller/commands
 (std_msgs/Float64MultiArray, joints order, limited to the URDF effort limits) and
 desired_joint_states (q_d, q_d', feed-forward effort) out, at control_rate. Starts on the first
-estimate with a rest-to-rest quintic move from the measured position to goal_position."""
+estimate with a rest-to-rest quintic move from the measured position to goal_position; then
+goals on ~/joint_trajectory (trajectory_msgs/JointTrajectory) or goal_position. A managed
+node (~/change_state, ~/get_state); autostart takes it to active."""
 #: every parameter of the node (:mod:`manip_observer.config.tables`)
 PARAMS = NODES['controller']
+#: the parameters that may change while the node runs (in the active state only)
+TUNABLE = frozenset(p.name for p in PARAMS if not p.read_only)
 
 
 #: the runaway guard's parameters (WatchdogSettings' fields of the same names)
@@ -79,18 +96,156 @@ RUNAWAY_KEYS = tuple(f.name for f in fields(WatchdogSettings) if f.name.startswi
 MAX_BACKWARD = 1.0
 
 
-class ControllerNode(Node):
+#: rad/s: a deactivated controller stops commanding once every joint's velocity estimate is
+#: below this (three times the observer's noise at rest on the PUMA), REST_SETTLE s after the
+#: end of its stop
+REST_SPEED = 0.05
+REST_SETTLE = 0.1   # s
+#: s after the stop's end at which a deactivated controller stops commanding in any case
+STOP_TIMEOUT = 2.0
+
+
+class ControllerNode(LifecycleNode):
     """Track the quintic move with eq. (6) on the measured position and estimated velocity."""
 
     def __init__(self, **kwargs):
         """
-        Create the node from its parameters.
+        Create the managed node; with ``autostart`` configure and activate it.
 
         :param kwargs: passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``)
-        :raises ModelError: on an unusable URDF, joint list or per-joint list
-        :raises ParamError: on a bad parameter value
+        :raises ModelError: with ``autostart``, on an unusable URDF, joint list or per-joint list
+        :raises ParamError: with ``autostart``, on a bad parameter value
         """
         super().__init__('controller', **kwargs)
+        self.supervisor: Optional[Supervisor] = None   # from configure to cleanup
+        self.active = False
+        # (the stop's end, the latest end) in s while a deactivated controller brings the arm
+        # to rest: it commands until then
+        self._stopping: Optional[tuple] = None
+        self._configuring = False
+        self._configured_once = False
+        self._configure_error: Optional[Exception] = None
+        self._own: dict = {}   # the entities configure created, destroyed by cleanup
+        self.published = 0
+        self._starting = True   # a configure error is raised by the constructor, not logged
+        spec = {s.name: s for s in PARAMS}
+        self.autostart = declare(self, spec['autostart'])
+        self._stamps = [None, None]   # s: the latest sample's and estimate's stamps
+        self.lockstep = declare(self, spec['lockstep'])
+        if self.lockstep:
+            # ticks on the lockstep arm's /clock: each tick at its own time, acknowledged in
+            # every state (the arm's clock waits for the acknowledgement), so these outlive a
+            # cleanup
+            self.control_rate = declare(self, spec['control_rate'])
+            self._next_tick: Optional[int] = None   # ns
+            self._clock_ns: Optional[int] = None    # ns, the latest /clock
+            self._first_sample: Optional[float] = None  # s
+            self.pub_ack = self.create_publisher(Header, 'lockstep/ack', QOS_DEPTH)
+            self.sub_clock = self.create_subscription(ClockMsg, '/clock', self._on_clock,
+                                                      QOS_DEPTH)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        lifecycle_service(self)
+        if self.autostart:
+            self.trigger_configure()
+            if self._configure_error is not None:
+                raise self._configure_error   # the node cannot start: one line, exit 2
+            self.trigger_activate()
+        self._starting = False
+
+    # -- the lifecycle ------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Read the URDF and the parameters, check them, create the topics and timers."""
+        before = entities(self)
+        self._configuring = True
+        self._configure_error = None
+        try:
+            self._configure()
+        except Exception as exc:  # noqa: B902 - rclpy would swallow it: said in one line
+            self._configure_error = exc
+            destroy_entities(self, entities(self, but=before))
+            self.supervisor = None
+            if not self._starting:
+                self.get_logger().error(f'configure: {first_line(exc)}')
+            return TransitionCallbackReturn.FAILURE
+        finally:
+            self._configuring = False
+        self._own = entities(self, but=before)
+        self._configured_once = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Hold the present position (the rate limiter reset), then follow goals."""
+        t = ns_to_seconds(now_ns(self))
+        self._stopping = None
+        held = self.supervisor.hold_here(t)
+        self.active = True
+        self.health.nominal_rate = self.loop_rate
+        self._log_transitions()
+        self.get_logger().info('active: ' + (held or 'the start-up move on the first estimate'))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Bring the arm to rest under supervision, then send no more commands."""
+        self._stop_commanding('deactivate')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure created; configure reads the parameters again."""
+        self._stopping = None
+        destroy_entities(self, self._own)
+        self._own = {}
+        self.supervisor = None
+        self._stamps = [None, None]   # lockstep ticks wait for no input while unconfigured
+        self.get_logger().info('cleaned up: unconfigured')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Bring an active arm to rest as deactivate does; nothing is commanded after that."""
+        if self.active:
+            self._stop_commanding('shutdown')
+        self.get_logger().info('shut down: finalized')
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop_commanding(self, why: str) -> None:
+        t = ns_to_seconds(now_ns(self))
+        self.active = False
+        self.health.nominal_rate = 0.0   # no commands expected: the rate is not checked
+        sup = self.supervisor
+        if sup.mode in ('waiting', 'fault') or self._at_rest(t):
+            self._stopping = None
+            self.get_logger().info(f'{why}: the arm at rest; no more commands')
+            return
+        if sup.mode in GOAL_MODES:
+            sup.submit(t, None)   # a smooth stop from the desired state
+        # else the watchdog's own stop (holding, braking, damped) is in force
+        end = max(t, sup.trajectory.t_end)
+        self._stopping = (end, end + STOP_TIMEOUT)
+        self.get_logger().info(f'{why}: bringing the arm to rest by {end - t:.3f} s from now; '
+                               'commands until then')
+
+    def _at_rest(self, t: float) -> bool:
+        sup = self.supervisor
+        v = sup.v_est if sup.v_est is not None else sup.v_fallback
+        return (sup.trajectory is None or t >= sup.trajectory.t_end + REST_SETTLE) and \
+            bool(np.all(np.abs(v) < REST_SPEED))
+
+    def _inactive_tick(self, t: float) -> bool:
+        """Return whether an inactive controller still commands at ``t`` (bringing it to rest)."""
+        if self._stopping is None:
+            return False
+        end, latest = self._stopping
+        if t >= end and (self._at_rest(t) or t >= latest):
+            self._stopping = None
+            if t >= latest and not self._at_rest(t):
+                self.get_logger().error(f'inactive: the arm not at rest {STOP_TIMEOUT:g} s after '
+                                        'its stop; no more commands anyway')
+            else:
+                self.get_logger().info('inactive: the arm at rest; no more commands')
+            return False
+        return True
+
+    def _configure(self) -> None:
         arm = self.arm = load_arm_from_params(self)
         n = arm.nv
         spec = {s.name: s for s in PARAMS}
@@ -117,6 +272,9 @@ class ControllerNode(Node):
         self.goal: Optional[np.ndarray] = None
         if goal:
             self.goal = per_joint(goal, arm.joint_names, 'goal_position')
+        # the start-up move runs once: configured again, the controller holds where it finds
+        # the arm (its last position is the operator's, not the start's)
+        start_goal = None if self._configured_once else self.goal
         self.move_start = declare(self, spec['move_start'])
         self.move_duration = declare(self, spec['move_duration'])
         self.sample_period = declare_shared(self, 'sample_period')  # s
@@ -165,9 +323,10 @@ class ControllerNode(Node):
             blend=declare(self, spec['excitation_blend']),
             limit_share=declare(self, spec['excitation_limit_share']),
             coefficients=coefficients)
-        factory = self._excitation if self.trajectory_kind == 'excitation' else None
+        factory = (self._excitation if self.trajectory_kind == 'excitation'
+                   and not self._configured_once else None)
         self.allow_partial = declare(self, spec['allow_partial_joints_goal'])
-        self.supervisor = Supervisor(arm, self.controller, self.goal, self.move_start,
+        self.supervisor = Supervisor(arm, self.controller, start_goal, self.move_start,
                                      self.move_duration, settings, self.fallback_gains,
                                      guards, self.sample_period, trajectory_factory=factory,
                                      goal_effort_share=declare(self, spec['goal_effort_share']))
@@ -176,7 +335,6 @@ class ControllerNode(Node):
         self._est = JointStateValidator(arm.joint_names, MAX_BACKWARD)
         self.sources = SourceTracker(arm.joint_names)
         self.rejected: Counter = Counter()
-        self.published = 0
         # the loop's delay, measured at each tick: the age of the sample and of the estimate it
         # uses (tick time less their stamps), reported per /diagnostics window
         self._stamps = [None, None]   # s: the latest sample's and estimate's stamps
@@ -204,13 +362,7 @@ class ControllerNode(Node):
             self.trigger = 'timer'
             self.loop_rate = self.control_rate
         if self.lockstep:
-            # ticks on the lockstep arm's /clock: each tick at its own time, acknowledged
-            self._next_tick: Optional[int] = None   # ns
-            self._clock_ns: Optional[int] = None    # ns, the latest /clock
-            self._first_sample: Optional[float] = None  # s
-            self.pub_ack = self.create_publisher(Header, 'lockstep/ack', QOS_DEPTH)
-            self.sub_clock = self.create_subscription(ClockMsg, '/clock', self._on_clock,
-                                                      QOS_DEPTH)
+            self._first_sample = None   # s, of this configuration's first sample
         elif self.trigger == 'estimate':
             # the timer steps only while no estimate drives the loop (holds, stale inputs)
             self.timer = self.create_timer(timer_period, self._on_quiet_tick)
@@ -219,8 +371,6 @@ class ControllerNode(Node):
         graph_period = 0.1  # seconds between checks of the effort topic's publishers
         self.graph_timer = self.create_timer(graph_period, self._check_publishers)
         self.health = Health(self, self.loop_rate, self._health)
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
             f'{arm.source}: joints {", ".join(arm.joint_names)}; kp {self.controller.kp.tolist()}'
             f', kd {self.controller.kd.tolist()}, '
@@ -266,6 +416,14 @@ class ControllerNode(Node):
                                self.sigma, self.max_loop_delay)
 
     def _check_parameters(self, params) -> SetParametersResult:
+        if self._configuring or self.supervisor is None:
+            # configure's own, or set for the next configure: checked there
+            return SetParametersResult(successful=True)
+        own = [p.name for p in params if p.name in TUNABLE]
+        if own and not self.active:
+            return SetParametersResult(successful=False, reason=(
+                f'{", ".join(own)}: the controller is {self._state_label()}; parameters are '
+                'taken in the active state'))
         try:
             if any(p.name in ('kp', 'kd') for p in params):
                 self._check_gains(self._gains_after(params))
@@ -296,6 +454,8 @@ class ControllerNode(Node):
         self.get_logger().info(f'goal_position {q.tolist()}: {what}')
 
     def _apply_parameters(self, params) -> None:
+        if self._configuring or self.supervisor is None:
+            return
         for p in params:
             if p.name == 'allow_partial_joints_goal':
                 self.allow_partial = p.value
@@ -425,6 +585,10 @@ class ControllerNode(Node):
             sup.external_hold = ''
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
+        if not self.active:
+            self._refuse_goal(f'joint_trajectory: the controller is {self._state_label()}; '
+                              'goals are taken in the active state')
+            return
         t = ns_to_seconds(now_ns(self))
         stamp = stamp_to_seconds(msg.header.stamp)
         start = stamp if stamp > 0.0 else None   # zero: now
@@ -451,7 +615,15 @@ class ControllerNode(Node):
         self.last_refusal = why
         self.get_logger().warn(f'{why}: refused ({self.goals["refused"]} so far)')
 
+    def _state_label(self) -> str:
+        return self._state_machine.current_state[1]
+
     def _on_reset(self, request, response):
+        if not self.active:
+            response.success = False
+            response.message = f'the controller is {self._state_label()}: ~/reset is for the ' \
+                'active state'
+            return response
         done, message = self.supervisor.reset(ns_to_seconds(now_ns(self)))
         self._log_transitions()
         response.success, response.message = done, message
@@ -488,6 +660,9 @@ class ControllerNode(Node):
     def _on_tick(self, t_ns: Optional[int] = None) -> bool:
         """Run one control tick at ``t_ns`` (default now); return whether it commanded."""
         t_ns = now_ns(self) if t_ns is None else t_ns
+        if self.supervisor is None or (not self.active
+                                       and not self._inactive_tick(ns_to_seconds(t_ns))):
+            return False
         try:
             with np.errstate(over='ignore', invalid='ignore'):  # a non-finite tau is refused
                 cmd = self.supervisor.tick(ns_to_seconds(t_ns))
@@ -522,12 +697,16 @@ class ControllerNode(Node):
                       rejected=dict(self.rejected), transitions=dict(sup.transitions),
                       runaway_trips=sup.trips, goals_accepted=self.goals['accepted'],
                       goals_refused=self.goals['refused'],
-                      last_goal_refusal=self.last_refusal or 'none')
+                      last_goal_refusal=self.last_refusal or 'none',
+                      lifecycle=self._state_label())
         for name, ages in zip(('sample_age', 'estimate_age'), self._ages):
             if ages:
                 p50, p99 = np.percentile(ages, [50.0, 99.0]) * 1e3
                 values[f'{name}_ms'] = f'p50 {p50:.1f} p99 {p99:.1f} max {max(ages) * 1e3:.1f}'
             ages.clear()
+        if not self.active:
+            return OK, (f'{self._state_label()}, bringing the arm to rest' if self._stopping
+                        else f'{self._state_label()}: no commands'), values
         if sup.mode in HOLD_MODES:
             return ERROR, f'{sup.mode}: {sup.reason}', values
         if sup.mode == 'degraded' or self.rejected:
@@ -547,6 +726,9 @@ class ControllerNode(Node):
     def destroy_node(self):
         """Log what was sent and rejected, then destroy the node."""
         sup = self.supervisor
+        if sup is None:   # never configured, or cleaned up
+            log_final(self, f'sent {self.published} commands; {self._state_label()}')
+            return super().destroy_node()
         log_final(self, f'sent {self.published} commands; rejected {dict(self.rejected) or 0}; '
                   f'watchdog {dict(sup.transitions) or 0}, mode {sup.mode}; '
                   f'{self.health.closing()}')

@@ -406,6 +406,30 @@ class Supervisor:
             # the trajectory was re-planned since the goal was taken: from there it does not fit
             self.notes.append(f'the goal due at {start:.3f} s dropped: {exc}')
 
+    def hold_here(self, t: float) -> str:
+        """
+        Hold the measured position from ``t`` (an activation): the rate limiter starts afresh.
+
+        Before the first estimate nothing changes (the start-up move starts on it); a latched
+        fault stays latched.
+
+        :param t: s, now
+        :returns: what it did, one line ('' when nothing)
+        """
+        if self.mode == 'waiting' or self.q is None:
+            return ''
+        if self.mode == 'fault':
+            return 'the fault stays latched: ~/reset to go on'
+        q = self.q.copy()
+        self.trajectory = QuinticTrajectory(q, q, t, 1e-3)   # at rest at q from t on
+        self.goal = q.copy()
+        self.pending = None
+        self.tau_prev, self.t_prev = None, None
+        self.stuck.reset()
+        self.runaway.clear()
+        self._enter(t, 'tracking', 'activated: holding the measured position')
+        return f'holding the measured position {np.round(q, 4).tolist()} rad'
+
     # -- the tick ------------------------------------------------------------------------------
     def _fresh(self, t_in: Optional[float], t: float) -> bool:
         return t_in is not None and t - t_in <= self.s.input_timeout
