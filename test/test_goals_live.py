@@ -1,4 +1,4 @@
-"""Goals at run time on the live nodes: the three in lockstep, one run for every check."""
+"""Goals at run time and the managed (lifecycle) nodes, live: one lockstep run for most checks."""
 
 from pathlib import Path
 
@@ -6,7 +6,7 @@ from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from manip_observer.ros.common import stamp_to_seconds
+from manip_observer.ros.common import joint_state, ns_to_stamp, stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.ros.sim_arm_node import SimArmNode
@@ -217,7 +217,7 @@ def test_a_managed_controller_without_autostart_waits_and_a_bad_configure_is_ref
             Parameter('kp', value=[-1.0, 1.0])])
     ctl = ros.add(ControllerNode(context=ros.context, parameter_overrides=[
         Parameter('autostart', value=False), Parameter('kp', value=[-1.0, 1.0])]))
-    assert ctl._state_label() == 'unconfigured' and ctl.supervisor is None
+    assert ctl.state_label == 'unconfigured' and ctl.supervisor is None
     change = ros.tester.create_client(ChangeState, 'controller/change_state')
     assert ros.spin_until(change.service_is_ready, 10.0)
 
@@ -228,14 +228,48 @@ def test_a_managed_controller_without_autostart_waits_and_a_bad_configure_is_ref
 
     # configure refuses the gains and leaves nothing behind; activate is not a transition here
     n_subs = len(list(ctl.subscriptions))
-    assert not call('configure') and ctl._state_label() == 'unconfigured'
-    assert len(list(ctl.subscriptions)) == n_subs and 'kp' in str(ctl._configure_error)
-    assert not call('activate') and ctl._state_label() == 'unconfigured'
+    assert not call('configure') and ctl.state_label == 'unconfigured'
+    assert len(list(ctl.subscriptions)) == n_subs and 'kp' in str(ctl.configure_error)
+    assert not call('activate') and ctl.state_label == 'unconfigured'
     # unconfigured, a parameter is set for the next configure; inactive, it is refused
     assert ctl.set_parameters([Parameter('kp', value=[100.0, 120.0])])[0].successful
-    assert call('configure') and ctl._state_label() == 'inactive'
+    assert call('configure') and ctl.state_label == 'inactive'
     result = ctl.set_parameters([Parameter('kp', value=[90.0, 120.0])])[0]
     assert not result.successful and 'inactive' in result.reason
-    assert call('activate') and ctl._state_label() == 'active'
+    assert call('activate') and ctl.state_label == 'active'
     assert ctl.set_parameters([Parameter('kp', value=[90.0, 120.0])])[0].successful
     np.testing.assert_array_equal(ctl.controller.kp, [90.0, 120.0])
+
+
+def test_a_managed_observer_publishes_only_while_active(ros):
+    obs = ros.add(ObserverNode(context=ros.context))
+    est = ros.collect(JointState, 'joint_states_estimated')
+    pub = ros.publisher(JointState, 'joint_states')
+    t0 = ros.tester.get_clock().now().nanoseconds
+    sent = [0]
+
+    def feed(count):
+        for _ in range(count):
+            pub.publish(joint_state(['shoulder', 'elbow'],
+                                    ns_to_stamp(t0 + sent[0] * 6_666_667), [0.1, 0.2]))
+            sent[0] += 1
+            taken = obs.estimated
+            assert ros.spin_until(lambda: obs.estimated > taken, 5.0)
+
+    feed(5)
+    assert ros.spin_until(lambda: len(est) == 5, 5.0)
+    obs.trigger_deactivate()
+    assert obs.state_label == 'inactive'
+    feed(5)   # estimated on, published not
+    # (one that went out anyway would make the exact counts below fail)
+    assert obs.estimated == 10 and obs.published == 5
+    obs.trigger_activate()
+    feed(3)
+    assert ros.spin_until(lambda: len(est) == 8, 5.0)
+    obs.trigger_deactivate()
+    obs.trigger_cleanup()
+    assert obs.state_label == 'unconfigured' and obs.pipeline is None
+    obs.trigger_configure()
+    obs.trigger_activate()
+    feed(2)
+    assert ros.spin_until(lambda: len(est) == 10, 5.0) and obs.state_label == 'active'

@@ -143,6 +143,12 @@ SHARED = (
 )
 
 
+#: the managed nodes' (observer, controller) start
+AUTOSTART = Param('autostart', 'bool',
+                  'configure and activate at start (a managed node: ~/change_state, '
+                  '~/get_state); false: it waits unconfigured for configure and activate', True)
+
+
 #: the measurement checks of :class:`~manip_observer.runtime.pipeline.Guards`, declared by every
 #: node that takes joint_states (the observer and the controller)
 GUARDS = (
@@ -262,6 +268,7 @@ SIM_ARM = (
 
 #: observer_node's own parameters
 OBSERVER = (
+    AUTOSTART,
     Param('estimator', 'string',
           f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer',
           choices=tuple(ESTIMATORS)),
@@ -331,9 +338,7 @@ OBSERVER = (
 
 #: controller_node's own parameters
 CONTROLLER = (
-    Param('autostart', 'bool',
-          'configure and activate at start (a managed node: ~/change_state, ~/get_state); '
-          'false: it waits unconfigured for configure and activate', True),
+    AUTOSTART,
     Param('kp', 'double[]',
           'N m/rad per joint (or one for all), K_p of eq. (6), > 0', read_only=False,
           default_doc="[100.0, 120.0] on the shipped PUMA URDF (the paper's [100, 500] leave "

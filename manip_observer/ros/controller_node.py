@@ -41,7 +41,7 @@ from typing import Optional
 
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -53,7 +53,7 @@ from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp, OK,
                      ParamError, QOS_DEPTH, raw_subscription, ReceivedJointState, run_node,
                      stamp_to_ns, stamp_to_seconds, stream_qos, WARN)
-from .managed import destroy_entities, entities, lifecycle_service
+from .managed import ManagedNode
 from ..bag.cdr import encode_float64_multi_array, encode_joint_state
 from ..config.params import (controller_defaults, LIVE_KD, LIVE_KP, per_joint_or_default,
                              PUMA_GAINS, PUMA_GOAL)
@@ -68,7 +68,6 @@ from ..core.trajectory import (excitation, excitation_coefficients, ExcitationEr
                                ExcitationSettings, QuinticTrajectory)
 from ..core.validation import JointStateValidator
 from ..estimators import FilteredDifferentiator
-from ..exits import first_line
 from ..runtime.loop_margin import check_delay_margin
 from ..runtime.supervisor import (DEFAULT_EFFORT_RATE, GOAL_MODES, HOLD_MODES, Supervisor,
                                   WatchdogSettings)
@@ -105,7 +104,7 @@ REST_SETTLE = 0.1   # s
 STOP_TIMEOUT = 2.0
 
 
-class ControllerNode(LifecycleNode):
+class ControllerNode(ManagedNode):
     """Track the quintic move with eq. (6) on the measured position and estimated velocity."""
 
     def __init__(self, **kwargs):
@@ -118,18 +117,11 @@ class ControllerNode(LifecycleNode):
         """
         super().__init__('controller', **kwargs)
         self.supervisor: Optional[Supervisor] = None   # from configure to cleanup
-        self.active = False
         # (the stop's end, the latest end) in s while a deactivated controller brings the arm
         # to rest: it commands until then
         self._stopping: Optional[tuple] = None
-        self._configuring = False
-        self._configured_once = False
-        self._configure_error: Optional[Exception] = None
-        self._own: dict = {}   # the entities configure created, destroyed by cleanup
         self.published = 0
-        self._starting = True   # a configure error is raised by the constructor, not logged
         spec = {s.name: s for s in PARAMS}
-        self.autostart = declare(self, spec['autostart'])
         self._stamps = [None, None]   # s: the latest sample's and estimate's stamps
         self.lockstep = declare(self, spec['lockstep'])
         if self.lockstep:
@@ -145,41 +137,15 @@ class ControllerNode(LifecycleNode):
                                                       QOS_DEPTH)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        lifecycle_service(self)
-        if self.autostart:
-            self.trigger_configure()
-            if self._configure_error is not None:
-                raise self._configure_error   # the node cannot start: one line, exit 2
-            self.trigger_activate()
-        self._starting = False
+        self._start()
 
     # -- the lifecycle ------------------------------------------------------------------------
-    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Read the URDF and the parameters, check them, create the topics and timers."""
-        before = entities(self)
-        self._configuring = True
-        self._configure_error = None
-        try:
-            self._configure()
-        except Exception as exc:  # noqa: B902 - rclpy would swallow it: said in one line
-            self._configure_error = exc
-            destroy_entities(self, entities(self, but=before))
-            self.supervisor = None
-            if not self._starting:
-                self.get_logger().error(f'configure: {first_line(exc)}')
-            return TransitionCallbackReturn.FAILURE
-        finally:
-            self._configuring = False
-        self._own = entities(self, but=before)
-        self._configured_once = True
-        return TransitionCallbackReturn.SUCCESS
-
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Hold the present position (the rate limiter reset), then follow goals."""
         t = ns_to_seconds(now_ns(self))
         self._stopping = None
         held = self.supervisor.hold_here(t)
-        self.active = True
+        super().on_activate(state)
         self.health.nominal_rate = self.loop_rate
         self._log_transitions()
         self.get_logger().info('active: ' + (held or 'the start-up move on the first estimate'))
@@ -190,22 +156,16 @@ class ControllerNode(LifecycleNode):
         self._stop_commanding('deactivate')
         return TransitionCallbackReturn.SUCCESS
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Destroy what configure created; configure reads the parameters again."""
+    def _cleanup(self) -> None:
         self._stopping = None
-        destroy_entities(self, self._own)
-        self._own = {}
         self.supervisor = None
         self._stamps = [None, None]   # lockstep ticks wait for no input while unconfigured
-        self.get_logger().info('cleaned up: unconfigured')
-        return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Bring an active arm to rest as deactivate does; nothing is commanded after that."""
         if self.active:
             self._stop_commanding('shutdown')
-        self.get_logger().info('shut down: finalized')
-        return TransitionCallbackReturn.SUCCESS
+        return super().on_shutdown(state)
 
     def _stop_commanding(self, why: str) -> None:
         t = ns_to_seconds(now_ns(self))
@@ -274,7 +234,7 @@ class ControllerNode(LifecycleNode):
             self.goal = per_joint(goal, arm.joint_names, 'goal_position')
         # the start-up move runs once: configured again, the controller holds where it finds
         # the arm (its last position is the operator's, not the start's)
-        start_goal = None if self._configured_once else self.goal
+        start_goal = None if self.configured_once else self.goal
         self.move_start = declare(self, spec['move_start'])
         self.move_duration = declare(self, spec['move_duration'])
         self.sample_period = declare_shared(self, 'sample_period')  # s
@@ -324,7 +284,7 @@ class ControllerNode(LifecycleNode):
             limit_share=declare(self, spec['excitation_limit_share']),
             coefficients=coefficients)
         factory = (self._excitation if self.trajectory_kind == 'excitation'
-                   and not self._configured_once else None)
+                   and not self.configured_once else None)
         self.allow_partial = declare(self, spec['allow_partial_joints_goal'])
         self.supervisor = Supervisor(arm, self.controller, start_goal, self.move_start,
                                      self.move_duration, settings, self.fallback_gains,
@@ -422,7 +382,7 @@ class ControllerNode(LifecycleNode):
         own = [p.name for p in params if p.name in TUNABLE]
         if own and not self.active:
             return SetParametersResult(successful=False, reason=(
-                f'{", ".join(own)}: the controller is {self._state_label()}; parameters are '
+                f'{", ".join(own)}: the controller is {self.state_label}; parameters are '
                 'taken in the active state'))
         try:
             if any(p.name in ('kp', 'kd') for p in params):
@@ -586,7 +546,7 @@ class ControllerNode(LifecycleNode):
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         if not self.active:
-            self._refuse_goal(f'joint_trajectory: the controller is {self._state_label()}; '
+            self._refuse_goal(f'joint_trajectory: the controller is {self.state_label}; '
                               'goals are taken in the active state')
             return
         t = ns_to_seconds(now_ns(self))
@@ -615,13 +575,10 @@ class ControllerNode(LifecycleNode):
         self.last_refusal = why
         self.get_logger().warn(f'{why}: refused ({self.goals["refused"]} so far)')
 
-    def _state_label(self) -> str:
-        return self._state_machine.current_state[1]
-
     def _on_reset(self, request, response):
         if not self.active:
             response.success = False
-            response.message = f'the controller is {self._state_label()}: ~/reset is for the ' \
+            response.message = f'the controller is {self.state_label}: ~/reset is for the ' \
                 'active state'
             return response
         done, message = self.supervisor.reset(ns_to_seconds(now_ns(self)))
@@ -698,15 +655,15 @@ class ControllerNode(LifecycleNode):
                       runaway_trips=sup.trips, goals_accepted=self.goals['accepted'],
                       goals_refused=self.goals['refused'],
                       last_goal_refusal=self.last_refusal or 'none',
-                      lifecycle=self._state_label())
+                      lifecycle=self.state_label)
         for name, ages in zip(('sample_age', 'estimate_age'), self._ages):
             if ages:
                 p50, p99 = np.percentile(ages, [50.0, 99.0]) * 1e3
                 values[f'{name}_ms'] = f'p50 {p50:.1f} p99 {p99:.1f} max {max(ages) * 1e3:.1f}'
             ages.clear()
         if not self.active:
-            return OK, (f'{self._state_label()}, bringing the arm to rest' if self._stopping
-                        else f'{self._state_label()}: no commands'), values
+            return OK, (f'{self.state_label}, bringing the arm to rest' if self._stopping
+                        else f'{self.state_label}: no commands'), values
         if sup.mode in HOLD_MODES:
             return ERROR, f'{sup.mode}: {sup.reason}', values
         if sup.mode == 'degraded' or self.rejected:
@@ -727,7 +684,7 @@ class ControllerNode(LifecycleNode):
         """Log what was sent and rejected, then destroy the node."""
         sup = self.supervisor
         if sup is None:   # never configured, or cleaned up
-            log_final(self, f'sent {self.published} commands; {self._state_label()}')
+            log_final(self, f'sent {self.published} commands; {self.state_label}')
             return super().destroy_node()
         log_final(self, f'sent {self.published} commands; rejected {dict(self.rejected) or 0}; '
                   f'watchdog {dict(sup.transitions) or 0}, mode {sup.mode}; '

@@ -1,8 +1,9 @@
 """
-What the package's managed (lifecycle) nodes share.
+What the package's managed (lifecycle) nodes share: :class:`ManagedNode`.
 
-The entities configure creates (destroyed by cleanup), and a ``~/change_state`` that answers
-an impossible transition with ``success: false``.
+Configure builds what the node's parameters say (the entities it creates are destroyed by
+cleanup, or at once when configure fails); ``autostart`` goes to active from the constructor,
+which raises a configure error as a plain node's constructor would (one line, exit 2).
 
 rclpy's ``~/change_state`` raises out of the executor on a transition the present state does
 not have (``activate`` while unconfigured): the node would die of an operator's typo. Here the
@@ -12,7 +13,12 @@ request is refused and logged, and the node goes on in its state.
 from typing import Dict, List, Optional
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
+
+from .common import declare
+from ..config.tables import AUTOSTART
+from ..exits import first_line
 
 #: the kinds of entity a node creates, with the method that destroys one
 _KINDS = (('publishers', 'destroy_publisher'), ('subscriptions', 'destroy_subscription'),
@@ -67,3 +73,96 @@ def lifecycle_service(node) -> None:
             return response
 
     service.callback = change_state
+
+
+class ManagedNode(LifecycleNode):
+    """
+    A lifecycle node whose configure runs :meth:`_configure` and whose cleanup undoes it.
+
+    A subclass implements :meth:`_configure` (declare and read its parameters, create its
+    entities), sets what must outlive a cleanup up before calling :meth:`_start` at the end
+    of its constructor, and overrides ``on_activate`` / ``on_deactivate`` (calling these) for
+    what its states mean.
+    """
+
+    def __init__(self, node_name: str, **kwargs):
+        """
+        Create the node, unconfigured; declare ``autostart``.
+
+        :param node_name: the node's name
+        :param kwargs: passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``)
+        """
+        super().__init__(node_name, **kwargs)
+        self.active = False
+        self.configured_once = False
+        self._configuring = False
+        self._starting = True   # a configure error is raised by the constructor, not logged
+        self.configure_error: Optional[Exception] = None
+        self._own: Dict[str, List] = {}   # the entities configure created
+        self.autostart = declare(self, AUTOSTART)
+        lifecycle_service(self)
+
+    def _start(self) -> None:
+        """With ``autostart``, configure and activate; raise what made configure fail."""
+        if self.autostart:
+            self.trigger_configure()
+            if self.configure_error is not None:
+                raise self.configure_error   # the node cannot start: one line, exit 2
+            self.trigger_activate()
+        self._starting = False
+
+    def _configure(self) -> None:
+        """Read the parameters and create the entities; raise on a bad value."""
+        raise NotImplementedError
+
+    def _cleanup(self) -> None:
+        """Forget what :meth:`_configure` built (its entities are destroyed already)."""
+
+    @property
+    def state_label(self) -> str:
+        """Return the lifecycle state: unconfigured, inactive, active or finalized."""
+        return self._state_machine.current_state[1]
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Build the node from its parameters; on a bad one, leave nothing behind."""
+        before = entities(self)
+        self._configuring = True
+        self.configure_error = None
+        try:
+            self._configure()
+        except Exception as exc:  # noqa: B902 - rclpy would swallow it: said in one line
+            self.configure_error = exc
+            destroy_entities(self, entities(self, but=before))
+            self._cleanup()
+            if not self._starting:
+                self.get_logger().error(f'configure: {first_line(exc)}')
+            return TransitionCallbackReturn.FAILURE
+        finally:
+            self._configuring = False
+        self._own = entities(self, but=before)
+        self.configured_once = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Mark the node active."""
+        self.active = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Mark the node inactive."""
+        self.active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Destroy what configure created; configure reads the parameters again."""
+        destroy_entities(self, self._own)
+        self._own = {}
+        self._cleanup()
+        self.get_logger().info('cleaned up: unconfigured')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Mark the node inactive for good."""
+        self.active = False
+        self.get_logger().info('shut down: finalized')
+        return TransitionCallbackReturn.SUCCESS

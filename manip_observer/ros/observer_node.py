@@ -12,6 +12,12 @@ the URDF limits, a stale effort hands over to the kinematic fallback, an estimat
 ``max_velocity`` restarts the estimator, a stuck sensor is an ERROR on ``/diagnostics``. Gains
 whose noise torque through the controller's K_d (``kd``) would exceed half the effort limit
 are refused.
+
+A managed (lifecycle) node, ``~/change_state`` and ``~/get_state``: configure reads the URDF
+and the parameters and builds the pipeline, cleanup drops it; ``autostart`` goes to active by
+itself. An inactive observer publishes nothing but goes on estimating, so that it publishes a
+settled estimate from its activation on (a lockstep arm's clock waits for the estimates: a
+lockstep run needs it active).
 """
 
 from collections import deque
@@ -19,7 +25,6 @@ import math
 from typing import Optional
 
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
@@ -28,6 +33,7 @@ from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, QOS_DEPTH,
                      raw_subscription, ReceivedJointState, run_node, stamp_to_ns,
                      stamp_to_seconds, stream_qos, WARN)
+from .managed import ManagedNode
 from ..bag.cdr import encode_joint_state
 from ..config.params import (controller_defaults, estimator_options, GAINS_KEY, gains_key, LIVE_KD,
                              LIVE_KP, MODEL_KF_OPTIONS, per_joint_or_default, PUMA_GAINS)
@@ -51,18 +57,30 @@ estimators). Works with any serial-chain URDF; joints are matched by name."""
 PARAMS = NODES['observer']
 
 
-class ObserverNode(Node):
+class ObserverNode(ManagedNode):
     """Estimate joint velocities from joint_states and the effort commands."""
 
     def __init__(self, **kwargs):
         """
-        Create the node from its parameters.
+        Create the managed node; with ``autostart`` configure and activate it.
 
         :param kwargs: passed to ``rclpy.node.Node`` (e.g. ``context``, ``parameter_overrides``)
-        :raises ModelError: on an unusable URDF, joint list, estimator name or gains
-        :raises ParamError: on a bad parameter value
+        :raises ModelError: with ``autostart``, on an unusable URDF, joint list, estimator name
+            or gains
+        :raises ParamError: with ``autostart``, on a bad parameter value
         """
         super().__init__('observer', **kwargs)
+        self.pipeline: Optional[EstimationPipeline] = None   # from configure to cleanup
+        self.published = 0
+        self.estimated = 0   # samples estimated, published or not (inactive)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._start()
+
+    def _cleanup(self) -> None:
+        self.pipeline = None
+
+    def _configure(self) -> None:
         self.arm = load_arm_from_params(self)
         spec = {s.name: s for s in PARAMS}
         name = declare(self, spec['estimator'])
@@ -108,7 +126,6 @@ class ObserverNode(Node):
             # make the parameter say what is used (e.g. the PUMA's values on another arm)
             self.set_parameters([Parameter(self.gains_key, Parameter.Type.DOUBLE_ARRAY,
                                            effective)])
-        self.published = 0
         self.sources = SourceTracker(self.arm.joint_names)
         self._hinted: set = set()   # rejection reasons whose fix has been logged
 
@@ -131,14 +148,15 @@ class ObserverNode(Node):
         # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
         self.effort_times: deque = deque(maxlen=10000)
         self.health = Health(self, 1.0 / self.sample_period, self._health)
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
             f'{self.arm.source}: joints {", ".join(self.arm.joint_names)}; estimator {name}, '
             f'gains {effective}; effort from {self.effort_source}')
 
     # -- parameters ----------------------------------------------------------------------------
     def _check_parameters(self, params) -> SetParametersResult:
+        if self._configuring or self.pipeline is None:
+            # configure's own, or set for the next configure: checked there
+            return SetParametersResult(successful=True)
         for p in params:
             if p.name == self.gains_key:
                 try:
@@ -151,6 +169,8 @@ class ObserverNode(Node):
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, params) -> None:
+        if self._configuring or self.pipeline is None:
+            return
         for p in params:
             if p.name == self.gains_key:
                 self.pipeline.estimator.set_gains(list(p.value or []), self.sample_period)
@@ -226,8 +246,11 @@ class ObserverNode(Node):
         if est is None:
             self._warn_rejected()
             return
+        self.estimated += 1
         if est.restart:
             self.get_logger().info(f'estimator restarted ({est.restart}) at {est.t:.6f} s')
+        if not self.active:
+            return   # estimating on, publishing nothing
         # effort: the model error torque d^ of an estimator that has one (model_kf), which the
         # controller can cancel (its disturbance_feedforward); empty otherwise
         self.pub.publish(encode_joint_state(stamp_to_ns(msg.header.stamp), self.arm.joint_names,
@@ -260,10 +283,27 @@ class ObserverNode(Node):
             return WARN, 'no fresh effort: kinematic fallback', values
         if pipe.rejected:
             return WARN, f'{sum(pipe.rejected.values())} rejected', values
+        if not self.active:
+            return OK, f'{self.state_label}: estimating, publishing nothing', values
         return OK, 'running', values
+
+    def on_activate(self, state):
+        """Publish the estimates."""
+        self.health.nominal_rate = 1.0 / self.sample_period
+        self.get_logger().info('active: publishing joint_states_estimated')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state):
+        """Publish nothing (the estimator runs on)."""
+        self.health.nominal_rate = 0.0   # no output expected: the rate is not checked
+        self.get_logger().info('inactive: publishing nothing')
+        return super().on_deactivate(state)
 
     def destroy_node(self):
         """Log what was estimated and rejected, then destroy the node."""
+        if self.pipeline is None:   # never configured, or cleaned up
+            log_final(self, f'published {self.published} estimates; {self.state_label}')
+            return super().destroy_node()
         log_final(self, f'published {self.published} estimates; rejected '
                   f'{dict(self.pipeline.rejected) or 0}; events '
                   f'{dict(self.pipeline.events) or 0}; {self.health.closing()}')
