@@ -6,15 +6,18 @@ from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from manip_observer.ros.common import joint_state, ns_to_stamp, stamp_to_seconds
+from manip_observer.config.paths import default_urdf
+from manip_observer.core.model import ModelError
+from manip_observer.ros.common import joint_state, ns_to_stamp, ParamError, stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.ros.sim_arm_node import SimArmNode
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 pytestmark = pytest.mark.timeout(240)
@@ -211,7 +214,6 @@ def test_goals_on_the_live_loop(ros):
 
 
 def test_a_managed_controller_without_autostart_waits_and_a_bad_configure_is_refused(ros):
-    from manip_observer.ros.common import ParamError
     with pytest.raises(ParamError, match='kp'):   # autostart: the constructor says it, once
         ControllerNode(context=ros.context, parameter_overrides=[
             Parameter('kp', value=[-1.0, 1.0])])
@@ -273,3 +275,49 @@ def test_a_managed_observer_publishes_only_while_active(ros):
     obs.trigger_activate()
     feed(2)
     assert ros.spin_until(lambda: len(est) == 10, 5.0) and obs.state_label == 'active'
+
+
+#: a finger on the forearm: a description with a joint beyond the arm's
+FINGER = """
+  <joint name="finger" type="prismatic">
+    <parent link="forearm"/>
+    <child link="finger_link"/>
+    <origin xyz="0.4 0 0" rpy="0 0 0"/>
+    <axis xyz="1 0 0"/>
+    <limit lower="0.0" upper="0.04" effort="20.0" velocity="0.1"/>
+  </joint>
+  <link name="finger_link">
+    <inertial>
+      <mass value="0.05"/>
+      <inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/>
+    </inertial>
+  </link>
+</robot>"""
+
+
+def test_the_urdf_from_robot_description_the_parameter_or_the_latched_topic(ros):
+    shipped = default_urdf().read_text()
+    gripper = shipped.replace('</robot>', FINGER)
+    # the shipped URDF's text is the shipped URDF: its PUMA defaults (gains, rotor inertia)
+    ctl = ros.add(ControllerNode(context=ros.context, parameter_overrides=[
+        Parameter('robot_description', value=shipped)]))
+    assert ctl.arm.source == str(default_urdf()) and list(ctl.controller.kp) == [100.0, 120.0]
+    # a description with a finger: joints required (the arm's URDF has two), then taken
+    with pytest.raises(ModelError, match='set joints'):
+        ObserverNode(context=ros.context, parameter_overrides=[
+            Parameter('robot_description', value=gripper)])
+    obs = ros.add(ObserverNode(context=ros.context, parameter_overrides=[
+        Parameter('robot_description', value=gripper),
+        Parameter('joints', value=['shoulder', 'elbow'])]))
+    assert obs.arm.source == 'robot_description' and obs.arm.joint_names == ['shoulder', 'elbow']
+    # the latched topic, as robot_state_publisher publishes it: configured once it arrives
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = ros.tester.create_publisher(String, '/robot_description', latched)
+    late = ros.add(ControllerNode(context=ros.context, cli_args=[
+        '--ros-args', '-r', '__node:=late_controller'], parameter_overrides=[
+        Parameter('robot_description_topic', value=True),
+        Parameter('joints', value=['shoulder', 'elbow'])]))
+    assert late.state_label == 'unconfigured'
+    pub.publish(String(data=gripper))
+    assert ros.spin_until(lambda: late.state_label == 'active', 10.0)
+    assert late.arm.source == 'robot_description' and late.arm.nv == 2

@@ -160,7 +160,7 @@ def is_shipped_urdf(urdf_path: str) -> bool:
 
 def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
              rotor_inertia: Optional[Sequence[float]] = None,
-             model_params: str = '') -> ArmModel:
+             model_params: str = '', description: str = '') -> ArmModel:
     """
     Build the arm model the way every executable does.
 
@@ -174,17 +174,34 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     :param model_params: a MODEL.yaml of ``identify_model`` ('' = the URDF's own values): its
         inertials, rotor inertia (which then override ``rotor_inertia``), friction and net
         weight; without ``joints`` its joints are the model's
+    :param description: the URDF as text (a ``robot_description``), used instead of
+        ``urdf_path``; then ``urdf_path``'s URDF is the arm's own, and a description with more
+        movable joints than it (a gripper) needs ``joints``. The shipped URDF's text is the
+        shipped URDF (its PUMA defaults apply)
     :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file
     """
     doc = None
     if model_params:
         doc = read_model_file(model_params)
         joints = joints or doc['joints']
-    shipped = is_shipped_urdf(urdf_path)
     path = default_urdf() if not urdf_path else Path(urdf_path)
+    if description and description.strip() == default_urdf().read_text().strip():
+        description, path, urdf_path = '', default_urdf(), ''
+    shipped = is_shipped_urdf(urdf_path) and not description
     ri = [float(x) for x in rotor_inertia] if rotor_inertia is not None else []
     try:
-        arm = ArmModel.from_urdf(path, joints or None, None)
+        if description:
+            arm = ArmModel.from_urdf_string(description, joints or None, None,
+                                            source='robot_description')
+            if not joints:
+                own = ArmModel.from_urdf(path).joint_names
+                if len(arm.joint_names) > len(own):
+                    raise ModelError(
+                        f'robot_description: {len(arm.joint_names)} movable joints '
+                        f'({", ".join(arm.joint_names)}), more than the {len(own)} of '
+                        f'{path.name}, the arm: set joints to the arm joints')
+        else:
+            arm = ArmModel.from_urdf(path, joints or None, None)
     except ModelError as exc:
         if doc is None or joints is not doc['joints']:
             raise

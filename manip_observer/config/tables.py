@@ -147,6 +147,17 @@ SHARED = (
 AUTOSTART = Param('autostart', 'bool',
                   'configure and activate at start (a managed node: ~/change_state, '
                   '~/get_state); false: it waits unconfigured for configure and activate', True)
+#: the URDF as robot_state_publisher shares it, instead of urdf_path (observer, controller)
+DESCRIPTION = (
+    Param('robot_description', 'string',
+          "the URDF as text, read at configure instead of urdf_path's file ('' = urdf_path); "
+          "urdf_path's URDF stays the arm's own: a description with more movable joints (a "
+          'gripper) needs joints', default=''),
+    Param('robot_description_topic', 'bool',
+          'take the URDF from the latched /robot_description topic (std_msgs/String, '
+          "robot_state_publisher's) at configure instead; with autostart the node configures "
+          'once it has arrived', False),
+)
 
 
 #: the measurement checks of :class:`~manip_observer.runtime.pipeline.Guards`, declared by every
@@ -269,6 +280,7 @@ SIM_ARM = (
 #: observer_node's own parameters
 OBSERVER = (
     AUTOSTART,
+    *DESCRIPTION,
     Param('estimator', 'string',
           f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer',
           choices=tuple(ESTIMATORS)),
@@ -339,6 +351,7 @@ OBSERVER = (
 #: controller_node's own parameters
 CONTROLLER = (
     AUTOSTART,
+    *DESCRIPTION,
     Param('kp', 'double[]',
           'N m/rad per joint (or one for all), K_p of eq. (6), > 0', read_only=False,
           default_doc="[100.0, 120.0] on the shipped PUMA URDF (the paper's [100, 500] leave "

@@ -95,13 +95,15 @@ class ArmModel:
 
     @classmethod
     def from_urdf_string(cls, xml: str, joints: Optional[Sequence[str]] = None,
-                         rotor_inertia: Optional[Sequence[float]] = None) -> 'ArmModel':
-        """Build the model from URDF text (see :meth:`from_urdf`)."""
+                         rotor_inertia: Optional[Sequence[float]] = None,
+                         source: str = '<urdf string>') -> 'ArmModel':
+        """Build the model from URDF text (see :meth:`from_urdf`); ``source`` names it."""
         try:
             full = pin.buildModelFromXML(xml)
         except Exception as exc:  # noqa: B902
-            raise ModelError(f'URDF text: not a usable URDF ({exc})') from None
-        return cls.from_pinocchio(full, joints, rotor_inertia, source='<urdf string>')
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ModelError(f'{source}: not a usable URDF ({first})') from None
+        return cls.from_pinocchio(full, joints, rotor_inertia, source=source)
 
     @classmethod
     def from_pinocchio(cls, full: pin.Model, joints: Optional[Sequence[str]] = None,

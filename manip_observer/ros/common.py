@@ -175,12 +175,14 @@ def declare_shared(node: Node, name: str) -> Any:
     return declare(node, spec)
 
 
-def load_arm_from_params(node: Node, use_model_params: bool = True) -> ArmModel:
+def load_arm_from_params(node: Node, use_model_params: bool = True,
+                         description: str = '') -> ArmModel:
     """
     Declare the shared parameters and build the arm model from them.
 
     :param node: the node
     :param use_model_params: apply ``model_params`` (declared either way)
+    :param description: URDF text used instead of ``urdf_path``'s file (a robot_description)
     :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file (one line)
     """
     joints = declare(node, SHARED[0])
@@ -188,7 +190,7 @@ def load_arm_from_params(node: Node, use_model_params: bool = True) -> ArmModel:
     rotor_inertia = declare(node, SHARED[2])
     model_params = declare_shared(node, 'model_params') or ''
     return load_arm(urdf_path or '', joints or None, rotor_inertia,
-                    model_params if use_model_params else '')
+                    model_params if use_model_params else '', description)
 
 
 def ns_to_seconds(nanoseconds: int) -> float:

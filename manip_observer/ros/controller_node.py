@@ -206,7 +206,7 @@ class ControllerNode(ManagedNode):
         return True
 
     def _configure(self) -> None:
-        arm = self.arm = load_arm_from_params(self)
+        arm = self.arm = load_arm_from_params(self, description=self.description())
         n = arm.nv
         spec = {s.name: s for s in PARAMS}
         kp_default, kd_default, goal_default = controller_defaults(arm)

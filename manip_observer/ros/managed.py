@@ -3,7 +3,10 @@ What the package's managed (lifecycle) nodes share: :class:`ManagedNode`.
 
 Configure builds what the node's parameters say (the entities it creates are destroyed by
 cleanup, or at once when configure fails); ``autostart`` goes to active from the constructor,
-which raises a configure error as a plain node's constructor would (one line, exit 2).
+which raises a configure error as a plain node's constructor would (one line, exit 2). The URDF
+may come as text: the ``robot_description`` parameter, or the latched ``/robot_description``
+topic (``robot_description_topic``), whose latest message configure reads; with ``autostart``
+such a node configures and activates once the first message has arrived.
 
 rclpy's ``~/change_state`` raises out of the executor on a transition the present state does
 not have (``activate`` while unconfigured): the node would die of an operator's typo. Here the
@@ -15,10 +18,17 @@ from typing import Dict, List, Optional
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
 
 from .common import declare
-from ..config.tables import AUTOSTART
+from ..config.tables import AUTOSTART, DESCRIPTION
+from ..core.model import ModelError
 from ..exits import first_line
+
+#: robot_state_publisher's robot_description: latched (transient local), reliable, depth 1
+DESCRIPTION_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                             reliability=ReliabilityPolicy.RELIABLE)
 
 #: the kinds of entity a node creates, with the method that destroys one
 _KINDS = (('publishers', 'destroy_publisher'), ('subscriptions', 'destroy_subscription'),
@@ -100,16 +110,50 @@ class ManagedNode(LifecycleNode):
         self.configure_error: Optional[Exception] = None
         self._own: Dict[str, List] = {}   # the entities configure created
         self.autostart = declare(self, AUTOSTART)
+        spec = {p.name: p for p in DESCRIPTION}
+        self._description = declare(self, spec['robot_description']) or ''
+        self._description_received: Optional[str] = None   # the latest /robot_description
+        self._awaiting_description = False   # autostart once it has arrived
+        if declare(self, spec['robot_description_topic']):
+            self.sub_description = self.create_subscription(
+                String, '/robot_description', self._on_description, DESCRIPTION_QOS)
         lifecycle_service(self)
 
     def _start(self) -> None:
         """With ``autostart``, configure and activate; raise what made configure fail."""
-        if self.autostart:
+        if self.autostart and self._from_topic and self._description_received is None:
+            self._awaiting_description = True
+            self.get_logger().info('autostart: configuring once /robot_description arrives')
+        elif self.autostart:
             self.trigger_configure()
             if self.configure_error is not None:
                 raise self.configure_error   # the node cannot start: one line, exit 2
             self.trigger_activate()
         self._starting = False
+
+    @property
+    def _from_topic(self) -> bool:
+        return hasattr(self, 'sub_description')
+
+    def description(self) -> str:
+        """
+        Return the URDF text configure uses ('' = ``urdf_path``'s file).
+
+        :raises ModelError: when it is to come from /robot_description and none has come
+        """
+        if self._from_topic:
+            if self._description_received is None:
+                raise ModelError('robot_description_topic: no /robot_description received yet')
+            return self._description_received
+        return self._description
+
+    def _on_description(self, msg: String) -> None:
+        self._description_received = msg.data
+        if self._awaiting_description and self.state_label == 'unconfigured':
+            self._awaiting_description = False
+            self.trigger_configure()
+            if self.configure_error is None:
+                self.trigger_activate()
 
     def _configure(self) -> None:
         """Read the parameters and create the entities; raise on a bad value."""

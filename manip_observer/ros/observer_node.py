@@ -81,7 +81,7 @@ class ObserverNode(ManagedNode):
         self.pipeline = None
 
     def _configure(self) -> None:
-        self.arm = load_arm_from_params(self)
+        self.arm = load_arm_from_params(self, description=self.description())
         spec = {s.name: s for s in PARAMS}
         name = declare(self, spec['estimator'])
         self.sample_period = declare_shared(self, 'sample_period')  # s
