@@ -1,24 +1,32 @@
 #!/usr/bin/env python3
-"""Write docs/parameters.md from the parameter tables (manip_observer/config/tables.py)."""
+"""
+Write docs/parameters.md, and each node's table in docs/nodes.md, from the parameter tables.
+
+The tables are manip_observer/config/tables.py's.
+"""
 
 from pathlib import Path
 import sys
 
-from manip_observer.config.tables import markdown
+from manip_observer.config.tables import markdown, with_node_tables
 
-OUT = Path(__file__).resolve().parent.parent / 'docs' / 'parameters.md'
+DOCS = Path(__file__).resolve().parent.parent / 'docs'
+OUT = DOCS / 'parameters.md'
+NODES_DOC = DOCS / 'nodes.md'
 
 
 def main() -> int:
-    """Write the file; with ``--check``, exit 1 when it differs from the tables instead."""
-    text = markdown()
-    if '--check' in sys.argv[1:]:
-        same = OUT.exists() and OUT.read_text() == text
-        print(f'{OUT}: {"up to date" if same else "stale: run scripts/make_parameters_doc.py"}')
-        return 0 if same else 1
-    OUT.write_text(text)
-    print(f'wrote {OUT}')
-    return 0
+    """Write the files; with ``--check``, exit 1 when one differs from the tables instead."""
+    stale = 0
+    for path, text in ((OUT, markdown()), (NODES_DOC, with_node_tables(NODES_DOC.read_text()))):
+        if '--check' in sys.argv[1:]:
+            same = path.exists() and path.read_text() == text
+            stale += not same
+            print(f'{path}: {"up to date" if same else "stale: run scripts/make_parameters_doc.py"}')
+        elif not path.exists() or path.read_text() != text:
+            path.write_text(text)
+            print(f'wrote {path}')
+    return 1 if stale else 0
 
 
 if __name__ == '__main__':

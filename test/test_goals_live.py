@@ -109,7 +109,7 @@ def test_goals_on_the_live_loop(ros):
     run.until(ctl.trajectory.t_end + 0.5)
     assert deg(run.q() - [1.0, 1.5]) < 0.5   # the start-up move, as launch.sh runs it
 
-    # five bad goals: each refused whole with one reason, the arm going on as before
+    # five bad goals: each refused whole with one reason, the arm going on with what it was doing
     q_before, n_cmds = run.q(), len(run.cmds)
     names = ['elbow', 'shoulder']
     bad = [trajectory(names, [([0.9, float('nan')], 2.0)]),

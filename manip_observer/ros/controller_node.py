@@ -21,7 +21,7 @@ Goals while it runs: ``~/joint_trajectory`` (trajectory_msgs/JointTrajectory; jo
 points through which a C^2 path runs from the desired state in force, an empty one a smooth
 stop; :mod:`manip_observer.core.goals`) and ``goal_position`` set as a parameter. A goal that
 is malformed or leaves the limits is refused whole: one log line with the reason, counted, the
-latest refusal on ``/diagnostics``, the arm going on as before.
+latest refusal on ``/diagnostics``, the arm going on with what it was doing.
 
 A managed (lifecycle) node, ``~/change_state`` and ``~/get_state``: configure reads the URDF
 and the parameters and checks them; activate holds the measured position (the rate limiter

@@ -342,14 +342,14 @@ class Supervisor:
         Take a goal: a trajectory from the desired state at its start, or a stop (None).
 
         It replaces the trajectory in force (and any goal still to start) at ``t_start``;
-        until then the arm goes on as before.
+        until then the arm goes on with what it was doing.
 
         :param t: s, now
         :param goal: the checked goal (:func:`~manip_observer.core.goals.parse_goal`), or None
             for a smooth stop where the desired state is
         :param t_start: s, when it starts (None or past: now)
         :returns: what was accepted, one line
-        :raises GoalError: when it is refused (the arm goes on as before)
+        :raises GoalError: when it is refused (the arm goes on with what it was doing)
         """
         self._refuse_in_mode()
         start = t if t_start is None or t_start < t else float(t_start)
