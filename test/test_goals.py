@@ -1,8 +1,8 @@
 """Goals at run time: joint trajectories through points, their checks, the supervised switch."""
 
 from manip_observer.core.controller import ComputedTorqueController
-from manip_observer.core.goals import (check_goal, GoalError, Limits, parse_goal, plan,
-                                       spline_knots)
+from manip_observer.core.goals import (CHECK_SAMPLES, check_goal, GoalError, Limits,
+                                       parse_goal, PathEffort, plan, spline_knots)
 from manip_observer.core.plant import Plant
 from manip_observer.runtime.supervisor import Supervisor
 import numpy as np
@@ -92,6 +92,15 @@ def test_feasibility_is_sampled_between_points_and_names_the_fastest_duration(ar
     check_goal(arm, goal.stretched(1.001 * fastest / 4.0), 0.0, REST, limits, A_MAX)
     with pytest.raises(GoalError):
         check_goal(arm, goal.stretched(0.97 * fastest / 4.0), 0.0, REST, limits, A_MAX)
+    # from rest, one evaluation gives the effort at every stretch (the search's shortcut)
+    path = PathEffort(arm, plan(goal, 0.0, REST, A_MAX))
+    slower = PathEffort(arm, plan(goal.stretched(1.7), 0.0, REST, A_MAX))
+    np.testing.assert_allclose(slower.effort(), path.effort(1.7), atol=1e-9)
+    # the samples of a long goal stay bounded (the check runs in the control callback)
+    many = parse_goal(NAMES, NAMES, points(*(([1.0, 1.5 - 0.01 * i], 0.1 * i)
+                                             for i in range(1, 61))))
+    traj = plan(many, 0.0, REST, A_MAX)
+    assert len(traj.check_times()) <= max(CHECK_SAMPLES, 8 * 61) + 1
     # both points inside the limits, the spline between them not: refused
     near = parse_goal(NAMES, NAMES, points(([3.0, 1.5], 1.0), ([3.0, 1.5], 1.5),
                                            ([1.0, 1.5], 3.0)))

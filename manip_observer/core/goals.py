@@ -28,8 +28,12 @@ from .model import ArmModel
 from .trajectory import stopping
 
 
-#: samples per segment of a goal when its path is checked against the limits
-CHECK_SAMPLES_PER_SEGMENT = 24
+#: samples per segment of a goal when its path is checked against the limits (at least)
+CHECK_SAMPLES_PER_SEGMENT = 8
+#: samples of a whole goal's path, shared by its segments beyond the minimum: the check (two
+#: model evaluations a sample, about 30 us each) runs in the controller's callback and must
+#: stay within a few ms, below the watchdog's input_timeout
+CHECK_SAMPLES = 240
 #: the longest stretch of a goal's times considered when looking for a feasible duration
 MAX_STRETCH = 64.0
 
@@ -216,13 +220,16 @@ class QuinticSegment:
         c5 = (12.0 * h - 6.0 * dv * T + da * T**2) / (2.0 * T**5)
         self._c = (q0, v0, a0 / 2.0, c3, c4, c5)
 
-    def sample(self, t: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def sample(self, t):
         """
         Return q_d (rad), q_d' (rad/s) and q_d'' (rad/s^2) at time ``t`` (s) of the segment.
 
-        :param t: time (s), within [t0, t0 + T] (outside: the polynomial continued)
+        :param t: time (s), within [t0, t0 + T] (outside: the polynomial continued); an array
+            of k times gives arrays of shape (k, joints)
         """
-        tau = t - self.t0
+        tau = np.asarray(t, dtype=float) - self.t0
+        if tau.ndim:
+            tau = tau[:, None]
         c0, c1, c2, c3, c4, c5 = self._c
         q = c0 + tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5))))
         v = c1 + tau * (2 * c2 + tau * (3 * c3 + tau * (4 * c4 + tau * 5 * c5)))
@@ -278,13 +285,27 @@ class PointsTrajectory:
         i = min(int(np.searchsorted(self.times, t, side='right')) - 1, len(self.segments) - 1)
         return self.segments[i].sample(t)
 
-    def check_times(self, per_segment: int = CHECK_SAMPLES_PER_SEGMENT) -> np.ndarray:
+    def sample_many(self, ts: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
-        Return the times the path is checked at: each segment sampled, its ends included (s).
+        Return q_d, q_d', q_d'' at the times ``ts`` (s) within [t0, t_end], each (k, joints).
 
-        :param per_segment: samples per segment
+        :param ts: s, ascending
         """
-        parts = [np.linspace(s.t0, s.t_end, per_segment + 1)[:-1] for s in self.segments]
+        ts = np.asarray(ts, dtype=float)
+        n = self.q_goal.size
+        out = [np.zeros((ts.size, n)) for _ in range(3)]
+        index = np.clip(np.searchsorted(self.times, ts, side='right') - 1, 0,
+                        len(self.segments) - 1)
+        for i in np.unique(index):
+            mask = index == i
+            for arr, part in zip(out, self.segments[i].sample(ts[mask])):
+                arr[mask] = part
+        return out[0], out[1], out[2]
+
+    def check_times(self) -> np.ndarray:
+        """Return the times the path is checked at: every segment sampled, ends included (s)."""
+        count = max(CHECK_SAMPLES_PER_SEGMENT, CHECK_SAMPLES // len(self.segments))
+        parts = [np.linspace(s.t0, s.t_end, count + 1)[:-1] for s in self.segments]
         return np.concatenate(parts + [np.array([self.t_end])])
 
 
@@ -327,9 +348,18 @@ class PartialTrajectory:
         q[j], v[j], a[j] = qo[j], vo[j], ao[j]
         return q, v, a
 
-    def check_times(self, per_segment: int = CHECK_SAMPLES_PER_SEGMENT) -> np.ndarray:
+    def sample_many(self, ts: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return q_d, q_d', q_d'' at the times ``ts`` (s), each (k, joints)."""
+        rows = [self.other.sample(t) for t in ts]
+        q, v, a = (np.array([r[i] for r in rows], dtype=float) for i in range(3))
+        qo, vo, ao = self.own.sample_many(ts)
+        j = self.joints
+        q[:, j], v[:, j], a[:, j] = qo[:, j], vo[:, j], ao[:, j]
+        return q, v, a
+
+    def check_times(self) -> np.ndarray:
         """Return the goal's check times (s); see :meth:`PointsTrajectory.check_times`."""
-        return self.own.check_times(per_segment)
+        return self.own.check_times()
 
 
 def plan(goal: JointGoal, t0: float, state: Tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -407,47 +437,85 @@ class Limits:
                    set_or_inf(arm.velocity_limit), effort_share * set_or_inf(arm.effort_limit))
 
 
-def _samples(traj, arm_n: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    ts = traj.check_times()
-    rows = [traj.sample(t) for t in ts]
-    q = np.array([r[0] for r in rows]).reshape(-1, arm_n)
-    v = np.array([r[1] for r in rows]).reshape(-1, arm_n)
-    a = np.array([r[2] for r in rows]).reshape(-1, arm_n)
-    return ts, q, v, a
+class PathEffort:
+    """
+    A path's samples and its inverse dynamics split by how they scale with a time stretch.
+
+    Stretching every time of a goal by k (from rest) leaves its positions and divides its
+    velocities by k and accelerations by k^2, so the effort at a sample is
+    tau(k) = (H q_d'' + C q_d' q_d') / k^2 + f(q_d' / k) + g: one model evaluation per
+    sample gives the effort at every stretch.
+    """
+
+    def __init__(self, arm: ArmModel, traj):
+        """
+        Sample ``traj`` and evaluate the model there.
+
+        :param arm: the model
+        :param traj: a :class:`PointsTrajectory` or :class:`PartialTrajectory`
+        """
+        self.arm = arm
+        self.t0 = traj.t0
+        self.ts = traj.check_times()
+        self.q, self.v, self.a = traj.sample_many(self.ts)
+        self.g = np.array([arm.gravity(q) for q in self.q])   # N m, the net weight included
+        full = np.array([arm.inverse_dynamics(q, v, a)
+                         for q, v, a in zip(self.q, self.v, self.a)])
+        self.inertial = full - arm.friction(self.v) - self.g   # N m, H q_d'' + C q_d' q_d'
+
+    def effort(self, stretch: float = 1.0) -> np.ndarray:
+        """Return the inverse dynamics at every sample (N m) with the times stretched."""
+        return self.inertial / stretch**2 + self.arm.friction(self.v / stretch) + self.g
 
 
-def violation(arm: ArmModel, traj, limits: Limits) -> Tuple[str, str]:
+def violation(arm: ArmModel, traj, limits: Limits,
+              path: Optional[PathEffort] = None) -> Tuple[str, str]:
     """
     Sample a trajectory's path between its knots; return what leaves the limits first.
 
     :param arm: the model (its inverse dynamics)
     :param traj: a :class:`PointsTrajectory` or :class:`PartialTrajectory`
     :param limits: the limits
+    :param path: its samples, when already evaluated
     :returns: (kind, description): kind '' when within every limit, else 'position',
         'velocity' or 'effort'
     """
-    ts, q, v, a = _samples(traj, arm.nv)
+    p = path or PathEffort(arm, traj)
+    ts, q, v = p.ts - p.t0, p.q, p.v
     names = arm.joint_names
-    t0 = traj.t0
     out = (q < limits.lower - 1e-9) | (q > limits.upper + 1e-9)
     if out.any():
         i, j = np.argwhere(out)[0]
-        return 'position', (f'joint {names[j]} at {q[i, j]:.4g} rad at {ts[i] - t0:.3f} s, '
-                            f'outside its limits [{limits.lower[j]:.4g}, '
-                            f'{limits.upper[j]:.4g}]')
+        return 'position', (f'joint {names[j]} at {q[i, j]:.4g} rad at {ts[i]:.3f} s, outside '
+                            f'its limits [{limits.lower[j]:.4g}, {limits.upper[j]:.4g}]')
     fast = np.abs(v) > limits.velocity * (1.0 + 1e-9)
     if fast.any():
         i, j = np.argwhere(fast)[0]
-        return 'velocity', (f'joint {names[j]} at {v[i, j]:.4g} rad/s at {ts[i] - t0:.3f} s, '
+        return 'velocity', (f'joint {names[j]} at {v[i, j]:.4g} rad/s at {ts[i]:.3f} s, '
                             f'beyond its velocity limit {limits.velocity[j]:.4g}')
-    for i in range(ts.size):
-        tau = arm.inverse_dynamics(q[i], v[i], a[i])
-        big = np.abs(tau) > limits.effort
-        if big.any():
-            j = int(np.flatnonzero(big)[0])
-            return 'effort', (f'joint {names[j]} needs {tau[j]:.4g} N m at {ts[i] - t0:.3f} s, '
-                              f'beyond {limits.effort[j]:.4g} N m')
+    tau = p.effort()
+    big = np.abs(tau) > limits.effort
+    if big.any():
+        i, j = np.argwhere(big)[0]
+        return 'effort', (f'joint {names[j]} needs {tau[i, j]:.4g} N m at {ts[i]:.3f} s, '
+                          f'beyond {limits.effort[j]:.4g} N m')
     return '', ''
+
+
+def _least_stretch(path: PathEffort, limits: Limits) -> float:
+    """Return the smallest stretch (>= 1) within the velocity and effort limits, or inf."""
+    with np.errstate(divide='ignore', invalid='ignore'):
+        k_v = float(np.max(np.abs(path.v) / limits.velocity, initial=1.0))
+    fits = lambda k: bool(np.all(np.abs(path.effort(k)) <= limits.effort))  # noqa: E731
+    if fits(k_v):
+        return k_v
+    if not fits(MAX_STRETCH):
+        return math.inf
+    lo, hi = k_v, MAX_STRETCH
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return hi
 
 
 def check_goal(arm: ArmModel, goal: JointGoal, t0: float,
@@ -467,24 +535,27 @@ def check_goal(arm: ArmModel, goal: JointGoal, t0: float,
         a slower timing would fit)
     """
     traj = plan(goal, t0, state, a_max, previous)
-    kind, what = violation(arm, traj, limits)
+    path = PathEffort(arm, traj)
+    kind, what = violation(arm, traj, limits, path)
     if not kind:
         return traj
     if kind == 'position':
         # the points' positions do not depend on the timing: no duration fixes it
         raise GoalError(f'the path leaves the position limits ({what})')
-    lo, hi = 1.0, 2.0
-    while violation(arm, plan(goal.stretched(hi), t0, state, a_max, previous), limits)[0]:
-        lo, hi = hi, hi * 2.0
-        if hi > MAX_STRETCH:
-            raise GoalError(f'the path exceeds the {kind} limits ({what}), at '
-                            f'{MAX_STRETCH:g} times its duration too')
-    for _ in range(12):
-        mid = 0.5 * (lo + hi)
-        ok = not violation(arm, plan(goal.stretched(mid), t0, state, a_max, previous), limits)[0]
-        lo, hi = (lo, mid) if ok else (mid, hi)
-    raise GoalError(f'the path exceeds the {kind} limits ({what}); the fastest feasible '
-                    f'duration is {goal.duration * hi:.3f} s (not {goal.duration:.3f} s)')
+    stretch = _least_stretch(path, limits)
+    # exact from rest; from a moving start the stretched path differs a little: checked, and
+    # stretched further until it fits
+    for _ in range(8):
+        if not math.isfinite(stretch):
+            raise GoalError(f'the path exceeds the {kind} limits ({what}), at any duration')
+        stretch *= 1.0 + 1e-6
+        longer = plan(goal.stretched(stretch), t0, state, a_max, previous)
+        if not violation(arm, longer, limits)[0]:
+            raise GoalError(f'the path exceeds the {kind} limits ({what}); the fastest feasible '
+                            f'duration is {goal.duration * stretch:.3f} s (not '
+                            f'{goal.duration:.3f} s)')
+        stretch *= 1.05
+    raise GoalError(f'the path exceeds the {kind} limits ({what})')
 
 
 def rest_goal(arm_joints: Sequence[str], q: Sequence[float], duration: float) -> JointGoal:
