@@ -193,3 +193,15 @@ def test_a_stop_a_future_start_and_goals_refused_while_waiting(arm):
     np.testing.assert_allclose(sup.goal, sup.trajectory.q_goal)
     assert 'a move of' in sup.submit_position(3.0, np.array([0.1, 0.2]))
     np.testing.assert_allclose(sup.trajectory.sample(20.0)[0], [0.1, 0.2])
+
+
+def test_a_partial_goal_moves_its_joints_and_the_others_continue(arm):
+    start = plan(parse_goal(NAMES, NAMES, points(([0.5, 0.5], 2.0))), 0.0, REST, A_MAX)
+    state = start.sample(0.5)
+    partial = parse_goal(NAMES, ['elbow'], points(([0.2], 1.0)), allow_partial=True)
+    traj = check_goal(arm, partial, 0.5, state, Limits.of(arm, 0.8), A_MAX, previous=start)
+    for t in (0.5, 1.0, 1.5, 2.5):
+        np.testing.assert_allclose(traj.sample(t)[0][0], start.sample(t)[0][0], atol=1e-12)
+    np.testing.assert_allclose(traj.sample(1.5)[0][1], 0.2, atol=1e-12)
+    np.testing.assert_allclose(traj.q_goal, [0.5, 0.2])
+    assert traj.t_end == start.t_end

@@ -148,12 +148,25 @@ def test_goals_on_the_live_loop(ros):
     run.until(ctl.trajectory.t_end + 1.0)
     assert deg(run.q() - [0.8, 1.0]) < 0.5
 
+    # a goal stamped in the future starts then, the arm going on until then
+    future = trajectory(names, [([1.2, 0.9], 1.0)])
+    t_stamp = run.now() + 0.5
+    future.header.stamp = ns_to_stamp(int(round(t_stamp * 1e9)))
+    before = ctl.trajectory
+    run.goal.publish(future)
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 3, 10.0)
+    assert ctl.trajectory is before and ctl.supervisor.pending is not None
+    run.until(t_stamp + 0.1)
+    assert ctl.trajectory.t0 == pytest.approx(t_stamp, abs=1e-6)
+    run.until(ctl.trajectory.t_end + 0.5)
+    assert deg(run.q() - [0.9, 1.2]) < 0.5
+
     # an empty goal during a move: a smooth stop where the desired state is
     run.goal.publish(trajectory(names, [([1.2, 0.4], 3.0)]))
-    assert ros.spin_until(lambda: ctl.goals['accepted'] == 3, 10.0)
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 4, 10.0)
     run.until(ctl.trajectory.t0 + 1.0)
     run.goal.publish(JointTrajectory())
-    assert ros.spin_until(lambda: ctl.goals['accepted'] == 4, 10.0)
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 5, 10.0)
     stop = ctl.trajectory
     assert stop.t_end < stop.t0 + 1.0
     run.until(stop.t_end + 0.5)
@@ -189,8 +202,8 @@ def test_goals_on_the_live_loop(ros):
     assert held < 1.0
 
     # deactivate mid-move: the arm brought to rest before the commands end
-    run.goal.publish(trajectory(names, [([1.5, 1.0], 3.0)]))
-    assert ros.spin_until(lambda: ctl.goals['accepted'] == 5, 10.0)
+    run.goal.publish(trajectory(names, [([2.0, 0.3], 3.0)]))
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 6, 10.0)
     run.until(ctl.trajectory.t0 + 1.5)
     assert np.max(np.abs(run.true[-1].velocity)) > 0.2   # moving
     assert run.transition('deactivate') and run.state() == 'inactive'

@@ -322,7 +322,9 @@ class PartialTrajectory:
         :param other: the trajectory the other joints continue (``sample``, ``t_end``)
         """
         self.own, self.joints, self.other = own, np.asarray(joints, dtype=int), other
-        q_goal = np.array(other.sample(own.t_end)[0], dtype=float)
+        # where the others end (a trajectory that goes on, the excitation: where they are then)
+        end = getattr(other, 'q_goal', None)
+        q_goal = np.array(other.sample(own.t_end)[0] if end is None else end, dtype=float)
         q_goal[self.joints] = own.q_goal[self.joints]
         self.q_goal = q_goal
 

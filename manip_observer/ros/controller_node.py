@@ -533,6 +533,8 @@ class ControllerNode(ManagedNode):
         self._logged = len(sup.log)
 
     def _check_publishers(self) -> None:
+        if not self.active and self._stopping is None:
+            return   # not commanding: another controller may drive the arm
         count = self.count_publishers(self.pub_cmd.topic_name)
         sup = self.supervisor
         if count > 1 and not sup.external_hold:
