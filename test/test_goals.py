@@ -1,7 +1,7 @@
 """Goals at run time: joint trajectories through points, their checks, the supervised switch."""
 
 from manip_observer.core.controller import ComputedTorqueController
-from manip_observer.core.goals import (CHECK_SAMPLES, check_goal, GoalError, Limits,
+from manip_observer.core.goals import (check_goal, CHECK_SAMPLES, GoalError, Limits,
                                        parse_goal, PathEffort, plan, spline_knots)
 from manip_observer.core.plant import Plant
 from manip_observer.runtime.supervisor import Supervisor

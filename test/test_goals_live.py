@@ -216,8 +216,19 @@ def test_goals_on_the_live_loop(ros):
     assert np.max(np.abs(at_end.velocity)) < 0.05
     assert deg(run.q() - at_end.position) < 0.5   # and it stays there
 
+    # activated again while a deactivate's stop is under way: the stop goes on, commanded
+    assert run.transition('activate')
+    run.goal.publish(trajectory(names, [([1.2, 0.9], 3.0)]))
+    assert ros.spin_until(lambda: ctl.goals['accepted'] == 7, 10.0)
+    run.until(ctl.trajectory.t0 + 1.5)
+    assert run.transition('deactivate') and ctl._stopping is not None
+    stop = ctl.trajectory
+    assert run.transition('activate') and ctl.trajectory is stop
+    run.until(stop.t_end + 0.5)
+    assert ctl.trajectory is stop and np.max(np.abs(run.true[-1].velocity)) < 0.05
+
     # cleanup, configure and activate again: holding where the arm is, not the start-up move
-    assert run.transition('cleanup') and run.state() == 'unconfigured'
+    assert run.transition('deactivate') and run.transition('cleanup') and run.state() == 'unconfigured'
     assert run.transition('configure') and run.state() == 'inactive'
     assert run.transition('activate') and run.state() == 'active'
     n_cmds, t_on, q_on = len(run.cmds), run.now(), run.q()

@@ -379,6 +379,15 @@ class Health:
         """Count ``count`` outputs."""
         self.outputs += count
 
+    def expect(self, nominal_rate: float) -> None:
+        """
+        Expect outputs at ``nominal_rate`` Hz from now on (0: none); the rate window restarts.
+
+        :param nominal_rate: Hz (a managed node: its loop rate when active, 0 when inactive)
+        """
+        self.nominal_rate = float(nominal_rate)
+        self._last_ns, self._last_outputs = now_ns(self.node), self.outputs
+
     def publish(self) -> None:
         """Publish the status now (the timer's callback)."""
         t = now_ns(self.node)
@@ -388,7 +397,8 @@ class Health:
         level, message, values = self.report()
         if span > 0 and self.outputs > produced:  # a full period after the first output
             self.rate = produced / span
-            self.min_rate = min(self.min_rate, self.rate)
+            if self.nominal_rate > 0:   # 0: no output expected (an inactive managed node)
+                self.min_rate = min(self.min_rate, self.rate)
             if self.nominal_rate > 0 and self.rate < RATE_WARN_SHARE * self.nominal_rate:
                 if level == OK:
                     level = WARN

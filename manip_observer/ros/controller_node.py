@@ -143,10 +143,14 @@ class ControllerNode(ManagedNode):
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Hold the present position (the rate limiter reset), then follow goals."""
         t = ns_to_seconds(now_ns(self))
+        if self._stopping is not None:
+            # still bringing the arm to rest after a deactivate: the stop goes on, commanded
+            held = 'the stop in progress goes on'
+        else:
+            held = self.supervisor.hold_here(t)
         self._stopping = None
-        held = self.supervisor.hold_here(t)
         super().on_activate(state)
-        self.health.nominal_rate = self.loop_rate
+        self.health.expect(self.loop_rate)
         self._log_transitions()
         self.get_logger().info('active: ' + (held or 'the start-up move on the first estimate'))
         return TransitionCallbackReturn.SUCCESS
@@ -170,7 +174,7 @@ class ControllerNode(ManagedNode):
     def _stop_commanding(self, why: str) -> None:
         t = ns_to_seconds(now_ns(self))
         self.active = False
-        self.health.nominal_rate = 0.0   # no commands expected: the rate is not checked
+        self.health.expect(0.0)   # no commands expected: the rate is not checked
         sup = self.supervisor
         if sup.mode in ('waiting', 'fault') or self._at_rest(t):
             self._stopping = None

@@ -289,13 +289,13 @@ class ObserverNode(ManagedNode):
 
     def on_activate(self, state):
         """Publish the estimates."""
-        self.health.nominal_rate = 1.0 / self.sample_period
+        self.health.expect(1.0 / self.sample_period)
         self.get_logger().info('active: publishing joint_states_estimated')
         return super().on_activate(state)
 
     def on_deactivate(self, state):
         """Publish nothing (the estimator runs on)."""
-        self.health.nominal_rate = 0.0   # no output expected: the rate is not checked
+        self.health.expect(0.0)   # no output expected: the rate is not checked
         self.get_logger().info('inactive: publishing nothing')
         return super().on_deactivate(state)
 
