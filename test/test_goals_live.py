@@ -228,7 +228,8 @@ def test_goals_on_the_live_loop(ros):
     assert ctl.trajectory is stop and np.max(np.abs(run.true[-1].velocity)) < 0.05
 
     # cleanup, configure and activate again: holding where the arm is, not the start-up move
-    assert run.transition('deactivate') and run.transition('cleanup') and run.state() == 'unconfigured'
+    assert run.transition('deactivate') and run.transition('cleanup')
+    assert run.state() == 'unconfigured'
     assert run.transition('configure') and run.state() == 'inactive'
     assert run.transition('activate') and run.state() == 'active'
     n_cmds, t_on, q_on = len(run.cmds), run.now(), run.q()
