@@ -205,3 +205,28 @@ def test_a_partial_goal_moves_its_joints_and_the_others_continue(arm):
     np.testing.assert_allclose(traj.sample(1.5)[0][1], 0.2, atol=1e-12)
     np.testing.assert_allclose(traj.q_goal, [0.5, 0.2])
     assert traj.t_end == start.t_end
+
+
+def test_the_watchdog_applies_to_a_goal_and_refuses_goals_while_it_holds(arm):
+    sup = Supervisor(arm, ComputedTorqueController(arm, [100.0, 120.0], [55.0, 18.0]),
+                     np.array([1.0, 1.5]), 0.0, 2.0)
+
+    def tick(t, estimate=True):
+        sup.on_measurement(t, t, NAMES, [0.0, 0.0])
+        if estimate:
+            sup.on_estimate(t, np.zeros(2))
+        sup.tick(t)
+
+    tick(0.0)
+    sup.submit(0.1, parse_goal(NAMES, NAMES, points(([0.5, 0.4], 2.0), ([0.3, 0.6], 3.0))))
+    goal = sup.trajectory
+    tick(0.5)
+    tick(0.6, estimate=False)   # the estimate 0.1 s old: stale, the arm held
+    assert sup.mode == 'holding' and sup.trajectory is not goal
+    with pytest.raises(GoalError, match='watchdog holds the arm'):
+        sup.submit(0.6, parse_goal(NAMES, NAMES, points(([0.1, 0.1], 1.0))))
+    with pytest.raises(GoalError, match='watchdog holds the arm'):
+        sup.submit_position(0.6, np.array([0.1, 0.1]))
+    tick(0.7)   # fresh again: re-planned to where the goal ends
+    assert sup.mode == 'tracking'
+    np.testing.assert_allclose(sup.trajectory.q_goal, [0.3, 0.6])
