@@ -258,6 +258,11 @@ def test_a_managed_controller_without_autostart_waits_and_a_bad_configure_is_ref
     assert not call('configure') and ctl.state_label == 'unconfigured'
     assert len(list(ctl.subscriptions)) == n_subs and 'kp' in str(ctl.configure_error)
     assert not call('activate') and ctl.state_label == 'unconfigured'
+    # by id too (rclpy's own service raises out of the executor there): refused, the node on
+    future = change.call_async(ChangeState.Request(
+        transition=Transition(id=Transition.TRANSITION_ACTIVATE)))
+    assert ros.spin_until(future.done, 10.0) and not future.result().success
+    assert ctl.state_label == 'unconfigured'
     # unconfigured, a parameter is set for the next configure; inactive, it is refused
     assert ctl.set_parameters([Parameter('kp', value=[100.0, 120.0])])[0].successful
     assert call('configure') and ctl.state_label == 'inactive'
