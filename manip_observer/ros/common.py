@@ -127,6 +127,8 @@ def declare(node: Node, spec: Param, default: Any = None) -> Any:
     """
     Declare one parameter with its descriptor and return its value (None when unset).
 
+    A parameter the node has already declared (a managed node configured again) is read.
+
     :param node: the node
     :param spec: the parameter
     :param default: overrides ``spec.default`` (e.g. a default worked out from the arm)
@@ -142,8 +144,9 @@ def declare(node: Node, spec: Param, default: Any = None) -> Any:
     elif spec.kind == 'double' and value is not None:
         value = float(value)
     try:
-        node.declare_parameter(spec.name, ROS_TYPES[spec.kind] if value is None else value,
-                               descriptor(spec))
+        if not node.has_parameter(spec.name):
+            node.declare_parameter(spec.name, ROS_TYPES[spec.kind] if value is None else value,
+                                   descriptor(spec))
         result = node.get_parameter(spec.name).value
     except ParameterUninitializedException:
         return None
@@ -172,12 +175,14 @@ def declare_shared(node: Node, name: str) -> Any:
     return declare(node, spec)
 
 
-def load_arm_from_params(node: Node, use_model_params: bool = True) -> ArmModel:
+def load_arm_from_params(node: Node, use_model_params: bool = True,
+                         description: str = '') -> ArmModel:
     """
     Declare the shared parameters and build the arm model from them.
 
     :param node: the node
     :param use_model_params: apply ``model_params`` (declared either way)
+    :param description: URDF text used instead of ``urdf_path``'s file (a robot_description)
     :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file (one line)
     """
     joints = declare(node, SHARED[0])
@@ -185,7 +190,7 @@ def load_arm_from_params(node: Node, use_model_params: bool = True) -> ArmModel:
     rotor_inertia = declare(node, SHARED[2])
     model_params = declare_shared(node, 'model_params') or ''
     return load_arm(urdf_path or '', joints or None, rotor_inertia,
-                    model_params if use_model_params else '')
+                    model_params if use_model_params else '', description)
 
 
 def ns_to_seconds(nanoseconds: int) -> float:
@@ -374,6 +379,15 @@ class Health:
         """Count ``count`` outputs."""
         self.outputs += count
 
+    def expect(self, nominal_rate: float) -> None:
+        """
+        Expect outputs at ``nominal_rate`` Hz from now on (0: none); the rate window restarts.
+
+        :param nominal_rate: Hz (a managed node: its loop rate when active, 0 when inactive)
+        """
+        self.nominal_rate = float(nominal_rate)
+        self._last_ns, self._last_outputs = now_ns(self.node), self.outputs
+
     def publish(self) -> None:
         """Publish the status now (the timer's callback)."""
         t = now_ns(self.node)
@@ -383,7 +397,8 @@ class Health:
         level, message, values = self.report()
         if span > 0 and self.outputs > produced:  # a full period after the first output
             self.rate = produced / span
-            self.min_rate = min(self.min_rate, self.rate)
+            if self.nominal_rate > 0:   # 0: no output expected (an inactive managed node)
+                self.min_rate = min(self.min_rate, self.rate)
             if self.nominal_rate > 0 and self.rate < RATE_WARN_SHARE * self.nominal_rate:
                 if level == OK:
                     level = WARN
