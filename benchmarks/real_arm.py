@@ -35,7 +35,6 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.common import erd_robots  # noqa: E402, I100
-from manip_observer.bag.bagfile import BagWriter, float64_multi_array, joint_state  # noqa: E402
 from manip_observer.config.params import load_params, node_params  # noqa: E402
 from manip_observer.offline.closed_loop import Setup, simulate  # noqa: E402
 from manip_observer.offline.mismatch import plant_for  # noqa: E402
@@ -45,27 +44,6 @@ from manip_observer.studies import arms, identified  # noqa: E402
 
 JOINTS = [f'panda_joint{i}' for i in range(1, 8)]
 BIN = Path(sys.executable).parent
-
-
-def write_part(run, arm, path: Path, t0: float, t1: float) -> None:
-    """Write the run's messages with t0 <= t < t1 as a bag (log time = stamp)."""
-    names = arm.joint_names
-    with BagWriter(path, storage='sqlite3') as bag:
-        for topic, typ in identified.BAG_TOPICS:
-            bag.add_topic(topic, typ)
-        events = [(t, 0, i) for i, t in enumerate(run.t_sample) if t0 <= t < t1]
-        events += [(t, 1, i) for i, t in enumerate(run.t_ctrl) if t0 <= t < t1]
-        for t, kind, i in sorted(events):
-            ns = int(round(t * 1e9))
-            if kind == 1:
-                bag.write_message('/effort_controller/commands', ns,
-                                  float64_multi_array(run.tau[i]))
-                continue
-            bag.write_message('/joint_states', ns, joint_state(ns, names, run.q_meas[i]))
-            c = int(np.searchsorted(run.t_ctrl, t, side='right')) - 1
-            tau = run.tau[c] if c >= 0 else arm.gravity(run.q_true_s[i])
-            bag.write_message('/joint_states_true', ns,
-                              joint_state(ns, names, run.q_true_s[i], run.v_true_s[i], tau))
 
 
 def tool(*args) -> str:
@@ -106,8 +84,8 @@ def main() -> int:
     for path in (train, test):
         if path.exists():
             sys.exit(f'{path}: exists (choose another --out)')
-    write_part(run, stock, train, -np.inf, t_split)
-    write_part(run, stock, test, t_split, np.inf)
+    identified.write_bag(run, stock, train, t1=t_split)
+    identified.write_bag(run, stock, test, t0=t_split)
     print(f'# recorded {args.duration:g} s at {args.rate:g} Hz in {time.perf_counter() - t0:.1f}'
           f' s; train < {t_split:.2f} s <= test; truth |v| max '
           f'{np.round(np.abs(run.v_true_s).max(axis=0), 2).tolist()} rad/s')

@@ -141,20 +141,22 @@ def _ns(t: float) -> int:
     return int(round(t * 1e9))
 
 
-def write_bag(run, arm, path: Path) -> None:
+def write_bag(run, arm, path: Path, t0: float = -math.inf, t1: float = math.inf) -> None:
     """
     Write a closed-loop run as the nodes record it (log time = stamp = simulation time).
 
     :param run: :class:`~manip_observer.offline.closed_loop.Run`
     :param arm: its model (joint names; the holding torque before the first command)
     :param path: the bag folder to create (sqlite3)
+    :param t0: s, the first time written (default: the run's start)
+    :param t1: s, the messages before this time are written (default: to the run's end)
     """
     names = arm.joint_names
     with BagWriter(path, storage='sqlite3') as bag:
         for topic, typ in BAG_TOPICS:
             bag.add_topic(topic, typ)
-        events = [(t, 0, i) for i, t in enumerate(run.t_sample)]
-        events += [(t, 1, i) for i, t in enumerate(run.t_ctrl)]
+        events = [(t, 0, i) for i, t in enumerate(run.t_sample) if t0 <= t < t1]
+        events += [(t, 1, i) for i, t in enumerate(run.t_ctrl) if t0 <= t < t1]
         for t, kind, i in sorted(events):  # a sample before a command at a tie
             ns = _ns(t)
             if kind == 1:
