@@ -330,7 +330,7 @@ class ArmModel:
             f = f + fe * np.exp(-(v / vst) ** 2) * np.tanh(v / self.coulomb_velocity)
         if self.sigmoid is not None:
             p1, p2, p3 = self.sigmoid
-            f = f + p1 * (_logistic(p2 * (v + p3)) - _logistic(p2 * p3))
+            f = f + p1 * (logistic(p2 * (v + p3)) - logistic(p2 * p3))
         return f
 
     def friction_derivative(self, v: np.ndarray) -> np.ndarray:
@@ -346,7 +346,7 @@ class ArmModel:
                               - 2.0 * v / vst ** 2 * np.tanh(v / vs))
         if self.sigmoid is not None:
             p1, p2, p3 = self.sigmoid
-            s = _logistic(p2 * (v + p3))
+            s = logistic(p2 * (v + p3))
             d = d + p1 * p2 * s * (1.0 - s)
         return d
 
@@ -407,7 +407,7 @@ class ArmModel:
         return tau
 
 
-def _logistic(x: np.ndarray) -> np.ndarray:
+def logistic(x: np.ndarray) -> np.ndarray:
     """Return 1 / (1 + exp(-x)), without overflow for large |x|."""
     return 0.5 * (1.0 + np.tanh(0.5 * x))
 

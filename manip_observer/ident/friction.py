@@ -25,7 +25,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 from scipy import optimize
 
-from ..core.model import ArmModel
+from ..core.model import ArmModel, logistic
 
 #: the models, fewest parameters first
 FRICTION_MODELS = ('coulomb', 'stribeck', 'sigmoid')
@@ -36,10 +36,6 @@ PARSIMONY = 0.99
 VELOCITY_RANGE = (1e-3, 2.0)
 #: s/rad: the range of phi2
 SIGMOID_SHARPNESS = (0.1, 1e3)
-
-
-def _logistic(x: np.ndarray) -> np.ndarray:
-    return 0.5 * (1.0 + np.tanh(0.5 * x))
 
 
 def evaluate(model: str, p: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -53,7 +49,7 @@ def evaluate(model: str, p: np.ndarray, v: np.ndarray) -> np.ndarray:
                 * np.tanh(v / np.exp(log_vs)) + off)
     f_v, phi1, log_phi2, phi3, off = p
     phi2 = np.exp(log_phi2)
-    return f_v * v + phi1 * (_logistic(phi2 * (v + phi3)) - _logistic(phi2 * phi3)) + off
+    return f_v * v + phi1 * (logistic(phi2 * (v + phi3)) - logistic(phi2 * phi3)) + off
 
 
 def _bounds(model: str, offset: bool) -> tuple:
@@ -179,9 +175,10 @@ def select(arm: ArmModel, q: np.ndarray, v: np.ndarray, a: np.ndarray, tau: np.n
     :param offset: fit a constant offset per joint (False: held at 0)
     :returns: per joint, its fits (``arm``'s friction set to the chosen ones)
     """
-    own = np.array([arm.friction(v[i]) for i in range(q.shape[0])])
-    rigid = np.array([arm.inverse_dynamics(q[i], v[i], a[i]) for i in range(q.shape[0])]) - own
-    r = tau - rigid
+    own = np.array([arm.friction(v_i) for v_i in v])     # the rigid-body fit's friction
+    # the torque the rigid body leaves: inverse_dynamics holds that friction, added back
+    r = tau - np.array([arm.inverse_dynamics(q_i, v_i, a_i) for q_i, v_i, a_i in zip(q, v, a)]) \
+        + own
     hold = slice(split, None) if split < q.shape[0] else slice(0, None)
     fits = [fit_joint(name, v[:split, k], r[:split, k], v[hold, k], r[hold, k], models,
                       offset, own[hold, k]) for k, name in enumerate(arm.joint_names)]
