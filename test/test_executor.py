@@ -1,8 +1,10 @@
 """The nodes' LeanExecutor: what rclpy's executor does for them, in one wait per wake-up."""
 
+import threading
 import time
 
 from manip_observer.bag.cdr import encode_joint_state
+from manip_observer.ros import executor as lean_executor
 from manip_observer.ros.common import joint_state, ns_to_stamp, raw_subscription
 from manip_observer.ros.executor import LeanExecutor
 import pytest
@@ -124,6 +126,43 @@ def test_a_timeout_returns_and_a_shutdown_ends_spin(lean):
     assert not context.ok()
     with pytest.raises(ExternalShutdownException):
         executor.spin_once(timeout_sec=0.05)
+
+
+def test_a_stop_signal_ends_spin_though_the_shutdown_lands_after_the_wake_up(lean, monkeypatch):
+    # rclpy's signal thread triggers the signal guard and then shuts the context down, without
+    # the context's on-shutdown callbacks (the executor's wake): the wake-up it causes can find
+    # the context valid and the next wait can begin before the shutdown
+    context, executor, _ = lean
+    executor._sigint_gc.trigger()
+    executor.spin_once(timeout_sec=1.0)
+    assert context.ok()
+    built = threading.Event()
+    wait_set = lean_executor._Table.wait_set
+
+    def wait_set_built(table):
+        made = wait_set(table)
+        built.set()   # the context check is behind: the wait comes next
+        return made
+
+    monkeypatch.setattr(lean_executor._Table, 'wait_set', wait_set_built)
+    ended = threading.Event()
+
+    def spin():
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            pass
+        ended.set()
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    try:
+        assert built.wait(5.0)
+        context.handle.shutdown()
+        assert ended.wait(2.0), 'spin went on waiting after the context was shut down'
+    finally:
+        executor.wake()
+        thread.join(5.0)
 
 
 def test_a_suspending_coroutine_callback_is_refused(lean):

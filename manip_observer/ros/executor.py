@@ -18,6 +18,13 @@ Tasks (``create_task``, a Future's done callbacks) run at the start of each wake
 With ``drain=True`` a ready subscription gives every message queued on it (up to
 :data:`MAX_TAKE`) at each wake-up: the recorder's mode, which then waits only every few tens of
 milliseconds and takes its 1000 messages a second in batches.
+
+A stop signal: rclpy's signal thread first triggers the executors' signal guard condition and
+only then shuts the context down. A wake-up by that guard can therefore find the context still
+valid, and the next wait would start after the check and before the shutdown, with nothing left
+to end it. Once the signal guard has fired, waits are cut into slices of
+:data:`SIGNAL_POLL_SEC`, each followed by the context check, so that ``spin`` ends within a slice
+of the shutdown.
 """
 
 import inspect
@@ -35,6 +42,9 @@ from rclpy.utilities import timeout_sec_to_nsec
 #: the most messages one ready subscription gives at a wake-up in ``drain`` mode
 MAX_TAKE = 1000
 
+#: after a stop signal, the longest wait before the context is checked again (s)
+SIGNAL_POLL_SEC = 0.01
+
 
 class LeanExecutor(Executor):
     """Run a process's nodes in the calling thread with one wait set per wake-up."""
@@ -48,6 +58,7 @@ class LeanExecutor(Executor):
         """
         super().__init__(context=context)
         self.drain = drain
+        self._signalled = False
 
     def spin_once(self, timeout_sec: Optional[float] = None) -> None:
         """Wait up to ``timeout_sec`` (None: forever) and run what is ready."""
@@ -120,12 +131,15 @@ class LeanExecutor(Executor):
         timeout_nsec = timeout_sec_to_nsec(timeout)
         table = self._entities()
         wait_set = table.wait_set()
-        wait_set.wait(timeout_nsec)
+        sliced = self._signalled and not 0 <= timeout_nsec <= _SIGNAL_POLL_NSEC
+        wait_set.wait(_SIGNAL_POLL_NSEC if sliced else timeout_nsec)
         if self._is_shutdown:
             raise ShutdownException()
         if not self._context.ok():
             raise ExternalShutdownException()
         ready = {kind: wait_set.get_ready_entities(kind) for kind in _KINDS}
+        if table.sigint in ready['guard_condition']:
+            self._signalled = True
         ready_waitables = [w for w in table.waitables if w.is_ready(wait_set)]
         del wait_set
         ran = False
@@ -145,7 +159,7 @@ class LeanExecutor(Executor):
         for w in ready_waitables:
             self._call(w.execute, w.take_data())
             ran = True
-        if not ran and timeout_nsec >= 0 and not any(
+        if not ran and timeout_nsec >= 0 and not sliced and not any(
                 p in table.own for p in ready['guard_condition']):
             raise TimeoutException()
 
@@ -221,6 +235,7 @@ class LeanExecutor(Executor):
 
 
 _KINDS = ('subscription', 'guard_condition', 'timer', 'client', 'service')
+_SIGNAL_POLL_NSEC = timeout_sec_to_nsec(SIGNAL_POLL_SEC)
 
 
 class _Table:
@@ -247,11 +262,13 @@ class _Table:
                 self.handles[kind].append(handle)
                 self.by_pointer[pointer] = entity
         self.own = set()
+        self.sigint = None   # the signal guard's pointer: the last of ``own_guards``
         for gc in own_guards:
             try:
                 self.own.add(gc.handle.pointer)
+                self.sigint = gc.handle.pointer
             except InvalidHandle:
-                pass
+                self.sigint = None
         self.waitables = [w for n in nodes for w in n.waitables]
         counts = [len(self.handles[k]) for k in ('subscription', 'guard_condition', 'timer',
                                                  'client', 'service')] + [0]
@@ -290,4 +307,4 @@ def _in_order(pointers, by_pointer):
             yield entity
 
 
-__all__ = ['LeanExecutor', 'MAX_TAKE']
+__all__ = ['LeanExecutor', 'MAX_TAKE', 'SIGNAL_POLL_SEC']
