@@ -115,7 +115,7 @@ def test_controller_node_runs_the_excitation_from_the_measured_position(ros):
     np.testing.assert_array_equal(traj.coefficients, [[0.1, 0.0], [-0.2, 0.05]])
     assert traj.scale == 1.0        # small and slow: fits as given
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        trajectory='excitation', move_start=0.0, input_timeout=10.0,
+        trajectory='excitation', move_start=0.0, input_timeout=10.0, max_loop_delay=0.0,
         excitation_amplitude=[0.3], excitation_seed=4)))
     desired = ros.collect(JointState, 'desired_joint_states')
     q = np.array([0.2, -0.3])

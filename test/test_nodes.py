@@ -353,7 +353,7 @@ def test_controller_node_commands_eq6_limited_in_joint_order(ros):
     # (test_faults covers them)
     # the arm held still under a moving goal: the runaway guard (its own tests) is off here
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.1, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
+        move_start=0.1, move_duration=0.5, input_timeout=10.0, max_loop_delay=0.0, max_effort_rate=[1e12],
         runaway_saturation=0)))
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     desired = ros.collect(JointState, 'desired_joint_states')
@@ -443,7 +443,7 @@ def controller_in_loop(ros, **overrides):
     # the arm held still under a moving goal: the feedback torque grows, so the runaway guard
     # (its own tests) is off here
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_effort_rate=[1e12],
+        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_loop_delay=0.0, max_effort_rate=[1e12],
         runaway_saturation=0, **overrides)))
     return (node, ros.collect(Float64MultiArray, 'effort_controller/commands'),
             ros.collect(JointState, 'desired_joint_states'),
@@ -526,7 +526,7 @@ def test_controller_node_cancels_the_estimates_disturbance_capped_and_counted(ro
 
 def test_controller_node_rejects_bad_inputs_and_never_sends_non_finite(ros):
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        input_timeout=10.0)))
+        input_timeout=10.0, max_loop_delay=0.0)))
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     pub_js = ros.publisher(JointState, 'joint_states')
     pub_est = ros.publisher(JointState, 'joint_states_estimated')
@@ -564,6 +564,21 @@ def test_controller_node_refuses_gains_without_delay_margin_and_keeps_the_old(ro
             kp=[100.0, 500.0], kd=[55.0, 48.0]))
 
 
+def test_controller_node_refuses_an_input_timeout_longer_than_the_loop_takes(ros):
+    node = ros.add(ControllerNode(context=ros.context))
+    # kd 30: the loop on the fallback filter takes 32 ms of extra delay, over 2 x 15 ms but
+    # under the 50 ms an input may be late
+    result = node.set_parameters([Parameter('kd', value=[30.0])])[0]
+    assert not result.successful
+    assert result.reason.startswith('input_timeout 0.05 s:') and '32.0 ms' in result.reason
+    np.testing.assert_array_equal(node.controller.kd, LIVE_KD)
+    with pytest.raises(SafetyError, match='input_timeout 0.08 s: .* 50.0 ms of extra delay'):
+        ControllerNode(context=ros.context, parameter_overrides=params(input_timeout=0.08))
+    shorter = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        input_timeout=0.03)))
+    assert shorter.set_parameters([Parameter('kd', value=[30.0])])[0].successful
+
+
 def test_controller_node_gain_callback(ros):
     node = ros.add(ControllerNode(context=ros.context))
     for name, bad in (('kp', [-1.0, 500.0]), ('kp', [1.0, 2.0, 3.0]), ('kd', [-5.0]),
@@ -573,8 +588,8 @@ def test_controller_node_gain_callback(ros):
     np.testing.assert_array_equal(node.controller.kp, list(LIVE_KP))
     np.testing.assert_array_equal(node.controller.kd, list(LIVE_KD))
     assert list(node.get_parameter('kp').value) == list(LIVE_KP)
-    assert node.set_parameters([Parameter('kd', value=[30.0])])[0].successful
-    np.testing.assert_array_equal(node.controller.kd, [30.0, 30.0])
+    assert node.set_parameters([Parameter('kd', value=[15.0])])[0].successful
+    np.testing.assert_array_equal(node.controller.kd, [15.0, 15.0])
     np.testing.assert_array_equal(node.controller.kp, list(LIVE_KP))
     assert not node.set_parameters([Parameter('control_rate', value=100.0)])[0].successful
 

@@ -425,7 +425,9 @@ CONTROLLER = (
           'excitation: the share of the URDF velocity and effort limits (feed-forward) it '
           'may use', 0.8, low=0.01, high=1.0),
     Param('input_timeout', 'double',
-          's: an input older than this is stale (must exceed one sample_period)', 0.05,
+          's: an input older than this is stale (must exceed one sample_period, and with '
+          'max_loop_delay > 0 not exceed the extra delay the loop on the fallback '
+          'filtered_diff takes at kp, kd)', 0.05,
           low=1e-4, high=10.0),
     Param('on_stale_estimate', 'string',
           f'{" | ".join(ON_STALE)}: on a stale estimate (fresh measurements) bring the arm '

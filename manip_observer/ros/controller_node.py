@@ -68,7 +68,7 @@ from ..core.trajectory import (excitation, excitation_coefficients, ExcitationEr
                                ExcitationSettings, QuinticTrajectory)
 from ..core.validation import JointStateValidator
 from ..estimators import FilteredDifferentiator
-from ..runtime.loop_margin import check_delay_margin
+from ..runtime.loop_margin import check_delay_margin, check_input_timeout
 from ..runtime.supervisor import (DEFAULT_EFFORT_RATE, GOAL_MODES, HOLD_MODES, Supervisor,
                                   WatchdogSettings)
 
@@ -378,6 +378,16 @@ class ControllerNode(ManagedNode):
                                controller.kp * scale, controller.kd * scale, 'filtered_diff',
                                self.fallback_gains, self.sample_period, self.control_rate,
                                self.sigma, self.max_loop_delay)
+        if self.max_loop_delay > 0.0:
+            # an input is used until it is input_timeout old: the loop must take that delay.
+            # The observer's estimator is not known here; the fallback filtered_diff at full
+            # gains lags more than the observer at the same gain, and the observer node holds
+            # its own loop to 2 x max_loop_delay
+            check_input_timeout(f'tracking on the fallback filtered_diff (gains '
+                                f'{self.fallback_gains.tolist()})', self.arm, controller.kp,
+                                controller.kd, 'filtered_diff', self.fallback_gains,
+                                self.sample_period, self.control_rate, self.sigma,
+                                s.input_timeout)
 
     def _check_parameters(self, params) -> SetParametersResult:
         if self._configuring or self.supervisor is None:

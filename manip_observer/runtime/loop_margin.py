@@ -259,3 +259,35 @@ def check_delay_margin(what: str, arm: ArmModel, kp: Sequence[float], kd: Sequen
             f'{margin * 1e3:.1f} ms of extra delay on joint {arm.joint_names[j]}, less than '
             f'2 x max_loop_delay ({need * 1e3:g} ms); lower kp and kd, or raise the '
             "estimator's gain (a lower one lags more)")
+
+
+def check_input_timeout(what: str, arm: ArmModel, kp: Sequence[float], kd: Sequence[float],
+                        estimator: str, gains: Sequence[float], sample_period: float,
+                        control_rate: float, sigma: float, input_timeout: float) -> None:
+    """
+    Refuse an ``input_timeout`` longer than the extra delay the loop takes.
+
+    An input is used until it is ``input_timeout`` old: until then the loop runs on late
+    data, a delay of up to that long, and must stay stable through it.
+
+    :param what: the loop, for the message
+    :param arm: the model
+    :param kp: N m/rad per joint
+    :param kd: N m s/rad per joint
+    :param estimator: one of :data:`LINEAR_ESTIMATORS`
+    :param gains: the estimator's gain per joint
+    :param sample_period: s
+    :param control_rate: Hz
+    :param sigma: rad, the sensor's sigma
+    :param input_timeout: s
+    :raises SafetyError: with the margin, the joint and what to change
+    """
+    for j, joint, est in _loops(arm, kp, kd, estimator, gains, sigma):
+        if loop_radius(joint, est, sample_period, control_rate,
+                       NOMINAL_TRANSPORT + input_timeout) < 1.0:
+            continue
+        margin = delay_margin(joint, est, sample_period, control_rate)
+        raise SafetyError(
+            f'input_timeout {input_timeout:g} s: {what} with kp {list(map(float, kp))}, kd '
+            f'{list(map(float, kd))} takes {margin * 1e3:.1f} ms of extra delay on joint '
+            f'{arm.joint_names[j]}; lower input_timeout to at most that, or lower kp and kd')
