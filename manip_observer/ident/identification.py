@@ -54,6 +54,7 @@ import pinocchio as pin
 from scipy import linalg, optimize, signal
 
 from . import friction
+from ..core.blas import on_one_blas_thread
 from ..core.model import ArmModel, ModelError
 from ..core.model_file import physical_problem
 
@@ -659,6 +660,7 @@ def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior:
     return chosen, scores
 
 
+@on_one_blas_thread
 def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
              holdout: float = 0.3, cutoff: float = DEFAULT_CUTOFF,
              coulomb_velocity: Optional[Sequence[float]] = None, net_weight: bool = False,
