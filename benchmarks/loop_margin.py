@@ -16,6 +16,7 @@ import math
 
 from manip_observer.config.params import load_arm, load_params, node_params
 from manip_observer.config.paths import share_file
+from manip_observer.estimators.kalman import DEFAULT_JERK_DENSITY
 from manip_observer.runtime.loop_margin import LINEAR_ESTIMATORS, worst_margin
 
 GAINS = {'observer': 'gains', 'filtered_diff': 'gains', 'kalman': 'kalman_gains'}
@@ -39,7 +40,8 @@ def main() -> None:
         scale = ctl.get('hold_gain_scale', 0.5)
         rows = []
         for est in LINEAR_ESTIMATORS:
-            gains = obs.get(GAINS[est]) or ([3000.0] if est == 'kalman' else [20.0, 30.0])
+            default = [DEFAULT_JERK_DENSITY] if est == 'kalman' else [20.0, 30.0]
+            gains = obs.get(GAINS[est]) or default
             gains = gains * arm.nv if len(gains) == 1 else gains
             rows.append((f'tracking on {est}', est, gains, 1.0))
         rows.append((f'holding ({scale:g} x gains) on the fallback', 'filtered_diff',

@@ -35,7 +35,9 @@ observer:
     estimator: observer          # observer | filtered_diff | kalman | levant | full_order | model_kf
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
     # The other estimators' gains, one per joint or one for all (each its own unit):
-    kalman_gains: [3000.0]       # rad^2/s^5: spectral density S of the white jerk (process noise)
+    # rad^2/s^5: spectral density S of the white jerk (process noise). 1 is for estimation
+    #   (replay): in the live loop kalman lags at it, and the gains above need S >= 50
+    kalman_gains: [1.0]
     kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
     levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
     full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)

@@ -30,7 +30,8 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
   --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
   --params FILE   parameter file (default: config/manip_observer.yaml)
   --estimator E   the observer's estimator: observer | filtered_diff | kalman | levant |
-                  full_order | model_kf (default: from FILE)
+                  full_order | model_kf (default: from FILE). kalman's default S is for
+                  replay: live it needs kalman_gains >= 50 at the default gains (a FILE)
   --max-error DEG fail (exit 1) when a joint's largest tracking error exceeds DEG (default 2;
                   a command within 1 % of an effort limit fails the run too)
   --no-sim        no simulated arm: observer_node, controller_node and record_bag only, on a

@@ -20,6 +20,7 @@ BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
                                  '| observer: arm publish -> its publish']),
     ('suite_cpu.py', ['| bare_relay ', '| observer_node ', '| record_bag ', '| the suite ',
                       '| measurement -> relay publish']),
+    ('kalman_default.py', ['| S (rad²/s⁵) |', '| 1 (default) |', '| 3000 |']),
 ])
 def test_benchmark_runs(script, expected, tmp_path):
     script, *extra = script.split()

@@ -45,9 +45,9 @@ def write_run_bag(path: Path, run) -> Path:
     return path
 
 
-def compare(bag: Path, tmp_path: Path, capsys, names=NAMES) -> dict:
+def compare(bag: Path, tmp_path: Path, capsys, names=NAMES, extra=()) -> dict:
     report = tmp_path / 'compare.json'
-    code, out, err = run([bag, '--compare', *names, '--report', report], capsys)
+    code, out, err = run([bag, '--compare', *names, '--report', report, *extra], capsys)
     assert code == 0, err
     assert 'rank' in out and all(name in out for name in names)
     return json.loads(report.read_text())['compare']
@@ -82,14 +82,18 @@ def test_reference_is_exact_on_a_cubic_and_its_noise_is_the_stated_one():
 
 
 def test_ranking_on_the_paper_bag_agrees_with_the_ground_truth(tmp_path, capsys):
-    # the paper's run (exact model): measured cv / truth (rad/s, mean of the joints): model_kf
-    # 0.012 / 0.009, filtered_diff 0.042 / 0.040, observer 0.045 / 0.038, kalman 0.099 / 0.093
-    c = compare(SAMPLE, tmp_path, capsys)
+    # the paper's run (exact model) with the paper's parameter file (kalman at S = 3000, the
+    # worst here): measured cv / truth (rad/s, mean of the joints): model_kf 0.011 / 0.008,
+    # filtered_diff 0.042 / 0.040, observer 0.042 / 0.037, kalman 0.099 / 0.093. (At the
+    # package's S = 1 the kalman estimate is as smooth as the criterion's reference, and both
+    # miss the same fast motion of the closed loop at rest: cv 0.018 against a truth of 0.025)
+    paper = ['--params', ROOT / 'config' / 'paper.yaml']
+    c = compare(SAMPLE, tmp_path, capsys, extra=paper)
     assert c['ranking'][0] == 'model_kf' and c['ranking'][-1] == 'kalman'
     assert assert_agrees_where_separated(c) >= 4
     # the ground truth beside it is the ordinary replay's est_err_rms
     code, _, err = run([SAMPLE, '-o', tmp_path / 'out', '--estimator', 'kalman', '--report',
-                        tmp_path / 'r.json'], capsys)
+                        tmp_path / 'r.json', *paper], capsys)
     assert code == 0, err
     full = json.loads((tmp_path / 'r.json').read_text())['est_err_rms']
     np.testing.assert_allclose(c['estimators']['kalman']['est_err_rms'], full, rtol=1e-12)

@@ -257,11 +257,13 @@ def puma_script(n_samples=40):
 @pytest.mark.parametrize('estimator', ['observer', 'filtered_diff', 'kalman', 'levant',
                                        'full_order', 'model_kf'])
 def test_observer_node_equals_the_pipeline_fed_the_same_messages(ros, estimator):
+    # kalman's default S is for replay: in the live loop it needs S >= 50 (the delay margin)
+    live = {'kalman_gains': [100.0]} if estimator == 'kalman' else {}
     node = ros.add(ObserverNode(context=ros.context, parameter_overrides=params(
-        estimator=estimator)))
+        estimator=estimator, **live)))
     script = puma_script()
     out, sent = drive_observer(ros, node, script)
-    ref, expected = replay_reference(node, script, sent, estimator)
+    ref, expected = replay_reference(node, script, sent, estimator, live.get('kalman_gains'))
     assert len(out) == len(expected) == 40
     for msg, est in zip(out, expected):
         assert msg.name == ['shoulder', 'elbow']
@@ -353,7 +355,8 @@ def test_controller_node_commands_eq6_limited_in_joint_order(ros):
     # (test_faults covers them)
     # the arm held still under a moving goal: the runaway guard (its own tests) is off here
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.1, move_duration=0.5, input_timeout=10.0, max_loop_delay=0.0, max_effort_rate=[1e12],
+        move_start=0.1, move_duration=0.5, input_timeout=10.0, max_loop_delay=0.0,
+        max_effort_rate=[1e12],
         runaway_saturation=0)))
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     desired = ros.collect(JointState, 'desired_joint_states')
@@ -443,7 +446,8 @@ def controller_in_loop(ros, **overrides):
     # the arm held still under a moving goal: the feedback torque grows, so the runaway guard
     # (its own tests) is off here
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
-        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_loop_delay=0.0, max_effort_rate=[1e12],
+        move_start=0.05, move_duration=0.5, input_timeout=10.0, max_loop_delay=0.0,
+        max_effort_rate=[1e12],
         runaway_saturation=0, **overrides)))
     return (node, ros.collect(Float64MultiArray, 'effort_controller/commands'),
             ros.collect(JointState, 'desired_joint_states'),

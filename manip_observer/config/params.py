@@ -225,8 +225,9 @@ def controller_defaults(arm: ArmModel) -> tuple:
     arm each joint's loop gets the bandwidth :data:`LIVE_BANDWIDTH` and damping ratio
     :data:`LIVE_DAMPING` at its lightest effective inertia m over the joint range, K_p = m w^2,
     K_d = 2 zeta m w, and no goal (hold the start position: ``()``): the live loop then takes
-    44 ms of extra delay or more with every linear estimator at its default gains (the UR5's and
-    the Panda's; runtime.loop_margin).
+    44 ms of extra delay or more with the observer and filtered_diff at their default gains and
+    kalman at S >= 30 (the UR5's and the Panda's; runtime.loop_margin); kalman's default S = 1
+    is for replay (3 ms there: refused live).
     """
     if is_shipped_urdf(arm.source) and arm.joint_names == ['shoulder', 'elbow']:
         return LIVE_KP, LIVE_KD, PUMA_GOAL

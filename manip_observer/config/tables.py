@@ -292,8 +292,9 @@ OBSERVER = (
           'otherwise'),
     Param('kalman_gains', 'double[]',
           'rad^2/s^5 per joint (or one for all): kalman, spectral density S of the white '
-          'jerk (process noise); larger is a higher bandwidth', read_only=False,
-          default_doc='[3000.0]'),
+          'jerk (process noise); larger is a higher bandwidth (and less lag in a loop: '
+          'the live loop needs S >= 50 at the live kp, kd)', read_only=False,
+          default_doc='[1.0]'),
     Param('kalman_steady_state', 'bool',
           'kalman: use the fixed steady-state gain (discrete Riccati solution at '
           'sample_period) instead of propagating the covariance', False),

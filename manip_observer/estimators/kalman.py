@@ -26,6 +26,13 @@ START_VELOCITY_VAR = 1.0        # (rad/s)^2
 START_ACCELERATION_VAR = 100.0  # (rad/s^2)^2
 #: the output matrix: the position is measured
 H_ROW = np.array([[1.0, 0.0, 0.0]])
+#: rad^2/s^5, the default S: for estimation. Replaying the PUMA sample bag (the paper's move)
+#: the error is least at S = 0.03-0.1 and within 1.25x of that at S = 1, on the UR5 sample bag
+#: within 1.1x; a faster motion wants more (the Panda's excitation, tuned per joint: 0.3-40).
+#: In a closed loop a low S lags: at the package's live kp, kd the loop keeps the delay margin
+#: the observer node asks (2 x max_loop_delay) from S = 50 on (at S = 1 it takes none), and the
+#: paper's loop tracks best near S = 3000 (config/paper.yaml)
+DEFAULT_JERK_DENSITY = 1.0
 
 
 def transition(delta: float) -> np.ndarray:
@@ -112,8 +119,8 @@ class KalmanFilter(VelocityEstimator):
         self.steady_state = bool(self.settings['steady_state'])
 
     def default_gains(self) -> np.ndarray:
-        """Return S = 3000 rad^2/s^5 per joint, near the best of the paper-loop sweep."""
-        return np.full(self.n, 3000.0)
+        """Return :data:`DEFAULT_JERK_DENSITY` per joint (an estimation default)."""
+        return np.full(self.n, DEFAULT_JERK_DENSITY)
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
         # a Kalman filter of an observable model with R > 0 and S > 0 is stable for any Delta

@@ -64,7 +64,8 @@ import pinocchio as pin
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
 from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
-from .kalman import process_noise, START_ACCELERATION_VAR, start_state, START_VELOCITY_VAR
+from .kalman import (DEFAULT_JERK_DENSITY, process_noise, START_ACCELERATION_VAR, start_state,
+                     START_VELOCITY_VAR)
 from ..core.model import ModelError
 
 #: s, the disturbance's default correlation time: a model error that follows the motion (a
@@ -161,10 +162,10 @@ class ModelKalmanFilter(VelocityEstimator):
 
         Otherwise the RMS is :data:`DISTURBANCE_RMS` (N m) on every joint, which on a joint of
         small inertia is a large acceleration (the filter leans on the measurements there).
-        With the model off: the kinematic filter's S = 3000 rad^2/s^5.
+        With the model off: the kinematic filter's default S (rad^2/s^5).
         """
         if not self.use_model:
-            return np.full(self.n, 3000.0)
+            return np.full(self.n, DEFAULT_JERK_DENSITY)
         rms = self._residual
         if rms is None:
             rms = np.full(self.n, DISTURBANCE_RMS)
