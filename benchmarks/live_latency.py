@@ -45,7 +45,8 @@ independent draws from its stages' floors). ``--rt-priority N`` runs this proces
 starts under SCHED_FIFO priority N (needs CAP_SYS_NICE): what the figures are without the
 machine's other load ahead of the loop.
 
-Usage: ``benchmarks/live_latency.py [--duration S] [--rate HZ] [--composed [--executor E]]
+Usage: ``benchmarks/live_latency.py [--duration S] [--rate HZ] [--composed [--executor E]
+[--handoff H]]
 [--qos Q] [--floor] [--rt-priority N] [--quick]``
 """
 
@@ -382,6 +383,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help='the three nodes in one run_composed process')
     p.add_argument('--executor', default='single',
                    help="run_composed's executor: single | multi | events (%(default)s)")
+    p.add_argument('--handoff', default='topic', choices=('topic', 'memory'),
+                   help="run_composed's estimate handoff (%(default)s)")
     p.add_argument('--qos', default='',
                    help='RELIABILITY:DEPTH of the loop streams, e.g. best_effort:1 '
                         '(default reliable:10)')
@@ -424,7 +427,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for node in ('sim_arm', 'observer', 'controller'):
             extra += ['-p', f'{node}:sample_period:={1.0 / hz}']
     rates = f'sensor and controller at {args.rate:g} Hz' if args.rate else '150 / 250 Hz'
-    layout = (f'one run_composed process ({args.executor} executor)' if args.composed
+    layout = (f'one run_composed process ({args.executor} executor, {args.handoff} handoff)'
+              if args.composed
               else 'three processes')
     sched = f'SCHED_FIFO {args.rt_priority}' if args.rt_priority else 'normal scheduling'
     print(f'# live_latency: {args.duration:g} s, {layout}, {rates}, QoS '
@@ -452,7 +456,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         commands = {name: [name] for name in ('observer_node', 'controller_node',
                                               'sim_arm_node')}
         if args.composed:
-            commands = {'run_composed': ['run_composed', '--executor', args.executor]}
+            commands = {'run_composed': ['run_composed', '--executor', args.executor,
+                                         '--handoff', args.handoff]}
         for name, command in commands.items():
             with open(logs / f'{name}.log', 'w') as log:
                 procs[name] = subprocess.Popen(

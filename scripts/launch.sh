@@ -19,7 +19,7 @@ READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 usage() {
   cat <<EOF
 usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
-                         [--max-error DEG] [--no-sim] [--composed] [--lockstep]
+                         [--max-error DEG] [--no-sim] [--composed [--handoff H]] [--lockstep]
 
 Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
 each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
@@ -44,6 +44,8 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
                   --duration is simulated time
   --composed      the nodes in one process (run_composed, one single-threaded executor)
                   instead of one process each; the recorder stays a process of its own
+  --handoff H     with --composed: topic | memory, how the estimates reach the controller
+                  (run_composed --handoff; default topic)
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
@@ -62,6 +64,7 @@ ESTIMATOR=''
 MAX_ERROR='2'
 NO_SIM=0
 COMPOSED=0
+HANDOFF=''
 LOCKSTEP=0
 LOCKSTEP_SLOWDOWN=10   # a lockstep run may take this many times its simulated duration
 while [ $# -gt 0 ]; do
@@ -70,7 +73,7 @@ while [ $# -gt 0 ]; do
     --no-sim) NO_SIM=1; shift; continue ;;
     --composed) COMPOSED=1; shift; continue ;;
     --lockstep) LOCKSTEP=1; shift; continue ;;
-    --duration|--record|--params|--estimator|--max-error)
+    --duration|--record|--params|--estimator|--max-error|--handoff)
       [ $# -ge 2 ] || bad_usage "$1: expects a value"
       case "$1" in
         --duration) DURATION="$2" ;;
@@ -78,6 +81,7 @@ while [ $# -gt 0 ]; do
         --params) PARAMS="$2" ;;
         --estimator) ESTIMATOR="$2" ;;
         --max-error) MAX_ERROR="$2" ;;
+        --handoff) HANDOFF="$2" ;;
       esac
       shift 2 ;;
     *) bad_usage "unknown argument '$1' (see --help)" ;;
@@ -94,6 +98,9 @@ if ! [ -f "$PARAMS" ] || ! [ -r "$PARAMS" ]; then
 fi
 if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
   bad_usage "--estimator $ESTIMATOR: not an estimator name"
+fi
+if [ -n "$HANDOFF" ] && { [ "$COMPOSED" = 0 ] || ! [[ "$HANDOFF" =~ ^(topic|memory)$ ]]; }; then
+  bad_usage "--handoff $HANDOFF: topic or memory, with --composed"
 fi
 if [ "$LOCKSTEP" = 1 ] && { [ "$NO_SIM" = 1 ] || [ "$COMPOSED" = 1 ]; }; then
   bad_usage "--lockstep: the simulated arm's own processes only (not with --no-sim or --composed)"
@@ -289,6 +296,7 @@ if [ "$COMPOSED" = 1 ]; then
   # the nodes' single-threaded LeanExecutor: the multi-threaded one stalled the sim arm's timer
   # by up to 0.85 s and failed the run even on a quiet machine (docs/performance.md)
   COMPOSED_ARGS=(--executor lean)
+  if [ -n "$HANDOFF" ]; then COMPOSED_ARGS+=(--handoff "$HANDOFF"); fi
   if [ "$NO_SIM" = 1 ]; then COMPOSED_ARGS+=(--no-sim); fi
   SIM_WAIT=()
   if [ "$NO_SIM" = 0 ]; then SIM_WAIT=(-p sim_arm:wait_for_subscribers:=3); fi

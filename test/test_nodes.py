@@ -12,6 +12,7 @@ from manip_observer.ros.common import joint_state, ns_to_stamp, ParamError, stam
 from manip_observer.ros.common import stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
 from manip_observer.ros.observer_node import ObserverNode
+from manip_observer.ros.run_composed import hand_over_in_memory
 from manip_observer.ros.sim_arm_node import SimArmNode
 from manip_observer.runtime.pipeline import EstimationPipeline
 import numpy as np
@@ -596,6 +597,34 @@ def test_controller_node_gain_callback(ros):
     np.testing.assert_array_equal(node.controller.kd, [15.0, 15.0])
     np.testing.assert_array_equal(node.controller.kp, list(LIVE_KP))
     assert not node.set_parameters([Parameter('control_rate', value=100.0)])[0].successful
+
+
+def test_estimates_handed_over_in_memory_reach_the_controller_at_once(ros):
+    # run_composed --handoff memory: each published estimate is the controller's before the
+    # observer's callback returns, and the controller does not take them from the topic too
+    obs = ros.add(ObserverNode(context=ros.context))
+    ctl = ros.add(ControllerNode(context=ros.context))
+    hand_over_in_memory([obs, ctl])
+    assert ctl.sub_est is None
+    assert 'joint_states_estimated' not in {s.topic_name.lstrip('/') for s in ctl.subscriptions}
+    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    clock = ros.tester.get_clock()
+    assert ros.spin_until(lambda: obs.sub_js.get_publisher_count() >= 1
+                          and ctl.sub_js.get_publisher_count() >= 1, 5.0)
+    for _ in range(5):
+        stamp = clock.now().to_msg()
+        published = obs.published
+        pub_js.publish(joint_state(['shoulder', 'elbow'], stamp, [0.0, 0.0]))
+        assert ros.spin_until(lambda: obs.published > published, 5.0)
+        assert ctl._stamps[1] == stamp_to_seconds(stamp)   # in the same callback
+    assert ros.spin_until(lambda: len(cmds) >= 1, 5.0)
+    # a cleanup and configure keep the handoff: no subscription comes back
+    ctl.trigger_deactivate()
+    ctl.trigger_cleanup()
+    ctl.trigger_configure()
+    assert ctl.sub_est is None and ctl.estimates_in_memory
+    assert 'joint_states_estimated' not in {s.topic_name.lstrip('/') for s in ctl.subscriptions}
 
 
 # -- executables -------------------------------------------------------------------------------

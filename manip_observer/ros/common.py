@@ -523,7 +523,8 @@ TEARDOWN_TIMEOUT = 4.0
 
 def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str,
               argv: List[str], executor: str = 'lean',
-              own_args: Optional[Callable[[List[str]], None]] = None) -> int:
+              own_args: Optional[Callable[[List[str]], None]] = None,
+              connect: Optional[Callable[[List[Node]], None]] = None) -> int:
     """
     Build nodes in one process and spin them on one executor until a stop signal.
 
@@ -536,6 +537,7 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
     :param argv: the command line without the program name
     :param executor: one of :data:`EXECUTORS`
     :param own_args: takes the arguments before ``--ros-args`` (none allowed when None)
+    :param connect: called with the nodes once all are built, before they spin
     :raises BadInput: on bad usage, a bad ROS argument, parameter file or parameter value
     """
     own = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
@@ -584,6 +586,8 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
                 raise
         if not rclpy.ok():
             return EXIT_OK  # a stop signal while starting: no executor on a dead context
+        if connect is not None:
+            connect(nodes)
         try:
             spinner = make_executor(executor)
             for node in nodes:

@@ -37,7 +37,7 @@ lifecycle publisher: commands go on after deactivate until the arm is at rest.
 from collections import Counter
 from dataclasses import fields
 import math
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
@@ -51,8 +51,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from .common import (declare, declare_guards, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp, OK,
-                     ParamError, QOS_DEPTH, raw_subscription, ReceivedJointState, run_node,
-                     stamp_to_ns, stamp_to_seconds, stream_qos, WARN)
+                     ParamError, QOS_DEPTH, raw_subscription, read_joint_state,
+                     ReceivedJointState, run_node, stamp_to_ns, stamp_to_seconds, stream_qos,
+                     WARN)
 from .managed import ManagedNode
 from ..bag.cdr import encode_float64_multi_array, encode_joint_state
 from ..config.params import (controller_defaults, LIVE_KD, LIVE_KP, per_joint_or_default,
@@ -115,6 +116,9 @@ class ControllerNode(ManagedNode):
         :raises ModelError: with ``autostart``, on an unusable URDF, joint list or per-joint list
         :raises ParamError: with ``autostart``, on a bad parameter value
         """
+        # the estimates from an observer in this process (take_estimates_in_memory), not
+        # from the topic; set before the configure that autostart runs in __init__
+        self.estimates_in_memory = False
         super().__init__('controller', **kwargs)
         self.supervisor: Optional[Supervisor] = None   # from configure to cleanup
         # (the stop's end, the latest end) in s while a deactivated controller brings the arm
@@ -311,8 +315,10 @@ class ControllerNode(ManagedNode):
         # the streams raw, read and written by the package's CDR code: no message objects
         self.sub_js = raw_subscription(self, JointState, 'joint_states', self._on_joint_state,
                                        stream_qos(), self._unreadable, with_info=True)
-        self.sub_est = raw_subscription(self, JointState, 'joint_states_estimated',
-                                        self._on_estimate, stream_qos(), self._unreadable)
+        self.sub_est = None
+        if not self.estimates_in_memory:
+            self.sub_est = raw_subscription(self, JointState, 'joint_states_estimated',
+                                            self._on_estimate, stream_qos(), self._unreadable)
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         self.sub_goal = self.create_subscription(JointTrajectory, '~/joint_trajectory',
                                                  self._on_trajectory, QOS_DEPTH)
@@ -459,6 +465,33 @@ class ControllerNode(ManagedNode):
         else:
             reason, _, detail = sup.measure.last_rejection.partition(' ')
             self._reject('joint_states_' + reason, detail.strip('()'))
+
+    def take_estimates_in_memory(self) -> Callable[[bytes], None]:
+        """
+        Take the estimates from a callable instead of the topic; return that callable.
+
+        For an observer in this process on the same single-threaded executor: it hands each
+        estimate's serialized message over as it publishes it, and the command follows at
+        once, without a middleware hop and an executor wake-up between. The subscription to
+        joint_states_estimated is removed (now and at every later configure).
+        """
+        self.estimates_in_memory = True
+        if self.sub_est is not None:
+            self.destroy_subscription(self.sub_est)
+            subs = self._own.get('subscriptions', [])
+            if self.sub_est in subs:
+                subs.remove(self.sub_est)   # destroyed already: not again at cleanup
+            self.sub_est = None
+        return self._on_estimate_bytes
+
+    def _on_estimate_bytes(self, raw: bytes) -> None:
+        if self.supervisor is None:
+            return   # unconfigured: as the topic's subscription, which exists from configure
+        msg = read_joint_state(raw)
+        if msg is None:
+            self._unreadable('joint_states_estimated')
+        else:
+            self._on_estimate(msg)
 
     def _on_estimate(self, msg: ReceivedJointState) -> None:
         verdict = self._est.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.velocity)

@@ -22,7 +22,7 @@ lockstep run needs it active).
 
 from collections import deque
 import math
-from typing import Optional
+from typing import Callable, List, Optional
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.parameter import Parameter
@@ -69,6 +69,9 @@ class ObserverNode(ManagedNode):
             or gains
         :raises ParamError: with ``autostart``, on a bad parameter value
         """
+        #: called with each published estimate's serialized message, after its publication
+        #: (a controller in this process: ControllerNode.take_estimates_in_memory)
+        self.estimate_sinks: List[Callable[[bytes], None]] = []
         super().__init__('observer', **kwargs)
         self.pipeline: Optional[EstimationPipeline] = None   # from configure to cleanup
         self.published = 0
@@ -253,8 +256,11 @@ class ObserverNode(ManagedNode):
             return   # estimating on, publishing nothing
         # effort: the model error torque d^ of an estimator that has one (model_kf), which the
         # controller can cancel (its disturbance_feedforward); empty otherwise
-        self.pub.publish(encode_joint_state(stamp_to_ns(msg.header.stamp), self.arm.joint_names,
-                                            est.q, est.v, () if est.d is None else est.d))
+        data = encode_joint_state(stamp_to_ns(msg.header.stamp), self.arm.joint_names, est.q,
+                                  est.v, () if est.d is None else est.d)
+        self.pub.publish(data)
+        for sink in self.estimate_sinks:
+            sink(data)
         self.published += 1
         self.health.tick()
 

@@ -7,6 +7,13 @@ observer:key:=value`` overrides) and spun together on one executor: their messag
 the middleware still (the topics and the graph are those of the separate nodes: a recorder or
 a probe in another process sees them), but without a process switch between the nodes. A stop
 signal (SIGINT, SIGTERM, SIGHUP) stops them all (exit 0).
+
+With ``--handoff memory`` the observer hands each estimate to the controller in the process
+(:meth:`ControllerNode.take_estimates_in_memory`) as it publishes it: the controller's command
+follows within the observer's callback, one middleware hop and one executor wake-up sooner.
+The estimates are still published (a recorder sees them); the controller no longer subscribes
+to them. Single-threaded executors only (the controller's own callbacks and the handed-over
+estimate must not run at once).
 """
 
 from typing import Callable, List, Optional
@@ -24,6 +31,11 @@ PROG = 'run_composed'
 
 #: the executor of the composed process: the nodes' own (docs/performance.md)
 DEFAULT_EXECUTOR = 'lean'
+#: how the estimates reach the controller (docs/performance.md)
+HANDOFFS = ('topic', 'memory')
+DEFAULT_HANDOFF = 'topic'
+#: the executors that run one callback at a time, which the memory handoff needs
+SINGLE_THREADED = ('lean', 'single')
 
 
 #: (module, node class) in the order they are built: the arm last, as launch.sh starts it
@@ -41,12 +53,15 @@ options:
                      MultiThreadedExecutor or the experimental EventsExecutor (default
                      {DEFAULT_EXECUTOR}; events is for measurements only: with rclpy 7.1.6
                      it does not stop on a signal, the process needs SIGKILL)
-  --no-sim           observer and controller only (against a real arm's joint_states)"""
+  --no-sim           observer and controller only (against a real arm's joint_states)
+  --handoff H        topic | memory: the estimates reach the controller over the topic, or
+                     in the process as the observer publishes them (lean and single
+                     executors only; default {DEFAULT_HANDOFF})"""
 
 
 def help_text() -> str:
     """Return the ``--help`` text: the options, then each node's parameters."""
-    lines = [f'usage: {PROG} [-h] [--executor E] [--no-sim] '
+    lines = [f'usage: {PROG} [-h] [--executor E] [--no-sim] [--handoff H] '
              '[--ros-args [-p NODE:NAME:=VALUE ...] [--params-file FILE]]', '',
              SUMMARY, '']
     for module, _ in NODES:
@@ -66,7 +81,19 @@ def parse_own(own: List[str]):
     parser = Parser(prog=PROG, add_help=False)
     parser.add_argument('--executor', choices=EXECUTORS, default=DEFAULT_EXECUTOR)
     parser.add_argument('--no-sim', action='store_true')
-    return parser.parse_args(own)
+    parser.add_argument('--handoff', choices=HANDOFFS, default=DEFAULT_HANDOFF)
+    options = parser.parse_args(own)
+    if options.handoff == 'memory' and options.executor not in SINGLE_THREADED:
+        parser.error(f'--handoff memory: a single-threaded executor only '
+                     f'({" or ".join(SINGLE_THREADED)}), not {options.executor}')
+    return options
+
+
+def hand_over_in_memory(nodes: List[Node]) -> None:
+    """Connect the observer's estimates to the controller in the process."""
+    observer = next(n for n in nodes if isinstance(n, observer_node.ObserverNode))
+    controller = next(n for n in nodes if isinstance(n, controller_node.ControllerNode))
+    observer.estimate_sinks.append(controller.take_estimates_in_memory())
 
 
 def factories(no_sim: bool) -> List[Callable[[], Node]]:
@@ -86,8 +113,10 @@ def main(args: Optional[List[str]] = None) -> int:
             sys.stdout.write(help_text())
             return EXIT_OK
         options = parse_own(own)
+        connect = hand_over_in_memory if options.handoff == 'memory' else None
         return run_nodes(PROG, factories(options.no_sim), help_text(), argv,
-                         executor=options.executor, own_args=lambda _own: None)
+                         executor=options.executor, own_args=lambda _own: None,
+                         connect=connect)
 
     return run(PROG, _main, argv, bad_input=(ModelError, ConfigError, ParamError, BadInput))
 
