@@ -383,8 +383,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help='the three nodes in one run_composed process')
     p.add_argument('--executor', default='single',
                    help="run_composed's executor: single | multi | events (%(default)s)")
-    p.add_argument('--handoff', default='topic', choices=('topic', 'memory'),
-                   help="run_composed's estimate handoff (%(default)s)")
+    p.add_argument('--handoff', default='memory', choices=('topic', 'memory'),
+                   help="run_composed's estimate handoff (%(default)s; topic on the multi "
+                        'and events executors)')
     p.add_argument('--qos', default='',
                    help='RELIABILITY:DEPTH of the loop streams, e.g. best_effort:1 '
                         '(default reliable:10)')
@@ -427,7 +428,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for node in ('sim_arm', 'observer', 'controller'):
             extra += ['-p', f'{node}:sample_period:={1.0 / hz}']
     rates = f'sensor and controller at {args.rate:g} Hz' if args.rate else '150 / 250 Hz'
-    layout = (f'one run_composed process ({args.executor} executor, {args.handoff} handoff)'
+    handoff = args.handoff if args.executor in ('lean', 'single') else 'topic'
+    layout = (f'one run_composed process ({args.executor} executor, {handoff} handoff)'
               if args.composed
               else 'three processes')
     sched = f'SCHED_FIFO {args.rt_priority}' if args.rt_priority else 'normal scheduling'
@@ -457,7 +459,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                               'sim_arm_node')}
         if args.composed:
             commands = {'run_composed': ['run_composed', '--executor', args.executor,
-                                         '--handoff', args.handoff]}
+                                         '--handoff', handoff]}
         for name, command in commands.items():
             with open(logs / f'{name}.log', 'w') as log:
                 procs[name] = subprocess.Popen(

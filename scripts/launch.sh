@@ -45,7 +45,7 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
   --composed      the nodes in one process (run_composed, one single-threaded executor)
                   instead of one process each; the recorder stays a process of its own
   --handoff H     with --composed: topic | memory, how the estimates reach the controller
-                  (run_composed --handoff; default topic)
+                  (run_composed --handoff; default memory)
 
 Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
 domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.

@@ -4,6 +4,7 @@ from pathlib import Path
 import subprocess
 import sys
 
+from manip_observer.bag.cdr import encode_joint_state
 from manip_observer.config.params import LIVE_KD, LIVE_KP
 from manip_observer.core.controller import ComputedTorqueController
 from manip_observer.core.plant import Plant
@@ -605,6 +606,14 @@ def test_estimates_handed_over_in_memory_reach_the_controller_at_once(ros):
     obs = ros.add(ObserverNode(context=ros.context))
     ctl = ros.add(ControllerNode(context=ros.context))
     hand_over_in_memory([obs, ctl])
+    steps = []   # (measurement's stamp, estimate's stamp) at each step of eq. (6)
+    on_tick = ctl._on_tick
+
+    def recorded(t_ns):
+        steps.append(tuple(ctl._stamps))
+        on_tick(t_ns)
+
+    ctl._on_tick = recorded
     assert ctl.sub_est is None
     assert 'joint_states_estimated' not in {s.topic_name.lstrip('/') for s in ctl.subscriptions}
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
@@ -614,11 +623,21 @@ def test_estimates_handed_over_in_memory_reach_the_controller_at_once(ros):
                           and ctl.sub_js.get_publisher_count() >= 1, 5.0)
     for _ in range(5):
         stamp = clock.now().to_msg()
-        published = obs.published
         pub_js.publish(joint_state(['shoulder', 'elbow'], stamp, [0.0, 0.0]))
-        assert ros.spin_until(lambda: obs.published > published, 5.0)
-        assert ctl._stamps[1] == stamp_to_seconds(stamp)   # in the same callback
+        assert ros.spin_until(lambda: ctl._stamps[1] == stamp_to_seconds(stamp), 5.0)
     assert ros.spin_until(lambda: len(cmds) >= 1, 5.0)
+    # an estimate handed over before this node has its sample (the observer's callback ran
+    # first) waits for that sample's joint_states
+    ahead = clock.now()
+    before = len(steps)
+    ctl._on_estimate_bytes(encode_joint_state(ahead.nanoseconds, ['shoulder', 'elbow'],
+                                              [0.0, 0.0], [0.0, 0.0]))
+    assert len(steps) == before
+    pub_js.publish(joint_state(['shoulder', 'elbow'], ahead.to_msg(), [0.0, 0.0]))
+    assert ros.spin_until(lambda: ctl._stamps[1] == stamp_to_seconds(ahead.to_msg()), 5.0)
+    # every step on a handed-over estimate takes the measurement of that estimate's sample
+    stepped = [s for s in steps if s[1] is not None]
+    assert len(stepped) >= 6 and all(q == v for q, v in stepped), stepped
     # a cleanup and configure keep the handoff: no subscription comes back
     ctl.trigger_deactivate()
     ctl.trigger_cleanup()

@@ -119,6 +119,8 @@ class ControllerNode(ManagedNode):
         # the estimates from an observer in this process (take_estimates_in_memory), not
         # from the topic; set before the configure that autostart runs in __init__
         self.estimates_in_memory = False
+        # a handed-over estimate whose sample this node's joint_states have not brought yet
+        self._pending_estimate: Optional[ReceivedJointState] = None
         super().__init__('controller', **kwargs)
         self.supervisor: Optional[Supervisor] = None   # from configure to cleanup
         # (the stop's end, the latest end) in s while a deactivated controller brings the arm
@@ -168,6 +170,7 @@ class ControllerNode(ManagedNode):
         self._stopping = None
         self.supervisor = None
         self._stamps = [None, None]   # lockstep ticks wait for no input while unconfigured
+        self._pending_estimate = None
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Bring an active arm to rest as deactivate does; nothing is commanded after that."""
@@ -462,6 +465,10 @@ class ControllerNode(ManagedNode):
                 if self._first_sample is None:
                     self._first_sample = stamp
                 self._run_due_ticks()
+            pending = self._pending_estimate
+            if pending is not None and stamp_to_seconds(pending.header.stamp) <= stamp:
+                self._pending_estimate = None
+                self._on_estimate(pending)
         else:
             reason, _, detail = sup.measure.last_rejection.partition(' ')
             self._reject('joint_states_' + reason, detail.strip('()'))
@@ -472,7 +479,8 @@ class ControllerNode(ManagedNode):
 
         For an observer in this process on the same single-threaded executor: it hands each
         estimate's serialized message over as it publishes it, and the command follows at
-        once, without a middleware hop and an executor wake-up between. The subscription to
+        once, without a middleware hop and an executor wake-up between (or, when this node has
+        not taken that sample's joint_states yet, as soon as it has). The subscription to
         joint_states_estimated is removed (now and at every later configure).
         """
         self.estimates_in_memory = True
@@ -490,8 +498,14 @@ class ControllerNode(ManagedNode):
         msg = read_joint_state(raw)
         if msg is None:
             self._unreadable('joint_states_estimated')
-        else:
-            self._on_estimate(msg)
+            return
+        latest = self._stamps[0]
+        if latest is None or stamp_to_seconds(msg.header.stamp) > latest:
+            # handed over inside the observer's callback for a sample whose joint_states this
+            # node has not taken yet: the step waits for it, so that q and v are of one sample
+            self._pending_estimate = msg
+            return
+        self._on_estimate(msg)
 
     def _on_estimate(self, msg: ReceivedJointState) -> None:
         verdict = self._est.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.velocity)

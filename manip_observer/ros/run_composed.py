@@ -31,9 +31,10 @@ PROG = 'run_composed'
 
 #: the executor of the composed process: the nodes' own (docs/performance.md)
 DEFAULT_EXECUTOR = 'lean'
-#: how the estimates reach the controller (docs/performance.md)
+#: how the estimates reach the controller: by default in memory on a single-threaded
+#: executor (a command 0.2 ms sooner at the median, 0.4 ms at the 99th percentile than over the
+#: topic, docs/performance.md), over the topic on the others
 HANDOFFS = ('topic', 'memory')
-DEFAULT_HANDOFF = 'topic'
 #: the executors that run one callback at a time, which the memory handoff needs
 SINGLE_THREADED = ('lean', 'single')
 
@@ -56,7 +57,7 @@ options:
   --no-sim           observer and controller only (against a real arm's joint_states)
   --handoff H        topic | memory: the estimates reach the controller over the topic, or
                      in the process as the observer publishes them (lean and single
-                     executors only; default {DEFAULT_HANDOFF})"""
+                     executors only; default memory on those, topic on the others)"""
 
 
 def help_text() -> str:
@@ -81,8 +82,10 @@ def parse_own(own: List[str]):
     parser = Parser(prog=PROG, add_help=False)
     parser.add_argument('--executor', choices=EXECUTORS, default=DEFAULT_EXECUTOR)
     parser.add_argument('--no-sim', action='store_true')
-    parser.add_argument('--handoff', choices=HANDOFFS, default=DEFAULT_HANDOFF)
+    parser.add_argument('--handoff', choices=HANDOFFS, default=None)
     options = parser.parse_args(own)
+    if options.handoff is None:
+        options.handoff = 'memory' if options.executor in SINGLE_THREADED else 'topic'
     if options.handoff == 'memory' and options.executor not in SINGLE_THREADED:
         parser.error(f'--handoff memory: a single-threaded executor only '
                      f'({" or ".join(SINGLE_THREADED)}), not {options.executor}')
