@@ -491,27 +491,36 @@ def _group_alive(pgid: int) -> bool:
 @pytest.mark.parametrize('overshoot', [0.5, 0.0])
 def test_an_outside_torque_pushes_the_elbow_past_its_limit_and_it_is_brought_back(ros, overshoot):
     # the elbow driven to 3.0 rad, 0.14 rad inside its URDF limit (pi), then pushed outward by
-    # 40 N m on the sim arm's disturbance input for 1 s
-    from_file = ['--ros-args', '--params-file', PARAMS]
+    # 40 N m on the sim arm's disturbance input for 1 s of the arm's time. In lockstep (the arm
+    # owns the clock): a stall of the machine must not stand in for the push (a 0.28 s stall
+    # of the arm's timer is a sensor loss, and the watchdog's braking and latched fault then
+    # leave the arm to the push: past the overshoot, every sample refused)
+    from_file = ['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=true']
     guards = ['-p', f'observer:limit_overshoot:={overshoot}',
               '-p', f'controller:limit_overshoot:={overshoot}']
-    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file))
-    obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file + guards))
+    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
+        '-p', 'sim_arm:lockstep:=true']))
+    obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file + guards + [
+        '-p', 'observer:lockstep:=true']))
     ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + guards + [
         '-p', 'controller:move_start:=0.2', '-p', 'controller:move_duration:=1.5',
-        '-p', 'controller:goal_position:=[1.0, 3.0]']))
+        '-p', 'controller:goal_position:=[1.0, 3.0]', '-p', 'controller:lockstep:=true']))
     true = ros.collect(JointState, 'joint_states_true')
     est = ros.collect(JointState, 'joint_states_estimated')
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     push = ros.publisher(Float64MultiArray, '/sim_arm/disturbance_effort')
     upper = sim.arm.upper_limit[1]
+    def arm_time():
+        return stamp_to_seconds(true[-1].header.stamp)
+
+    # wall-time bounds: a lockstep run goes at the speed the machine allows
     assert ros.spin_until(lambda: ctl.trajectory is not None and true and abs(
-        true[-1].position[1] - 3.0) < 0.01 and ctl.supervisor.mode == 'tracking', 20.0)
+        true[-1].position[1] - 3.0) < 0.01 and ctl.supervisor.mode == 'tracking', 60.0)
     n_est = len(est)
     push.publish(Float64MultiArray(data=[0.0, 40.0]))
     assert ros.spin_until(lambda: sim.events['disturbance'] == 1, 5.0)
-    t_push = time.monotonic()
-    ros.spin_until(lambda: time.monotonic() - t_push > 1.0, 2.0)
+    t_push = arm_time()
+    assert ros.spin_until(lambda: arm_time() - t_push > 1.0, 30.0)
     push.publish(Float64MultiArray(data=[]))     # the push ends
     assert ros.spin_until(lambda: sim.events['disturbance'] == 2, 5.0)
     highest = max(m.position[1] for m in true)
@@ -525,7 +534,7 @@ def test_an_outside_torque_pushes_the_elbow_past_its_limit_and_it_is_brought_bac
     assert obs.pipeline.rejected['out_of_limits'] == 0 and obs.pipeline.events['past_limit'] > 0
     # brought back inside, to the goal, tracking
     assert ros.spin_until(lambda: abs(true[-1].position[1] - 3.0) < 0.01
-                          and ctl.supervisor.mode == 'tracking', 10.0), (
+                          and ctl.supervisor.mode == 'tracking', 60.0), (
         true[-1].position, ctl.supervisor.mode, ctl.supervisor.log[-3:])
     # estimates all along: no sample of the push lost to the observer
     stamps = [stamp_to_seconds(m.header.stamp) for m in est[n_est:]]

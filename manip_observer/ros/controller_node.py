@@ -129,6 +129,9 @@ class ControllerNode(ManagedNode):
         self.published = 0
         spec = {s.name: s for s in PARAMS}
         self._stamps = [None, None]   # s: the latest sample's and estimate's stamps
+        # s: the latest sample whose measurement, and whose estimate, is taken or refused (a
+        # lockstep tick waits for both)
+        self._settled = [None, None]
         self.lockstep = declare(self, spec['lockstep'])
         if self.lockstep:
             # ticks on the lockstep arm's /clock: each tick at its own time, acknowledged in
@@ -141,6 +144,8 @@ class ControllerNode(ManagedNode):
             self.pub_ack = self.create_publisher(Header, 'lockstep/ack', QOS_DEPTH)
             self.sub_clock = self.create_subscription(ClockMsg, '/clock', self._on_clock,
                                                       QOS_DEPTH)
+            self.sub_refused = self.create_subscription(Header, 'lockstep/sample_ack',
+                                                        self._on_refused_sample, QOS_DEPTH)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._start()
@@ -170,6 +175,7 @@ class ControllerNode(ManagedNode):
         self._stopping = None
         self.supervisor = None
         self._stamps = [None, None]   # lockstep ticks wait for no input while unconfigured
+        self._settled = [None, None]
         self._pending_estimate = None
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -309,6 +315,7 @@ class ControllerNode(ManagedNode):
         # the loop's delay, measured at each tick: the age of the sample and of the estimate it
         # uses (tick time less their stamps), reported per /diagnostics window
         self._stamps = [None, None]   # s: the latest sample's and estimate's stamps
+        self._settled = [None, None]
         self._ages: tuple = ([], [])
         self._logged = 0   # transitions of the supervisor already logged
 
@@ -462,9 +469,7 @@ class ControllerNode(ManagedNode):
         if sup.on_measurement(t, stamp, msg.name, msg.position, t):
             self._stamps[0] = stamp
             if self.lockstep:
-                if self._first_sample is None:
-                    self._first_sample = stamp
-                self._run_due_ticks()
+                self._settle(0, stamp)
             pending = self._pending_estimate
             if pending is not None and stamp_to_seconds(pending.header.stamp) <= stamp:
                 self._pending_estimate = None
@@ -472,6 +477,8 @@ class ControllerNode(ManagedNode):
         else:
             reason, _, detail = sup.measure.last_rejection.partition(' ')
             self._reject('joint_states_' + reason, detail.strip('()'))
+            if self.lockstep:
+                self._settle(0, stamp)   # refused, but the tick need not wait for it
 
     def take_estimates_in_memory(self) -> Callable[[bytes], None]:
         """
@@ -507,10 +514,25 @@ class ControllerNode(ManagedNode):
             return
         self._on_estimate(msg)
 
+    def _settle(self, which: int, stamp: float) -> None:
+        # lockstep: the sample's measurement (0) or estimate (1) is taken or refused
+        if self._settled[which] is None or stamp > self._settled[which]:
+            self._settled[which] = stamp
+        if which == 0 and self._first_sample is None:
+            self._first_sample = stamp
+        self._run_due_ticks()
+
+    def _on_refused_sample(self, msg: Header) -> None:
+        # lockstep: the observer refused this sample, no estimate of it comes
+        if self.supervisor is not None:
+            self._settle(1, stamp_to_seconds(msg.stamp))
+
     def _on_estimate(self, msg: ReceivedJointState) -> None:
         verdict = self._est.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.velocity)
         if not verdict.ok:
             self._reject('estimate_' + verdict.reason, verdict.detail)
+            if self.lockstep:
+                self._settle(1, stamp_to_seconds(msg.header.stamp))
             return
         stamp = stamp_to_seconds(msg.header.stamp)
         latest = self._stamps[0]
@@ -528,7 +550,7 @@ class ControllerNode(ManagedNode):
                                     verdict.q, d)
         self._stamps[1] = stamp
         if self.lockstep:
-            self._run_due_ticks()
+            self._settle(1, stamp)
         elif self.trigger == 'estimate':
             self._last_event_tick = t_ns
             self._on_tick(t_ns)
@@ -656,13 +678,13 @@ class ControllerNode(ManagedNode):
 
     def _inputs_of(self, tick_ns: int) -> bool:
         """Return whether the sample due at a lockstep tick and its estimate are here."""
-        if self._stamps[0] is None:
+        if self._settled[0] is None:
             return True   # the arm has not sampled yet: the tick waits for nothing
         ts = self.sample_period
         due = math.floor(tick_ns * 1e-9 / ts + 1e-6) * ts     # s, the latest sample at the tick
         if due < self._first_sample - 1e-9:
             return True
-        return all(s is not None and s >= due - 1e-9 for s in self._stamps)
+        return all(s is not None and s >= due - 1e-9 for s in self._settled)
 
     def _run_due_ticks(self) -> None:
         if self._clock_ns is None:

@@ -140,6 +140,10 @@ class ObserverNode(ManagedNode):
         if self.lockstep:
             self.sub_ack = self.create_subscription(Header, 'lockstep/ack', self._on_ack,
                                                     QOS_DEPTH)
+            # a sample refused (no estimate) is acknowledged there: the arm's clock waits for
+            # each sample's estimate, and a refusal must not stop it
+            self.pub_sample_ack = self.create_publisher(Header, 'lockstep/sample_ack',
+                                                        QOS_DEPTH)
         self.pub = self.create_publisher(JointState, 'joint_states_estimated', stream_qos())
         # the streams raw, read and written by the package's CDR code: no message objects
         self.sub_js = raw_subscription(self, JointState, 'joint_states', self._on_joint_state,
@@ -248,6 +252,8 @@ class ObserverNode(ManagedNode):
                                             msg.position, received, msg.effort)
         if est is None:
             self._warn_rejected()
+            if self.lockstep:
+                self.pub_sample_ack.publish(Header(stamp=msg.header.stamp, frame_id='refused'))
             return
         self.estimated += 1
         if est.restart:

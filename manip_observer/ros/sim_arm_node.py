@@ -262,6 +262,9 @@ class SimArmNode(Node):
         self.sub_ack = self.create_subscription(Header, 'lockstep/ack', self._on_ack, QOS_DEPTH)
         self.sub_est = self.create_subscription(JointState, 'joint_states_estimated',
                                                 self._on_estimate, stream_qos())
+        # a sample the observer refused: no estimate comes, the step goes on
+        self.sub_refused = self.create_subscription(Header, 'lockstep/sample_ack',
+                                                    self._on_refused, QOS_DEPTH)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         period = 0.0005  # seconds: how often a blocked step looks again (wall time)
         self.timer = self.create_timer(period, self._on_lockstep, clock=steady)
@@ -271,6 +274,9 @@ class SimArmNode(Node):
 
     def _on_estimate(self, msg: JointState) -> None:
         self._estimated.add(stamp_to_ns(msg.header.stamp))
+
+    def _on_refused(self, msg: Header) -> None:
+        self._estimated.add(stamp_to_ns(msg.stamp))
 
     def _tick_ns(self, j: int) -> int:
         return int(round(j * 1e9 / self.tick_rate))
