@@ -240,8 +240,9 @@ SIM_ARM = (
     Param('lockstep', 'bool',
           'the arm owns the clock: it publishes /clock at each sample and control tick and '
           'advances past a tick only once the controller has acknowledged it (lockstep/ack) '
-          'and past a sample only once its estimate is out, so that a run is the same on any '
-          'machine; every other node runs on use_sim_time', False),
+          'and past a sample only once its estimate is out (or the observer has refused it on '
+          'lockstep/sample_ack), so that a run is the same on any machine; every other node '
+          'runs on use_sim_time', False),
     Param('control_rate', 'double',
           "Hz, lockstep: the controller's rate, whose ticks the clock stops at", 250.0,
           low=1.0, high=10000.0),
