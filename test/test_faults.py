@@ -510,6 +510,7 @@ def test_an_outside_torque_pushes_the_elbow_past_its_limit_and_it_is_brought_bac
     cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
     push = ros.publisher(Float64MultiArray, '/sim_arm/disturbance_effort')
     upper = sim.arm.upper_limit[1]
+
     def arm_time():
         return stamp_to_seconds(true[-1].header.stamp)
 
