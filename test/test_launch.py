@@ -30,6 +30,12 @@ ESTIMATION_RMS_MAX = (0.07, 0.11)  # rad/s per joint
 pytestmark = pytest.mark.timeout(240)
 
 
+#: the envelope of a wall-clock run inside the suite, a loaded machine: the bound of a run beside
+#: a busy process, 5 deg (a 0.33 s stall of the simulated plant mid-move once gave 3.4 deg).
+#: The default 2 deg is judged on the idle machine (docs/performance.md's runs)
+LOADED = ('--max-error', '5')
+
+
 def processes_marked(mark: str) -> list:
     """Return the PIDs whose environment holds ``MANIP_OBSERVER_LAUNCH_ID=<mark>``."""
     needle = f'MANIP_OBSERVER_LAUNCH_ID={mark}'.encode()
@@ -98,7 +104,7 @@ def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None):
 def test_launch_runs_records_and_summarises(tmp_path):
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
-    rc, out, err = launch('--duration', '6', '--record', str(bag), mark=mark)
+    rc, out, err = launch('--duration', '6', '--record', str(bag), *LOADED, mark=mark)
     left = processes_marked(mark)
     assert rc == 0, err[-3000:]
     assert left == [], f'processes left running: {left}'
@@ -156,7 +162,8 @@ def test_composed_runs_records_and_summarises(tmp_path):
     """--composed: the three nodes in one run_composed process, recorded and summarised."""
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
-    rc, out, err = launch('--composed', '--duration', '6', '--record', str(bag), mark=mark)
+    rc, out, err = launch('--composed', '--duration', '6', '--record', str(bag), *LOADED,
+                          mark=mark)
     left = processes_marked(mark)
     assert rc == 0, err[-3000:]
     assert left == [], f'processes left running: {left}'
@@ -328,7 +335,8 @@ def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
                             '-p', 'sim_arm:physics_rate:=750.0'],
                            stdout=arm_log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        rc, out, err = launch('--no-sim', '--duration', '8', '--record', str(bag), mark=mark)
+        rc, out, err = launch('--no-sim', '--duration', '8', '--record', str(bag), *LOADED,
+                              mark=mark)
         assert arm.poll() is None, 'launch.sh stopped the arm it did not start'
     finally:
         arm.send_signal(signal.SIGINT)
