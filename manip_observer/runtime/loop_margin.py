@@ -23,7 +23,7 @@ estimators have no linear law here (:data:`LINEAR_ESTIMATORS`).
 
 from dataclasses import dataclass
 import math
-from typing import Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.linalg import expm
@@ -226,6 +226,23 @@ def worst_margin(arm: ArmModel, kp: Sequence[float], kd: Sequence[float], estima
     return worst, where
 
 
+def _short_loop(arm: ArmModel, kp: Sequence[float], kd: Sequence[float], estimator: str,
+                gains: Sequence[float], sample_period: float, control_rate: float,
+                sigma: float, extras: Sequence[float]) -> Optional[Tuple[str, float]]:
+    """
+    Return (joint, its delay margin) of the first loop unstable at one of ``extras``, or None.
+
+    ``extras`` are extra command delays (s) beyond the nominal transport; the margin's search
+    runs only for the message, on a loop that fails.
+    """
+    for j, joint, est in _loops(arm, kp, kd, estimator, gains, sigma):
+        if all(loop_radius(joint, est, sample_period, control_rate,
+                           NOMINAL_TRANSPORT + extra) < 1.0 for extra in extras):
+            continue
+        return arm.joint_names[j], delay_margin(joint, est, sample_period, control_rate)
+    return None
+
+
 def check_delay_margin(what: str, arm: ArmModel, kp: Sequence[float], kd: Sequence[float],
                        estimator: str, gains: Sequence[float], sample_period: float,
                        control_rate: float, sigma: float, max_loop_delay: float) -> None:
@@ -247,16 +264,14 @@ def check_delay_margin(what: str, arm: ArmModel, kp: Sequence[float], kd: Sequen
     if max_loop_delay <= 0.0:
         return
     need = 2.0 * max_loop_delay
-    for j, joint, est in _loops(arm, kp, kd, estimator, gains, sigma):
-        # stable with no extra delay and with twice the budget (the margin's search, only for
-        # the message, when not)
-        if all(loop_radius(joint, est, sample_period, control_rate,
-                           NOMINAL_TRANSPORT + extra) < 1.0 for extra in (0.0, need)):
-            continue
-        margin = delay_margin(joint, est, sample_period, control_rate)
+    # stable with no extra delay and with twice the budget
+    short = _short_loop(arm, kp, kd, estimator, gains, sample_period, control_rate, sigma,
+                        (0.0, need))
+    if short is not None:
+        joint, margin = short
         raise SafetyError(
             f'{what} with kp {list(map(float, kp))}, kd {list(map(float, kd))}: the loop takes '
-            f'{margin * 1e3:.1f} ms of extra delay on joint {arm.joint_names[j]}, less than '
+            f'{margin * 1e3:.1f} ms of extra delay on joint {joint}, less than '
             f'2 x max_loop_delay ({need * 1e3:g} ms); lower kp and kd, or raise the '
             "estimator's gain (a lower one lags more)")
 
@@ -282,12 +297,11 @@ def check_input_timeout(what: str, arm: ArmModel, kp: Sequence[float], kd: Seque
     :param input_timeout: s
     :raises SafetyError: with the margin, the joint and what to change
     """
-    for j, joint, est in _loops(arm, kp, kd, estimator, gains, sigma):
-        if loop_radius(joint, est, sample_period, control_rate,
-                       NOMINAL_TRANSPORT + input_timeout) < 1.0:
-            continue
-        margin = delay_margin(joint, est, sample_period, control_rate)
+    short = _short_loop(arm, kp, kd, estimator, gains, sample_period, control_rate, sigma,
+                        (input_timeout,))
+    if short is not None:
+        joint, margin = short
         raise SafetyError(
             f'input_timeout {input_timeout:g} s: {what} with kp {list(map(float, kp))}, kd '
             f'{list(map(float, kd))} takes {margin * 1e3:.1f} ms of extra delay on joint '
-            f'{arm.joint_names[j]}; lower input_timeout to at most that, or lower kp and kd')
+            f'{joint}; lower input_timeout to at most that, or lower kp and kd')
