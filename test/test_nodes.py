@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import params
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, Header
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -437,6 +438,31 @@ def test_controller_node_in_lockstep_steps_on_the_clock_whatever_the_trigger(ros
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
         control_trigger='estimate', lockstep=True)))
     assert node.trigger == 'timer' and node.loop_rate == node.control_rate == 250.0
+
+
+def test_controller_node_in_lockstep_waits_for_the_first_sample_whatever_comes_first(ros):
+    # the arm's /clock at the first tick after its first sample may be taken before that
+    # sample's joint_states (two topics, no order between them): that tick waits for the
+    # sample and its estimate, as every later one does, or the run depends on the load
+    node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        lockstep=True, input_timeout=10.0, max_loop_delay=0.0)))
+    acks = ros.collect(Header, 'lockstep/ack')
+    clock = ros.publisher(ClockMsg, '/clock')
+    pub_js = ros.publisher(JointState, 'joint_states')
+    pub_est = ros.publisher(JointState, 'joint_states_estimated')
+    for t_ns in (1_000_000_000, 1_004_000_000):   # no sample due yet: acknowledged at once
+        clock.publish(ClockMsg(clock=ns_to_stamp(t_ns)))
+    assert ros.spin_until(lambda: len(acks) == 2, 5.0)
+    clock.publish(ClockMsg(clock=ns_to_stamp(1_008_000_000)))
+    assert ros.spin_until(lambda: node._clock_ns == 1_008_000_000, 5.0)
+    sample = ns_to_stamp(1_006_666_667)   # the first sample, 1/150 s after the origin
+    names, q = node.arm.joint_names, [0.0] * node.arm.nv
+    pub_js.publish(joint_state(names, sample, q))
+    assert ros.spin_until(lambda: node.q is not None, 5.0)
+    pub_est.publish(joint_state(names, sample, q, [0.0] * node.arm.nv))
+    assert ros.spin_until(lambda: len(acks) == 3, 5.0)
+    assert [stamp_to_ns(a.stamp) for a in acks] == [1_000_000_000, 1_004_000_000, 1_008_000_000]
+    assert [a.frame_id for a in acks] == ['idle', 'idle', 'commanded']
 
 
 def controller_in_loop(ros, **overrides):

@@ -41,6 +41,10 @@ from ..runtime.pipeline import Guards
 #: depth of every publisher and subscription (the ros2/examples default)
 QOS_DEPTH = 10
 
+#: ns, where a lockstep run's simulated time starts (a zero stamp is refused downstream);
+#: its first sample is one sample period later
+LOCKSTEP_ORIGIN_NS = 1_000_000_000
+
 
 #: s between two /diagnostics statuses of a node
 DIAGNOSTICS_PERIOD = 1.0

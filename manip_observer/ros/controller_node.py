@@ -50,8 +50,8 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from .common import (declare, declare_guards, declare_shared, ERROR, Health,
-                     load_arm_from_params, log_final, now_ns, ns_to_seconds, ns_to_stamp, OK,
-                     ParamError, QOS_DEPTH, raw_subscription, read_joint_state,
+                     load_arm_from_params, LOCKSTEP_ORIGIN_NS, log_final, now_ns, ns_to_seconds,
+                     ns_to_stamp, OK, ParamError, QOS_DEPTH, raw_subscription, read_joint_state,
                      ReceivedJointState, run_node, stamp_to_ns, stamp_to_seconds, stream_qos,
                      WARN)
 from .managed import ManagedNode
@@ -141,6 +141,10 @@ class ControllerNode(ManagedNode):
             self._next_tick: Optional[int] = None   # ns
             self._clock_ns: Optional[int] = None    # ns, the latest /clock
             self._first_sample: Optional[float] = None  # s
+            # configured before the arm's clock began: the arm's first sample comes to this
+            # node (the arm starts once its wait_for_subscribers match), and the first tick it
+            # is due at waits for it, whichever of /clock and joint_states is taken first
+            self._from_first_sample = False
             self.pub_ack = self.create_publisher(Header, 'lockstep/ack', QOS_DEPTH)
             self.sub_clock = self.create_subscription(ClockMsg, '/clock', self._on_clock,
                                                       QOS_DEPTH)
@@ -177,6 +181,7 @@ class ControllerNode(ManagedNode):
         self._stamps = [None, None]   # lockstep ticks wait for no input while unconfigured
         self._settled = [None, None]
         self._pending_estimate = None
+        self._from_first_sample = False
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Bring an active arm to rest as deactivate does; nothing is commanded after that."""
@@ -343,6 +348,7 @@ class ControllerNode(ManagedNode):
             self.loop_rate = self.control_rate
         if self.lockstep:
             self._first_sample = None   # s, of this configuration's first sample
+            self._from_first_sample = self._clock_ns is None
         elif self.trigger == 'estimate':
             # the timer steps only while no estimate drives the loop (holds, stale inputs)
             self.timer = self.create_timer(timer_period, self._on_quiet_tick)
@@ -678,10 +684,14 @@ class ControllerNode(ManagedNode):
 
     def _inputs_of(self, tick_ns: int) -> bool:
         """Return whether the sample due at a lockstep tick and its estimate are here."""
-        if self._settled[0] is None:
-            return True   # the arm has not sampled yet: the tick waits for nothing
         ts = self.sample_period
         due = math.floor(tick_ns * 1e-9 / ts + 1e-6) * ts     # s, the latest sample at the tick
+        if self._settled[0] is None:
+            if self._from_first_sample:
+                # no sample is due before the first one, one period after the origin
+                return due < LOCKSTEP_ORIGIN_NS * 1e-9 + 0.5 * ts
+            # configured on a running arm: ticks wait for nothing until a sample is taken
+            return True
         if due < self._first_sample - 1e-9:
             return True
         return all(s is not None and s >= due - 1e-9 for s in self._settled)

@@ -29,9 +29,9 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from .common import (declare, declare_shared, ERROR, Health, load_arm_from_params, log_final,
-                     now_ns, ns_to_stamp, OK, ParamError, QOS_DEPTH, raw_subscription, run_node,
-                     stamp_to_ns, stream_qos, WARN)
+from .common import (declare, declare_shared, ERROR, Health, load_arm_from_params,
+                     LOCKSTEP_ORIGIN_NS, log_final, now_ns, ns_to_stamp, OK, ParamError,
+                     QOS_DEPTH, raw_subscription, run_node, stamp_to_ns, stream_qos, WARN)
 from ..bag.cdr import encode_joint_state
 from ..config.params import per_joint_or_default, PUMA_INITIAL
 from ..config.tables import NODES
@@ -107,10 +107,6 @@ class TimingStats:
             'mean_latency': self._lat_sum / self.ticks if self.ticks else float('nan'),
             'max_latency': self.max_latency,
         }
-
-
-#: ns, where a lockstep run's simulated time starts (a zero stamp is refused downstream)
-LOCKSTEP_ORIGIN_NS = 1_000_000_000
 
 
 class LockstepTimeout(RuntimeError):
