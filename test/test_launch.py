@@ -3,6 +3,7 @@
 import math
 import os
 from pathlib import Path
+import re
 import signal
 import sqlite3
 import subprocess
@@ -101,6 +102,16 @@ def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None):
     return proc.returncode, out, err, left
 
 
+def one_command_per_estimate(err: str) -> None:
+    """Check the final counters: a command per estimate, and the quiet timer's (holds) besides."""
+    sent, quiet = map(int, re.search(r'sent (\d+) commands \((\d+) on the quiet timer\)',
+                                     err).groups())
+    estimates = int(re.search(r'published (\d+) estimates', err).group(1))
+    # control_trigger estimate: a command on each estimate from the first one on; while no
+    # fresh estimate drives the loop (a hold after a stall), the timer steps at control_rate
+    assert estimates - 5 <= sent - quiet <= estimates, (sent, quiet, estimates)
+
+
 def test_launch_runs_records_and_summarises(tmp_path):
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
@@ -124,8 +135,8 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
     # the commands carry no stamp: their rate is the controller's own count over time, from
     # its diagnostics (the recorder's receipt times run fast after a stall, see summarize)
-    # one command per estimate (control_trigger estimate), from the first estimate on
-    assert 135.0 <= summary['nodes']['/controller']['mean_rate_hz'] <= 165.0
+    assert summary['nodes']['/controller']['mean_rate_hz'] >= 135.0
+    one_command_per_estimate(err)
     assert (topics['/effort_controller/commands']['count']
             >= topics['/joint_states_estimated']['count'] - 5)
     assert 135.0 <= topics['/desired_joint_states']['rate_hz'] <= 165.0
@@ -175,7 +186,8 @@ def test_composed_runs_records_and_summarises(tmp_path):
     assert err.count('published ') >= 2 and 'sent ' in err
     # the same bounds as the separate processes' run above
     assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
-    assert 135.0 <= summary['nodes']['/controller']['mean_rate_hz'] <= 165.0
+    assert summary['nodes']['/controller']['mean_rate_hz'] >= 135.0
+    one_command_per_estimate(err)
     assert topics['/joint_states']['count'] >= 4 * 150
     tracking, estimation = summary['tracking'], summary['estimation']
     for j in range(2):

@@ -127,6 +127,9 @@ class ControllerNode(ManagedNode):
         # to rest: it commands until then
         self._stopping: Optional[tuple] = None
         self.published = 0
+        # commands of control_trigger estimate's timer: steps with no fresh estimate to drive
+        # them (holds, stale inputs), at control_rate
+        self.quiet_steps = 0
         spec = {s.name: s for s in PARAMS}
         self._stamps = [None, None]   # s: the latest sample's and estimate's stamps
         # s: the latest sample whose measurement, and whose estimate, is taken or refused (a
@@ -567,7 +570,8 @@ class ControllerNode(ManagedNode):
         last = self._last_event_tick
         if last is not None and t_ns - last < 1.5e9 * self.sample_period:
             return   # the estimates drive the loop
-        self._on_tick(t_ns)
+        if self._on_tick(t_ns):
+            self.quiet_steps += 1
 
     def _disturbance(self, msg: ReceivedJointState) -> Optional[np.ndarray]:
         """Return the estimate's effort field (d^, N m) in joint order, or None, counted."""
@@ -745,7 +749,7 @@ class ControllerNode(ManagedNode):
         age = {name: f'{t - t_in:.3f}' if t_in is not None else 'never'
                for name, t_in in (('joint_states_age_s', sup.t_meas),
                                   ('estimate_age_s', sup.t_est))}
-        values = dict(age, mode=sup.mode, commands=self.published,
+        values = dict(age, mode=sup.mode, commands=self.published, quiet_steps=self.quiet_steps,
                       rejected=dict(self.rejected), transitions=dict(sup.transitions),
                       runaway_trips=sup.trips, goals_accepted=self.goals['accepted'],
                       goals_refused=self.goals['refused'],
@@ -781,7 +785,8 @@ class ControllerNode(ManagedNode):
         if sup is None:   # never configured, or cleaned up
             log_final(self, f'sent {self.published} commands; {self.state_label}')
             return super().destroy_node()
-        log_final(self, f'sent {self.published} commands; rejected {dict(self.rejected) or 0}; '
+        log_final(self, f'sent {self.published} commands ({self.quiet_steps} on the quiet timer); '
+                  f'rejected {dict(self.rejected) or 0}; '
                   f'watchdog {dict(sup.transitions) or 0}, mode {sup.mode}; '
                   f'{self.health.closing()}')
         return super().destroy_node()
