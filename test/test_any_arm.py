@@ -72,6 +72,31 @@ def test_cli_urdf_runs_every_estimator_closed_loop(tmp_path, capsys, urdf, joint
     assert text.startswith('Rule: omega') and '| pos_err_rms_deg (deg) |' in text
 
 
+@needs_erd
+def test_cli_mismatch_study_on_the_panda_with_its_published_friction(tmp_path, capsys):
+    # the plant with Gaz et al.'s friction, the estimators and controller on the URDF's model
+    # (no friction), at the rule's gains for the arm
+    out = tmp_path / 'mismatch'
+    argv = ['--out', str(out), '--study', 'mismatch', '--urdf', str(PANDA), '--joints',
+            *PANDA_ARM, '--cases', 'gaz_friction', '--estimators', 'filtered_diff', 'model_kf']
+    assert main(argv + SHORT) == 0, capsys.readouterr().err
+    data = json.loads((out / 'metrics.json').read_text())
+    arm = load_arm(str(PANDA), PANDA_ARM)
+    rule = data['rule']
+    np.testing.assert_allclose(rule['kp'], arms.pd_gains(arm, arms.PUMA_LOOP_BANDWIDTH)[0])
+    assert data['setup']['kp'] == rule['kp'] and data['joints'] == PANDA_ARM
+    fd = data['estimators']['filtered_diff']
+    assert fd['gains'] == pytest.approx([rule['estimator_gains']['filtered_diff']] * 7)
+    for name in ('filtered_diff', 'model_kf'):
+        m = data['estimators'][name]['cases']['gaz_friction']
+        assert m['diverged_runs'] == 0 and len(m['pos_err_rms_deg']) == 7
+        assert all(np.isfinite(m['pos_err_rms_deg']))
+    assert (out / 'summary.md').read_text().startswith('Rule: omega')
+    # the water case is the PUMA's (config/underwater.yaml): refused on another arm
+    assert main(argv[:-4] + ['water'] + SHORT) == 2
+    assert 'water' in capsys.readouterr().err
+
+
 @pytest.mark.parametrize('argv, words', [
     (['--urdf', '/nonexistent/arm.urdf'], 'not found'),
     (['--urdf', str(UR5), '--joints', 'elbow_joint', 'no_such_joint'], 'no_such_joint'),

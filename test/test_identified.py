@@ -140,12 +140,12 @@ def test_tuning_grid_centred_on_another_arms_rule_keeps_the_sweeps_ratios():
     assert scaled[len(scaled) // 2] == pytest.approx(centre['kalman'])
 
 
-def test_cli_urdf_only_with_the_paper_and_identified_studies(tmp_path, capsys):
+def test_cli_urdf_only_with_the_paper_identified_and_mismatch_studies(tmp_path, capsys):
     from manip_observer.config.paths import default_urdf
     urdf = str(default_urdf())
-    assert main(['--out', str(tmp_path / 'a'), '--study', 'mismatch', '--urdf', urdf]) == 2
+    assert main(['--out', str(tmp_path / 'a'), '--study', 'noise', '--urdf', urdf]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and 'paper or identified' in err[0]
+    assert len(err) == 1 and 'paper, identified or mismatch' in err[0]
     assert main(['--out', str(tmp_path / 'b'), '--study', 'identified', '--urdf', urdf,
                  '--cases', 'nominal', 'water']) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -18,10 +18,9 @@ from ..offline.pool import Cluster, STORE_NAME, TaskStore
 from ..offline.report import summary_markdown, write_results
 from ..offline.runs import default_jobs, run_experiment
 from ..studies import arms, identified
-from ..studies.report import write_study
-from ..studies.sweeps import (check_estimators, documented_best, mismatch_markdown, mismatch_study,
-                              noise_markdown, noise_study, STUDY_SEEDS, sweep, sweep_markdown,
-                              SWEEPS)
+from ..studies.report import mismatch_text, write_study
+from ..studies.sweeps import (check_estimators, documented_best, mismatch_study, noise_markdown,
+                              noise_study, STUDY_SEEDS, sweep, sweep_markdown, SWEEPS)
 
 
 def _best_gains(path: Path) -> Dict[str, Optional[float]]:
@@ -61,6 +60,27 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
             res['rule'] = rule   # the summary's first line, and metrics.json
         paths = write_study(res, out, not args.no_figures)
         text = identified.identified_markdown(res)
+    elif args.study == 'mismatch':
+        names = check_estimators(args.estimators or list(SWEEPS))
+        cases, rule = args.cases, None
+        if args.urdf is not None:
+            # the arm's own loop: the rule's K_p, K_d, task and estimator gains (the PUMA's
+            # sweep gains scaled to its bandwidth); the water case is the PUMA's
+            cases = args.cases or [c for c in DEFAULT_CASES if c != 'water']
+            setup, rule = arms.arm_base_setup(setup, urdf_arm, names,
+                                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
+            best = {} if args.yaml_gains else dict(rule['estimator_gains'])
+        else:
+            best = {} if args.yaml_gains else documented_best()
+        if args.best_from:
+            best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
+                         if g is not None})
+        res = mismatch_study(setup, names, best, cases, args.seed,
+                             args.seeds or STUDY_SEEDS, args.jobs, args.quiet, cluster, store)
+        if rule is not None:
+            res['rule'] = rule   # the summary's first line, and metrics.json
+        paths = write_study(res, out, not args.no_figures)
+        text = mismatch_text(res)
     elif args.urdf is not None:
         names = check_estimators(args.estimators or list(SWEEPS))
         result = arms.compare(setup, names, args.seed, args.seeds or STUDY_SEEDS,
@@ -69,16 +89,6 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
         paths = write_results(result, out, with_figures=not args.no_figures)
         text = arms.rule_markdown(result) + '\n' + summary_markdown(result)
         paths[1].write_text(text)
-    elif args.study == 'mismatch':
-        names = check_estimators(args.estimators or list(SWEEPS))
-        best = {} if args.yaml_gains else documented_best()
-        if args.best_from:
-            best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
-                         if g is not None})
-        res = mismatch_study(setup, names, best, args.cases, args.seed,
-                             args.seeds or STUDY_SEEDS, args.jobs, args.quiet, cluster, store)
-        paths = write_study(res, out, not args.no_figures)
-        text = mismatch_markdown(res)
     elif args.study == 'paper':
         names = check_estimators(args.estimators or ESTIMATOR_NAMES)
         result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,
@@ -175,9 +185,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                         help="identified: the identification run's excitation centred on the "
                              "task's range (default) or the parameter file's around the start")
     parser.add_argument('--urdf', metavar='PATH', default=None,
-                        help='paper study on this arm instead of the PUMA: K_p, K_d, estimator '
-                             'gains, start, goal and move by the rule of '
-                             'manip_observer.studies.arms')
+                        help='paper, identified and mismatch studies on this arm instead of '
+                             'the PUMA: K_p, K_d, estimator gains, start, goal and move by the '
+                             'rule of manip_observer.studies.arms')
     parser.add_argument('--joints', nargs='+', metavar='J', default=None,
                         help='with --urdf: the estimated joints (default every movable joint; '
                              'the others are locked at neutral)')
@@ -234,9 +244,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         setup.duration = float(args.duration)
     if (args.joints or args.bandwidth is not None) and not args.urdf:
         raise exits.BadInput('--joints and --bandwidth: only with --urdf')
-    if args.urdf is not None and args.study not in ('paper', 'identified'):
-        raise exits.BadInput(f'--urdf: only with --study paper or identified, got --study '
-                             f'{args.study}')
+    if args.urdf is not None and args.study not in ('paper', 'identified', 'mismatch'):
+        raise exits.BadInput(f'--urdf: only with --study paper, identified or mismatch, got '
+                             f'--study {args.study}')
     if args.bandwidth is not None and not args.bandwidth > 0.0:
         raise exits.BadInput(f'--bandwidth: must be > 0 rad/s, got {args.bandwidth}')
     out = Path(args.out)
@@ -257,7 +267,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         setup.rotor_inertia = None
         # a bad URDF or joint list: one line, exit 2
         urdf_arm = load_arm(setup.urdf_path, setup.joints)
-    if args.study == 'identified' and args.urdf is not None and args.cases \
+    if args.study in ('identified', 'mismatch') and args.urdf is not None and args.cases \
             and 'water' in args.cases:
         raise exits.BadInput('--cases water: not with --urdf (config/underwater.yaml '
                              "holds the PUMA links' buoyancy and drag)")

@@ -6,9 +6,15 @@ from typing import List
 
 
 from . import identified
+from .arms import rule_markdown
 from .sweeps import (mismatch_figures, mismatch_markdown, noise_figures, noise_markdown,
                      sweep_figures, sweep_markdown)
 from ..offline.report import finite_json
+
+
+def mismatch_text(result: dict) -> str:
+    """Return the mismatch study's summary: on another arm than the PUMA, the rule's line first."""
+    return (rule_markdown(result) + '\n' if 'rule' in result else '') + mismatch_markdown(result)
 
 
 def write_study(result: dict, out: Path, with_figures: bool = True) -> List[Path]:
@@ -21,7 +27,7 @@ def write_study(result: dict, out: Path, with_figures: bool = True) -> List[Path
         if with_figures:
             paths += sweep_figures(result, out)
     elif result['study'] == 'mismatch':
-        paths[1].write_text(mismatch_markdown(result))
+        paths[1].write_text(mismatch_text(result))
         if with_figures:
             paths += mismatch_figures(result, out)
     elif result['study'] == 'identified':
