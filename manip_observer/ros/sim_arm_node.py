@@ -298,7 +298,8 @@ class SimArmNode(Node):
             raise LockstepTimeout(
                 f'lockstep: {detail} at {stamp * 1e-9:.4f} s within lockstep_timeout '
                 f'{self.lockstep_timeout_ns * 1e-9:g} s (do observer_node and controller_node '
-                'run with use_sim_time and lockstep?)')
+                'run with use_sim_time and lockstep, and does wait_for_subscribers count '
+                'them?)')
         return True
 
     def _on_lockstep(self) -> None:
