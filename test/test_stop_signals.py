@@ -189,13 +189,20 @@ def test_a_teardown_that_hangs_is_cut_with_the_tracebacks(tmp_path):
     assert 'in destroy_node' in proc.stderr   # where it hung
 
 
-def test_sigusr1_prints_where_a_running_node_is_and_it_runs_on(tmp_path):
+def test_sigusr1_prints_where_a_running_node_is_and_it_runs_on(tmp_path, ros):
     # a node that hangs anywhere can be asked where: SIGUSR1 writes every thread's traceback
     # (faulthandler) and the node goes on; without the handler SIGUSR1 ends the process
+    from lifecycle_msgs.srv import GetState
     log = tmp_path / 'observer.log'
     proc = start_observer(log)
     try:
         wait_for_log(proc, log, 'estimator observer', 'observer_node did not start')
+        # the node answers a service only from its executor's spin: it is there now (its
+        # constructor logs before the executor is made)
+        client = ros.tester.create_client(GetState, 'observer/get_state')
+        assert ros.spin_until(client.service_is_ready, RUN_TIMEOUT), 'no observer/get_state'
+        future = client.call_async(GetState.Request())
+        assert ros.spin_until(future.done, RUN_TIMEOUT), 'observer/get_state unanswered'
         proc.send_signal(signal.SIGUSR1)
         wait_for_log(proc, log, 'most recent call first', 'no traceback after SIGUSR1')
         time.sleep(0.5)
