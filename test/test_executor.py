@@ -1,5 +1,7 @@
 """The nodes' LeanExecutor: what rclpy's executor does for them, in one wait per wake-up."""
 
+import gc
+import sys
 import threading
 import time
 
@@ -163,6 +165,28 @@ def test_a_stop_signal_ends_spin_though_the_shutdown_lands_after_the_wake_up(lea
     finally:
         executor.wake()
         thread.join(5.0)
+
+
+def test_an_executor_stopped_while_it_is_made_goes_without_a_traceback(monkeypatch):
+    # a stop signal inside rclpy's Executor.__init__, before its signal guard is made (the
+    # process stopped as it starts): the half-made executor is collected without a word
+    import rclpy.executors
+
+    def interrupted(context):
+        raise KeyboardInterrupt
+
+    unraisable = []
+    monkeypatch.setattr(rclpy.executors, 'SignalHandlerGuardCondition', interrupted)
+    monkeypatch.setattr(sys, 'unraisablehook', unraisable.append)
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            LeanExecutor(context=context)
+        gc.collect()
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert unraisable == []
 
 
 def test_a_suspending_coroutine_callback_is_refused(lean):

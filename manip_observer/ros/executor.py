@@ -60,6 +60,13 @@ class LeanExecutor(Executor):
         self.drain = drain
         self._signalled = False
 
+    def __del__(self):
+        """Destroy the signal guard, if ``__init__`` got as far as making it."""
+        # a stop signal during rclpy's Executor.__init__ (a process stopped as it starts)
+        # leaves an object without one, and rclpy's __del__ would print a traceback for it
+        if getattr(self, '_sigint_gc', None) is not None:
+            super().__del__()
+
     def spin_once(self, timeout_sec: Optional[float] = None) -> None:
         """Wait up to ``timeout_sec`` (None: forever) and run what is ready."""
         self._spin_once_impl(timeout_sec)
