@@ -88,3 +88,25 @@ def test_a_lockstep_arm_without_its_controller_ends_the_run_in_one_line(ros):
     assert proc.returncode == 1 and len(lines) == 1, err[-2000:]
     assert 'acknowledgement' in lines[0] and 'lockstep_timeout' in lines[0]
     assert len(seen) <= 1    # it stopped at the first tick: no sample went out after it
+
+
+def test_a_lockstep_arm_short_of_its_subscribers_starts_after_start_timeout(ros):
+    # three joint_states subscribers awaited, one there: the arm starts after start_timeout,
+    # says so, and its first tick, which no controller acknowledges, ends the run in one line
+    from sensor_msgs.msg import JointState
+    ros.collect(JointState, 'joint_states')
+    proc = subprocess.Popen(
+        [str(Path(sys.executable).parent / 'sim_arm_node'), '--ros-args', '-p',
+         'lockstep:=true', '-p', 'lockstep_timeout:=0.5', '-p', 'wait_for_subscribers:=3',
+         '-p', 'start_timeout:=0.5'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert ros.spin_until(lambda: proc.poll() is not None, 30.0)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 1, err[-2000:]
+    assert 'starting with 1 of 3 joint_states subscribers after start_timeout 0.5 s' in err
+    lines = [x for x in err.splitlines() if 'lockstep:' in x]
+    assert len(lines) == 1 and 'acknowledgement' in lines[0], err[-2000:]

@@ -254,6 +254,7 @@ class SimArmNode(Node):
         self._commands_expected = 0
         self.started = False
         self.done = False
+        self._start_wait_since: Optional[int] = None   # wall ns, the first look for subscribers
         self.pub_clock = self.create_publisher(ClockMsg, '/clock', QOS_DEPTH)
         self.sub_ack = self.create_subscription(Header, 'lockstep/ack', self._on_ack, QOS_DEPTH)
         self.sub_est = self.create_subscription(JointState, 'joint_states_estimated',
@@ -304,8 +305,19 @@ class SimArmNode(Node):
 
     def _on_lockstep(self) -> None:
         if not self.started:
-            if self.pub_meas.get_subscription_count() < max(1, self.wait_for_subscribers):
-                return
+            matched = self.pub_meas.get_subscription_count()
+            wanted = max(1, self.wait_for_subscribers)
+            if matched < wanted:
+                # start_timeout bounds the wait here too: started short, the run goes on until
+                # a step waits past lockstep_timeout for a node that is not there
+                wall = _steady_ns()
+                if self._start_wait_since is None:
+                    self._start_wait_since = wall
+                if wall - self._start_wait_since < self.start_timeout_ns:
+                    return
+                self.get_logger().warn(
+                    f'starting with {matched} of {wanted} joint_states subscribers after '
+                    f'start_timeout {self.start_timeout_ns * 1e-9:g} s')
             if self.count_publishers('/clock') > 1:
                 raise LockstepTimeout('lockstep: another node publishes /clock (play_bag '
                                       '--clock?); the lockstep arm owns the clock')
