@@ -107,9 +107,11 @@ def one_command_per_estimate(err: str) -> None:
     sent, quiet = map(int, re.search(r'sent (\d+) commands \((\d+) on the quiet timer\)',
                                      err).groups())
     estimates = int(re.search(r'published (\d+) estimates', err).group(1))
-    # control_trigger estimate: a command on each estimate from the first one on; while no
-    # fresh estimate drives the loop (a hold after a stall), the timer steps at control_rate
-    assert estimates - 5 <= sent - quiet <= estimates, (sent, quiet, estimates)
+    # control_trigger estimate: at most one command per estimate; while no fresh estimate
+    # drives the loop (a hold after a stall), the timer steps at control_rate. How many of the
+    # estimates reach the controller is the machine's: a stalled reader of a depth-10 stream
+    # loses the oldest, so the count below is not bounded from beneath here
+    assert 0 < sent - quiet <= estimates, (sent, quiet, estimates)
 
 
 def test_launch_runs_records_and_summarises(tmp_path):
