@@ -141,7 +141,8 @@ def test_launch_runs_records_and_summarises(tmp_path):
     one_command_per_estimate(err)
     assert (topics['/effort_controller/commands']['count']
             >= topics['/joint_states_estimated']['count'] - 5)
-    assert 135.0 <= topics['/desired_joint_states']['rate_hz'] <= 165.0
+    # one per command: the quiet timer's steps during a hold (control_rate) come on top
+    assert topics['/desired_joint_states']['rate_hz'] >= 135.0
     # 6 s minus start-up, which takes 1-2 s on an idle 2-core machine and up to 3 s beside
     # other work (imports of Pinocchio and rclpy in four processes): at least 3 s of
     # measurements; the rate checks above find holes in them
