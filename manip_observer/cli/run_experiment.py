@@ -31,6 +31,21 @@ def _best_gains(path: Path) -> Dict[str, Optional[float]]:
         raise exits.BadInput(f'--best-from {path}: not a readable sweep metrics.json') from None
 
 
+def _on_arm(args, setup: Setup, urdf_arm, estimators: Sequence[str]):
+    """
+    Return the setup, the cases and the rule of a mismatch or identified study.
+
+    With ``--urdf``: the any-arm rule's K_p, K_d and task, its values, and by default the dry
+    cases (the water case's buoyancy is the PUMA's); without: ``setup``, ``--cases``, None.
+    """
+    if args.urdf is None:
+        return setup, args.cases, None
+    cases = args.cases or [c for c in DEFAULT_CASES if c != 'water']
+    setup, rule = arms.arm_base_setup(setup, urdf_arm, estimators,
+                                      args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
+    return setup, cases, rule
+
+
 def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
            store: TaskStore) -> Tuple[List[Path], str]:
     """
@@ -44,12 +59,8 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
     :param store: the study's finished tasks
     """
     if args.study == 'identified':
-        cases, best, rule = args.cases, None, None
-        if args.urdf is not None:
-            cases = args.cases or [c for c in DEFAULT_CASES if c != 'water']
-            setup, rule = arms.arm_base_setup(setup, urdf_arm, identified.ESTIMATORS,
-                                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
-            best = rule['estimator_gains']
+        setup, cases, rule = _on_arm(args, setup, urdf_arm, identified.ESTIMATORS)
+        best = None if rule is None else rule['estimator_gains']
         res = identified.identified_study(setup, cases, out, args.seed,
                                           args.seeds or identified.SEEDS, args.jobs,
                                           args.quiet, ident_excitation=args.ident_excitation,
@@ -62,16 +73,10 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
         text = identified.identified_markdown(res)
     elif args.study == 'mismatch':
         names = check_estimators(args.estimators or list(SWEEPS))
-        cases, rule = args.cases, None
-        if args.urdf is not None:
-            # the arm's own loop: the rule's K_p, K_d, task and estimator gains (the PUMA's
-            # sweep gains scaled to its bandwidth); the water case is the PUMA's
-            cases = args.cases or [c for c in DEFAULT_CASES if c != 'water']
-            setup, rule = arms.arm_base_setup(setup, urdf_arm, names,
-                                              args.bandwidth or arms.PUMA_LOOP_BANDWIDTH)
-            best = {} if args.yaml_gains else dict(rule['estimator_gains'])
-        else:
-            best = {} if args.yaml_gains else documented_best()
+        setup, cases, rule = _on_arm(args, setup, urdf_arm, names)
+        # another arm: the PUMA's sweep gains scaled to its bandwidth by the rule
+        best = {} if args.yaml_gains else (
+            documented_best() if rule is None else dict(rule['estimator_gains']))
         if args.best_from:
             best.update({n: g for n, g in _best_gains(Path(args.best_from)).items()
                          if g is not None})
