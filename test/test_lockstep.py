@@ -70,13 +70,11 @@ def test_lockstep_refuses_the_composed_and_the_real_arm_run(tmp_path):
         assert res.returncode == 2 and 'lockstep' in res.stderr, res.stderr
 
 
-def test_a_lockstep_arm_without_its_controller_ends_the_run_in_one_line(ros):
-    from sensor_msgs.msg import JointState
-    seen = ros.collect(JointState, 'joint_states')   # a subscriber: the arm starts the clock
-    proc = subprocess.Popen(
-        [str(Path(sys.executable).parent / 'sim_arm_node'), '--ros-args', '-p',
-         'lockstep:=true', '-p', 'lockstep_timeout:=0.5'],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _arm_alone(ros, *params: str):
+    """Run a lockstep sim_arm_node with no observer or controller to its end: (rc, stderr)."""
+    args = [a for p in ('lockstep:=true', 'lockstep_timeout:=0.5', *params) for a in ('-p', p)]
+    proc = subprocess.Popen([str(Path(sys.executable).parent / 'sim_arm_node'), '--ros-args',
+                             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert ros.spin_until(lambda: proc.poll() is not None, 30.0)
         _, err = proc.communicate(timeout=10)
@@ -84,8 +82,15 @@ def test_a_lockstep_arm_without_its_controller_ends_the_run_in_one_line(ros):
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+    return proc.returncode, err
+
+
+def test_a_lockstep_arm_without_its_controller_ends_the_run_in_one_line(ros):
+    from sensor_msgs.msg import JointState
+    seen = ros.collect(JointState, 'joint_states')   # a subscriber: the arm starts the clock
+    returncode, err = _arm_alone(ros)
     lines = [x for x in err.splitlines() if 'lockstep:' in x]
-    assert proc.returncode == 1 and len(lines) == 1, err[-2000:]
+    assert returncode == 1 and len(lines) == 1, err[-2000:]
     assert 'acknowledgement' in lines[0] and 'lockstep_timeout' in lines[0]
     assert len(seen) <= 1    # it stopped at the first tick: no sample went out after it
 
@@ -95,18 +100,8 @@ def test_a_lockstep_arm_short_of_its_subscribers_starts_after_start_timeout(ros)
     # says so, and its first tick, which no controller acknowledges, ends the run in one line
     from sensor_msgs.msg import JointState
     ros.collect(JointState, 'joint_states')
-    proc = subprocess.Popen(
-        [str(Path(sys.executable).parent / 'sim_arm_node'), '--ros-args', '-p',
-         'lockstep:=true', '-p', 'lockstep_timeout:=0.5', '-p', 'wait_for_subscribers:=3',
-         '-p', 'start_timeout:=0.5'], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert ros.spin_until(lambda: proc.poll() is not None, 30.0)
-        _, err = proc.communicate(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-    assert proc.returncode == 1, err[-2000:]
+    returncode, err = _arm_alone(ros, 'wait_for_subscribers:=3', 'start_timeout:=0.5')
+    assert returncode == 1, err[-2000:]
     assert 'starting with 1 of 3 joint_states subscribers after start_timeout 0.5 s' in err
     lines = [x for x in err.splitlines() if 'lockstep:' in x]
     assert len(lines) == 1 and 'acknowledgement' in lines[0], err[-2000:]
