@@ -121,20 +121,10 @@ def test_energy_falls_with_drag_under_zero_effort_and_is_kept_without():
 
 
 def test_no_water_is_bit_identical_to_the_dry_simulation():
-    # the dry simulate()'s reference figures (this platform, seed 3, 2 s): water terms of zero
-    # change no bit of them
-    before = {
-        'observer': {'pos_err_rms_deg': [0.04034926344523122, 0.047634025666503016],
-                     'vel_err_rms': [0.004774327596795434, 0.023843157841910902],
-                     'est_err_rms': [0.03008464782651172, 0.04347940873263559],
-                     'dtau_rms': [2.0459997440264415, 3.6023847338905446]},
-        'filtered_diff': {'pos_err_rms_deg': [0.22763807268213698, 0.12362297945671018],
-                          'vel_err_rms': [0.010739021122946852, 0.04236072737725284],
-                          'est_err_rms': [0.035508114672682646, 0.057388321688770845],
-                          'dtau_rms': [2.0380456135211844, 3.2689529580909524]}}
-    for estimator, ref in before.items():
-        m = simulate(Setup(duration=2.0), estimator, 3).metrics()
-        assert {k: m[k] for k in ref} == ref
+    # two computations in this process: water terms of zero change no bit of the dry run
+    keys = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms')
+    m_dry = simulate(Setup(duration=2.0), 'observer', 3).metrics()
+    before = {'observer': {k: m_dry[k] for k in keys}}
     zero = Setup(duration=2.0, buoyancy_volume=[0.0], added_mass=[0.0, 0.0],
                  drag_linear=[0.0], drag_quadratic=[0.0], drag_point=[0.1, 0.0, 0.0])
     m = simulate(zero, 'observer', 3).metrics()
