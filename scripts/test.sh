@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Run the test suite (sets up .venv on first use). Extra arguments go to pytest; with test
-# files or folders among them, only those run (default: all of test/).
+# Run the test suite (sets up .venv on first use) on two pytest-xdist workers (-n 0: in this
+# process). Extra arguments go to pytest; with test files or folders among them, only those
+# run (default: all of test/).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=setup_env.sh
@@ -18,4 +19,7 @@ for arg in "$@"; do
     *) if [ -e "${arg%%::*}" ]; then paths=(); fi ;;
   esac
 done
-exec "$VENV_PY" -m pytest -q "${paths[@]}" "$@"
+# two workers for the machine's two cores; each test file stays on one worker (its module
+# fixtures are built once)
+exec "$VENV_PY" -m pytest -q -n "${MANIP_OBSERVER_TEST_WORKERS:-2}" --dist loadfile \
+  "${paths[@]}" "$@"

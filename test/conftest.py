@@ -16,7 +16,17 @@ use_package_dds_profile()
 import pytest  # noqa: E402, I202
 
 _SESSION_DOMAIN = int(os.environ['ROS_DOMAIN_ID'])
-_rng = random.Random(_SESSION_DOMAIN)
+# pytest-xdist workers (PYTEST_XDIST_WORKER gw0, gw1, ...) share the session's ROS_DOMAIN_ID:
+# each takes the domains of its own residue class, so that no two workers' tests ever share one
+_WORKER = int(os.environ.get('PYTEST_XDIST_WORKER', 'gw0')[2:] or 0)
+_WORKERS = max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
+_DOMAINS = [d for d in range(102) if d % _WORKERS == _WORKER % _WORKERS]
+_rng = random.Random(_SESSION_DOMAIN * 1000 + _WORKER)
+
+
+def spare_domain(avoid: int) -> int:
+    """Return a ROS domain of this worker's own, other than ``avoid`` (a second run's)."""
+    return _rng.choice([d for d in _DOMAINS if d != avoid])
 
 
 @pytest.fixture(autouse=True)
@@ -29,7 +39,7 @@ def ros_domain_per_test(monkeypatch):
     nodes away from every earlier test's.
     """
     previous = int(os.environ['ROS_DOMAIN_ID'])
-    domain = _rng.choice([d for d in range(102) if d != previous])
+    domain = spare_domain(previous)
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     yield domain
 

@@ -11,6 +11,7 @@ import sys
 import time
 import uuid
 
+from conftest import spare_domain
 from manip_observer.bag.bagfile import BagReader
 from manip_observer.offline.launch_summary import summarize
 import pytest
@@ -313,7 +314,7 @@ def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
     assert left == [], 'nodes outlived the SIGKILLed launch.sh'
     # SIGHUP (a closed terminal) stops a run like Ctrl-C: summary, exit 0 (in a domain of its
     # own: the killed run's participants linger in the graph for their lease time)
-    domain = (int(os.environ['ROS_DOMAIN_ID']) + 1) % 102
+    domain = spare_domain(int(os.environ['ROS_DOMAIN_ID']))
     bag = tmp_path / 'hup'
     rc, out, err, _ = launch_and_stop(bag, signal.SIGHUP, mark=uuid.uuid4().hex,
                                       env_extra={'ROS_DOMAIN_ID': str(domain)})
