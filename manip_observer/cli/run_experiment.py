@@ -7,10 +7,12 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
+import numpy as np
 
 from .. import exits
 from ..config.params import ConfigError, load_arm
 from ..core.model import ModelError
+from ..core.plant import Plant
 from ..core.trajectory import TRAJECTORIES
 from ..offline.closed_loop import ESTIMATOR_NAMES, Setup
 from ..offline.mismatch import CASES, DEFAULT_CASES
@@ -46,10 +48,47 @@ def _on_arm(args, setup: Setup, urdf_arm, estimators: Sequence[str]):
     return setup, cases, rule
 
 
-def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
-           store: TaskStore) -> Tuple[List[Path], str]:
+def _plant_line(setup: Setup, urdf_arm) -> str:
     """
-    Run the study ``args`` names; return the files written and the summary text.
+    Return the simulated arm's RK4 step for the start-up line.
+
+    :raises StiffPlantError: when the arm needs more sub-steps per physics period than the
+        plant takes (one line naming the joint)
+    """
+    arm = urdf_arm if urdf_arm is not None else load_arm(setup.urdf_path, setup.joints,
+                                                         setup.rotor_inertia)
+    plant = Plant(arm, np.clip(np.zeros(arm.nv), arm.lower_limit, arm.upper_limit),
+                  physics_rate=setup.physics_rate, hydro=setup.hydro(),
+                  stability_rule=setup.stability_rule)
+    most = setup.steps_per_advance()
+    longest = f' per advance of up to {most} periods' if most > 1 else ''
+    return (f'plant {Path(arm.source).name}: physics {setup.physics_rate:g} Hz, '
+            f'{plant.describe_step(most)}{longest}')
+
+
+def _diverged(result: dict, setup: Setup) -> str:
+    """Return one line on the diverged runs of a comparison, '' when none diverged."""
+    per = {k: v for k, v in result.items() if isinstance(v, dict) and 'diverged_runs' in v}
+    count = sum(m['diverged_runs'] for m in per.values())
+    if not count:
+        return ''
+    total = sum(len(m['per_seed']) for m in per.values())
+    joints: Dict[str, int] = {}
+    for m in per.values():
+        for j, c in m.get('diverged_joints', {}).items():
+            joints[j] = joints.get(j, 0) + c
+    where = ', '.join(f'{j} in {c}' for j, c in sorted(joints.items(), key=lambda x: -x[1]))
+    arm = Path(setup.urdf_path).name if setup.urdf_path else 'the shipped PUMA'
+    return (f'{arm}: {count} of {total} runs diverged (fastest joint when stopped: {where}); '
+            'their figures are not results')
+
+
+def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
+           store: TaskStore) -> Tuple[List[Path], str, str]:
+    """
+    Run the study ``args`` names; return the files, the summary and a divergence line.
+
+    The line tells of the comparison's diverged runs ('' when none).
 
     :param args: the parsed command line
     :param setup: the experiment
@@ -58,6 +97,7 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
     :param cluster: None, or the Dask cluster every stage runs on
     :param store: the study's finished tasks
     """
+    diverged = ''
     if args.study == 'identified':
         setup, cases, rule = _on_arm(args, setup, urdf_arm, identified.ESTIMATORS)
         best = None if rule is None else rule['estimator_gains']
@@ -94,6 +134,7 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
         paths = write_results(result, out, with_figures=not args.no_figures)
         text = arms.rule_markdown(result) + '\n' + summary_markdown(result)
         paths[1].write_text(text)
+        diverged = _diverged(result, setup)
     elif args.study == 'paper':
         names = check_estimators(args.estimators or ESTIMATOR_NAMES)
         result = run_experiment(setup, args.seed, args.seeds, quiet=args.quiet,
@@ -101,6 +142,7 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
                                 store=store)
         paths = write_results(result, out, with_figures=not args.no_figures)
         text = summary_markdown(result)
+        diverged = _diverged(result, setup)
     else:
         names = check_estimators(args.estimators or list(SWEEPS))
         seeds = args.seeds or STUDY_SEEDS
@@ -121,7 +163,7 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
             where = out / 'noise' if args.study == 'all' else out
             paths += write_study(res, where, not args.no_figures)
             text += noise_markdown(res)
-    return paths, text
+    return paths, text, diverged
 
 
 def _main(argv: Optional[Sequence[str]]) -> int:
@@ -278,6 +320,9 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              "holds the PUMA links' buoyancy and drag)")
     if args.cluster is not None and not args.cluster:
         raise exits.BadInput('--cluster: empty address (tcp://HOST:PORT, or local)')
+    line = _plant_line(setup, urdf_arm)   # a plant too stiff to step: one line, exit 2
+    if not args.quiet:
+        sys.stdout.write(line + '\n')
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -291,7 +336,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             # models under --out, each at the path this process names
             cluster.check_paths(read=[setup.urdf_path, setup.model_params],
                                 write=[out] if args.study == 'identified' else [])
-        paths, text = _study(args, setup, urdf_arm, out, cluster, store)
+        paths, text, diverged = _study(args, setup, urdf_arm, out, cluster, store)
+    if diverged:
+        sys.stderr.write(f'run_experiment: {diverged}; see {paths[0]}\n')
+        return exits.EXIT_FAILURE
     if not args.quiet:
         sys.stdout.write(text)
         sys.stdout.write(f'\nwrote {", ".join(str(p) for p in paths)} '

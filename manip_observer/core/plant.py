@@ -1,12 +1,105 @@
-"""The simulated arm: eq. (1) integrated by RK4 under a zero-order-hold effort, in air or water."""
+"""
+The simulated arm: eq. (1) integrated by RK4 under a zero-order-hold effort, in air or water.
 
-from typing import Callable, Optional
+Every RK4 step is kept inside RK4's stable region: the plant's largest damping rate
+h = lambda_max(H^-1(q) df/dq') over a spread of configurations (friction, and in water the drag)
+sets the longest step, ``MAX_STIFF_STEP`` / h, and a requested advance longer than that is taken
+as n equal RK4 sub-steps (:func:`stiffness`, :meth:`Plant.substeps`).
+"""
+
+import math
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 import pinocchio as pin
 
-from .hydro import hydrodynamics, HydroParams
-from .model import ArmModel
+from .hydro import Hydrodynamics, hydrodynamics, HydroParams
+from .model import ArmModel, ModelError
+
+
+#: the longest RK4 step, as h dt (h the largest damping rate, 1/s): RK4's stability interval on
+#: the negative real axis ends at -2.785; at 1.5 its amplification of the stiffest mode is
+#: 0.27 (exact: 0.22), positive and well inside, so a configuration between the sampled ones or
+#: the quadratic drag above its velocity bound may be up to 1.85 times stiffer and stay stable
+MAX_STIFF_STEP = 1.5
+
+
+#: the most RK4 sub-steps per physics period: 16 RK4 steps (64 ``pin.aba`` calls, about 1 ms
+#: of Python on a 7-joint arm) per 1/1500 s period is what the live sim arm can keep up with on
+#: one core; a stiffer plant needs a higher physics_rate, not a slower-than-real-time arm
+MAX_SUBSTEPS = 16
+
+
+#: configurations over the joint range at which the plant's stiffness is taken
+STIFFNESS_CONFIGURATIONS = 64
+
+
+class PlantStiffness(NamedTuple):
+    """The plant's largest damping rate and where it is reached."""
+
+    rate: float       # 1/s, lambda_max of H^-1 df/dq' over the configurations
+    joint: str        # the joint with the largest diagonal of H^-1 df/dq' there
+    q: np.ndarray     # rad, the configuration
+
+
+class StiffPlantError(ModelError):
+    """A physics step that RK4 cannot take stably within :data:`MAX_SUBSTEPS`; one line."""
+
+
+def _drag_damping(water: Hydrodynamics, q: np.ndarray) -> np.ndarray:
+    """
+    Return the drag's damping d(-tau_drag)/dq' bound at q (N m s/rad, joint order).
+
+    Per drag point, J_p^T (d_l + 2 d_q s) J_p, J_p the point's linear Jacobian and s a bound of
+    the point's speed: |J_p| times the URDF velocity limits (the quadratic term's slope is
+    2 d_q |v_p| along v_p, less across it). A joint without a velocity limit leaves the
+    quadratic term's share of its speed out.
+    """
+    arm = water.arm
+    model, data = arm.model, water.data
+    qp = arm._to_pin(q)
+    pin.computeJointJacobians(model, data, qp)
+    vlim = arm._to_pin(np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0.0),
+                                arm.velocity_limit, 0.0))
+    damping = np.zeros((model.nv, model.nv))
+    for jid, dl, dq, to_point, _ in water._drag:
+        jp = to_point @ pin.getJointJacobian(model, data, jid, pin.LOCAL)   # 3 x nv
+        speed = float(np.linalg.norm(jp, axis=0) @ vlim)                    # m/s
+        damping += (dl + 2.0 * dq * speed) * (jp.T @ jp)
+    return arm._mat_from_pin(damping)
+
+
+def stiffness(arm: ArmModel, water: Optional[Hydrodynamics] = None,
+              extra_slope: Optional[np.ndarray] = None,
+              count: int = STIFFNESS_CONFIGURATIONS) -> PlantStiffness:
+    """
+    Return the plant's largest damping rate, lambda_max(H^-1(q) df/dq') over configurations.
+
+    df/dq' is the friction's largest slope (:meth:`ArmModel.friction_slope`: viscous, the
+    Coulomb tanh's slope at rest, Stribeck, sigmoid) plus, in water, the drag's
+    (:func:`_drag_damping`, added mass in H). H^-1 D with D symmetric positive semi-definite has
+    real eigenvalues >= 0 (those of L^-1 D L^-T, H = L L^T). Left out: the velocity terms of
+    C(q, q') q' and the position stiffness of g(q), small next to a stiff joint's damping.
+
+    :param arm: the plant's model (in water: ``water.arm``, which carries the added mass)
+    :param water: the water's forces, or None in air
+    :param extra_slope: N m s/rad per joint, the largest slope of a plant's extra friction
+        torque (its ``slope()``), or None
+    :param count: configurations (:meth:`ArmModel.configurations`, q = 0 among them)
+    """
+    slope = arm.friction_slope()
+    if extra_slope is not None:
+        slope = slope + np.asarray(extra_slope, dtype=float)
+    slope = np.diag(slope)
+    best = PlantStiffness(0.0, arm.joint_names[0], np.zeros(arm.nv))
+    for q in arm.configurations(count):
+        d = slope if water is None or not water._drag else slope + _drag_damping(water, q)
+        hinv_d = np.linalg.solve(arm.inertia(q), d)
+        rate = float(np.max(np.abs(np.linalg.eigvals(hinv_d))))
+        if rate > best.rate:
+            j = int(np.argmax(np.abs(np.diag(hinv_d))))
+            best = PlantStiffness(rate, arm.joint_names[j], q.copy())
+    return best
 
 
 class Plant:
@@ -21,11 +114,16 @@ class Plant:
     (:class:`~manip_observer.core.hydro.Hydrodynamics`) enter every ``pin.aba`` call: buoyancy as a
     joint torque at every RK4 stage, drag as external forces evaluated once per step at the
     step's start and held over it like the effort.
+
+    Each RK4 step is at most ``MAX_STIFF_STEP`` / h long (h = :attr:`stiffness`'s rate): a
+    longer advance is taken as equal sub-steps (:meth:`substeps`). A plant that would need more
+    than ``MAX_SUBSTEPS`` per physics period is refused.
     """
 
     def __init__(self, model: ArmModel, q0: np.ndarray, v0: Optional[np.ndarray] = None,
                  physics_rate: float = 1500.0, hydro: Optional[HydroParams] = None,
-                 extra_torque: Optional[Callable[[np.ndarray, np.ndarray], np.ndarray]] = None):
+                 extra_torque: Optional[Callable[[np.ndarray, np.ndarray], np.ndarray]] = None,
+                 stability_rule: bool = True):
         """
         Create the plant.
 
@@ -37,7 +135,12 @@ class Plant:
         :param extra_torque: ``f(q, v) -> N m`` (joint order) added to the effort at every RK4
             stage, a torque of the plant that the model lacks (e.g. Coulomb friction,
             :class:`~manip_observer.offline.mismatch.CoulombFriction`); None: none. Not in water.
+            Its damping counts in :attr:`stiffness` when it has a ``slope()`` (N m s/rad per
+            joint, its largest d(-torque)/dv)
+        :param stability_rule: sub-step by the stiffness rule; False: one RK4 step per
+            advance whatever its length (tests of the rule)
         :raises ModelError: on unusable hydrodynamic parameters
+        :raises StiffPlantError: when one physics period needs more than ``MAX_SUBSTEPS``
         """
         if not physics_rate > 0.0:
             raise ValueError(f'physics_rate: must be > 0 Hz, got {physics_rate}')
@@ -53,6 +156,44 @@ class Plant:
         self.v = np.zeros(model.nv) if v0 is None else np.array(v0, dtype=float)
         self.t = 0.0
         self.steps = 0
+        self.stability_rule = stability_rule
+        slope = getattr(extra_torque, 'slope', None)
+        self.stiffness = stiffness(self.model, self.water, None if slope is None else slope())
+        #: s, the longest stable RK4 step (inf: no damping)
+        self.max_step = (MAX_STIFF_STEP / self.stiffness.rate if self.stiffness.rate > 0.0
+                         else math.inf)
+        n = self.substeps(1)
+        if n > MAX_SUBSTEPS:
+            raise StiffPlantError(
+                f'physics_rate: {physics_rate:g} Hz needs {n} RK4 sub-steps per period (more '
+                f'than {MAX_SUBSTEPS}) for the damping rate {self.stiffness.rate:.4g} 1/s of '
+                f'joint {self.stiffness.joint}; raise physics_rate to at least '
+                f'{self.stiffness.rate / (MAX_STIFF_STEP * MAX_SUBSTEPS):.5g} Hz or lower '
+                'its damping')
+
+    def substeps(self, steps: int) -> int:
+        """
+        Return the RK4 sub-steps that an advance of ``steps`` physics periods is taken in.
+
+        The fewest equal sub-steps each at most :attr:`max_step` long; 1 without the rule.
+
+        :param steps: physics periods, >= 1
+        """
+        if not self.stability_rule:
+            return 1
+        # the 1e-9: a step that is max_step long to rounding is one sub-step, not two
+        return max(1, math.ceil(steps * self.dt / self.max_step - 1e-9))
+
+    def describe_step(self, steps: int = 1) -> str:
+        """
+        Return the RK4 step of an advance of ``steps`` periods, for start-up lines.
+
+        E.g. ``RK4 step 0.667 ms x1 (max h dt = 0.0704, h = 106 1/s on joint elbow)``.
+        """
+        n = self.substeps(steps)
+        h = steps * self.dt / n   # s
+        return (f'RK4 step {h * 1e3:.3g} ms x{n} (max h dt = {self.stiffness.rate * h:.3g}, '
+                f'h = {self.stiffness.rate:.4g} 1/s on joint {self.stiffness.joint})')
 
     def _f(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray):
         if self.extra_torque is not None:
@@ -65,24 +206,40 @@ class Plant:
 
     def advance(self, tau: np.ndarray, steps: int) -> None:
         """
-        Advance ``steps`` physics periods under the effort ``tau`` (N m) in one RK4 step.
+        Advance ``steps`` physics periods under the effort ``tau`` (N m), held over them.
 
         The step is ``steps`` / ``physics_rate`` long; ``advance(tau, 1)`` is :meth:`step`.
         RK4's error per unit time grows as the step's fourth power: ``steps`` > 1 only where
         the effort is held anyway and the state is not needed in between (the offline
-        experiment's ``max_physics_step``). In water it is ``steps`` steps of one period: the
-        drag is held over one physics period, a first-order approximation that a longer step
-        would make coarser.
+        experiment's ``max_physics_step``). A step longer than :attr:`max_step` is taken as
+        :meth:`substeps` equal RK4 steps. In water it is ``steps`` steps of one period (each
+        in its sub-steps): the drag is held over one such step, a first-order approximation
+        that a longer step would make coarser.
 
         :param tau: the effort (N m), held over the step
         :param steps: physics periods, >= 1
         """
-        h = steps * self.dt  # s (1 * dt is dt exactly: step() is unchanged)
-        q, v = self.q, self.v
         if self.water is not None:
-            for _ in range(steps):
-                self._step_in_water(tau)
+            n = self.substeps(1)
+            h = self.dt / n if n > 1 else self.dt   # s (dt exactly without sub-steps)
+            for _ in range(steps * n):
+                self._step_in_water(tau, h)
+            self.steps += steps
+            self.t = self.steps * self.dt
             return
+        n = self.substeps(steps)
+        if n == 1:
+            self._rk4(tau, steps * self.dt)   # s (1 * dt is dt exactly: step() is unchanged)
+        else:
+            h = steps * self.dt / n   # s
+            for _ in range(n):
+                self._rk4(tau, h)
+        self.steps += steps
+        self.t = self.steps * self.dt
+
+    def _rk4(self, tau: np.ndarray, h: float) -> None:
+        """Take one RK4 step of ``h`` seconds under the effort ``tau`` (N m), held over it."""
+        q, v = self.q, self.v
         if self.model._identity and self.model.linear_dynamics and self.extra_torque is None:
             # the same arithmetic as forward_dynamics without its order conversions (the
             # offline experiment spends most of its time here)
@@ -102,11 +259,8 @@ class Plant:
             k4q, k4v = self._f(q + h * k3q, v + h * k3v, tau)
         self.q = q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
         self.v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        self.steps += steps
-        self.t = self.steps * self.dt
 
-    def _step_in_water(self, tau: np.ndarray) -> None:
-        h = self.dt
+    def _step_in_water(self, tau: np.ndarray, h: float) -> None:
         arm = self.model
         model, data, F, aba = arm.model, arm.data, arm.F, pin.aba
         q, v = arm._to_pin(self.q), arm._to_pin(self.v)
@@ -133,8 +287,6 @@ class Plant:
         k4v = aba(model, data, q4, k4q, tau - fr(k4q) + lift(q4), fext)
         self.q = arm._from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
         self.v = arm._from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
-        self.steps += 1
-        self.t = self.steps * self.dt
 
     def acceleration(self, tau: np.ndarray) -> np.ndarray:
         """Return q'' (rad/s^2) at the current state under ``tau`` (the water's forces too)."""

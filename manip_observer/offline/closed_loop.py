@@ -58,6 +58,9 @@ class Setup:
     # s: the plant's RK4 step between two events (sample, command) spans up to this many
     # physics periods; 0: one RK4 step per physics period (the live sim arm's)
     max_physics_step: float = 0.0
+    # the plant's RK4 sub-steps by its stiffness (core.plant); False: none, one RK4 step per
+    # advance however stiff the arm (tests of the rule)
+    stability_rule: bool = True
     publish_rate: float = default(SIM_ARM, 'publish_rate')  # Hz, the potentiometer sampling
     control_rate: float = default(CONTROLLER, 'control_rate')  # Hz
     # eq. (6) at the middle of the command's hold: q and the velocity it is fed extrapolated
@@ -249,6 +252,7 @@ class Run:
     v_des: np.ndarray        # rad/s
     tau: np.ndarray          # N m, the command sent
     diverged: bool = False
+    diverged_joint: str = ''  # the fastest joint when the run stopped diverged
     saturated: float = 0.0   # fraction of commands at an effort limit
     gains: List[float] = field(default_factory=list)     # the estimator's gains used
     spikes: List[int] = field(default_factory=list)      # spikes drawn, per joint
@@ -272,12 +276,19 @@ class Run:
             'tau_rms': rms(self.tau),
             'saturated_fraction': float(self.saturated),
             'diverged': bool(self.diverged),
+            'diverged_joint': self.diverged_joint,
             'gains': list(self.gains),
             'spikes': list(self.spikes),
             'spikes_reaching_estimator': list(self.spikes_reached),
             'rejected': dict(self.rejected),
             'events': dict(self.events),
         }
+
+
+def _fastest(v: np.ndarray, names: List[str]) -> str:
+    """Return the joint of the largest |v| (a NaN or inf counts as the largest)."""
+    speed = np.where(np.isfinite(v), np.abs(v), np.inf)
+    return names[int(np.argmax(speed))]
 
 
 def scaled_last_link(arm: ArmModel, mass_scale: float) -> ArmModel:
@@ -374,7 +385,7 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
     v0 = per_joint(setup.initial_velocity, names, 'initial_velocity')
     plant = Plant(plant_arm, q0, v0, setup.physics_rate,
                   hydro=setup.hydro() if plant_hydro is None else plant_hydro,
-                  extra_torque=plant_torque)
+                  extra_torque=plant_torque, stability_rule=setup.stability_rule)
     sensor = setup.sensor(n, seed, plant_arm.lower_limit, plant_arm.upper_limit)
     gains = setup.gains_for(estimator)
     if gains_key(estimator) == 'gains':
@@ -452,7 +463,8 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
                np.array(rec_s['v']), np.array(rec_s['ve']),
                np.array(rec_c['t']), np.array(rec_c['q']), np.array(rec_c['v']),
                np.array(rec_c['qd']), np.array(rec_c['vd']), np.array(rec_c['tau']),
-               diverged=diverged, saturated=saturated / max(len(rec_c['t']), 1),
+               diverged=diverged, diverged_joint=_fastest(plant.v, names) if diverged else '',
+               saturated=saturated / max(len(rec_c['t']), 1),
                gains=pipe.estimator.gains.tolist(), spikes=sensor.spikes.tolist(),
                spikes_reached=spikes_reached.tolist(), rejected=dict(pipe.rejected),
                events=dict(getattr(pipe, 'events', {})))

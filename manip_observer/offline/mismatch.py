@@ -153,6 +153,10 @@ class CoulombFriction:
         """Return the friction torque (N m) at joint velocities ``v`` (rad/s)."""
         return -self.level * np.tanh(np.asarray(v) / self.smoothing_speed)
 
+    def slope(self) -> np.ndarray:
+        """Return the largest d(-tau_c)/dq' per joint, F_c / v_s at rest (N m s/rad)."""
+        return self.level / self.smoothing_speed
+
 
 @dataclass
 class MismatchedPlant:

@@ -30,8 +30,10 @@ def summary_markdown(result: dict) -> str:
                      for e in names]
             row = f'| {key} ({units[key]}) | {name} | ' + ' | '.join(cells) + ' |'
             if pair:
-                ratio = result['observer'][key][j] / result['filtered_diff'][key][j]
-                row += f' {ratio:.3f} |'
+                o, f = result['observer'][key][j], result['filtered_diff'][key][j]
+                # a diverged run's zero or NaN figure has no ratio
+                ok = f != 0.0 and np.isfinite(o) and np.isfinite(f)
+                row += f' {o / f:.3f} |' if ok else ' - |'
             lines.append(row)
     n = len(result['seeds'])
     lines += ['', f'Mean ± standard deviation over {n} seeds '

@@ -1,6 +1,7 @@
 """Batch closed-loop runs over seeds (here, in processes or on a cluster) and their aggregation."""
 
 from dataclasses import replace
+import math
 import os
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -116,6 +117,11 @@ def _aggregate(per_seed: List[dict]) -> dict:
         out[key + '_min'] = arr.min(axis=0).tolist()
         out[key + '_max'] = arr.max(axis=0).tolist()
     out['diverged_runs'] = int(sum(m['diverged'] for m in per_seed))
+    joints: Dict[str, int] = {}
+    for m in per_seed:
+        if m.get('diverged_joint'):
+            joints[m['diverged_joint']] = joints.get(m['diverged_joint'], 0) + 1
+    out['diverged_joints'] = joints   # runs per joint that was the fastest when it diverged
     out['saturated_fraction'] = float(np.mean([m['saturated_fraction'] for m in per_seed]))
     out['per_seed'] = per_seed
     return out
@@ -206,7 +212,16 @@ def claims(obs: List[dict], fd: List[dict], joints: Sequence[str]) -> dict:
             'seeds_observer_better': (o < f).sum(axis=0).tolist(),
             'seeds': len(obs),
             'holds_on_mean': (o.mean(axis=0) < f.mean(axis=0)).tolist(),
-            'ratio_of_means': (o.mean(axis=0) / f.mean(axis=0)).tolist(),
+            'ratio_of_means': ratios(o.mean(axis=0), f.mean(axis=0)),
             'joints': list(joints),
         }
+    return out
+
+
+def ratios(num: Sequence[float], den: Sequence[float]) -> List[Optional[float]]:
+    """Return num / den per element, None where it has no finite value (a zero or a NaN)."""
+    out: List[Optional[float]] = []
+    for a, b in zip(num, den):
+        r = a / b if b != 0.0 and math.isfinite(a) and math.isfinite(b) else math.nan
+        out.append(float(r) if math.isfinite(r) else None)
     return out

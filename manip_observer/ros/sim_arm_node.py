@@ -212,7 +212,8 @@ class SimArmNode(Node):
         self.health = Health(self, publish_rate, self._health)
         self.get_logger().info(
             f'{arm.source}: joints {", ".join(arm.joint_names)}; physics {physics_rate:g} Hz, '
-            f'joint_states {publish_rate:g} Hz, noise {noise:g} deg, q0 {q0.tolist()}; '
+            f'{self.plant.describe_step()}, joint_states {publish_rate:g} Hz, '
+            f'noise {noise:g} deg, q0 {q0.tolist()}; '
             f'{"in water" if self.plant.water is not None else "in air"}')
 
     # -- time grid -----------------------------------------------------------------------------
