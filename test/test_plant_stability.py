@@ -217,3 +217,15 @@ def test_the_lockstep_sim_arm_tracks_a_stiff_wrist(ros, stiff_urdf, tmp_path):
     assert np.all(np.isfinite(q)) and np.all(worst < MAX_ERROR_DEG), worst
     assert np.all(final < FINAL_ERROR_DEG), final
     assert len(tau) > 100 and not np.any(tau >= 0.99 * limit), tau.max(axis=0)
+
+
+def test_the_sim_arm_refuses_a_physics_rate_too_slow_for_the_wrist_in_one_line(stiff_urdf):
+    # 150 Hz: h dt = 67, 45 sub-steps per period, more than the cap
+    res = subprocess.run([sys.executable, '-m', 'manip_observer.ros.sim_arm_node', '--ros-args',
+                          '-p', f'urdf_path:={stiff_urdf}', '-p', 'physics_rate:=150.0',
+                          '-p', 'publish_rate:=150.0'], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0].startswith('sim_arm_node: parameter physics_rate: 150 Hz needs 45 RK4 '
+                               'sub-steps per period') and 'joint wrist' in lines[0], lines

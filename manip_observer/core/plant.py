@@ -56,14 +56,16 @@ def _drag_damping(water: Hydrodynamics, q: np.ndarray) -> np.ndarray:
     quadratic term's share of its speed out.
     """
     arm = water.arm
-    model, data = arm.model, water.data
+    model = arm.model
+    data = model.createData()   # its own: the water's data is the plant's drag's
     qp = arm._to_pin(q)
     pin.computeJointJacobians(model, data, qp)
     vlim = arm._to_pin(np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0.0),
                                 arm.velocity_limit, 0.0))
     damping = np.zeros((model.nv, model.nv))
     for jid, dl, dq, to_point, _ in water._drag:
-        jp = to_point @ pin.getJointJacobian(model, data, jid, pin.LOCAL)   # 3 x nv
+        jac = np.reshape(pin.getJointJacobian(model, data, jid, pin.LOCAL), (6, model.nv))
+        jp = to_point @ jac   # 3 x nv, m/s per rad/s
         speed = float(np.linalg.norm(jp, axis=0) @ vlim)                    # m/s
         damping += (dl + 2.0 * dq * speed) * (jp.T @ jp)
     return arm._mat_from_pin(damping)
@@ -158,7 +160,9 @@ class Plant:
         self.steps = 0
         self.stability_rule = stability_rule
         slope = getattr(extra_torque, 'slope', None)
-        self.stiffness = stiffness(self.model, self.water, None if slope is None else slope())
+        # on a fork: the configurations' crba calls leave the plant's own data untouched
+        self.stiffness = stiffness(self.model.fork(), self.water,
+                                   None if slope is None else slope())
         #: s, the longest stable RK4 step (inf: no damping)
         self.max_step = (MAX_STIFF_STEP / self.stiffness.rate if self.stiffness.rate > 0.0
                          else math.inf)
