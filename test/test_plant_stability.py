@@ -8,6 +8,7 @@ import sys
 
 from manip_observer.cli.run_experiment import main as run_experiment
 from manip_observer.config.params import load_arm
+from manip_observer.core.hydro import HydroParams
 from manip_observer.core.model import ArmModel
 from manip_observer.core.plant import (MAX_STIFF_STEP, MAX_SUBSTEPS, Plant, stiffness,
                                        StiffPlantError)
@@ -66,6 +67,22 @@ def test_the_stiffness_is_the_largest_damping_rate_of_the_closed_form():
     assert plant.substeps(1) == 5 and plant.substeps(3) == 14
     assert 'RK4 step 0.133 ms x5' in plant.describe_step() and 'joint wrist' in \
         plant.describe_step()
+
+
+def test_the_water_drag_counts_at_the_velocity_limit():
+    # the hand alone in water, Morison drag at r = 0.1 m on its axis' x: the point moves at
+    # r q' and the torque is -(d_l + d_q r |q'|) r^2 q', whose slope at the URDF's 2 rad/s is
+    # (d_l + 2 d_q r 2) r^2
+    arm = ArmModel.from_urdf_string(STIFF, joints=['wrist'])
+    r, dl, dq = 0.1, 40.0, 300.0    # m, N s/m, N s^2/m^2
+    water = HydroParams(1000.0, drag_linear=[dl], drag_quadratic=[dq], drag_point=[r, 0, 0])
+    plant = Plant(arm, np.zeros(1), physics_rate=1500.0, hydro=water)
+    expected = (F_STIFF[1] + (dl + 2.0 * dq * r * 2.0) * r ** 2) / H_STIFF[1, 1]
+    # 1e-12: a sum of three terms and one division of float64 numbers of size 10^4
+    assert plant.stiffness.rate == pytest.approx(expected, rel=1e-12)
+    # 13200 1/s: 6 sub-steps at 1500 Hz where the dry hand takes 5
+    assert plant.substeps(1) == 6
+    assert Plant(arm, np.zeros(1), physics_rate=1500.0).substeps(1) == 5
 
 
 def test_sub_steps_follow_the_exact_decay_where_one_long_step_blows_up():

@@ -48,7 +48,7 @@ def _on_arm(args, setup: Setup, urdf_arm, estimators: Sequence[str]):
     return setup, cases, rule
 
 
-def _plant_line(setup: Setup, urdf_arm) -> str:
+def _plant_line(setup: Setup, urdf_arm, cases: bool = False) -> str:
     """
     Return the simulated arm's RK4 step for the start-up line.
 
@@ -63,7 +63,9 @@ def _plant_line(setup: Setup, urdf_arm) -> str:
     most = setup.steps_per_advance()
     longest = f' per advance of up to {most} periods' if most > 1 else ''
     return (f'plant {Path(arm.source).name}: physics {setup.physics_rate:g} Hz, '
-            f'{plant.describe_step(most)}{longest}')
+            f'{plant.describe_step(most)}{longest}'
+            # a study's cases (friction, water) step by the same rule on their own stiffness
+            + ('; the cases\' plants by the same rule' if cases else ''))
 
 
 def _diverged(result: dict, setup: Setup) -> str:
@@ -320,7 +322,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              "holds the PUMA links' buoyancy and drag)")
     if args.cluster is not None and not args.cluster:
         raise exits.BadInput('--cluster: empty address (tcp://HOST:PORT, or local)')
-    line = _plant_line(setup, urdf_arm)   # a plant too stiff to step: one line, exit 2
+    # a plant too stiff to step: one line, exit 2
+    line = _plant_line(setup, urdf_arm, args.study in ('mismatch', 'identified'))
     if not args.quiet:
         sys.stdout.write(line + '\n')
     try:
