@@ -65,7 +65,7 @@ def _plant_line(setup: Setup, urdf_arm, cases: bool = False) -> str:
     return (f'plant {Path(arm.source).name}: physics {setup.physics_rate:g} Hz, '
             f'{plant.describe_step(most)}{longest}'
             # a study's cases (friction, water) step by the same rule on their own stiffness
-            + ('; the cases\' plants by the same rule' if cases else ''))
+            + ("; the cases' plants by the same rule" if cases else ''))
 
 
 def _diverged(result: dict, setup: Setup) -> str:
