@@ -104,6 +104,26 @@ def stiffness(arm: ArmModel, water: Optional[Hydrodynamics] = None,
     return best
 
 
+def _stiffness_of(arm: ArmModel, water: Optional[Hydrodynamics],
+                  extra_slope: Optional[np.ndarray]) -> PlantStiffness:
+    """
+    Return :func:`stiffness`, kept on a dry ``arm`` for the next plant of the same terms.
+
+    A study builds one plant per run from the same model: the 64 configurations are taken once.
+    The key holds what ``stiffness`` reads besides the links (friction slope, rotor inertia);
+    the links' inertias of a built model do not change (a changed plant is a new model).
+    """
+    if water is not None:
+        return stiffness(arm.fork(), water, extra_slope)
+    key = (arm.friction_slope().tobytes(), np.asarray(arm.model.armature).tobytes(),
+           None if extra_slope is None else np.asarray(extra_slope, dtype=float).tobytes())
+    cache = arm.__dict__.setdefault('_plant_stiffness', {})
+    if key not in cache:
+        # on a fork: the configurations' crba calls leave the arm's own data untouched
+        cache[key] = stiffness(arm.fork(), None, extra_slope)
+    return cache[key]
+
+
 class Plant:
     """
     State (q, q') of the arm, advanced one fixed physics step at a time.
@@ -160,12 +180,13 @@ class Plant:
         self.steps = 0
         self.stability_rule = stability_rule
         slope = getattr(extra_torque, 'slope', None)
-        # on a fork: the configurations' crba calls leave the plant's own data untouched
-        self.stiffness = stiffness(self.model.fork(), self.water,
-                                   None if slope is None else slope())
+        self.stiffness = _stiffness_of(model, self.water, None if slope is None else slope())
         #: s, the longest stable RK4 step (inf: no damping)
         self.max_step = (MAX_STIFF_STEP / self.stiffness.rate if self.stiffness.rate > 0.0
                          else math.inf)
+        # the most physics periods one RK4 step may span (a test of ints per advance)
+        self._single = (math.inf if not stability_rule else
+                        max(0, math.floor(self.max_step / self.dt + 1e-9)))
         n = self.substeps(1)
         if n > MAX_SUBSTEPS:
             raise StiffPlantError(
@@ -231,10 +252,10 @@ class Plant:
             self.steps += steps
             self.t = self.steps * self.dt
             return
-        n = self.substeps(steps)
-        if n == 1:
+        if steps <= self._single:
             self._rk4(tau, steps * self.dt)   # s (1 * dt is dt exactly: step() is unchanged)
         else:
+            n = self.substeps(steps)
             h = steps * self.dt / n   # s
             for _ in range(n):
                 self._rk4(tau, h)
