@@ -1,8 +1,9 @@
 """The model-based estimators on a real arm's wrist: friction over inertia past 1 / Delta."""
 
 import functools
+import warnings
 
-from manip_observer.core.model import ArmModel, ModelError
+from manip_observer.core.model import ArmModel, gaussian, ModelError, sech2
 from manip_observer.core.plant import Plant
 from manip_observer.estimators import make_estimator
 from manip_observer.offline.mismatch import published_friction
@@ -110,3 +111,49 @@ def test_the_published_panda_friction_is_for_the_panda_only():
     # the gaz_friction case builds on a Panda; on another arm it is refused in one line
     with pytest.raises(ModelError, match='published friction gaz_panda: for joints panda_joint1'):
         published_friction(wrist(VISCOUS), 'gaz_panda')
+
+
+def stribeck_wrist() -> ArmModel:
+    """Return the wrist with a sharp Coulomb friction (v_s = 1 mrad/s) and a Stribeck excess."""
+    arm = ArmModel.from_urdf_string(WRIST)
+    arm.set_friction([VISCOUS], [0.3], [1e-3])
+    arm.set_stribeck_friction([0.2], [0.05])
+    return arm
+
+
+def naive_derivative(arm: ArmModel, v: np.ndarray) -> np.ndarray:
+    """Return f'(v) in the textbook form, 1 / cosh^2 and exp(-x^2) (N m s/rad)."""
+    vs, (fe, vst) = arm.coulomb_velocity, arm.stribeck
+    sech2 = 1.0 / np.cosh(v / vs) ** 2
+    return (arm.F + arm.coulomb / vs * sech2
+            + fe * np.exp(-(v / vst) ** 2) * (sech2 / vs - 2.0 * v / vst ** 2 * np.tanh(v / vs)))
+
+
+@pytest.mark.parametrize('ratio', [1e3, -1e3, 1e6])
+def test_the_friction_and_its_derivative_far_from_rest_raise_and_warn_nothing(ratio):
+    # |v| / v_s = 1e3: 1 / cosh(v / v_s)^2 overflows there (cosh past 710)
+    arm = stribeck_wrist()
+    v = np.array([ratio * arm.coulomb_velocity[0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        with np.errstate(all='raise'):
+            d = arm.friction_derivative(v)
+            f = arm.friction(v)
+    # sech^2 is below 1e-260 and exp(-(v / v_st)^2) below 1e-173: the viscous slope is left
+    assert d[0] == pytest.approx(VISCOUS, rel=1e-15)
+    assert f[0] == pytest.approx(VISCOUS * v[0] + 0.3 * np.sign(v[0]), rel=1e-15)
+
+
+def test_the_friction_derivative_equals_the_textbook_form_near_rest():
+    x = np.linspace(-20.0, 20.0, 4001)        # v / v_s, where 1 / cosh^2 is fine
+    # each form is a handful of float64 roundings (1.1e-16 relative each) of the same value,
+    # exp and cosh correctly rounded within an ulp: they agree within ~9 ulp, 2e-15
+    np.testing.assert_allclose(sech2(x), 1.0 / np.cosh(x) ** 2, rtol=2e-15, atol=0)
+    np.testing.assert_allclose(gaussian(x), np.exp(-x ** 2), rtol=2e-15, atol=0)
+    arm = stribeck_wrist()
+    v = x * arm.coulomb_velocity[0]
+    exact = np.array([arm.friction_derivative(np.array([y]))[0] for y in v])
+    naive = np.array([naive_derivative(arm, np.array([y]))[0] for y in v])
+    # the terms cancel where f' crosses 0: compared against the size of its largest term,
+    # F_c / v_s = 300 N m s/rad, at the same 2e-15
+    np.testing.assert_allclose(exact, naive, rtol=0, atol=2e-15 * 300.0)

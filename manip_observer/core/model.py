@@ -327,7 +327,7 @@ class ArmModel:
         f = self.F * v + self.coulomb * np.tanh(v / self.coulomb_velocity) + self.offset
         if self.stribeck is not None:
             fe, vst = self.stribeck
-            f = f + fe * np.exp(-(v / vst) ** 2) * np.tanh(v / self.coulomb_velocity)
+            f = f + fe * gaussian(v / vst) * np.tanh(v / self.coulomb_velocity)
         if self.sigmoid is not None:
             p1, p2, p3 = self.sigmoid
             f = f + p1 * (logistic(p2 * (v + p3)) - logistic(p2 * p3))
@@ -338,12 +338,11 @@ class ArmModel:
         if self._linear_friction:
             return self.F.copy()
         vs = self.coulomb_velocity
-        d = self.F + self.coulomb / vs / np.cosh(v / vs) ** 2
+        s2 = sech2(v / vs)
+        d = self.F + self.coulomb / vs * s2
         if self.stribeck is not None:
             fe, vst = self.stribeck
-            e = np.exp(-(v / vst) ** 2)
-            d = d + fe * e * (1.0 / vs / np.cosh(v / vs) ** 2
-                              - 2.0 * v / vst ** 2 * np.tanh(v / vs))
+            d = d + fe * gaussian(v / vst) * (s2 / vs - 2.0 * v / vst ** 2 * np.tanh(v / vs))
         if self.sigmoid is not None:
             p1, p2, p3 = self.sigmoid
             s = logistic(p2 * (v + p3))
@@ -410,6 +409,37 @@ class ArmModel:
 def logistic(x: np.ndarray) -> np.ndarray:
     """Return 1 / (1 + exp(-x)), without overflow for large |x|."""
     return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+#: beyond this |x| the exponentials below are taken as 0: e^-600 (about 3e-261) is far from
+#: float64's smallest normal number (2.2e-308), so nothing overflows, underflows or warns
+EXP_CUT = 600.0
+
+
+def sech2(x: np.ndarray) -> np.ndarray:
+    """
+    Return sech^2 x = 4 e^(-2|x|) / (1 + e^(-2|x|))^2, without overflow for large |x|.
+
+    1 / cosh(x)^2 overflows past |x| = 710 (a Coulomb friction's v / v_s reaches that at
+    1 rad/s with v_s = 1 mrad/s); 1 - tanh(x)^2 loses the relative precision of small values.
+    This form keeps both: e^(-2|x|) <= 1, and a few roundings of relative error everywhere.
+    Past |x| = EXP_CUT / 2 the value (below 1e-260) is 0.
+
+    :param x: dimensionless
+    """
+    a = 2.0 * np.abs(x)
+    e = np.exp(-a, out=np.zeros(np.shape(a)), where=a < EXP_CUT)
+    return 4.0 * e / (1.0 + e) ** 2
+
+
+def gaussian(x: np.ndarray) -> np.ndarray:
+    """
+    Return exp(-x^2) (dimensionless), 0 past x^2 = EXP_CUT: no underflow, no overflow of x^2.
+
+    :param x: dimensionless
+    """
+    a = np.minimum(np.abs(x), np.sqrt(EXP_CUT))   # keeps x^2 finite for any finite x
+    return np.exp(-a * a, out=np.zeros(np.shape(a)), where=a * a < EXP_CUT)
 
 
 def per_joint(values: Optional[Sequence[float]], joints: Sequence[str], name: str,

@@ -25,7 +25,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 from scipy import optimize
 
-from ..core.model import ArmModel, logistic
+from ..core.model import ArmModel, gaussian, logistic
 
 #: the models, fewest parameters first
 FRICTION_MODELS = ('coulomb', 'stribeck', 'sigmoid')
@@ -45,7 +45,7 @@ def evaluate(model: str, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         return f_v * v + f_c * np.tanh(v / np.exp(log_vs)) + off
     if model == 'stribeck':
         f_v, f_c, f_e, log_vs, log_vst, off = p
-        return (f_v * v + (f_c + f_e * np.exp(-(v / np.exp(log_vst)) ** 2))
+        return (f_v * v + (f_c + f_e * gaussian(v / np.exp(log_vst)))
                 * np.tanh(v / np.exp(log_vs)) + off)
     f_v, phi1, log_phi2, phi3, off = p
     phi2 = np.exp(log_phi2)
