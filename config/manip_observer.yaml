@@ -34,6 +34,10 @@ observer:
   ros__parameters:
     estimator: observer          # observer | filtered_diff | kalman | levant | full_order | model_kf
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
+    # observer, full_order: explicit = eq. (5) as printed, implicit = the friction by backward
+    #   Euler (stable on a stiff light wrist), auto = explicit where max Delta lambda(H^-1 f')
+    #   <= 1 over the joint range (the PUMA: 0.03), implicit otherwise
+    friction_step: auto
     # The other estimators' gains, one per joint or one for all (each its own unit):
     # rad^2/s^5: spectral density S of the white jerk (process noise). 1 is for estimation
     #   (replay): in the live loop kalman lags at it, and the gains above need S >= 50

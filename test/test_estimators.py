@@ -12,9 +12,10 @@ import pytest
 DELTA = 1.0 / 150.0  # s
 
 
-def test_observer_first_steps_equal_hand_computation(arm):
+@pytest.mark.parametrize('friction_step', ['auto', 'explicit', 'implicit'])
+def test_observer_first_steps_equal_hand_computation(arm, friction_step):
     K = np.array([20.0, 30.0])
-    obs = ReducedOrderObserver(arm, K)
+    obs = ReducedOrderObserver(arm, K, friction_step=friction_step)
     ts = [0.0, 0.0066, 0.0135, 0.0199]           # uneven stamps: Delta is measured
     qs = [np.array([0.1, 0.2]), np.array([0.103, 0.195]), np.array([0.108, 0.19]),
           np.array([0.112, 0.186])]
@@ -28,8 +29,12 @@ def test_observer_first_steps_equal_hand_computation(arm):
         psi = np.linalg.solve(cf.H(qs[i - 1]),
                               tau - cf.C(qs[i - 1], x) @ x - cf.F @ x - cf.g(qs[i - 1]))
         step = K * (qs[i] - qs[i - 1]) + d * (psi - K * x)
-        # the friction's damping implicit: (I + Delta H^-1 F)^-1 step
-        x = x + np.linalg.solve(np.eye(2) + d * np.linalg.solve(cf.H(qs[i - 1]), cf.F), step)
+        if friction_step == 'implicit':
+            # the friction's damping implicit: (I + Delta H^-1 F)^-1 step
+            step = np.linalg.solve(np.eye(2) + d * np.linalg.solve(cf.H(qs[i - 1]), cf.F),
+                                   step)
+        # auto on the PUMA (max Delta lambda(H^-1 F) = 0.03): eq. (5) as printed
+        x = x + step
         np.testing.assert_allclose(obs.update(ts[i], qs[i], taus[i]), x, rtol=0, atol=1e-12)
 
 
@@ -67,18 +72,23 @@ def test_exact_model_at_rest_estimate_stays_zero(arm):
     assert np.max(np.abs(v)) < 1e-12
 
 
-def test_wrong_start_decays_at_rate_k_plus_hinv_f(arm):
+@pytest.mark.parametrize('friction_step', ['explicit', 'implicit'])
+def test_wrong_start_decays_at_rate_k_plus_hinv_f(arm, friction_step):
     # arm at rest and held (tau = g): the error dynamics (4) is x' = -(K + H^-1 (C + F)) x;
-    # from a small wrong estimate it must follow the linear discrete prediction, the friction
-    # implicit: x(i) = (I + Delta H^-1 F)^-1 (I - Delta K) x(i-1)
+    # from a small wrong estimate it must follow the linear discrete prediction: explicit,
+    # x(i) = (I - Delta (K + H^-1 F)) x(i-1); the friction implicit,
+    # x(i) = (I + Delta H^-1 F)^-1 (I - Delta K) x(i-1)
     K = np.array([20.0, 30.0])
-    obs = ReducedOrderObserver(arm, K)
+    obs = ReducedOrderObserver(arm, K, friction_step=friction_step)
     q = np.array([0.2, 0.5])
     obs.update(0.0, q, arm.gravity(q))
     x0 = np.array([0.02, -0.03])
     obs.estimate = x0.copy()
-    A = np.linalg.solve(np.eye(2) + DELTA * np.linalg.solve(cf.H(q), cf.F),
-                        np.eye(2) - DELTA * np.diag(K))
+    hinv_f = np.linalg.solve(cf.H(q), cf.F)
+    if friction_step == 'explicit':
+        A = np.eye(2) - DELTA * (np.diag(K) + hinv_f)
+    else:
+        A = np.linalg.solve(np.eye(2) + DELTA * hinv_f, np.eye(2) - DELTA * np.diag(K))
     pred = x0.copy()
     errs = []
     for i in range(1, 31):

@@ -15,6 +15,7 @@ from .paths import default_params, default_urdf
 from .tables import check_section, NODES, ParamError, SHARED
 from ..core.model import ArmModel, ModelError
 from ..core.model_file import apply_model_file, read_model_file
+from ..estimators import ESTIMATORS, FRICTION_STEPS
 
 
 #: PUMA-560 links 2-3 defaults that only apply to the shipped URDF
@@ -66,9 +67,16 @@ def estimator_options(estimator: str, params: dict) -> dict:
     :param params: the parameters, e.g. :func:`node_params` of ``observer``
     :raises ConfigError: on a value of the wrong type
     """
-    if estimator not in ('kalman', 'model_kf'):
-        return {}
     out = {}
+    if 'friction_step' in getattr(ESTIMATORS.get(estimator), 'options', {}):
+        value = params.get('friction_step')
+        if value is not None:
+            if value not in FRICTION_STEPS:
+                raise ConfigError(f'friction_step: expected one of {", ".join(FRICTION_STEPS)}, '
+                                  f'got {value!r}')
+            out['friction_step'] = value
+    if estimator not in ('kalman', 'model_kf'):
+        return out
     if params.get('position_noise_stddev_deg') is not None:
         try:
             out['position_noise_stddev_deg'] = float(params['position_noise_stddev_deg'])

@@ -16,7 +16,8 @@ from ..core.hydro import SEA_WATER_DENSITY
 from ..core.sensor import NOISE_DEFAULTS, NOISE_MODELS
 from ..core.trajectory import TRAJECTORIES
 from ..core.validation import DEFAULT_MAX_GAP
-from ..estimators import ESTIMATORS, NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD
+from ..estimators import (ESTIMATORS, FRICTION_STEPS, NOMINAL_NOISE_STDDEV_DEG,
+                          NOMINAL_PERIOD)
 from ..runtime.loop_margin import MAX_LOOP_DELAY
 from ..runtime.pipeline import EFFORT_SOURCES, Guards
 from ..runtime.supervisor import GOAL_EFFORT_SHARE, ON_STALE, WatchdogSettings
@@ -291,6 +292,13 @@ OBSERVER = (
           f'{NOMINAL_PERIOD * 1e3:.3f} ms)',
           read_only=False, default_doc='[20.0, 30.0] on a two-joint arm, 20 per joint '
           'otherwise'),
+    Param('friction_step', 'string',
+          'observer, full_order: how the friction enters the discrete law: explicit (eq. (5) '
+          'as printed; refused where unstable), implicit (backward Euler on the friction: '
+          'stable for any friction over inertia, a light wrist) or auto (explicit where the '
+          "largest Delta lambda_max(H^-1 f') over the joint range is at most 1 and the gains "
+          'keep it stable, implicit otherwise); the start-up line says which', 'auto',
+          choices=FRICTION_STEPS),
     Param('kalman_gains', 'double[]',
           'rad^2/s^5 per joint (or one for all): kalman, spectral density S of the white '
           'jerk (process noise); larger is a higher bandwidth (and less lag in a loop: '

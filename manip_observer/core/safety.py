@@ -57,6 +57,28 @@ def worst_damping_rate(arm: ArmModel, count: int = CHECK_CONFIGURATIONS) -> np.n
     return worst
 
 
+def worst_friction_rate(arm: ArmModel, count: int = CHECK_CONFIGURATIONS) -> float:
+    """
+    Return the largest eigenvalue of H^-1(q) D over the joint range (1/s), D the friction slope.
+
+    D = diag(f') with f' the friction's largest slope per joint (``friction_slope``). H^-1 D
+    couples the joints, so this is the whole arm's fastest friction damping, not a joint's:
+    the explicit friction step diverges where Delta times it reaches 2. Its eigenvalues are
+    those of the symmetric D^1/2 H^-1 D^1/2, real and >= 0.
+
+    :param arm: the model
+    :param count: configurations sampled over the joint range (q = 0 among them)
+    """
+    root = np.sqrt(arm.friction_slope())
+    if not np.any(root > 0.0):
+        return 0.0
+    worst = 0.0
+    for q in arm.configurations(count):
+        m = root[:, None] * np.linalg.inv(arm.inertia(q)) * root[None, :]
+        worst = max(worst, float(np.linalg.eigvalsh(m)[-1]))
+    return worst
+
+
 def check_rate(what: str, arm: ArmModel, rate: np.ndarray, period: float) -> None:
     """
     Refuse a per-joint rate (1/s) whose product with ``period`` exceeds :data:`MAX_RATE_PERIOD`.

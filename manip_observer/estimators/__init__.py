@@ -8,7 +8,8 @@ builds one by name. The node, the bag replay and the offline experiment use thes
 
 from typing import Any, Dict, Optional, Sequence, Type
 
-from .base import NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD, STABILITY_BOUND, VelocityEstimator
+from .base import (FRICTION_STEPS, NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD, STABILITY_BOUND,
+                   VelocityEstimator)
 from .filtered_diff import FilteredDifferentiator
 from .full_order import FullOrderObserver
 from .kalman import KalmanFilter
@@ -46,7 +47,8 @@ def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] 
     return cls(model, gains, unsafe=unsafe, period=period, **options)
 
 
-__all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'FullOrderObserver', 'KalmanFilter',
+__all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'FRICTION_STEPS', 'FullOrderObserver',
+           'KalmanFilter',
            'LevantDifferentiator', 'make_estimator', 'ModelKalmanFilter',
            'NOMINAL_NOISE_STDDEV_DEG', 'NOMINAL_PERIOD', 'ReducedOrderObserver',
            'STABILITY_BOUND', 'VelocityEstimator']

@@ -14,6 +14,7 @@ from typing import Any, Dict, Optional, Sequence
 import numpy as np
 
 from ..core.model import ArmModel, ModelError, per_joint
+from ..core.safety import check_rate, SafetyError, worst_damping_rate, worst_friction_rate
 from ..core.sensor import NOMINAL_NOISE_STDDEV_DEG
 
 #: the explicit laws diverge where a rate times Delta reaches this (the checks keep it at 1)
@@ -110,6 +111,10 @@ class VelocityEstimator(ABC):
 
     def _gains_changed(self) -> None:
         """Recompute what depends on the gains (e.g. a steady-state filter gain)."""
+
+    def describe(self) -> str:
+        """Return what the start-up line says of the estimator beyond its name and gains."""
+        return ''
 
     # -- noise ---------------------------------------------------------------------------------
     def noise_gain(self, period: Optional[float] = None) -> np.ndarray:
@@ -263,3 +268,113 @@ def implicit_friction_step(model: ArmModel, h: np.ndarray, x: np.ndarray, step: 
             break
         d, residual, size = trial, r_trial, s_trial
     return d
+
+
+#: the ``friction_step`` option: eq. (5)'s explicit friction, the implicit step
+#: (:func:`implicit_friction_step`), or the explicit one where it is stable by a margin
+FRICTION_STEPS = ('explicit', 'implicit', 'auto')
+#: ``auto`` takes the explicit step while Delta lambda_max(H^-1 f') stays at or below this over
+#: the joint range (the explicit step's friction damping diverges at :data:`STABILITY_BOUND`)
+EXPLICIT_FRICTION_BOUND = 1.0
+
+
+class FrictionStep:
+    """
+    The ``friction_step`` option of an estimator that can take its friction implicitly.
+
+    ``explicit`` is the law as printed: its friction damping leaves 1 - Delta H^-1 f' per step,
+    stable only while Delta lambda_max(H^-1 f') < 2 for the whole arm (H^-1 f' couples the
+    joints). ``implicit`` takes it by :func:`implicit_friction_step`, stable for any friction
+    over inertia (a real arm's light wrist). ``auto`` takes the explicit step where
+    Delta lambda_max(H^-1 f'), the largest over ``ArmModel.configurations()``, is at most
+    :data:`EXPLICIT_FRICTION_BOUND` and the gains pass the explicit step's check, the implicit
+    one otherwise. Without friction the two steps are the same. A class using it calls
+    :meth:`_configure_friction_step` from ``_configure`` and implements
+    :meth:`_explicit_refusal`.
+    """
+
+    def _configure_friction_step(self) -> None:
+        mode = self.settings['friction_step']
+        if mode not in FRICTION_STEPS:
+            raise ModelError(f'{self.name}: friction_step must be one of '
+                             f'{", ".join(FRICTION_STEPS)}, got {mode!r}')
+        self.friction_mode = mode
+        # the model is fixed for the estimator's life: whether it has friction, how stiff
+        self._frictional = bool(np.any(self.model.friction_slope() > 0.0))
+        self.max_friction_rate = worst_friction_rate(self.model)   # 1/s, max lambda(H^-1 f')
+        self._worst_damping = worst_damping_rate(self.model)       # 1/s, max (H^-1 f')_jj
+        # H^-1(q) f' at the configurations the explicit step is checked at (1/s)
+        slope = np.diag(self.model.friction_slope())
+        self._hinv_slopes = [np.linalg.solve(self.model.inertia(q), slope)
+                             for q in self.model.configurations()] if self._frictional else []
+        self._explicit: Optional[bool] = None   # the step the gains take; None: not yet known
+
+    def friction_figure(self, period: Optional[float] = None) -> float:
+        """
+        Return Delta lambda_max(H^-1 f'), the largest over the joint range (dimensionless).
+
+        :param period: Delta (s); default the estimator's ``period``
+        """
+        return (self.period if period is None else float(period)) * self.max_friction_rate
+
+    def _explicit_refusal(self, k: np.ndarray, period: float) -> Optional[str]:
+        """Return why gains ``k`` at ``period`` make the explicit step unstable, or None."""
+        raise NotImplementedError
+
+    def _rate_refusal(self, what: str, rate: np.ndarray, period: float) -> Optional[str]:
+        # check_rate's line, as a reason rather than a raise
+        try:
+            check_rate(what, self.model, rate, period)
+        except SafetyError as exc:
+            return str(exc)
+        return None
+
+    def explicit_for(self, k: np.ndarray, period: float) -> bool:
+        """Return whether gains ``k`` at ``period`` take the explicit friction step."""
+        if not self._frictional or self.friction_mode == 'explicit':
+            return True
+        if self.friction_mode == 'implicit':
+            return False
+        return (self.friction_figure(period) <= EXPLICIT_FRICTION_BOUND
+                and self._explicit_refusal(k, period) is None)
+
+    @property
+    def friction_step(self) -> str:
+        """Return the step taken with the current gains: ``explicit`` or ``implicit``."""
+        return 'explicit' if self.explicit_for(self.gains, self.period) else 'implicit'
+
+    def check_gains(self, gains: Optional[Sequence[float]],
+                    period: Optional[float] = None) -> np.ndarray:
+        """
+        Validate gains as the estimator does; with ``friction_step: explicit``, for that step.
+
+        The explicit step asked for is refused where it is unstable, the default gains
+        included (``auto`` takes the implicit step there instead).
+
+        :param gains: one per joint, one for all, or None for the defaults
+        :param period: the sample interval (s); default the estimator's ``period``
+        :raises ModelError: see :meth:`VelocityEstimator.check_gains`, and on an unstable
+            explicit step asked for
+        """
+        k = super().check_gains(gains, period)
+        if not self.unsafe and self._frictional and self.friction_mode == 'explicit':
+            reason = self._explicit_refusal(k, self.period if period is None else period)
+            if reason is not None:
+                raise ModelError(f'{reason} (friction_step explicit; implicit or auto take the '
+                                 'friction implicitly)')
+        return k
+
+    def _gains_changed(self) -> None:
+        super()._gains_changed()
+        self._explicit = None
+
+    def _explicit_step(self) -> bool:
+        # the step the gains take, worked out once per gain set (not on every sample)
+        if self._explicit is None:
+            self._explicit = self.explicit_for(self.gains, self.period)
+        return self._explicit
+
+    def describe(self) -> str:
+        """Return the friction step taken and the figure it was chosen by."""
+        return (f'friction step {self.friction_step} '
+                f'(max Δ·λ(H⁻¹f′) = {self.friction_figure():.2f})')

@@ -75,6 +75,7 @@ class Setup:
     gains: Optional[List[float]] = None  # 1/s, K of the observer and a of the filter
     kalman_gains: Optional[List[float]] = None      # rad^2/s^5, jerk spectral density S
     kalman_steady_state: bool = default(OBSERVER, 'kalman_steady_state')
+    friction_step: str = default(OBSERVER, 'friction_step')  # explicit | implicit | auto
     levant_gains: Optional[List[float]] = None      # rad/s^3, Lipschitz constant L
     full_order_gains: Optional[List[float]] = None  # 1/s, bandwidth w
     model_kf_gains: Optional[List[float]] = None    # N^2 m^2/s, disturbance density S
@@ -192,10 +193,11 @@ class Setup:
         return [float(v) for v in values] if values else None
 
     def options_for(self, estimator: str) -> dict:
-        """Return the estimator's own settings (the Kalman filter's sigma and gain mode)."""
+        """Return the estimator's own settings (friction step, Kalman sigma and gain mode)."""
         return estimator_options(estimator, {
             'position_noise_stddev_deg': self.position_noise_stddev_deg,
             'kalman_steady_state': bool(self.kalman_steady_state),
+            'friction_step': self.friction_step,
             'model_kf_correlation_time': self.model_kf_correlation_time,
             'model_kf_dynamics': bool(self.model_kf_dynamics)})
 

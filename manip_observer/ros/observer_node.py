@@ -90,7 +90,8 @@ class ObserverNode(ManagedNode):
         self.sample_period = declare_shared(self, 'sample_period')  # s
         sigma_deg = declare_shared(self, 'position_noise_stddev_deg')  # degrees
         steady_state = declare(self, spec['kalman_steady_state'])
-        options = {'position_noise_stddev_deg': sigma_deg, 'kalman_steady_state': steady_state}
+        options = {'position_noise_stddev_deg': sigma_deg, 'kalman_steady_state': steady_state,
+                   'friction_step': declare(self, spec['friction_step'])}
         for key in MODEL_KF_OPTIONS:
             options[key] = declare(self, spec[key])
         options = estimator_options(name, options)
@@ -155,9 +156,10 @@ class ObserverNode(ManagedNode):
         # s, receipt times of the latest accepted commands (what the tests rebuild the run from)
         self.effort_times: deque = deque(maxlen=10000)
         self.health = Health(self, 1.0 / self.sample_period, self._health)
+        note = self.pipeline.estimator.describe()
         self.get_logger().info(
             f'{self.arm.source}: joints {", ".join(self.arm.joint_names)}; estimator {name}, '
-            f'gains {effective}; effort from {self.effort_source}')
+            f'gains {effective}{"; " + note if note else ""}; effort from {self.effort_source}')
 
     # -- parameters ----------------------------------------------------------------------------
     def _check_parameters(self, params) -> SetParametersResult:
@@ -180,8 +182,11 @@ class ObserverNode(ManagedNode):
             return
         for p in params:
             if p.name == self.gains_key:
-                self.pipeline.estimator.set_gains(list(p.value or []), self.sample_period)
-                self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
+                est = self.pipeline.estimator
+                est.set_gains(list(p.value or []), self.sample_period)
+                note = est.describe()
+                self.get_logger().info(f'gains now {est.gains.tolist()}'
+                                       + (f'; {note}' if note else ''))
 
     def _check_noise(self, est) -> None:
         check_estimate_noise(self.arm, est, self.kd, self.sigma, self.sample_period)
