@@ -43,7 +43,9 @@ observer:
     #   (replay): in the live loop kalman lags at it, and the gains above need S >= 50
     kalman_gains: [1.0]
     kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
-    levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
+    # rad/s^3: Lipschitz constant L of the acceleration. 20 replays the sample bags within
+    #   1.5x of the best L and suits the gains below; the paper's loop needs 600 (paper.yaml)
+    levant_gains: [20.0]
     full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
     # model_kf_gains: N^2 m^2/s, spectral density S of model_kf's disturbance torque, per joint
     #   (a joint of small inertia, a wrist, wants its own). Unset = 2 rms^2 / T from the

@@ -21,6 +21,7 @@ BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
     ('suite_cpu.py', ['| bare_relay ', '| observer_node ', '| record_bag ', '| the suite ',
                       '| measurement -> relay publish']),
     ('kalman_default.py', ['| S (rad²/s⁵) |', '| 1 (default) |', '| 3000 |']),
+    ('levant_default.py', ['| L (rad/s³) |', '| 20 (default) |', '| 60 |']),
 ])
 def test_benchmark_runs(script, expected, tmp_path):
     script, *extra = script.split()

@@ -309,7 +309,7 @@ OBSERVER = (
           'sample_period) instead of propagating the covariance', False),
     Param('levant_gains', 'double[]',
           'rad/s^3 per joint (or one for all): levant, Lipschitz constant L of the '
-          'acceleration', read_only=False, default_doc='[600.0]'),
+          'acceleration', read_only=False, default_doc='[20.0]'),
     Param('full_order_gains', 'double[]',
           '1/s per joint (or one for all): full_order (Nicosia-Tomei), bandwidth w; '
           'L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',

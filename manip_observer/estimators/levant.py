@@ -34,8 +34,16 @@ class LevantDifferentiator(VelocityEstimator):
     gain_doc = 'rad/s^3, Lipschitz constant L of the acceleration'
 
     def default_gains(self) -> np.ndarray:
-        """Return L = 600 rad/s^3 per joint, near the best of the paper-loop sweep."""
-        return np.full(self.n, 600.0)
+        """
+        Return L = 20 rad/s^3 per joint: for estimation and the live loop's gains.
+
+        Replaying the sample bags it is within 1.5x of the best L (benchmarks/levant_default.py:
+        the PUMA's 0.028 rad/s against 0.019 at L = 3), and in the offline closed loop at the
+        live K_p, K_d it tracks closer than L = 600. Lower, the loop's elbow loses the sliding
+        mode (L = 15 fails on some seeds); the paper's stiffer loop needs L of about 600
+        (config/paper.yaml).
+        """
+        return np.full(self.n, 20.0)
 
     def _check_stability(self, k: np.ndarray, period: float) -> None:
         # homogeneous: the discrete differentiator converges for every L > 0 and Delta > 0
