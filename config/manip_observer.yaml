@@ -34,12 +34,18 @@ observer:
   ros__parameters:
     estimator: observer          # observer | filtered_diff | kalman | levant | full_order | model_kf
     gains: [20.0, 30.0]          # 1/s: K of the observer, or a of the filter (paper: both 20, 30)
+    # observer, full_order: explicit = eq. (5) as printed, implicit = the friction by backward
+    #   Euler (stable on a stiff light wrist), auto = explicit where max Delta lambda(H^-1 f')
+    #   <= 1 over the joint range (the PUMA: 0.03), implicit otherwise
+    friction_step: auto
     # The other estimators' gains, one per joint or one for all (each its own unit):
     # rad^2/s^5: spectral density S of the white jerk (process noise). 1 is for estimation
     #   (replay): in the live loop kalman lags at it, and the gains above need S >= 50
     kalman_gains: [1.0]
     kalman_steady_state: false   # true: fixed steady-state gain (discrete Riccati at sample_period)
-    levant_gains: [600.0]        # rad/s^3: Lipschitz constant L of the acceleration
+    # rad/s^3: Lipschitz constant L of the acceleration. 20 replays the sample bags within
+    #   1.5x of the best L and suits the gains below; the paper's loop needs 600 (paper.yaml)
+    levant_gains: [20.0]
     full_order_gains: [5.0]      # 1/s: bandwidth w of Nicosia-Tomei (L_D = 2 w, k_P = H w^2)
     # model_kf_gains: N^2 m^2/s, spectral density S of model_kf's disturbance torque, per joint
     #   (a joint of small inertia, a wrist, wants its own). Unset = 2 rms^2 / T from the
