@@ -5,7 +5,7 @@ from pathlib import Path
 import subprocess
 import sys
 
-from manip_observer.bag.bagfile import BagReader
+from manip_observer.bag.same_run import COMMANDS, differences, run_content, STAMPED
 import numpy as np
 import pytest
 
@@ -13,8 +13,7 @@ pytestmark = pytest.mark.timeout(240)
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / 'scripts' / 'launch.sh'
-STAMPED = ('/joint_states', '/joint_states_true', '/joint_states_estimated',
-           '/desired_joint_states')
+PARAMS = str(ROOT / 'config' / 'manip_observer.yaml')
 
 
 def _launch(bag: Path, *extra: str) -> subprocess.CompletedProcess:
@@ -22,32 +21,15 @@ def _launch(bag: Path, *extra: str) -> subprocess.CompletedProcess:
                            str(bag), *extra], capture_output=True, text=True, timeout=200)
 
 
-def _content(bag: Path) -> dict:
-    """Every stamped topic's (stamp, values) and the commands in order (receipt times aside)."""
-    out = {}
-    with BagReader(bag) as reader:
-        for m in reader.messages():
-            if m.topic in STAMPED:
-                msg = reader.deserialize(m.rawdata, m.msgtype)
-                out.setdefault(m.topic, []).append(
-                    (msg.header.stamp.sec, msg.header.stamp.nanosec, tuple(msg.position),
-                     tuple(msg.velocity), tuple(msg.effort)))
-            elif m.topic == '/effort_controller/commands':
-                out.setdefault(m.topic, []).append(
-                    tuple(reader.deserialize(m.rawdata, m.msgtype).data))
-    return {k: sorted(v) if k in STAMPED else v for k, v in out.items()}
-
-
 def test_two_lockstep_runs_are_the_same_run_and_track_as_offline(tmp_path):
     first = _launch(tmp_path / 'a', '--max-error', '2')
     second = _launch(tmp_path / 'b')
     assert first.returncode == 0, first.stderr[-3000:]
     assert second.returncode == 0, second.stderr[-3000:]
-    a, b = _content(tmp_path / 'a'), _content(tmp_path / 'b')
-    assert set(a) == set(STAMPED) | {'/effort_controller/commands'}
+    a, b = run_content(tmp_path / 'a'), run_content(tmp_path / 'b')
+    assert set(a) == set(STAMPED) | {COMMANDS}
     assert len(a['/joint_states']) == 750     # 5 s of simulated time at 150 Hz, every sample
-    for topic in a:
-        assert a[topic] == b[topic], topic
+    assert differences(a, b) == []
     # the same parameter file offline: live tracking within 30 % of the 10-seed mean
     out = tmp_path / 'offline'
     subprocess.run([sys.executable, '-m', 'manip_observer.cli.run_experiment', '--out', str(out),
@@ -105,3 +87,163 @@ def test_a_lockstep_arm_short_of_its_subscribers_starts_after_start_timeout(ros)
     assert 'starting with 1 of 3 joint_states subscribers after start_timeout 0.5 s' in err
     lines = [x for x in err.splitlines() if 'lockstep:' in x]
     assert len(lines) == 1 and 'acknowledgement' in lines[0], err[-2000:]
+
+
+# -- in-process: one node, its inputs delivered in the order a loaded machine may give them --
+TICK_NS = 4_000_000                  # the 250 Hz control ticks
+N_SAMPLES = 12                       # 80 ms of simulated time
+
+
+def _sample_ns(i: int) -> int:
+    """Return sample i's time as the lockstep arm stamps it (1500 Hz steps, every 10th)."""
+    from manip_observer.ros.common import LOCKSTEP_ORIGIN_NS
+    return LOCKSTEP_ORIGIN_NS + int(round(i * 10 * 1e9 / 1500.0))
+
+
+def _events():
+    """Yield ('sample', i, ns) and ('tick', j, ns) in the arm's order (a sample first on a tie)."""
+    from manip_observer.ros.common import LOCKSTEP_ORIGIN_NS
+    ticks = range(LOCKSTEP_ORIGIN_NS, _sample_ns(N_SAMPLES) + 1, TICK_NS)
+    merged = [(ns, 1, 'tick', j) for j, ns in enumerate(ticks)]
+    merged += [(_sample_ns(i), 0, 'sample', i) for i in range(1, N_SAMPLES + 1)]
+    for ns, _, kind, k in sorted(merged):
+        yield kind, k, ns
+
+
+def _counting(node, topic: str, counts: dict) -> None:
+    """Count the messages ``node`` takes on ``topic`` (its subscription's callback, wrapped)."""
+    sub = next(s for s in node.subscriptions if s.topic_name == topic)
+    inner = sub.callback
+    counts[topic] = 0
+
+    def counted(msg, info):
+        counts[topic] += 1
+        return inner(msg, info)
+
+    def counted_alone(msg):
+        counts[topic] += 1
+        return inner(msg)
+    with_info = sub._callback_type is not type(sub).CallbackType.MessageOnly
+    sub.callback = counted if with_info else counted_alone
+
+
+def _stamp(ns: int):
+    from manip_observer.ros.common import ns_to_stamp
+    return ns_to_stamp(ns)
+
+
+def _lockstep_args(node: str, *extra: str) -> list:
+    return ['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=true',
+            '-p', f'{node}:lockstep:=true', *extra]
+
+
+def _controller_run(estimate_first: bool) -> tuple:
+    """
+    Play the arm and the observer to a lockstep controller; return its acks and commands.
+
+    Each sample's joint_states and estimate go out one after the other, the second only once
+    the controller has taken the first: the estimate first when ``estimate_first``.
+    """
+    from manip_observer.ros.common import joint_state
+    from manip_observer.ros.controller_node import ControllerNode
+    from ros_helpers import Harness
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, Header
+    ros = Harness()
+    try:
+        ctl = ros.add(ControllerNode(context=ros.context, cli_args=_lockstep_args(
+            'controller', '-p', 'controller:move_start:=0.0')))
+        taken: dict = {}
+        for topic in ('/joint_states', '/joint_states_estimated'):
+            _counting(ctl, topic, taken)
+        acks = ros.collect(Header, 'lockstep/ack')
+        cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+        clock = ros.publisher(Clock, '/clock', subscribers=2)   # its time source's, and its own
+        pubs = {t: ros.publisher(JointState, t) for t in taken}
+        assert ros.spin_until(lambda: ctl.pub_ack.get_subscription_count() >= 1
+                              and ctl.pub_cmd.get_subscription_count() >= 1, 5.0)
+        names = ctl.arm.joint_names
+        order = list(pubs)[::-1] if estimate_first else list(pubs)
+        for kind, k, ns in _events():
+            clock.publish(Clock(clock=_stamp(ns)))
+            if kind == 'tick':
+                assert ros.spin_until(lambda: any(
+                    a.stamp == _stamp(ns) for a in acks), 5.0), f'no ack of tick {ns}'
+                continue
+            q, v = [0.1 + 1e-4 * k, 0.2 - 1e-4 * k], [0.015 * k, -0.01 * k]
+            for topic in order:
+                msg = joint_state(names, _stamp(ns), q, v if 'estimated' in topic else ())
+                n = taken[topic]
+                pubs[topic].publish(msg)
+                assert ros.spin_until(lambda: taken[topic] > n, 5.0), topic
+        assert ros.spin_until(lambda: len(cmds) == sum(
+            a.frame_id == 'commanded' for a in acks), 5.0)
+        return [(a.stamp.nanosec, a.frame_id) for a in acks], [tuple(c.data) for c in cmds]
+    finally:
+        ros.close()
+
+
+def test_a_lockstep_controller_steps_the_same_whether_an_estimate_or_its_sample_comes_first():
+    # the estimate of a sample can reach the controller before the sample's joint_states (two
+    # topics); the move starts on the first estimate, from the measured position
+    acks_a, cmds_a = _controller_run(estimate_first=False)
+    acks_b, cmds_b = _controller_run(estimate_first=True)
+    assert sum(f == 'commanded' for _, f in acks_a) >= 15, acks_a
+    assert acks_b == acks_a
+    assert cmds_b == cmds_a
+
+
+def _observer_run(with_clock: bool) -> list:
+    """
+    Play the arm and the controller to a lockstep observer; return what it publishes per sample.
+
+    With ``with_clock`` its own clock is at each sample's time when the sample comes (the
+    /clock message taken first); without, it has taken no /clock at all (rclpy's time source
+    subscribes best effort, depth 1: a loaded machine can leave it behind the arm's clock).
+    """
+    from manip_observer.ros.common import joint_state
+    from manip_observer.ros.observer_node import ObserverNode
+    from ros_helpers import Harness
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, Header
+    ros = Harness()
+    try:
+        obs = ros.add(ObserverNode(context=ros.context, cli_args=_lockstep_args('observer')))
+        out = []
+        ros.tester.create_subscription(JointState, 'joint_states_estimated', lambda m: out.append(
+            (m.header.stamp.nanosec, tuple(m.position), tuple(m.velocity))), 10)
+        ros.tester.create_subscription(Header, 'lockstep/sample_ack', lambda m: out.append(
+            (m.stamp.nanosec, m.frame_id)), 10)
+        clock = ros.publisher(Clock, '/clock')
+        ack = ros.publisher(Header, 'lockstep/ack')
+        cmd = ros.publisher(Float64MultiArray, 'effort_controller/commands')
+        js = ros.publisher(JointState, 'joint_states')
+        assert ros.spin_until(lambda: obs.pub.get_subscription_count() >= 1
+                              and obs.pub_sample_ack.get_subscription_count() >= 1, 5.0)
+        names = obs.arm.joint_names
+        for kind, k, ns in _events():
+            if kind == 'tick':
+                commanded = k >= 2   # the ticks before the first sample command nothing
+                if commanded:
+                    cmd.publish(Float64MultiArray(data=[30.0 + k, 10.0 - 0.5 * k]))
+                ack.publish(Header(stamp=_stamp(ns),
+                                   frame_id='commanded' if commanded else 'idle'))
+                continue
+            if with_clock:
+                clock.publish(Clock(clock=_stamp(ns)))
+                assert ros.spin_until(lambda: obs.get_clock().now().nanoseconds == ns, 5.0)
+            n = len(out)
+            js.publish(joint_state(names, _stamp(ns), [0.1 + 1e-4 * k, 0.2 - 2e-4 * k]))
+            assert ros.spin_until(lambda: len(out) > n, 5.0), f'nothing for sample {k}'
+        return out
+    finally:
+        ros.close()
+
+
+def test_a_lockstep_observer_estimates_the_same_whatever_its_own_clock_says():
+    in_step = _observer_run(with_clock=True)
+    no_clock = _observer_run(with_clock=False)
+    assert len(in_step) == N_SAMPLES and all(len(x) == 3 for x in in_step), in_step
+    assert no_clock == in_step

@@ -34,7 +34,7 @@ changes are refused with the reason, and a lockstep controller still acknowledge
 lifecycle publisher: commands go on after deactivate until the arm is at rest.
 """
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import fields
 import math
 from typing import Callable, Optional
@@ -135,6 +135,8 @@ class ControllerNode(ManagedNode):
         # s: the latest sample whose measurement, and whose estimate, is taken or refused (a
         # lockstep tick waits for both)
         self._settled = [None, None]
+        # lockstep: estimates that came before their sample's joint_states, taken after it
+        self._early: deque = deque()
         self.lockstep = declare(self, spec['lockstep'])
         if self.lockstep:
             # ticks on the lockstep arm's /clock: each tick at its own time, acknowledged in
@@ -184,6 +186,7 @@ class ControllerNode(ManagedNode):
         self._stamps = [None, None]   # lockstep ticks wait for no input while unconfigured
         self._settled = [None, None]
         self._pending_estimate = None
+        self._early.clear()
         self._from_first_sample = False
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -488,6 +491,8 @@ class ControllerNode(ManagedNode):
             self._reject('joint_states_' + reason, detail.strip('()'))
             if self.lockstep:
                 self._settle(0, stamp)   # refused, but the tick need not wait for it
+        while self._early and stamp_to_seconds(self._early[0].header.stamp) <= stamp:
+            self._on_estimate(self._early.popleft())
 
     def take_estimates_in_memory(self) -> Callable[[bytes], None]:
         """
@@ -537,6 +542,13 @@ class ControllerNode(ManagedNode):
             self._settle(1, stamp_to_seconds(msg.stamp))
 
     def _on_estimate(self, msg: ReceivedJointState) -> None:
+        if self.lockstep and (self._settled[0] is None or
+                              stamp_to_seconds(msg.header.stamp) > self._settled[0]):
+            # lockstep: the estimate before its sample's joint_states (two topics, no order
+            # between them): taken once that sample is, so that a run is the same whichever
+            # comes first (the first estimate starts the move from the measured position)
+            self._early.append(msg)
+            return
         verdict = self._est.check(stamp_to_seconds(msg.header.stamp), msg.name, msg.velocity)
         if not verdict.ok:
             self._reject('estimate_' + verdict.reason, verdict.detail)

@@ -243,6 +243,12 @@ class ObserverNode(ManagedNode):
 
     def _take_joint_state(self, msg: ReceivedJointState, info: dict) -> None:
         received = ns_to_seconds(now_ns(self))
+        if self.lockstep:
+            # received when it was sampled: this node's own clock follows /clock through
+            # rclpy's best-effort, depth-1 subscription, which can lag the arm's or have
+            # taken nothing yet (time 0: the first samples out by more than max_clock_skew),
+            # and what the estimator takes must not depend on it
+            received = stamp_to_seconds(msg.header.stamp)
         doubled = self.sources.update(received, info.get('publication_sequence_number'),
                                       msg.name)
         if doubled:
