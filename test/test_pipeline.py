@@ -143,14 +143,18 @@ def test_pipeline_never_returns_a_non_finite_estimate(arm):
     assert pipe.rejected == {}
 
 
-def test_absurd_effort_is_clamped_to_the_urdf_limits(arm):
+def test_an_effort_just_past_the_limit_is_clamped_and_an_absurd_one_refused(arm):
     pipe = EstimationPipeline(arm, 'observer')
     ref = EstimationPipeline(arm, 'observer')
     pipe.add_joint_state(0.0, NAMES, [0.0, 0.0])
     ref.add_joint_state(0.0, NAMES, [0.0, 0.0])
-    assert pipe.add_effort(0.0, [1e6, -1e6])
+    assert pipe.add_effort(0.0, [186.4 * 1.005, -89.4 * 1.005])   # within 1 %: clamped
     ref.add_effort(0.0, [186.4, -89.4])
     assert pipe.events['effort_clamped'] == 1
+    # 1e6 N m, or 2 % past the limit: refused, the previous command holds (as on the arm)
+    assert not pipe.add_effort(0.5 / 150.0, [1e6, -1e6])
+    assert not pipe.add_effort(0.5 / 150.0, [0.0, 89.4 * 1.02])
+    assert pipe.rejected['effort_beyond_limit'] == 2
     for k in range(1, 4):
         a = pipe.add_joint_state(k / 150.0, NAMES, [0.0, 0.0])
         b = ref.add_joint_state(k / 150.0, NAMES, [0.0, 0.0])

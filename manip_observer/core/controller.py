@@ -26,6 +26,24 @@ def limit_effort(tau: np.ndarray, limit: np.ndarray) -> np.ndarray:
     return _clamp(tau, usable_limit(limit))
 
 
+#: a command beyond the effort limit by more than this share is absurd: refused (by the sim arm
+#: and the estimation pipeline alike), not clamped. The package's controller never sends more
+#: than the limit (it clamps its own output), so such a value is no saturating controller's but
+#: a fault, and clamped it would be full torque for as long as it holds; within the share
+#: (another controller's rounding of the limits) it is clamped
+ABSURD_EFFORT_SHARE = 0.01
+
+
+def beyond_limit(tau: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """
+    Return per joint whether ``|tau|`` exceeds its limit by more than ABSURD_EFFORT_SHARE.
+
+    :param tau: effort per joint (N m), finite
+    :param limit: the effort limit per joint (N m); a non-positive or non-finite one is none
+    """
+    return np.abs(tau) > usable_limit(limit) * (1.0 + ABSURD_EFFORT_SHARE)
+
+
 def usable_limit(limit: np.ndarray) -> np.ndarray:
     """Return the effort limit (N m) with a non-positive or non-finite one as no limit (inf)."""
     return np.where((limit > 0) & np.isfinite(limit), limit, np.inf)

@@ -35,7 +35,7 @@ from .common import (declare, declare_shared, ERROR, Health, load_arm_from_param
 from ..bag.cdr import encode_joint_state
 from ..config.params import per_joint_or_default, PUMA_INITIAL
 from ..config.tables import NODES
-from ..core.controller import limit_effort
+from ..core.controller import ABSURD_EFFORT_SHARE, beyond_limit, limit_effort, usable_limit
 from ..core.hydro import HYDRO_KEYS, HydroParams
 from ..core.model import ModelError, per_joint
 from ..core.plant import Plant
@@ -228,13 +228,24 @@ class SimArmNode(Node):
     def _on_command(self, data) -> None:
         """Take an effort command's data (N m, joint order)."""
         t = self._now_ns if self.lockstep else now_ns(self)
-        if self.lockstep:
-            self._commands_received += 1
         verdict = check_effort(data, self.arm.nv)
         if not verdict.ok:
             self._reject(verdict.reason, f'{verdict.detail} ignored; the previous command holds')
             return
         tau = verdict.q
+        beyond = beyond_limit(tau, self.arm.effort_limit)
+        if beyond.any():
+            # absurd, not a saturating controller's: refused, the previous command holds
+            limit = usable_limit(self.arm.effort_limit)
+            worst = int(np.argmax(np.where(beyond, np.abs(tau) / limit, 0.0)))
+            self._reject('beyond_effort_limit', (
+                f'effort {tau[worst]:.4g} N m on {self.arm.joint_names[worst]}, beyond its URDF '
+                f'limit {limit[worst]:g} N m by more than {ABSURD_EFFORT_SHARE:.0%}: ignored; '
+                'the previous command holds'))
+            return
+        if self.lockstep:
+            # counted once taken: a refused one (another publisher's) is none the ticks wait for
+            self._commands_received += 1
         self._commands.append((t, limit_effort(tau, self.arm.effort_limit)))
         self._integrate_ahead(t)
 

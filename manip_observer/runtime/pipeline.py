@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ..core.controller import ABSURD_EFFORT_SHARE, beyond_limit
 from ..core.effort import HeldEffort
 from ..core.model import ArmModel, ModelError, per_joint
 from ..core.monitors import slope, StuckDetector
@@ -149,7 +150,9 @@ class EstimationPipeline:
         :param t: when the command takes effect (s)
         :param values: N m per joint, in model order
         :returns: whether it was accepted (rejections counted as ``effort_length`` or
-            ``effort_non_finite``; a clamped one is accepted and counted as ``effort_clamped``)
+            ``effort_non_finite``, or ``effort_beyond_limit`` beyond the limit by more than
+            ``ABSURD_EFFORT_SHARE``; one clamped to the limit is accepted and counted as
+            ``effort_clamped``)
         """
         tau = np.array(values, dtype=float).ravel()  # a copy: the signal keeps it
         if tau.size != self.model.nv or not all_true(np.abs(tau) <= self._effort_bound):
@@ -157,6 +160,13 @@ class EstimationPipeline:
             if not verdict.ok:
                 self.effort_rejected[verdict.reason] += 1
                 self.last_rejection = verdict.detail
+                return False
+            if beyond_limit(tau, self.effort_limit).any():
+                # absurd (core.controller.ABSURD_EFFORT_SHARE): the arm refuses it and holds
+                # the previous command, and so is it taken here
+                self.effort_rejected['effort_beyond_limit'] += 1
+                self.last_rejection = 'an effort beyond the URDF limit by more than ' \
+                    f'{ABSURD_EFFORT_SHARE:.0%}'
                 return False
             self.events['effort_clamped'] += 1  # the arm applies no more than its limit
             tau = np.clip(tau, -self.effort_limit, self.effort_limit)
