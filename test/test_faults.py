@@ -271,7 +271,7 @@ def three_nodes(ros, **controller):
     return sim, obs, ctl
 
 
-def test_absurd_effort_into_the_observer_is_clamped(ros):
+def test_absurd_effort_into_the_observer_is_refused(ros):
     sim, obs, ctl = three_nodes(ros)
     est = ros.collect(JointState, 'joint_states_estimated')
     true = ros.collect(JointState, 'joint_states_true')
@@ -282,9 +282,9 @@ def test_absurd_effort_into_the_observer_is_clamped(ros):
     v = np.array([m.velocity for m in est[n:]])
     v_true = np.array([m.velocity for m in true[-75:]])
     print(f'1e6 N m effort: largest estimate {np.max(np.abs(v), axis=0)} rad/s')
-    # unclamped, this effort would drive the estimates to 1e207 rad/s; it is clamped to the
-    # URDF limit for the one command interval and the estimate stays within the velocity limit
-    assert obs.pipeline.events['effort_clamped'] == 1
+    # taken, this effort would drive the estimates to 1e207 rad/s (clamped to the URDF limit:
+    # full torque the arm never applied); it is refused, as the arm refuses it
+    assert obs.pipeline.rejected['effort_beyond_limit'] == 1
     assert np.all(np.abs(v) <= 4.0)
     assert np.all(np.abs(v[-10:] - v_true[-10:]) < 0.3)   # and comes back to the truth
 
@@ -547,3 +547,84 @@ def test_an_outside_torque_pushes_the_elbow_past_its_limit_and_it_is_brought_bac
     assert max(np.diff(stamps)) < 0.05, max(np.diff(stamps))
     limit = np.asarray(ctl.arm.effort_limit)
     assert not any(np.any(np.abs(c.data) >= 0.99 * limit) for c in cmds)
+
+
+#: s of simulated time of the absurd-command test's lockstep runs, and when the command comes:
+#: the move has ended by 0.6 s, and the nodes' graph checks (every 0.1 s of the arm's time)
+#: are 50 ms away, so that none sees the second publisher in the few milliseconds it lives
+ABSURD_RUN, ABSURD_AT = 2.6, 2.05
+
+
+def _resting_lockstep_run(absurd_command: bool) -> tuple:
+    """
+    Run the three nodes in lockstep, the arm at rest; return what the arm and the observer said.
+
+    With ``absurd_command`` a second publisher sends one 1e6 N m command at ABSURD_AT s of the
+    arm's time and is gone once the arm and the observer have taken it (as ``ros2 topic pub
+    --once``). Returns (joint_states_true, joint_states_estimated, the arm's rejections, the
+    observer's) with the states as (stamp, position, velocity, effort).
+    """
+    import struct
+    from ros_helpers import Harness
+    ros = Harness()
+    try:
+        from_file = ['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=true']
+        sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
+            '-p', 'sim_arm:lockstep:=true', '-p', f'sim_arm:lockstep_duration:={ABSURD_RUN}']))
+        obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file + [
+            '-p', 'observer:lockstep:=true']))
+        ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
+            '-p', 'controller:move_start:=0.1', '-p', 'controller:move_duration:=0.5',
+            '-p', 'controller:goal_position:=[0.0, 0.0]', '-p', 'controller:lockstep:=true']))
+        true = ros.collect(JointState, 'joint_states_true')
+        est = ros.collect(JointState, 'joint_states_estimated')
+        taken = []
+        for node in (sim, obs):
+            sub = next(s for s in node.subscriptions
+                       if s.topic_name == '/effort_controller/commands')
+
+            def counted(raw, inner=sub.callback, who=node.get_name()):
+                taken.extend([who] if struct.pack('<d', 1e6) in raw else [])
+                inner(raw)
+            sub.callback = counted
+        # wall-time bounds: a lockstep run goes at the speed the machine allows
+        if absurd_command:
+            assert ros.spin_until(lambda: true and stamp_to_seconds(
+                true[-1].header.stamp) >= ABSURD_AT + 1.0, 60.0)
+            pub = ros.tester.create_publisher(Float64MultiArray, 'effort_controller/commands',
+                                              10)
+            assert ros.spin_until(lambda: pub.get_subscription_count() >= 2, 5.0)
+            pub.publish(Float64MultiArray(data=[1e6, 1e6]))
+            assert ros.spin_until(lambda: len(taken) == 2, 5.0), taken   # both have taken it
+            ros.tester.destroy_publisher(pub)
+        assert ros.spin_until(lambda: sim.done, 60.0)
+        n_true = sim._sample
+        assert ros.spin_until(lambda: len(true) >= n_true and len(est) >= n_true, 10.0)
+        assert ctl.trajectory is not None and ctl.trajectory.t_end < ABSURD_AT + 1.0 - 0.3
+
+        def states(msgs):
+            return [(stamp_to_seconds(m.header.stamp), tuple(m.position), tuple(m.velocity),
+                     tuple(m.effort)) for m in msgs]
+        return states(true), states(est), dict(sim.rejected), dict(obs.pipeline.rejected)
+    finally:
+        ros.close()
+
+
+def test_one_absurd_effort_command_from_a_second_publisher_leaves_the_resting_arm_still():
+    # in lockstep (the arm owns the clock), so that the arm at rest is at rest on a loaded
+    # machine too (a stall of the wall-clock loop moves it by degrees), and the run with the
+    # command can be compared with the same run without it
+    true, est, arm_rejected, obs_rejected = _resting_lockstep_run(absurd_command=True)
+    ref_true, ref_est, _, _ = _resting_lockstep_run(absurd_command=False)
+    t_cmd = ABSURD_AT + 1.0   # s, the arm's origin is at 1 s
+    q_rest = np.array([q for t, q, _, _ in true if t <= t_cmd][-1])
+    moved = np.degrees(np.max(np.abs([np.array(q) - q_rest for t, q, _, _ in true
+                                      if t > t_cmd]), axis=0))
+    print(f'one 1e6 N m command at rest: the arm moved {moved} deg; sim_arm rejected '
+          f'{arm_rejected}; observer rejected {obs_rejected}')
+    assert np.all(moved < 1.0), moved
+    # refused by both, it changed nothing: the arm and the estimates are the run without it
+    assert true == ref_true
+    assert est == ref_est
+    assert arm_rejected == {'beyond_effort_limit': 1}
+    assert obs_rejected == {'effort_beyond_limit': 1}

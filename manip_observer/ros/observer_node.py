@@ -219,7 +219,13 @@ class ObserverNode(ManagedNode):
     def _on_command(self, data) -> None:
         """Take an effort command's data (N m, joint order)."""
         if self.lockstep:
-            self._cmds.append(list(data))
+            tau = self.pipeline.checked_effort(data)
+            if tau is None:
+                # refused (another publisher's: the controller sends none such), it is no
+                # tick's command: the k-th taken stays the k-th commanded tick's
+                self._warn_rejected()
+                return
+            self._cmds.append(tau)
             self._match_commands()
             return
         self._add_effort(ns_to_seconds(now_ns(self)), data)

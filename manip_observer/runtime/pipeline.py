@@ -143,16 +143,15 @@ class EstimationPipeline:
         """Return rejections by reason: joint states, effort commands and estimates together."""
         return self.validator.rejected + self.effort_rejected + self.estimate_rejected
 
-    def add_effort(self, t: float, values: Sequence[float]) -> bool:
+    def checked_effort(self, values: Sequence[float]) -> Optional[np.ndarray]:
         """
-        Take an effort command that holds from ``t`` (s) on, clamped to the effort limits.
+        Return an effort command clamped to the effort limits, or None when it is refused.
 
-        :param t: when the command takes effect (s)
         :param values: N m per joint, in model order
-        :returns: whether it was accepted (rejections counted as ``effort_length`` or
-            ``effort_non_finite``, or ``effort_beyond_limit`` beyond the limit by more than
-            ``ABSURD_EFFORT_SHARE``; one clamped to the limit is accepted and counted as
-            ``effort_clamped``)
+        :returns: a copy, clamped (counted as ``effort_clamped``); None for a refused one
+            (counted as ``effort_length``, ``effort_non_finite``, or ``effort_beyond_limit``
+            beyond the limit by more than ``ABSURD_EFFORT_SHARE``; :attr:`last_rejection` says
+            why)
         """
         tau = np.array(values, dtype=float).ravel()  # a copy: the signal keeps it
         if tau.size != self.model.nv or not all_true(np.abs(tau) <= self._effort_bound):
@@ -160,16 +159,29 @@ class EstimationPipeline:
             if not verdict.ok:
                 self.effort_rejected[verdict.reason] += 1
                 self.last_rejection = verdict.detail
-                return False
+                return None
             if beyond_limit(tau, self.effort_limit).any():
                 # absurd (core.controller.ABSURD_EFFORT_SHARE): the arm refuses it and holds
                 # the previous command, and so is it taken here
                 self.effort_rejected['effort_beyond_limit'] += 1
                 self.last_rejection = 'an effort beyond the URDF limit by more than ' \
                     f'{ABSURD_EFFORT_SHARE:.0%}'
-                return False
+                return None
             self.events['effort_clamped'] += 1  # the arm applies no more than its limit
             tau = np.clip(tau, -self.effort_limit, self.effort_limit)
+        return tau
+
+    def add_effort(self, t: float, values: Sequence[float]) -> bool:
+        """
+        Take an effort command that holds from ``t`` (s) on, through :meth:`checked_effort`.
+
+        :param t: when the command takes effect (s)
+        :param values: N m per joint, in model order
+        :returns: whether it was accepted (clamped or not)
+        """
+        tau = self.checked_effort(values)
+        if tau is None:
+            return False
         if self.estimator.needs_effort:
             # only a model-based estimator reads the held signal (and prunes it): for the
             # others a command is checked and counted, not kept
