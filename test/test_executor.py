@@ -167,6 +167,92 @@ def test_a_stop_signal_ends_spin_though_the_shutdown_lands_after_the_wake_up(lea
         thread.join(5.0)
 
 
+def _spin_in_a_thread(executor, monkeypatch):
+    """Spin ``executor`` in a thread; return (built, ended): set once it waits, once it ended."""
+    built, ended = threading.Event(), threading.Event()
+    wait_set = lean_executor._Table.wait_set
+
+    def wait_set_built(table):
+        made = wait_set(table)
+        built.set()   # the context check is behind: the wait comes next
+        return made
+
+    monkeypatch.setattr(lean_executor._Table, 'wait_set', wait_set_built)
+
+    def spin():
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            pass
+        ended.set()
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    return thread, built, ended
+
+
+@pytest.mark.parametrize('how', ['rclpy.shutdown', 'rcl'])
+def test_a_shutdown_from_another_thread_ends_spin_waiting_on_nothing(lean, monkeypatch, how):
+    # rclpy.shutdown wakes the executor (the context's on-shutdown callback); the context shut
+    # down in rcl, as rclpy's signal thread does it, calls no callback, and this executor's
+    # signal guard has not fired (one made between the signal thread's trigger and its
+    # shutdown): only a bounded wait that checks the context again ends it
+    context, executor, _ = lean
+    thread, built, ended = _spin_in_a_thread(executor, monkeypatch)
+    try:
+        assert built.wait(5.0)
+        time.sleep(0.05)   # into the wait: nothing is ready, nothing will be
+        if how == 'rcl':
+            context.handle.shutdown()
+        else:
+            rclpy.shutdown(context=context)
+        # 2 s: the slice is 0.1 s (lean_executor.IDLE_POLL_SEC)
+        assert ended.wait(2.0), 'spin went on waiting after the context was shut down'
+    finally:
+        executor.wake()
+        thread.join(5.0)
+
+
+SPIN_UNTIL_SIGNAL = """
+import signal, sys, time
+got = []
+signal.signal(signal.SIGINT, lambda *_: got.append(time.monotonic()))  # rclpy chains to it
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from manip_observer.ros.executor import LeanExecutor
+rclpy.init()
+node = Node('idle', parameter_overrides=[])
+executor = LeanExecutor()
+executor.add_node(node)
+print('spinning', flush=True)
+try:
+    executor.spin()
+except ExternalShutdownException:
+    pass
+print(f'ended {time.monotonic() - got[0]:.3f} s after the signal', flush=True)
+"""
+
+
+def test_a_stop_signal_ends_spin_waiting_on_nothing(tmp_path):
+    import signal
+    import subprocess
+    proc = subprocess.Popen([sys.executable, '-c', SPIN_UNTIL_SIGNAL], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout.readline().strip() == 'spinning'
+        time.sleep(0.3)   # into spin's wait
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    line = [x for x in out.splitlines() if x.startswith('ended')]
+    assert line, out[-2000:]
+    assert float(line[0].split()[1]) < 2.0, line[0]
+
+
 def test_an_executor_stopped_while_it_is_made_goes_without_a_traceback(monkeypatch):
     # a stop signal inside rclpy's Executor.__init__, before its signal guard is made (the
     # process stopped as it starts): the half-made executor is collected without a word

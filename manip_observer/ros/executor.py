@@ -24,7 +24,9 @@ only then shuts the context down. A wake-up by that guard can therefore find the
 valid, and the next wait would start after the check and before the shutdown, with nothing left
 to end it. Once the signal guard has fired, waits are cut into slices of
 :data:`SIGNAL_POLL_SEC`, each followed by the context check, so that ``spin`` ends within a slice
-of the shutdown.
+of the shutdown. A context shut down without either (in rcl, by another thread, with no
+on-shutdown callback run) is caught the same way: no wait is longer than :data:`IDLE_POLL_SEC`
+before the context is checked again, so ``spin`` cannot wait on after the shutdown.
 """
 
 import inspect
@@ -44,6 +46,9 @@ MAX_TAKE = 1000
 
 #: after a stop signal, the longest wait before the context is checked again (s)
 SIGNAL_POLL_SEC = 0.01
+
+#: the longest wait before the context is checked again, signal or not (s)
+IDLE_POLL_SEC = 0.1
 
 
 class LeanExecutor(Executor):
@@ -138,8 +143,9 @@ class LeanExecutor(Executor):
         timeout_nsec = timeout_sec_to_nsec(timeout)
         table = self._entities()
         wait_set = table.wait_set()
-        sliced = self._signalled and not 0 <= timeout_nsec <= _SIGNAL_POLL_NSEC
-        wait_set.wait(_SIGNAL_POLL_NSEC if sliced else timeout_nsec)
+        poll = _SIGNAL_POLL_NSEC if self._signalled else _IDLE_POLL_NSEC
+        sliced = not 0 <= timeout_nsec <= poll
+        wait_set.wait(poll if sliced else timeout_nsec)
         if self._is_shutdown:
             raise ShutdownException()
         if not self._context.ok():
@@ -243,6 +249,7 @@ class LeanExecutor(Executor):
 
 _KINDS = ('subscription', 'guard_condition', 'timer', 'client', 'service')
 _SIGNAL_POLL_NSEC = timeout_sec_to_nsec(SIGNAL_POLL_SEC)
+_IDLE_POLL_NSEC = timeout_sec_to_nsec(IDLE_POLL_SEC)
 
 
 class _Table:
