@@ -224,7 +224,13 @@ class ObserverNode(ManagedNode):
     def _on_command(self, data) -> None:
         """Take an effort command's data (N m, joint order)."""
         if self.lockstep:
-            self._cmds.append(list(data))
+            tau = self.pipeline.checked_effort(data)
+            if tau is None:
+                # refused (another publisher's: the controller sends none such), it is no
+                # tick's command: the k-th taken stays the k-th commanded tick's
+                self._warn_rejected()
+                return
+            self._cmds.append(tau)
             self._match_commands()
             return
         self._add_effort(ns_to_seconds(now_ns(self)), data)
@@ -248,6 +254,12 @@ class ObserverNode(ManagedNode):
 
     def _take_joint_state(self, msg: ReceivedJointState, info: dict) -> None:
         received = ns_to_seconds(now_ns(self))
+        if self.lockstep:
+            # received when it was sampled: this node's own clock follows /clock through
+            # rclpy's best-effort, depth-1 subscription, which can lag the arm's or have
+            # taken nothing yet (time 0: the first samples out by more than max_clock_skew),
+            # and what the estimator takes must not depend on it
+            received = stamp_to_seconds(msg.header.stamp)
         doubled = self.sources.update(received, info.get('publication_sequence_number'),
                                       msg.name)
         if doubled:
