@@ -6,6 +6,7 @@ import sysconfig
 
 from manip_observer.cli.run_experiment import main
 from manip_observer.config.params import load_arm
+from manip_observer.config.paths import default_urdf
 from manip_observer.core.safety import check_pd_gains
 from manip_observer.studies import arms
 import numpy as np
@@ -22,16 +23,34 @@ SHORT = ['--seeds', '1', '--duration', '1.5', '--jobs', '1', '--no-figures', '--
 
 
 def test_puma_loop_bandwidth_is_the_paper_gains_by_the_rule():
+    import pinocchio as pin
     arm = load_arm()
     m = arms.effective_inertia(arm)
-    np.testing.assert_allclose(m, [6.045, 1.099], atol=5e-4)   # the constant's inputs, 4 digits
-    assert arms.PUMA_LOOP_BANDWIDTH == pytest.approx(
-        np.sqrt(np.sqrt(100.0 / m[0]) * np.sqrt(500.0 / m[1])), rel=1e-3)
-    gains = arms.estimator_gains(arms.PUMA_LOOP_BANDWIDTH, ['observer', 'kalman'])
-    assert gains['observer'] == pytest.approx(8.468, rel=1e-3)    # the sweep's best K
-    doubled = arms.estimator_gains(2 * arms.PUMA_LOOP_BANDWIDTH, ['observer', 'kalman'])
-    assert doubled['observer'] == pytest.approx(2 * gains['observer'])
-    assert doubled['kalman'] == pytest.approx(2 ** 6 * gains['kalman'])
+    # the reference: Pinocchio's CRBA on the shipped URDF read here, the PUMA's rotor inertia
+    # (shoulder 4.71, elbow 0.83 kg m^2) as armature, at the rule's configurations;
+    # 1 / (H^-1)_jj by the 2 x 2 closed form (the Schur complement), not by an inverse
+    model = pin.buildModelFromUrdf(str(default_urdf()))
+    model.armature = np.array([4.71, 0.83])
+    data = model.createData()
+    schur = []
+    for q in arm.configurations():
+        h = pin.crba(model, data, q)
+        schur.append([h[0, 0] - h[0, 1] ** 2 / h[1, 1], h[1, 1] - h[0, 1] ** 2 / h[0, 0]])
+    # float64: a 2 x 2 inverse of entries of order 10 against a Schur complement, ~1e-14
+    np.testing.assert_allclose(m, np.min(schur, axis=0), rtol=1e-12)
+    # the constant is written from the inertias to the thousandth (a relative rounding of at
+    # most 5e-4 / 6.045 and 5e-4 / 1.099), and the bandwidth goes as M^(-1/4) in each: within
+    # (8.3e-5 + 4.6e-4) / 4 = 1.4e-4 of the reference's
+    omega = np.sqrt(np.sqrt(100.0 / m[0]) * np.sqrt(500.0 / m[1]))
+    assert arms.PUMA_LOOP_BANDWIDTH == pytest.approx(omega, rel=1.4e-4)
+    # the gains scale with the loop's bandwidth by each estimator's exponent (K ~ omega,
+    # S ~ omega^6), from the best gains at the PUMA's bandwidth
+    best = {'observer': 3.0, 'kalman': 5.0}
+    at_puma = arms.estimator_gains(arms.PUMA_LOOP_BANDWIDTH, ['observer', 'kalman'], best)
+    assert at_puma == best
+    doubled = arms.estimator_gains(2 * arms.PUMA_LOOP_BANDWIDTH, ['observer', 'kalman'], best)
+    assert doubled['observer'] == pytest.approx(2.0 * 3.0, rel=1e-15)
+    assert doubled['kalman'] == pytest.approx(2.0 ** 6 * 5.0, rel=1e-15)
 
 
 @needs_erd
