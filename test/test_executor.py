@@ -104,18 +104,30 @@ def test_services_clients_and_futures(lean):
 def test_entities_destroyed_by_a_callback_are_skipped(lean):
     _, executor, node = lean
     fired = []
-    later = node.create_timer(0.001, lambda: fired.append('later'))
+    runs = []   # (timer, what _run_timer returned): the path under test, observed
+    run_timer = executor._run_timer
+
+    def observed(tmr):
+        ran = run_timer(tmr)
+        runs.append((tmr, ran))
+        return ran
+
+    executor._run_timer = observed
 
     def first():
         fired.append('first')
-        node.destroy_timer(later)      # ready in the same wake-up, perhaps: skipped, no error
+        node.destroy_timer(later)      # ready in the same wake-up: skipped, no error
         node.destroy_timer(timer)
 
+    # made in this order, the wait set reports them in it: the first runs, then the later one
+    # is taken from that same wake-up's ready list after its destruction
     timer = node.create_timer(0.001, first)
+    later = node.create_timer(0.001, lambda: fired.append('later'))
     time.sleep(0.01)   # both timers due before the first wait
     assert spin_until(executor, lambda: 'first' in fired)
     executor.spin_once(timeout_sec=0.02)
-    assert fired.count('first') == 1 and 'later' not in fired[fired.index('first'):]
+    assert fired == ['first']
+    assert (later, False) in runs, runs   # reported ready, destroyed, and skipped
 
 
 def test_a_timeout_returns_and_a_shutdown_ends_spin(lean):
