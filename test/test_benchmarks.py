@@ -15,11 +15,14 @@ BENCH = Path(__file__).resolve().parent.parent / 'benchmarks'
     ('replay_throughput.py', ['| run ', '| replay ', '| floor ', '## profile:']),
     ('experiment_speed.py', ['| physics Hz', '| 750 ', 'diff/std', '## profile:']),
     # with its floor step (a bare publisher process, the observer callback) and the breakdown
-    ('live_latency.py --floor', ['| measurement -> estimate', '| commands (receipt)',
-                                 '| observer_node', '| bare hop (stamp', '| observer callback',
-                                 '| observer: arm publish -> its publish']),
-    ('suite_cpu.py', ['| bare_relay ', '| observer_node ', '| record_bag ', '| the suite ',
-                      '| measurement -> relay publish']),
+    pytest.param('live_latency.py --floor', ['| measurement -> estimate', '| commands (receipt)',
+                                             '| observer_node', '| bare hop (stamp',
+                                             '| observer callback',
+                                             '| observer: arm publish -> its publish'],
+                 marks=pytest.mark.live),
+    pytest.param('suite_cpu.py', ['| bare_relay ', '| observer_node ', '| record_bag ',
+                                  '| the suite ', '| measurement -> relay publish'],
+                 marks=pytest.mark.live),
     ('kalman_default.py', ['| S (rad²/s⁵) |', '| 1 (default) |', '| 3000 |']),
 ])
 def test_benchmark_runs(script, expected, tmp_path):

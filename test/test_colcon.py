@@ -7,12 +7,11 @@ import shutil
 import subprocess
 import sys
 
+from console_scripts import EXECUTABLES
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 COLCON = Path(sys.executable).parent / 'colcon'
-EXECUTABLES = ['sim_arm_node', 'observer_node', 'controller_node', 'record_bag', 'replay_bag',
-               'run_experiment', 'reindex_bag', 'play_bag', 'identify_model']
 BUILD_TIMEOUT = 120.0  # seconds (about 3 s here)
 RUN_TIMEOUT = 60.0  # seconds for one command in the sourced install
 

@@ -8,14 +8,13 @@ import sys
 import time
 import uuid
 
+from console_scripts import entry_point, EXECUTABLES, NODE_EXECUTABLES
 import pytest
 import rclpy
 from rclpy.node import Node
 
 BIN = Path(sys.executable).parent
 SAMPLE_BAG = Path(__file__).resolve().parent.parent / 'bags' / 'puma_paper_sqlite3'
-EXECUTABLES = ['sim_arm_node', 'observer_node', 'controller_node', 'record_bag', 'replay_bag',
-               'run_experiment', 'reindex_bag', 'play_bag', 'identify_model', 'run_composed']
 RUN_TIMEOUT = 60.0  # seconds for a -h or a refused call
 START_TIMEOUT = 30.0  # seconds for a node to appear in the ROS graph
 STOP_TIMEOUT = 15.0  # seconds for a node to exit after SIGINT
@@ -29,22 +28,47 @@ def run(args, cwd=None) -> subprocess.CompletedProcess:
                           timeout=RUN_TIMEOUT, cwd=cwd)
 
 
-@pytest.mark.parametrize('exe', EXECUTABLES)
-def test_help_exits_0(exe):
-    proc = run([exe, '-h'])
-    assert proc.returncode == 0, proc.stderr
-    assert 'usage' in proc.stdout.lower()
-    assert exe in proc.stdout
+def call(exe: str, argv: list) -> int:
+    """Call the function of console script ``exe`` in this process; return its exit code."""
+    try:
+        return entry_point(exe)(argv)
+    except SystemExit as exc:   # argparse's -h, should a tool let it through
+        return exc.code
 
 
 @pytest.mark.parametrize('exe', EXECUTABLES)
-def test_bad_usage_is_one_line_exit_2(exe, tmp_path):
-    proc = run([exe, '--no-such-option'], cwd=tmp_path)
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert 'Traceback' not in proc.stderr
+def test_help_exits_0(exe, capsys):
+    code = call(exe, ['-h'])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert 'usage' in out.lower()
+    assert exe in out
+
+
+@pytest.mark.parametrize('exe', EXECUTABLES)
+def test_bad_usage_is_one_line_exit_2(exe, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    code = call(exe, ['--no-such-option'])
+    _, err = capsys.readouterr()
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert 'Traceback' not in err
     assert lines[0].startswith(exe), lines[0]
+
+
+def test_every_console_script_is_installed_and_starts():
+    # the in-process checks above call the functions; this one, the installed script itself
+    for exe in EXECUTABLES:
+        assert os.access(BIN / exe, os.X_OK), f'{BIN / exe}: not installed (pip install -e .)'
+    proc = run(['observer_node', '-h'])
+    assert proc.returncode == 0, proc.stderr
+    assert 'usage' in proc.stdout.lower() and 'observer_node' in proc.stdout
+
+
+def test_the_node_executables_are_the_ones_stopped_below():
+    # every console script that runs nodes has a SIGINT case in test_stops_cleanly_on_sigint
+    assert NODE_EXECUTABLES == sorted({exe for exe, *_ in SIGINT_CASES}), NODE_EXECUTABLES
 
 
 @pytest.fixture
@@ -72,7 +96,7 @@ def wait_for_node(graph: Node, name: str, ns: str, proc: subprocess.Popen):
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize('exe, node_name, extra', [
+SIGINT_CASES = [
     ('sim_arm_node', 'sim_arm', []),
     ('observer_node', 'observer', []),
     ('controller_node', 'controller', []),
@@ -80,7 +104,11 @@ def wait_for_node(graph: Node, name: str, ns: str, proc: subprocess.Popen):
     ('play_bag', 'play_bag', [str(SAMPLE_BAG), '--loop']),
     ('run_composed', 'observer', []),
     ('run_composed', 'sim_arm', ['--executor', 'multi']),
-])
+]
+
+
+@pytest.mark.live
+@pytest.mark.parametrize('exe, node_name, extra', SIGINT_CASES)
 def test_stops_cleanly_on_sigint(graph, tmp_path, exe, node_name, extra):
     # a namespace of its own, so that nodes of other tests do not count
     ns = f'/t{uuid.uuid4().hex[:8]}'

@@ -165,6 +165,7 @@ def test_the_experiment_reads_the_water_and_it_is_a_model_error():
         simulate(Setup(duration=0.1, drag_linear=[1.0], drag_point=[0.1, 0.0]), 'observer', 0)
 
 
+@pytest.mark.live
 @pytest.mark.timeout(60)
 def test_sim_arm_node_runs_in_water_from_the_two_parameter_files():
     ros = Harness()
