@@ -53,19 +53,22 @@ def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
         np.testing.assert_allclose(m.position, q0, atol=1e-12)
         np.testing.assert_allclose(m.velocity, 0.0, atol=1e-12)
         np.testing.assert_allclose(m.effort, g0, atol=1e-12)
-    n_held = len(true)
     cmd.publish(Float64MultiArray(data=[0.0, 0.0]))
-    assert ros.spin_until(lambda: len(true) >= n_held + 60, 5.0)
-    assert ros.spin_until(lambda: len(meas) >= len(true), 1.0)
+    assert ros.spin_until(lambda: sim.last_command is not None, 5.0)
 
     # the command applies from the first physics step starting at or after its receipt
     t_cmd, k_cmd = sim.last_command
     assert sim.step_time_ns(k_cmd - 1) < t_cmd <= sim.step_time_ns(k_cmd)
     # every later sample equals the Plant from rest, stepped (K - k_cmd) times under zero effort
+    # (the samples the tester's queues took in: a stall may make them drop some)
     plant = Plant(sim.arm, np.array(q0), physics_rate=1500.0)
     steps = {sim.sample_time_ns(i): i * sim.steps_per_sample for i in range(1, 2000)}
-    moving = [m for m in true if steps[stamp_to_ns(m.header.stamp)] > k_cmd]
-    assert len(moving) >= 50
+
+    def after_command():
+        return [m for m in true if steps[stamp_to_ns(m.header.stamp)] > k_cmd]
+
+    assert ros.spin_until(lambda: len(after_command()) >= 50, 10.0)
+    moving = after_command()
     for m in moving:
         while plant.steps < steps[stamp_to_ns(m.header.stamp)] - k_cmd:
             plant.step(np.zeros(2))
@@ -78,23 +81,26 @@ def test_sim_arm_falls_under_zero_effort_like_the_plant(ros):
 
     # joint_states: the same stamps, noise-free positions here, velocity and effort empty
     by_stamp = {stamp_to_ns(m.header.stamp): m for m in true}
-    for m in meas:
+    both = [m for m in meas if stamp_to_ns(m.header.stamp) in by_stamp]
+    assert len(both) >= 50
+    for m in both:
         assert m.name == ['shoulder', 'elbow'] and not m.velocity and not m.effort
         np.testing.assert_array_equal(m.position, by_stamp[stamp_to_ns(m.header.stamp)].position)
-    # 150 Hz stamps exactly (to the nanosecond rounding), achieved period close to it; the
-    # first two samples may reach the tester out of step while discovery completes
+    # 150 Hz stamps exactly (to the nanosecond rounding), in order; the first two samples may
+    # reach the tester out of step while discovery completes. (After a stall of the machine
+    # the timer publishes the samples due at once, and the tester's depth-10 queue may drop
+    # some: how many arrive is the machine's, that each is on the grid is not)
     stamps = np.array([stamp_to_ns(m.header.stamp) for m in meas[2:]])
-    assert np.all(np.abs(np.diff(stamps) - 1e9 / 150.0) <= 1.0)
-    # the last samples published may still be on their way to the tester: wait for them (the
-    # executor does not run the arm between this wait and the count below)
-    assert ros.spin_until(lambda: sim.timing_stats()['samples'] - len(meas) <= 2, 2.0)
+    periods = (stamps - stamps[0]) * 150.0 / 1e9
+    assert np.all(np.diff(stamps) > 0) and np.all(np.abs(periods - np.round(periods)) < 1e-6)
     stats = sim.timing_stats()
-    assert 0 <= stats['samples'] - len(meas) <= 2
+    assert len(meas) <= stats['samples']
     # the timer runs at the sample rate: every sample is published on its grid stamp (above)
-    # even when a tick is late, so the tick period only has to show the timer's rate, not the
-    # machine's jitter (a 70 ms stall in this 0.5 s window makes the mean 7.6 ms;
-    # jitter is measured by benchmarks/live_latency.py): a timer at 2/3 of the rate fails this
-    assert 0.9 / 150.0 < stats['mean_period'] < 1.4 / 150.0, stats
+    # even when a tick is late. The rate is the timer's period (exact); the achieved mean
+    # period only ever lengthens on a loaded machine, so only a timer too fast shows in it
+    # (jitter is measured by benchmarks/live_latency.py)
+    assert abs(sim.timer.timer_period_ns - 1e9 / 150.0) <= 1.0, sim.timer.timer_period_ns
+    assert stats['mean_period'] > 0.9 / 150.0, stats
     print('sim_arm alone:', stats)
 
 
@@ -741,12 +747,50 @@ def test_three_nodes_track_the_trajectory(ros):
           f'timing {stats}; rejected {obs.pipeline.rejected} {ctl.rejected} {sim.rejected}; '
           f'watchdog {ctl.supervisor.log}')
     assert not obs.pipeline.rejected and not ctl.rejected and not sim.rejected
-    # in lockstep (the same on any machine): est_err_rms 0.029 / 0.045 rad/s, pos_err_rms
-    # 0.12 / 0.10 deg, max error 0.22 / 0.20 deg, final 0.11 / 0.02 deg
-    assert np.all(est_rms < 0.06), est_rms
-    assert np.all(pos_rms_deg < 0.75), pos_rms_deg
-    assert np.all(pos_max_deg < 4.0), pos_max_deg
+    # in lockstep the run is the same on any machine, one noise realisation of the loop that
+    # the offline experiment runs on the same settings: each figure within that experiment's
+    # mean + 3 standard deviations over 10 noise seeds (est_err_rms 0.029 / 0.044 rad/s,
+    # pos_err_rms 0.089 / 0.107 deg, max error 0.155 / 0.207 deg; std 0.001 / 0.001,
+    # 0.015 / 0.011, 0.028 / 0.026. Live: 0.028 / 0.044, 0.117 / 0.102, 0.212 / 0.204)
+    mean, std = offline_reference(yaml, move_start=0.3, move_duration=3.0, window=end - t0)
+    live = {'est_err_rms': est_rms, 'pos_err_rms_deg': pos_rms_deg,
+            'pos_err_max_deg': pos_max_deg}
+    for key, value in live.items():
+        assert np.all(value <= mean[key] + 3.0 * std[key]), (key, value, mean[key], std[key])
     assert settled and np.all(final_deg < 0.5), (settled, final_deg)
+
+
+def offline_reference(params: str, move_start: float, move_duration: float, window: float,
+                      seeds: int = 10):
+    """
+    Return the offline closed loop's figures over ``window`` s from the plan's start.
+
+    :param params: the parameter file
+    :param move_start: s after the first estimate
+    :param move_duration: s
+    :param window: s of the run judged, from the plan's start
+    :param seeds: noise seeds (0, 1, ...)
+    :returns: (mean, std) over the seeds: dicts of per-joint arrays, as the test computes them
+    """
+    from dataclasses import replace
+
+    from manip_observer.offline.closed_loop import Setup, simulate
+    setup = replace(Setup.from_params(params), move_start=move_start,
+                    move_duration=move_duration, duration=move_start + window + 0.1)
+    figures = []
+    for seed in range(seeds):
+        run = simulate(setup, 'observer', seed)
+        t0 = run.t_sample[0] + move_start
+        at_samples = (run.t_sample >= t0) & (run.t_sample <= t0 + window)
+        at_ticks = (run.t_ctrl >= t0) & (run.t_ctrl <= t0 + window)
+        err = np.degrees(run.q_true[at_ticks] - run.q_des[at_ticks])
+        figures.append({
+            'est_err_rms': np.sqrt(np.mean(
+                (run.v_est[at_samples] - run.v_true_s[at_samples]) ** 2, axis=0)),
+            'pos_err_rms_deg': np.sqrt(np.mean(err ** 2, axis=0)),
+            'pos_err_max_deg': np.max(np.abs(err), axis=0)})
+    return ({k: np.mean([f[k] for f in figures], axis=0) for k in figures[0]},
+            {k: np.std([f[k] for f in figures], axis=0) for k in figures[0]})
 
 
 def test_stamp_conversions_round_trip():
