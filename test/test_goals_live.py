@@ -138,7 +138,11 @@ def test_goals_on_the_live_loop(ros):
     run.until(t0 + 6.0)
     first, last = deg(run.q_at(t0 + 2.0) - [0.6, 0.9]), deg(run.q() - [0.2, 0.5])
     print(f'goal: first point within {first:.3f} deg, the end {last:.3f} deg 2 s after it')
-    assert first < 2.0 and last < 0.5
+    # lockstep: the same run on any machine (0.117 and 0.038 deg). The bounds are the offline
+    # closed loop's on the same settings (test_nodes' reference, 10 noise seeds): its largest
+    # tracking error on the start-up move, faster than this goal's (1.0 / 1.5 rad in 3 s
+    # against 0.4 / 0.6 rad in 2 s), 0.243 deg; at rest 1.2 s after its end, 0.061 deg
+    assert first < 0.25 and last < 0.1, (first, last)
 
     # goal_position while running: a move from the present desired state; outside: refused
     result = ctl.set_parameters([Parameter('goal_position', value=[4.0, 0.0])])[0]
