@@ -18,23 +18,21 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / 'scripts' / 'launch.sh'
 LAUNCH_TIMEOUT = 90.0  # seconds: a 6 s run, start-up and the orderly stop, with a wide margin
-GOAL = (1.0, 1.5)  # rad: goal_position of config/manip_observer.yaml
 
-# Bounds: `launch.sh --duration 6` on the 2-core development machine gives tracking RMS
-# 0.12-0.30 deg (shoulder), 0.14-0.23 deg (elbow); estimation RMS 0.029-0.030 and
-# 0.046-0.055 rad/s. The bounds are about twice the worst of those, to leave room for scheduling
-# jitter on a loaded machine; an arm that does not follow, or an estimate that does not track
-# the truth, is off by far more (e.g. 0.5 rad/s without the effort input).
-TRACKING_RMS_MAX_DEG = 0.6
-ESTIMATION_RMS_MAX = (0.07, 0.11)  # rad/s per joint
+# These runs are on the wall clock of a machine the suite shares: they assert what a loaded
+# machine cannot break (the run's safety envelope, the loop closed, counts exact by
+# construction). The loop's accuracy (rates, tracking and estimation RMS) is asserted in
+# lockstep, where a run is the same run on any machine: test_lockstep (every sample, tracking
+# against the offline experiment) and test_nodes (tracking and estimation of the three nodes).
 
 pytestmark = pytest.mark.timeout(240)
+live = pytest.mark.live
 
 
-#: the envelope of a wall-clock run inside the suite, a loaded machine: the bound of a run beside
-#: a busy process, 5 deg (a 0.33 s stall of the simulated plant mid-move once gave 3.4 deg).
-#: The default 2 deg is judged on the idle machine (docs/performance.md's runs)
-LOADED = ('--max-error', '5')
+#: a wall-clock run inside the suite, on a loaded machine: its tracking is not judged (the
+#: machine starved to a fifth of the loop's rate gave 28 deg). Accuracy is judged in lockstep
+#: (test_lockstep, test_nodes), the default 2 deg on the idle machine (docs/performance.md)
+LOADED = ('--max-error', '360')
 
 
 def processes_marked(mark: str) -> list:
@@ -102,6 +100,30 @@ def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None):
     return proc.returncode, out, err, left
 
 
+#: what launch.sh prints when a run failed for a reason other than launch_summary's checks
+RUN_FAILURES = ('died early', 'did not stop within', 'on SIGINT; its log', 'no bag at',
+                'did not reach')
+
+
+def envelope_held(rc: int, err: str) -> None:
+    """
+    Check that a wall-clock run stopped cleanly within its safety envelope.
+
+    The envelope: no command within 1 % of an effort limit (launch_summary's check), no
+    runaway, every process up to the end and stopped in order.
+    Two more of launch_summary's checks fail a run on a loaded machine, and are not judged
+    here: a node below 90 % of its rate, and the watchdog's fail-safe response to a stall (a
+    brake, a latched fault: an ERROR on /diagnostics).
+    """
+    failed = [line.split('FAILED: ', 1)[1] for line in err.splitlines()
+              if 'launch_summary: FAILED: ' in line]
+    machine = [f for f in failed if re.search(r': ran at [\d.]+ Hz, below 90 % of ', f)
+               or (re.match(r'/\w+: ERROR \(', f) and 'runaway' not in f)]
+    assert failed == machine, err[-3000:]
+    assert not any(why in err for why in RUN_FAILURES), err[-3000:]
+    assert rc == (1 if failed else 0), err[-3000:]
+
+
 def one_command_per_estimate(err: str) -> None:
     """Check the final counters: a command per estimate, and the quiet timer's (holds) besides."""
     sent, quiet = map(int, re.search(r'sent (\d+) commands \((\d+) on the quiet timer\)',
@@ -114,56 +136,43 @@ def one_command_per_estimate(err: str) -> None:
     assert 0 < sent - quiet <= estimates, (sent, quiet, estimates)
 
 
-def test_launch_runs_records_and_summarises(tmp_path):
+@live
+def test_launch_runs_records_summarises_and_stops_on_ctrl_c(tmp_path):
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
-    rc, out, err = launch('--duration', '6', '--record', str(bag), *LOADED, mark=mark)
-    left = processes_marked(mark)
-    assert rc == 0, err[-3000:]
+    # SIGINT (what Ctrl-C sends the script) once the bag holds a second of joint states: a
+    # deadline on the wall clock would count the machine's start-up (the deadline's stop is
+    # test_no_sim_runs_against_an_arm_started_apart's, and every lockstep run's)
+    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, *LOADED, mark=mark)
+    envelope_held(rc, err)
+    assert 'interrupted' in err
     assert left == [], f'processes left running: {left}'
     assert (bag / 'metadata.yaml').is_file()
 
     summary = summarize(bag)
     topics = summary['topics']
-    assert set(topics) == {'/joint_states', '/joint_states_true', '/joint_states_estimated',
-                           '/effort_controller/commands', '/desired_joint_states',
-                           '/diagnostics'}
-    # every node reported its health, none held, and launch.sh printed their counters
-    assert set(summary['nodes']) == {'/sim_arm', '/observer', '/controller'}
-    assert all(node['worst'] != 'ERROR' for node in summary['nodes'].values())
+    # the loop's topics came (how many is the machine's: test_lockstep counts them exactly);
+    # /diagnostics too, unless the stop came before a node's first report (that each node
+    # reports is test_faults' test_every_node_reports_on_diagnostics)
+    loop = {'/joint_states', '/joint_states_true', '/joint_states_estimated',
+            '/effort_controller/commands', '/desired_joint_states'}
+    assert loop <= set(topics) <= loop | {'/diagnostics'}, topics
+    assert set(summary['nodes']) <= {'/sim_arm', '/observer', '/controller'}
     assert 'final counters' in err and 'sent ' in err and 'published ' in err
-    assert 135.0 <= topics['/joint_states']['rate_hz'] <= 165.0
-    assert 135.0 <= topics['/joint_states_true']['rate_hz'] <= 165.0
-    assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
-    # the commands carry no stamp: their rate is the controller's own count over time, from
-    # its diagnostics (the recorder's receipt times run fast after a stall, see summarize)
-    assert summary['nodes']['/controller']['mean_rate_hz'] >= 135.0
     one_command_per_estimate(err)
-    assert (topics['/effort_controller/commands']['count']
-            >= topics['/joint_states_estimated']['count'] - 5)
-    # one per command: the quiet timer's steps during a hold (control_rate) come on top
-    assert topics['/desired_joint_states']['rate_hz'] >= 135.0
-    # 6 s minus start-up, which takes 1-2 s on an idle 2-core machine and up to 3 s beside
-    # other work (imports of Pinocchio and rclpy in four processes): at least 3 s of
-    # measurements; the rate checks above find holes in them
-    assert topics['/joint_states']['count'] >= 3 * 150
 
-    # the desired trajectory moved (so the errors below are those of a moving arm)
+    # the desired trajectory starts at the arm's initial (measured, noisy: sigma 0.0014 rad)
+    # position, q = 0; the move's progress by the run's end is the machine's
     with BagReader(bag) as reader:
         q_d = [reader.deserialize(m.rawdata, m.msgtype).position
                for m in reader.messages(['/desired_joint_states'])]
-    # from the arm's initial (measured, noisy: sigma 0.0014 rad) position, q = 0
     assert all(abs(q_d[0][j]) < 0.01 for j in range(2))
-    assert all(max(q[j] for q in q_d) >= 0.5 * GOAL[j] for j in range(2))
 
     assert summary['joints'] == ['shoulder', 'elbow']
     tracking, estimation = summary['tracking'], summary['estimation']
-    assert tracking['samples'] >= 500 and estimation['matched'] >= 500
     for j in range(2):
         assert math.isfinite(tracking['pos_err_rms_deg'][j])
-        assert tracking['pos_err_rms_deg'][j] < TRACKING_RMS_MAX_DEG, tracking
         assert math.isfinite(estimation['est_err_rms'][j])
-        assert estimation['est_err_rms'][j] < ESTIMATION_RMS_MAX[j], estimation
 
     # the printed summary is that of the bag
     assert f'Summary of {bag}' in out
@@ -172,42 +181,28 @@ def test_launch_runs_records_and_summarises(tmp_path):
     assert f'{tracking["pos_err_rms_deg"][0]:.4f}' in shown
 
 
-def test_composed_runs_records_and_summarises(tmp_path):
-    """--composed: the three nodes in one run_composed process, recorded and summarised."""
+@live
+@pytest.mark.parametrize('handoff', ['memory', 'topic'])
+def test_composed_runs_records_and_stops_on_ctrl_c(tmp_path, handoff):
+    """--composed: the three nodes in one run_composed process, either handoff, stopped."""
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
-    rc, out, err = launch('--composed', '--duration', '6', '--record', str(bag), *LOADED,
-                          mark=mark)
-    left = processes_marked(mark)
-    assert rc == 0, err[-3000:]
+    # stopped once the bag holds a second of joint states (waited for: the machine's pace)
+    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, '--composed', '--handoff', handoff,
+                                         *LOADED, mark=mark)
+    envelope_held(rc, err)
     assert left == [], f'processes left running: {left}'
     summary = summarize(bag)
-    topics = summary['topics']
-    assert set(summary['nodes']) == {'/sim_arm', '/observer', '/controller'}
-    assert all(node['worst'] != 'ERROR' for node in summary['nodes'].values())
-    # the three closing lines come from the one process's log
+    assert set(summary['nodes']) <= {'/sim_arm', '/observer', '/controller'}
+    # the closing lines come from the one process's log
     assert err.count('published ') >= 2 and 'sent ' in err
-    # the same bounds as the separate processes' run above
-    assert 135.0 <= topics['/joint_states_estimated']['rate_hz'] <= 165.0
-    assert summary['nodes']['/controller']['mean_rate_hz'] >= 135.0
+    # the commands came, one per estimate at most, whichever way the estimates were handed over
     one_command_per_estimate(err)
-    assert topics['/joint_states']['count'] >= 4 * 150
-    tracking, estimation = summary['tracking'], summary['estimation']
-    for j in range(2):
-        assert tracking['pos_err_rms_deg'][j] < TRACKING_RMS_MAX_DEG, tracking
-        assert estimation['est_err_rms'][j] < ESTIMATION_RMS_MAX[j], estimation
+    assert summary['topics']['/effort_controller/commands']['count'] > 0
     assert f'Summary of {bag}' in out
 
 
-def test_composed_ctrl_c_stops_everything(tmp_path):
-    bag = tmp_path / 'bag'
-    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, '--composed',
-                                         mark=uuid.uuid4().hex)
-    assert rc == 0, err[-3000:]
-    assert left == []
-    assert f'Summary of {bag}' in out
-
-
+@live
 @pytest.mark.parametrize('case', ['bad_gains', 'unknown_estimator'])
 def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
     if case == 'bad_gains':
@@ -228,18 +223,25 @@ def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
     assert processes_marked(mark) == []
 
 
-@pytest.mark.parametrize('args', [
-    ['--bogus'], ['--duration'], ['--duration', 'soon'], ['--params', '/no/such/file.yaml'],
-    ['--executor', 'multi'], ['--composed', '--executor', 'single'],
+@live
+@pytest.mark.parametrize('args, words', [
+    (['--bogus'], "unknown argument '--bogus'"), (['--duration'], 'expects a value'),
+    (['--duration', 'soon'], 'not a number of seconds'),
+    (['--params', '/no/such/file.yaml'], 'no such readable file'),
+    (['--handoff', 'memory'], 'topic or memory, with --composed'),
+    (['--composed', '--handoff', 'shared'], 'topic or memory, with --composed'),
+    (['--composed', '--handoff'], '--handoff: expects a value'),
 ])
-def test_bad_usage_exits_2(tmp_path, args):
+def test_bad_usage_exits_2(tmp_path, args, words):
     rc, out, err = launch('--record', str(tmp_path / 'bag'), *args, mark=uuid.uuid4().hex,
                           timeout=30.0)
     assert rc == 2
     assert len(err.strip().splitlines()) == 1, err
+    assert words in err, err   # refused by the check of that option, not by another
     assert not (tmp_path / 'bag').exists()
 
 
+@live
 def test_existing_bag_is_refused(tmp_path):
     rc, out, err = launch('--record', str(tmp_path), mark=uuid.uuid4().hex, timeout=30.0)
     assert rc == 2
@@ -263,21 +265,11 @@ def committed_joint_states(bag: Path) -> int:
     return 0
 
 
-def test_ctrl_c_stops_everything_and_still_summarises(tmp_path):
-    bag = tmp_path / 'bag'
-    # SIGINT: what Ctrl-C sends the script
-    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, mark=uuid.uuid4().hex)
-    assert rc == 0, err[-3000:]
-    assert 'interrupted' in err
-    assert left == []
-    assert (bag / 'metadata.yaml').is_file()
-    assert summarize(bag)['topics']['/joint_states']['count'] > 0
-    assert f'Summary of {bag}' in out
-
-
+@live
 def test_max_error_fails_the_run(tmp_path):
+    # in lockstep: 2 s of the arm's time, however long the machine takes to start and run it
     mark = uuid.uuid4().hex
-    rc, out, err = launch('--duration', '5', '--record', str(tmp_path / 'bag'),
+    rc, out, err = launch('--lockstep', '--duration', '2', '--record', str(tmp_path / 'bag'),
                           '--max-error', '0.0001', mark=mark)
     assert rc == 1, err[-3000:]
     assert 'FAILED: tracking error on shoulder' in err
@@ -292,6 +284,7 @@ def wait_recording(proc, bag: Path, rows: int = 150) -> None:
         time.sleep(0.05)
 
 
+@live
 def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
     mark = uuid.uuid4().hex
     env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark)
@@ -338,6 +331,7 @@ def test_summary_rate_is_the_publishers_not_the_recorders(tmp_path):
     assert info['receipt_rate_hz'] == pytest.approx(600 / 3.5, rel=1e-3)  # 171 Hz
 
 
+@live
 def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
     # the "real arm": a sim arm started here, apart from launch.sh, in the same ROS domain
     bag = tmp_path / 'bag'
@@ -361,7 +355,7 @@ def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
             arm.kill()
             arm.wait(timeout=10)
         arm_log.close()
-    assert rc == 0, err[-3000:]
+    envelope_held(rc, err)
     assert '--no-sim: no simulated arm is started' in err
     assert processes_marked(mark) == []
     summary = summarize(bag)
@@ -370,16 +364,17 @@ def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
                                       '/effort_controller/commands', '/desired_joint_states',
                                       '/diagnostics'}
     assert summary['tracking']['position'] == 'measured'
-    assert summary['tracking']['samples'] > 300
-    assert max(summary['tracking']['pos_err_rms_deg']) < TRACKING_RMS_MAX_DEG
+    assert summary['tracking']['samples'] > 0
     assert 'tracking RMS, measured q - q_d' in out
-    # the loop closed through the arm apart: it followed the move toward the goal
+    # the loop closed through the arm apart: it left its start toward the goal (how far by the
+    # end of the run is the machine's: 0.05 rad is 35 sigma of the measurement noise)
     with BagReader(bag) as reader:
         last = [reader.deserialize(m.rawdata, m.msgtype).position for m in reader.messages()
                 if m.topic == '/joint_states'][-1]
-    assert last[0] > 0.5 * GOAL[0] and last[1] > 0.5 * GOAL[1]
+    assert last[0] > 0.05 and last[1] > 0.05
 
 
+@live
 def test_no_sim_without_an_arm_fails_and_says_why(tmp_path):
     rc, out, err = launch('--no-sim', '--duration', '3', '--record', str(tmp_path / 'bag'),
                           mark=uuid.uuid4().hex)
