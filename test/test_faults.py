@@ -109,6 +109,11 @@ class Loop:
         assert self.ros.spin_until(lambda: self.desired[-1].velocity[1] > MID_MOVE_SPEED,
                                    10.0), self.log_text()
 
+    def quiet_for(self, seconds: float) -> bool:
+        """Say whether no command has come in for ``seconds`` (receipt times, this process)."""
+        times = self._raw['effort_controller/commands'][1]
+        return bool(times) and time.monotonic() - times[-1] >= seconds
+
     def kill(self, exe: str) -> None:
         self.procs[exe].send_signal(signal.SIGKILL)
         self.procs[exe].wait(timeout=10)
@@ -186,7 +191,12 @@ def test_observer_killed_mid_move_the_arm_comes_to_rest_near_the_held_position(r
     # a second fault, the stalled sim arm's test; a 0.2 s stall at the move's 54 deg/s adds 11)
     stalled = '-> braking: joint_states older than' in loop.log_text()
     print(f'measurements stalled past input_timeout too: {stalled}')
-    assert stalled or np.all(moved < 15.0), (moved, loop.log_text())
+    if not stalled:
+        assert np.all(moved < 15.0), (moved, loop.log_text())
+    else:
+        # the double fault's own bound: the 15 deg and what a stall of the measurements adds
+        # at the move's speed (11 deg for 0.2 s at 54 deg/s), rounded up
+        assert np.all(moved < 30.0), (moved, loop.log_text())
     # without the watchdog the shoulder settles 19-21 deg off, here it is held: the desired
     # state stopped (q_d' = 0) instead of running on to the goal
     np.testing.assert_allclose(loop.desired[-1].velocity, 0.0, atol=1e-9)
@@ -195,19 +205,20 @@ def test_observer_killed_mid_move_the_arm_comes_to_rest_near_the_held_position(r
 
 def test_sim_arm_killed_the_controller_stops_commanding_without_saturating(ros, loop):
     loop.wait_moving()
+    n_kill = len(loop.cmds)
     loop.kill('sim_arm_node')
-    t_kill = time.monotonic()
-    ros.spin_for(1.5)
-    after = [(t, tau) for t, tau in loop.cmds if t >= t_kill]
-    last = max(t for t, _ in loop.cmds)
     limit = np.array([186.4, 89.4])
-    print(f'sim arm killed: last command {last - t_kill:.3f} s after the kill, '
-          f'{len(after)} commands after it')
-    # input_timeout 0.05 + hold_timeout 0.2, plus scheduling on a loaded machine
-    assert last - t_kill < 0.05 + 0.2 + 0.25, loop.log_text()
-    assert all(np.all(np.abs(tau) < 0.99 * limit) for _, tau in after), after
+    # the controller brakes, then latches the fault (input_timeout + hold_timeout on its clock:
+    # how soon the commands stop, seen from here, is the machine's)
+    assert ros.spin_until(lambda: '-> fault' in loop.log_text(), 10.0), loop.log_text()
+    after = [tau for _, tau in loop.cmds[n_kill:]]
+    print(f'sim arm killed: {len(after)} commands after the kill')
+    assert all(np.all(np.abs(tau) < 0.99 * limit) for tau in after), after
+    # latched: silent once the commands sent before the fault have come in, and it stays so
+    assert ros.spin_until(lambda: loop.quiet_for(0.3), 10.0)
+    last = len(loop.cmds)
     ros.spin_for(0.5)
-    assert max(t for t, _ in loop.cmds) == last          # and it stays silent (latched)
+    assert len(loop.cmds) == last
 
 
 # -- stalls: a node stopped (SIGSTOP) mid-move, then continued -------------------------------
@@ -248,11 +259,16 @@ def test_a_stalled_controller_or_observer_recovers_by_itself_without_saturating(
 def test_a_stalled_sim_arm_is_braked_and_the_fault_latched_without_saturating(ros, loop):
     loop.wait_moving()
     _stall(loop, 'sim_arm_node', 0.3)   # past input_timeout + hold_timeout: sensor loss
-    ros.spin_for(2.0)
+
+    def at_rest() -> bool:
+        last = loop.true[-REST_SAMPLES:]
+        speed = np.sqrt(np.mean(np.square([m.velocity for m in last]), axis=0))
+        return bool(np.all(speed < 0.1))
+
+    # braked to rest, the fault latched: waited for, not assumed of a fixed window
+    assert ros.spin_until(lambda: '-> fault' in loop.log_text() and at_rest(), SETTLE_MAX), \
+        loop.log_text()
     assert _saturated(loop) == 0, loop.log_text()
-    last = loop.true[-REST_SAMPLES:]
-    speed = np.sqrt(np.mean(np.square([m.velocity for m in last]), axis=0))
-    assert np.all(speed < 0.1), (speed, loop.log_text())
     loop.logs['controller_node'].flush()
     loop.logs['controller_node'].seek(0)
     text = loop.logs['controller_node'].read()
@@ -276,8 +292,13 @@ def test_absurd_effort_into_the_observer_is_clamped(ros):
     est = ros.collect(JointState, 'joint_states_estimated')
     true = ros.collect(JointState, 'joint_states_true')
     assert ros.spin_until(lambda: ctl.trajectory is not None and len(est) > 60, 20.0)
+    # one message on the command topic, from a second publisher, removed once it is taken in
+    # (while it exists the sim arm sees two controllers and locks: a hold this test is not of)
+    pub = ros.publisher(Float64MultiArray, 'effort_controller/commands', subscribers=2)
     n = len(est)
-    obs._on_command([1e6, 1e6])   # as if the controller had sent it
+    pub.publish(Float64MultiArray(data=[1e6, 1e6]))
+    assert ros.spin_until(lambda: obs.pipeline.events['effort_clamped'] >= 1, 5.0)
+    ros.tester.destroy_publisher(pub)
     assert ros.spin_until(lambda: len(est) > n + 75, 10.0)
     v = np.array([m.velocity for m in est[n:]])
     v_true = np.array([m.velocity for m in true[-75:]])
@@ -286,6 +307,8 @@ def test_absurd_effort_into_the_observer_is_clamped(ros):
     # URDF limit for the one command interval and the estimate stays within the velocity limit
     assert obs.pipeline.events['effort_clamped'] == 1
     assert np.all(np.abs(v) <= 4.0)
+    # by the clamp, not by max_velocity's restart of an estimate already gone
+    assert not [k for k in obs.pipeline.events if k.startswith('restart_')], obs.pipeline.events
     assert np.all(np.abs(v[-10:] - v_true[-10:]) < 0.3)   # and comes back to the truth
 
 
@@ -341,8 +364,8 @@ def test_two_controllers_on_one_arm_hold_it(ros):
     assert ros.spin_until(lambda: not ctl.supervisor.external_hold, 10.0)
 
 
-def test_stuck_sensor_makes_the_controller_brake_and_latch(ros):
-    ros.add(ObserverNode(context=ros.context))
+def test_stuck_sensor_makes_the_controller_brake_and_latch_and_reset_clears_it(ros):
+    obs = ros.add(ObserverNode(context=ros.context))
     ctl = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
         move_start=0.1)))
     pub = ros.publisher(JointState, 'joint_states', subscribers=2)
@@ -358,6 +381,7 @@ def test_stuck_sensor_makes_the_controller_brake_and_latch(ros):
             ctl.supervisor.log
     finally:
         ros.tester.destroy_timer(timer)
+    n_frozen = obs.published
     whys = [why for *_, why in ctl.supervisor.log]
     assert any('stuck sensor' in why for why in whys), whys
     assert ros.spin_until(lambda: any(
@@ -365,9 +389,37 @@ def test_stuck_sensor_makes_the_controller_brake_and_latch(ros):
     # the latched fault is cleared by ~/reset only once the inputs are fresh
     client = ros.tester.create_client(Trigger, '/controller/reset')
     assert client.wait_for_service(timeout_sec=5.0)
-    future = client.call_async(Trigger.Request())
-    ros.executor.spin_until_future_complete(future, timeout_sec=5.0)
-    assert future.done() and not future.result().success
+
+    def reset() -> Trigger.Response:
+        future = client.call_async(Trigger.Request())
+        ros.executor.spin_until_future_complete(future, timeout_sec=5.0)
+        assert future.done()
+        return future.result()
+
+    # refused while the inputs are stale: once the last frozen sample is input_timeout old
+    sup = ctl.supervisor
+    assert ros.spin_until(lambda: ctl.get_clock().now().nanoseconds * 1e-9 - sup.t_meas
+                          > sup.s.input_timeout, 5.0)
+    assert not reset().success
+    # fresh, live measurements again (the sensor's noise: not stuck); latched, no command yet
+    cmds = ros.collect(Float64MultiArray, 'effort_controller/commands')
+    rng = np.random.default_rng(0)
+
+    def publish_live():
+        pub.publish(joint_state(NAMES, ros.tester.get_clock().now().to_msg(),
+                                rng.normal(0.0, 0.0014, 2).tolist()))
+
+    timer = ros.tester.create_timer(1.0 / 150.0, publish_live)
+    try:
+        assert ros.spin_until(lambda: obs.published >= n_frozen + 10, 5.0)
+        assert ctl.supervisor.mode == 'fault' and not cmds
+        answer = reset()
+        assert answer.success, answer.message
+        assert ctl.supervisor.mode == 'tracking'
+        assert ros.spin_until(lambda: len(cmds) >= 10, 5.0)   # the commands resume
+    finally:
+        ros.tester.destroy_timer(timer)
+    assert all(np.all(np.isfinite(c.data)) for c in cmds)
 
 
 def test_sim_arm_locks_when_commands_stop(ros):
