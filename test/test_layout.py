@@ -15,7 +15,7 @@ ALLOWED = {
     'estimators': {'core'},
     'runtime': {'core', 'estimators'},
     'config': {'core', 'estimators', 'runtime'},
-    'bag': {'exits'},
+    'bag': {'exits', 'core'},
     'ident': {'exits', 'core', 'config', 'bag'},
     'offline': {'exits', 'core', 'estimators', 'config', 'runtime', 'bag', 'ident'},
     'ros': {'exits', 'core', 'estimators', 'config', 'runtime', 'bag'},

@@ -23,6 +23,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from rosbags.typesys.store import Typestore
 
+from ..core.clock import ns_to_seconds, stamp_seconds
 from ..exits import BadInput, first_line
 
 
@@ -93,17 +94,17 @@ def deserialize(rawdata: bytes, msgtype: str) -> object:
 
 def ns_to_sec(t_ns: int) -> float:
     """
-    Return integer nanoseconds as float seconds, ``sec + nanosec * 1e-9``.
+    Return integer nanoseconds as float seconds (:func:`manip_observer.core.clock.ns_to_seconds`).
 
-    Stamps and log times both go through this one conversion, so equal times stay equal.
+    Stamps and log times both go through this one conversion, the live nodes' too, so equal
+    times stay equal and a stamp is the same float live and in replay.
     """
-    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
-    return sec + nanosec * 1e-9
+    return ns_to_seconds(t_ns)
 
 
 def stamp_to_sec(stamp: object) -> float:
     """Return a ``builtin_interfaces/msg/Time`` as seconds (float), as :func:`ns_to_sec`."""
-    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
+    return stamp_seconds(stamp.sec, stamp.nanosec)
 
 
 def stamp_to_ns(stamp: object) -> int:

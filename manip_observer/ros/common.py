@@ -33,6 +33,7 @@ from ..bag.cdr import decode_float64_multi_array, decode_joint_state
 from ..config.params import ConfigError, load_arm
 from ..config.paths import use_package_dds_profile
 from ..config.tables import check, GUARDS, Param, ParamError, SHARED
+from ..core.clock import ns_to_seconds
 from ..core.model import ArmModel, ModelError
 from ..exits import BadInput, die_with_parent, EXIT_BAD_INPUT, EXIT_OK, first_line, run
 from ..runtime.pipeline import Guards
@@ -197,13 +198,8 @@ def load_arm_from_params(node: Node, use_model_params: bool = True,
                     model_params if use_model_params else '', description)
 
 
-def ns_to_seconds(nanoseconds: int) -> float:
-    """Return a time in integer nanoseconds as float seconds (the math's time unit)."""
-    return nanoseconds / 1e9
-
-
 def stamp_to_seconds(stamp: Time) -> float:
-    """Return a ``builtin_interfaces/Time`` as float seconds."""
+    """Return a ``builtin_interfaces/Time`` as float seconds (the bag tools' conversion)."""
     return ns_to_seconds(stamp_to_ns(stamp))
 
 
