@@ -13,6 +13,9 @@
     model_params: ''             # a MODEL.yaml of identify_model; '' = the URDF's own values
     # s: the extra loop delay the gains must take twice over (runtime.loop_margin); 0 = off
     max_loop_delay: 0.015
+    # Hz: the controller's rate (its timer, a lockstep arm's control ticks), shared: the
+    #   observer checks its loop at the rate the controller runs
+    control_rate: 250.0
 
 sim_arm:
   ros__parameters:
@@ -56,7 +59,6 @@ controller:
     #   elbow tracks twice as close live (docs/performance.md "Control on each estimate");
     #   a lockstep run steps on its clock's ticks, at control_rate, either way
     control_trigger: estimate
-    control_rate: 250.0          # Hz
     # false: eq. (6) as the paper, on the latest measurement. true: at the middle of each
     # command's hold (half a control period ahead), the measurement extrapolated to then by
     # the velocity estimate (README "Hold compensation")

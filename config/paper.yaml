@@ -14,6 +14,9 @@
     model_params: ''             # a MODEL.yaml of identify_model; '' = the URDF's own values
     # the paper's loop has no delay beyond its sampling: not checked (offline reproduction)
     max_loop_delay: 0.0
+    # Hz: the controller's rate (its timer, a lockstep arm's control ticks), shared: the
+    #   observer checks its loop at the rate the controller runs
+    control_rate: 250.0
 
 sim_arm:
   ros__parameters:
@@ -50,7 +53,6 @@ observer:
 
 controller:
   ros__parameters:
-    control_rate: 250.0          # Hz
     # false: eq. (6) as the paper, on the latest measurement. true: at the middle of each
     # command's hold (half a control period ahead), the measurement extrapolated to then by
     # the velocity estimate (README "Hold compensation")

@@ -391,7 +391,6 @@ def test_sim_arm_locks_when_commands_stop(ros):
 
 @pytest.mark.parametrize('node, overrides, words', [
     (ObserverNode, {'gains': [296.0, 30.0]}, 'keep the rate below'),
-    (ObserverNode, {'gains': [120.0, 30.0], 'kd': [200.0, 48.0]}, 'noise torque'),
     (ControllerNode, {'kp': [1e12, 500.0]}, 'unstable'),
     (ControllerNode, {'kd': [1e308, 48.0]}, 'unstable'),
     (ControllerNode, {'goal_position': [5.0, 4.0]}, 'outside its URDF limits'),

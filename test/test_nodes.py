@@ -328,6 +328,36 @@ def test_observer_node_tunes_the_active_estimators_own_gains_key(ros):
     np.testing.assert_array_equal(est.gains, [1.0, 40.0])
 
 
+def test_observer_node_checks_its_loop_on_the_controllers_gains_and_follows_them(ros):
+    obs = ros.add(ObserverNode(context=ros.context))
+    assert obs.loop is None and obs.loop_checks == 0   # no controller: not checked
+    # the controller's own delay checks off, so that it takes gains the observer's loop cannot
+    ctl = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
+        max_loop_delay=0.0)))
+    assert ros.spin_until(lambda: obs.loop is not None, 10.0), 'the controller was not seen'
+    np.testing.assert_array_equal(obs.loop['kp'], LIVE_KP)
+    np.testing.assert_array_equal(obs.loop['kd'], LIVE_KD)
+    assert obs.loop['control_rate'] == 250.0 and obs.loop_error == ''
+    # the paper's elbow gains, set live on the controller: the observer's check runs again on
+    # them, and its 25 ms of margin is less than 2 x max_loop_delay
+    result = ctl.set_parameters_atomically([Parameter('kp', value=[100.0, 500.0]),
+                                            Parameter('kd', value=[55.0, 48.0])])
+    assert result.successful, result.reason
+    assert ros.spin_until(lambda: 'ms of extra delay on joint elbow' in obs.loop_error, 5.0)
+    np.testing.assert_array_equal(obs.loop['kp'], [100.0, 500.0])
+    # and its own gains are checked in that loop: refused while the controller runs these
+    assert not obs.set_parameters([Parameter('gains', value=[25.0, 35.0])])[0].successful
+    result = ctl.set_parameters_atomically([Parameter('kp', value=list(LIVE_KP)),
+                                            Parameter('kd', value=[200.0, 18.0])])
+    assert result.successful, result.reason
+    assert ros.spin_until(lambda: obs.loop_error == '' and obs.loop['kd'][0] == 200.0, 5.0)
+    # the noise of larger observer gains through the controller's K_d: refused
+    result = obs.set_parameters([Parameter('gains', value=[120.0, 30.0])])[0]
+    assert not result.successful and 'noise torque' in result.reason
+    np.testing.assert_array_equal(obs.pipeline.estimator.gains, [20.0, 30.0])
+    assert obs.loop_checks == 3
+
+
 @pytest.mark.skipif(UR5 is None, reason='example-robot-data is not installed')
 def test_observer_node_on_the_ur5(ros):
     # the PUMA values of the package's parameter file do not apply to the UR5: ignored

@@ -59,6 +59,22 @@ def test_every_table_entry_is_well_formed():
             assert not p.choices or p.default in p.choices, p.name
 
 
+def test_each_parameter_name_is_declared_once():
+    # one Param per name: a table shared by several nodes (SHARED, GUARDS, STUCK_TIMEOUT) is one
+    # declaration; a name two nodes read differently would need two names
+    declared = {}
+    for table in (*tables.NODES.values(), tables.SHARED, tables.GUARDS, tables.SIM_ARM,
+                  tables.OBSERVER, tables.CONTROLLER):
+        for p in table:
+            declared.setdefault(p.name, set()).add(id(p))
+    twice = sorted(name for name, ids in declared.items() if len(ids) > 1)
+    assert not twice, twice
+    # the loop-wide keys are shared; the controller's gains are the controller's only
+    shared = {p.name for p in tables.SHARED}
+    assert {'control_rate', 'lockstep'} <= shared
+    assert [n for n, t in tables.NODES.items() if 'kp' in {p.name for p in t}] == ['controller']
+
+
 @pytest.mark.parametrize('kind, value, bad', [
     ('double', 1.0, 1), ('integer', 3, 2.5), ('bool', True, 'yes'), ('string', 'a', 3),
     ('double[]', [1.0, 2.0], [1.0, 'x']), ('string[]', ['a'], 'a')])

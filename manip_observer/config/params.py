@@ -5,16 +5,18 @@ The file has the layout of a ROS 2 parameter file; a node's parameters are the s
 keys overlaid by its own section. Defaults are the package's ``config/manip_observer.yaml``.
 """
 
+import math
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 import yaml
 
 from .paths import default_params, default_urdf
-from .tables import check_section, NODES, ParamError, SHARED
+from .tables import check_section, default, GUARDS, NODES, OBSERVER, ParamError, SHARED
 from ..core.model import ArmModel, ModelError
 from ..core.model_file import apply_model_file, read_model_file
+from ..runtime.pipeline import Guards, PipelineSettings
 
 
 #: PUMA-560 links 2-3 defaults that only apply to the shipped URDF
@@ -99,6 +101,65 @@ def _model_kf_options(params: dict) -> dict:
             raise ConfigError(f'model_kf_dynamics: expected true or false, got {value!r}')
         out['dynamics'] = value
     return out
+
+
+#: the observer-section keys of the pipeline's guards besides GUARDS (the node's own time-outs)
+PIPELINE_GUARD_KEYS = ('effort_timeout', 'stuck_timeout')
+
+
+def _number(section: Mapping[str, Any], key: str, table, kind=float):
+    value = section.get(key)
+    if value is None:
+        value = default(table, key)
+    try:
+        return kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f'{key}: not a number ({value!r})') from None
+
+
+def pipeline_settings(arm: ArmModel, section: Mapping[str, Any], *,
+                      estimator: Optional[str] = None, gains: Optional[Sequence[float]] = None,
+                      effort_source: Optional[str] = None,
+                      unsafe: bool = False) -> PipelineSettings:
+    """
+    Return the pipeline's settings from a parameter section: the one way from settings to it.
+
+    ``observer_node`` (its declared parameters), ``replay_bag`` and ``tune_estimator`` (the
+    file's observer section, options over it) and ``run_experiment`` (its set-up) all call this,
+    so the estimator, its gains and options, the guards, ``max_gap``, ``sample_period`` and
+    ``effort_source`` mean the same in each. A key the section lacks takes its table default.
+
+    :param arm: the model (the PUMA's per-joint gains of the package's file apply to it only)
+    :param section: the observer's parameters, shared keys merged in
+    :param estimator: overrides the section's ``estimator``
+    :param gains: override the section's gains of the estimator (its unit)
+    :param effort_source: overrides the section's ``effort_source``
+    :param unsafe: skip the gains' stability check (studies of unstable settings only)
+    :raises ConfigError: on a value of the wrong type
+    """
+    name = str(estimator or section.get('estimator') or default(OBSERVER, 'estimator'))
+    key = gains_key(name)
+    if gains is None:
+        configured = section.get(key)
+        if key == 'gains':
+            gains = per_joint_or_default(configured, arm.nv, PUMA_GAINS)
+        else:
+            gains = list(configured) if configured else None
+    sigma_deg = _number(section, 'position_noise_stddev_deg', SHARED)   # degrees
+    guard_keys = [p.name for p in GUARDS if p.name != 'max_velocity'] + list(PIPELINE_GUARD_KEYS)
+    kinds = {'reacquire_samples': int}
+    values = {k: _number(section, k, GUARDS if k in {p.name for p in GUARDS} else OBSERVER,
+                         kinds.get(k, float)) for k in guard_keys}
+    max_velocity = section.get('max_velocity')
+    guards = Guards(noise_stddev=math.radians(sigma_deg),
+                    max_velocity=list(max_velocity) if max_velocity else None, **values)
+    return PipelineSettings(
+        estimator=name, gains=gains, options=estimator_options(name, section), guards=guards,
+        max_gap=_number(section, 'max_gap', OBSERVER),
+        period=_number(section, 'sample_period', SHARED),
+        effort_source=str(effort_source or section.get('effort_source')
+                          or default(OBSERVER, 'effort_source')),
+        unsafe=unsafe)
 
 
 def load_params(path: Optional['str | Path'] = None) -> dict:
@@ -259,4 +320,4 @@ def per_joint_or_default(values: Optional[Sequence[float]], n: int,
 
 __all__ = ['ConfigError', 'ModelError', 'load_params', 'node_params', 'load_arm',
            'per_joint_or_default', 'is_shipped_urdf', 'controller_defaults', 'gains_key',
-           'estimator_options', 'GAINS_KEY', 'MODEL_KF_OPTIONS']
+           'estimator_options', 'GAINS_KEY', 'MODEL_KF_OPTIONS', 'pipeline_settings']

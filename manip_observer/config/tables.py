@@ -140,6 +140,19 @@ SHARED = (
           'a MODEL.yaml written by identify_model (identified inertials, rotor inertia, '
           "friction, net weight); '' = the URDF's own values; the sim arm (the simulated "
           'truth) ignores it', default=''),
+    Param('control_rate', 'double',
+          "Hz, the controller's rate: its timer (every step with control_trigger timer, holds "
+          "otherwise) and a lockstep arm's control ticks; the observer's delay-margin check "
+          "takes the controller's own value", 250.0, low=1.0, high=10000.0),
+    Param('lockstep', 'bool',
+          'a lockstep loop (launch.sh --lockstep): the arm owns the clock, publishing /clock '
+          'at each sample and control tick, and advances past a tick only once the controller '
+          'has acknowledged it (lockstep/ack) and past a sample only once its estimate is out '
+          '(or the observer has refused it on lockstep/sample_ack); the controller ticks on '
+          'that clock and acknowledges every tick; the observer times each command by its '
+          "tick's acknowledgement and takes a sample once every tick before it is "
+          'acknowledged; every node but the arm runs on use_sim_time. A run is then the same '
+          'on any machine', False),
 )
 
 
@@ -184,6 +197,13 @@ GUARDS = (
           'consecutive, mutually consistent outliers after which the estimator restarts '
           'on them (the arm really moved)', Guards.reacquire_samples, low=1, high=10000),
 )
+
+
+#: the stuck-sensor check of the nodes that take joint_states (observer and controller)
+STUCK_TIMEOUT = Param('stuck_timeout', 'double',
+                      's: a joint driven to move whose measurement stays still this long is a '
+                      'stuck sensor (ERROR on /diagnostics; the controller also brakes and '
+                      'latches a fault); 0 = off', 0.5, low=0.0, high=60.0)
 
 
 #: sim_arm_node's own parameters
@@ -236,16 +256,7 @@ SIM_ARM = (
           'hold | zero: lock the joints where they are (valves closed) or apply zero '
           'effort, when commands time out or a second controller publishes', 'hold',
           choices=ON_TIMEOUT),
-    # lockstep: the arm owns the clock (launch.sh --lockstep)
-    Param('lockstep', 'bool',
-          'the arm owns the clock: it publishes /clock at each sample and control tick and '
-          'advances past a tick only once the controller has acknowledged it (lockstep/ack) '
-          'and past a sample only once its estimate is out (or the observer has refused it on '
-          'lockstep/sample_ack), so that a run is the same on any machine; every other node '
-          'runs on use_sim_time', False),
-    Param('control_rate', 'double',
-          "Hz, lockstep: the controller's rate, whose ticks the clock stops at", 250.0,
-          low=1.0, high=10000.0),
+    # a lockstep run (the shared lockstep): when the arm's clock stops, and how long it waits
     Param('lockstep_duration', 'double',
           's of simulated time after which the lockstep arm stops the clock; 0 = never', 0.0,
           low=0.0, high=1e6),
@@ -329,24 +340,7 @@ OBSERVER = (
           's: an effort command older than this is no longer taken as applied (the '
           'kinematic fallback estimates, flagged); 0 = never', Guards.effort_timeout,
           low=0.0, high=3600.0),
-    Param('stuck_timeout', 'double',
-          's: a joint driven to move whose measurement stays still this long is a stuck '
-          'sensor (ERROR); 0 = off', 0.5, low=0.0, high=60.0),
-    Param('lockstep', 'bool',
-          "behind a lockstep arm (use_sim_time): each effort command timed by its tick's "
-          'acknowledgement (lockstep/ack), each sample taken once every tick before it is '
-          'acknowledged', False),
-    Param('kp', 'double[]',
-          "N m/rad per joint: the controller's K_p, for the delay margin of the loop this "
-          'estimator is in',
-          default_doc="the controller's default (the PUMA's [100.0, 120.0])"),
-    Param('control_rate', 'double',
-          "Hz: the controller's rate, for the delay margin of the loop", 250.0,
-          low=1.0, high=10000.0),
-    Param('kd', 'double[]',
-          "N m s/rad per joint: the controller's K_d, for refusing gains whose noise "
-          'torque 3 K_d sigma_v exceeds half the effort limit, and for the delay margin',
-          default_doc="the controller's default (the PUMA's [55.0, 18.0])"),
+    STUCK_TIMEOUT,
 )
 
 
@@ -363,8 +357,6 @@ CONTROLLER = (
           'N m s/rad per joint (or one for all), K_d of eq. (6), >= 0', read_only=False,
           default_doc="[55.0, 18.0] on the shipped PUMA URDF (the paper's [55, 48]: "
           'config/paper.yaml); otherwise 2 zeta m w, zeta = 0.8'),
-    Param('control_rate', 'double', 'Hz, the control loop rate', 250.0,
-          low=1.0, high=10000.0),
     Param('control_trigger', 'string',
           'what starts a control step: timer (every 1/control_rate s) or estimate (on each '
           'accepted estimate, as soon as it arrives; the timer then runs only when no estimate '
@@ -444,9 +436,7 @@ CONTROLLER = (
     Param('max_effort_rate', 'double[]',
           'N m/s per joint (or one for all), the largest change of the command',
           default_doc='50 x the URDF effort limit'),
-    Param('stuck_timeout', 'double',
-          's: a joint driven to move whose measurement stays still this long is a stuck '
-          'sensor (ERROR, brake, fault); 0 = off', 0.5, low=0.0, high=60.0),
+    STUCK_TIMEOUT,
     Param('runaway_saturation', 'integer',
           'runaway guard: this many commands at an effort limit (99 %) within runaway_window '
           'trip it; 0 = no guard', WatchdogSettings.runaway_saturation, low=0, high=100000),
@@ -465,9 +455,6 @@ CONTROLLER = (
     Param('runaway_trips', 'integer',
           'runaway guard: the trip that latches the fault (~/reset clears it)',
           WatchdogSettings.runaway_trips, low=1, high=1000),
-    Param('lockstep', 'bool',
-          'tick on the simulated /clock of a lockstep arm (use_sim_time) instead of a timer, '
-          'and acknowledge every tick on lockstep/ack, commanded or not', False),
     Param('hold_gain_scale', 'double',
           'the share of K_p and K_d used while holding or braking: a loop of lower '
           'bandwidth keeps its phase margin with the lagging fallback velocity', 0.5,

@@ -21,9 +21,10 @@ import numpy as np
 
 from .mismatch import scale_links
 from ..config.params import (ConfigError, estimator_options, gains_key, load_arm, load_params,
-                             node_params, per_joint_or_default, PUMA_GAINS, PUMA_KD, PUMA_KP)
+                             node_params, per_joint_or_default, pipeline_settings, PUMA_KD,
+                             PUMA_KP)
 from ..config.paths import paper_params
-from ..config.tables import CONTROLLER, default, OBSERVER, SHARED, SIM_ARM
+from ..config.tables import CONTROLLER, default, GUARDS, OBSERVER, SHARED, SIM_ARM
 from ..core.blas import one_blas_thread
 from ..core.controller import (ComputedTorqueController, eq6_inputs, hold_lead, max_extrapolation,
                                NonFiniteEffort)
@@ -35,9 +36,11 @@ from ..core.sensor import NOMINAL_NOISE_STDDEV_DEG, Potentiometer
 from ..core.trajectory import (excitation, excitation_coefficients, ExcitationError,
                                ExcitationSettings, QuinticTrajectory, TRAJECTORIES)
 from ..core.validation import all_true, any_true, DEFAULT_MAX_GAP
-from ..runtime.pipeline import EstimationPipeline
 
 ESTIMATOR_NAMES = ('observer', 'filtered_diff')
+#: the observer section's keys that set the estimation pipeline, beyond the estimators' gains
+PIPELINE_KEYS = (*(p.name for p in GUARDS), 'effort_source', 'effort_timeout', 'stuck_timeout',
+                 'max_gap')
 METRIC_KEYS = ('pos_err_rms_deg', 'vel_err_rms', 'est_err_rms', 'dtau_rms')
 
 
@@ -59,7 +62,7 @@ class Setup:
     # physics periods; 0: one RK4 step per physics period (the live sim arm's)
     max_physics_step: float = 0.0
     publish_rate: float = default(SIM_ARM, 'publish_rate')  # Hz, the potentiometer sampling
-    control_rate: float = default(CONTROLLER, 'control_rate')  # Hz
+    control_rate: float = default(SHARED, 'control_rate')  # Hz
     # eq. (6) at the middle of the command's hold: q and the velocity it is fed extrapolated
     # to then, q_d at then (controller_node's hold_compensation); False: the paper's eq. (6)
     hold_compensation: bool = default(CONTROLLER, 'hold_compensation')
@@ -96,6 +99,16 @@ class Setup:
     drag_quadratic: Optional[List[float]] = None    # N s^2/m^2 per link
     drag_point: Optional[List[float]] = None        # m, x y z per link in its joint frame
     max_gap: float = DEFAULT_MAX_GAP     # s
+    # the observer's guards and effort source (observer_node's, from its section)
+    effort_source: str = default(OBSERVER, 'effort_source')  # command | joint_states
+    effort_timeout: float = default(OBSERVER, 'effort_timeout')  # s
+    stuck_timeout: float = default(OBSERVER, 'stuck_timeout')    # s
+    max_velocity: Optional[List[float]] = None  # rad/s per joint; None: the URDF limits
+    max_clock_skew: float = default(GUARDS, 'max_clock_skew')    # s
+    position_margin: float = default(GUARDS, 'position_margin')  # rad
+    limit_overshoot: float = default(GUARDS, 'limit_overshoot')  # rad
+    outlier_sigmas: float = default(GUARDS, 'outlier_sigmas')
+    reacquire_samples: int = default(GUARDS, 'reacquire_samples')
     kp: List[float] = field(default_factory=lambda: [100.0, 500.0])  # N m/rad
     kd: List[float] = field(default_factory=lambda: [55.0, 48.0])    # N m s/rad
     goal_position: List[float] = field(default_factory=lambda: [1.0, 1.5])  # rad
@@ -122,8 +135,13 @@ class Setup:
         """
         params = load_params(path or paper_params())
         merged: Dict[str, object] = {}
-        for node in ('sim_arm', 'observer', 'controller', 'run_experiment'):
+        for node in ('sim_arm', 'observer', 'controller'):
             merged.update(node_params(params, node))
+        # the estimation pipeline's keys are the observer's (the controller declares the
+        # measurement checks too, for its own pipeline)
+        observer = node_params(params, 'observer')
+        merged.update({k: observer[k] for k in PIPELINE_KEYS if k in observer})
+        merged.update(node_params(params, 'run_experiment'))
         known = cls.__dataclass_fields__
         kwargs = {}
         for key, value in merged.items():
@@ -184,6 +202,11 @@ class Setup:
         """Return the water around the simulated arm (no term acting when none is set)."""
         keys = HydroParams.__dataclass_fields__
         return HydroParams.from_mapping({k: getattr(self, k) for k in keys})
+
+    def observer_section(self) -> dict:
+        """Return the observer's parameters of this run (the pipeline's settings' source)."""
+        keys = {p.name for p in SHARED + GUARDS + OBSERVER} & set(self.__dataclass_fields__)
+        return {k: getattr(self, k) for k in keys}
 
     def gains_for(self, estimator: str) -> Optional[List[float]]:
         """Return the configured gains of ``estimator`` (None: the estimator's default)."""
@@ -376,12 +399,11 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
                   hydro=setup.hydro() if plant_hydro is None else plant_hydro,
                   extra_torque=plant_torque)
     sensor = setup.sensor(n, seed, plant_arm.lower_limit, plant_arm.upper_limit)
-    gains = setup.gains_for(estimator)
-    if gains_key(estimator) == 'gains':
-        gains = per_joint_or_default(gains, n, PUMA_GAINS)
-    pipe = EstimationPipeline(arm, estimator, gains, setup.max_gap,
-                              unsafe=setup.allow_unsafe_gains, period=setup.sample_period,
-                              options=setup.options_for(estimator))
+    pipe = pipeline_settings(arm, setup.observer_section(), estimator=estimator,
+                             unsafe=setup.allow_unsafe_gains).build(arm)
+    # joint_states' effort field: the effort the arm applies, measured at each sample (joint
+    # torque sensors); the commands then reach the plant only
+    effort_measured = pipe.effort_source == 'joint_states'
     spikes_reached = np.zeros(n, dtype=int)
     ctrl = controller_for(setup, arm)
     goal = per_joint(setup.goal_position, names, 'goal_position')
@@ -404,7 +426,8 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
         t = k / setup.physics_rate
         if k % every_sample == 0:
             qm = sensor.measure(plant.q)
-            est = pipe.add_joint_state(t, names, qm)
+            est = pipe.add_joint_state(t, names, qm,
+                                       effort=tau_applied if effort_measured else None)
             if est is not None:
                 spikes_reached += sensor.last_spikes   # a spike the validation let through
                 q_meas, v_hat, t_meas = est.q, est.v, t
@@ -431,7 +454,8 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
             if lead:
                 qd, vd, _ = traj.sample(t)   # the tracking error is taken at the command's time
             saturated += any_true(np.abs(tau) >= saturation)
-            pipe.add_effort(t, tau)
+            if not effort_measured:
+                pipe.add_effort(t, tau)
             tau_applied = tau
             for key, val in (('t', t), ('q', plant.q.copy()), ('v', plant.v.copy()),
                              ('qd', qd), ('vd', vd), ('tau', tau)):

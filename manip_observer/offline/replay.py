@@ -25,10 +25,8 @@ from ..bag.bagfile import (BagError, BagMessage, BagReader, BagWriter, check_typ
                            stamp_to_ns, typestore)
 from ..bag.cdr import (decode_float64_multi_array, decode_joint_state, encode_joint_state,
                        JointStateData)
-from ..config.params import (ConfigError, estimator_options, gains_key, load_arm, load_params,
-                             node_params, per_joint_or_default, PUMA_GAINS)
-from ..config.tables import default, OBSERVER, SHARED
-from ..estimators import NOMINAL_PERIOD
+from ..config.params import ConfigError, load_arm, load_params, node_params, pipeline_settings
+from ..config.tables import default, SHARED
 from ..runtime.pipeline import EstimationPipeline
 
 PROG = 'replay_bag'
@@ -49,6 +47,10 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
     """
     Build the model and the pipeline from the options over the parameter file's values.
 
+    The pipeline's settings are :func:`~manip_observer.config.params.pipeline_settings` of the
+    observer section, as observer_node makes them: the file's guards, time-outs, ``max_gap``,
+    ``sample_period`` and ``effort_source`` included.
+
     :param args: the parsed command line
     :param observer: the parameter file's observer parameters (shared keys merged)
     :raises ModelError: on a bad URDF, joint list, rotor inertia, estimator or gains
@@ -57,29 +59,14 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
     urdf = str(_setting(args.urdf, observer, 'urdf_path', ''))
     joints = _setting(args.joints, observer, 'joints', None) or None
     rotor = _setting(args.rotor_inertia, observer, 'rotor_inertia', None)
-    estimator = str(_setting(args.estimator, observer, 'estimator', 'observer'))
-    try:
-        max_gap = float(observer.get('max_gap', default(OBSERVER, 'max_gap')))
-        period = float(observer.get('sample_period', NOMINAL_PERIOD))  # s
-    except (TypeError, ValueError):
-        raise ConfigError('max_gap, sample_period: not numbers '
-                          f'({observer.get("max_gap")!r}, '
-                          f'{observer.get("sample_period")!r})') from None
     model_params = str(_setting(getattr(args, 'model_params', None), observer, 'model_params',
                                 ''))
-    source = str(_setting(getattr(args, 'effort_source', None), observer, 'effort_source',
-                          'command'))
     arm = load_arm(urdf, joints, rotor, model_params)
-    key = gains_key(estimator)
-    if args.gains is not None:
-        gains = list(args.gains)
-    elif key == 'gains':
-        gains = per_joint_or_default(observer.get(key), arm.nv, PUMA_GAINS)
-    else:
-        gains = observer.get(key) or None
-    return EstimationPipeline(arm, estimator, gains, max_gap, period=period,
-                              options=estimator_options(estimator, observer),
-                              effort_source=source)
+    settings = pipeline_settings(
+        arm, observer, estimator=args.estimator,
+        gains=list(args.gains) if args.gains is not None else None,
+        effort_source=getattr(args, 'effort_source', None))
+    return settings.build(arm)
 
 
 def _rms_error(estimates: Dict[int, np.ndarray], truth: Dict[int, dict],

@@ -12,7 +12,7 @@ import faulthandler
 import os
 import signal
 import sys
-from typing import Any, Callable, List, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -112,6 +112,18 @@ def descriptor(param: Param) -> ParameterDescriptor:
     return desc
 
 
+def declare_guard_values(node: Node, arm: ArmModel) -> Dict[str, Any]:
+    """
+    Declare :data:`~manip_observer.config.tables.GUARDS` and return their values by name.
+
+    :param node: the node
+    :param arm: the model (``max_velocity`` defaults to its URDF velocity limits)
+    """
+    spec = {s.name: s for s in GUARDS}
+    defaults = {'max_velocity': arm.velocity_limit.tolist()}
+    return {name: declare(node, spec[name], defaults.get(name)) for name in spec}
+
+
 def declare_guards(node: Node, arm: ArmModel, noise_stddev: float, **extra: Any) -> Guards:
     """
     Declare :data:`~manip_observer.config.tables.GUARDS`; return the pipeline's guards of them.
@@ -121,11 +133,7 @@ def declare_guards(node: Node, arm: ArmModel, noise_stddev: float, **extra: Any)
     :param noise_stddev: rad, the sensor's sigma
     :param extra: further :class:`~manip_observer.runtime.pipeline.Guards` fields (e.g. time-outs)
     """
-    spec = {s.name: s for s in GUARDS}
-    defaults = {'max_velocity': arm.velocity_limit.tolist()}
-    return Guards(noise_stddev=noise_stddev, **{name: declare(node, spec[name],
-                                                              defaults.get(name))
-                                                for name in spec}, **extra)
+    return Guards(noise_stddev=noise_stddev, **declare_guard_values(node, arm), **extra)
 
 
 def declare(node: Node, spec: Param, default: Any = None) -> Any:
@@ -622,7 +630,8 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
 
 __all__ = ['ERROR', 'EXECUTORS', 'EXIT_BAD_INPUT', 'Health', 'OK', 'QOS_DEPTH', 'ParamError',
            'WARN', 'die_with_parent',
-           'declare_guards', 'declare', 'declare_shared', 'load_arm_from_params', 'log_final',
+           'declare_guard_values', 'declare_guards', 'declare', 'declare_shared',
+           'load_arm_from_params', 'log_final',
            'ns_to_seconds', 'stamp_to_ns', 'stamp_to_seconds', 'ns_to_stamp', 'now_ns',
            'joint_state', 'raw_subscription', 'read_float64_array', 'read_joint_state',
            'ReceivedJointState', 'usage', 'make_executor', 'run_node', 'run_nodes', 'StopSignals',

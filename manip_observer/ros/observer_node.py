@@ -9,9 +9,16 @@ commands hold from their receipt time on the node's ROS clock; joint states are 
 The pipeline's guards (:class:`~manip_observer.runtime.pipeline.Guards`) are the node's parameters:
 positions outside the URDF limits and outliers are rejected and counted, efforts clamped to
 the URDF limits, a stale effort hands over to the kinematic fallback, an estimate beyond
-``max_velocity`` restarts the estimator, a stuck sensor is an ERROR on ``/diagnostics``. Gains
-whose noise torque through the controller's K_d (``kd``) would exceed half the effort limit
-are refused.
+``max_velocity`` restarts the estimator, a stuck sensor is an ERROR on ``/diagnostics``. The
+pipeline's settings are :func:`~manip_observer.config.params.pipeline_settings` of the node's
+parameters, as replay_bag's are of the file's observer section.
+
+The loop checks (gains whose noise torque through K_d would exceed half the effort limit, or
+whose delay margin is below 2 x ``max_loop_delay``) run on the controller node's own ``kp``,
+``kd`` and ``control_rate``, read from it and followed on ``/parameter_events``: a change of the
+controller's gains runs them again (an ERROR on ``/diagnostics`` when they fail), a change of
+this node's gains is refused when they fail. With no controller (estimates only) they are
+skipped.
 
 A managed (lifecycle) node, ``~/change_state`` and ``~/get_state``: configure reads the URDF
 and the parameters and builds the pipeline, cleanup drops it; ``autostart`` goes to active by
@@ -24,19 +31,23 @@ from collections import deque
 import math
 from typing import Callable, List, Optional
 
-from rcl_interfaces.msg import SetParametersResult
+import numpy as np
+from rcl_interfaces.msg import Parameter as RosParameter, ParameterEvent, SetParametersResult
+from rcl_interfaces.srv import GetParameters
+from rclpy.clock import Clock, ClockType
 from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_parameter_events
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from .common import (declare, declare_guards, declare_shared, ERROR, Health,
+from .common import (declare, declare_guard_values, declare_shared, ERROR, Health,
                      load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, QOS_DEPTH,
                      raw_subscription, ReceivedJointState, run_node, stamp_to_ns,
                      stamp_to_seconds, stream_qos, WARN)
 from .managed import ManagedNode
 from ..bag.cdr import encode_joint_state
-from ..config.params import (controller_defaults, estimator_options, GAINS_KEY, gains_key, LIVE_KD,
-                             LIVE_KP, MODEL_KF_OPTIONS, per_joint_or_default, PUMA_GAINS)
+from ..config.params import (estimator_options, GAINS_KEY, gains_key, MODEL_KF_OPTIONS,
+                             pipeline_settings)
 from ..config.tables import NODES
 from ..core.model import ModelError, per_joint
 from ..core.monitors import SourceTracker
@@ -45,6 +56,10 @@ from ..core.validation import HINTS
 from ..estimators import make_estimator
 from ..runtime.loop_margin import check_delay_margin, LINEAR_ESTIMATORS
 from ..runtime.pipeline import EstimationPipeline
+
+#: the node whose gains close the loop (in this node's namespace), and the keys read from it
+CONTROLLER_NODE = 'controller'
+LOOP_KEYS = ('kp', 'kd', 'control_rate')
 
 PROG = 'observer_node'
 SUMMARY = """\
@@ -87,44 +102,31 @@ class ObserverNode(ManagedNode):
         self.arm = load_arm_from_params(self, description=self.description())
         spec = {s.name: s for s in PARAMS}
         name = declare(self, spec['estimator'])
-        self.sample_period = declare_shared(self, 'sample_period')  # s
-        sigma_deg = declare_shared(self, 'position_noise_stddev_deg')  # degrees
-        steady_state = declare(self, spec['kalman_steady_state'])
-        options = {'position_noise_stddev_deg': sigma_deg, 'kalman_steady_state': steady_state}
-        for key in MODEL_KF_OPTIONS:
-            options[key] = declare(self, spec[key])
-        options = estimator_options(name, options)
+        # the observer section as the node has it: the one input of pipeline_settings, as the
+        # parameter file's section is replay_bag's, tune_estimator's and run_experiment's
+        section = {'estimator': name, **declare_guard_values(self, self.arm)}
+        for key in ('sample_period', 'position_noise_stddev_deg'):
+            section[key] = declare_shared(self, key)
+        for key in ('kalman_steady_state', *MODEL_KF_OPTIONS, 'max_gap', 'effort_source',
+                    'effort_timeout', 'stuck_timeout'):
+            section[key] = declare(self, spec[key])
+        self.sample_period = section['sample_period']  # s
         self.gains_key = gains_key(name)
         defaults = make_estimator(name, self.arm, period=self.sample_period,
-                                  **options).default_gains()
-        gains = None
+                                  **estimator_options(name, section)).default_gains()
         for key in sorted(set(GAINS_KEY.values())):
-            if key == self.gains_key:
-                gains = declare(self, spec[key], defaults.tolist())
-            else:
-                declare(self, spec[key])
-        if self.gains_key == 'gains':
-            gains = per_joint_or_default(gains, self.arm.nv, PUMA_GAINS)
-        max_gap = declare(self, spec['max_gap'])
-        self.effort_source = declare(self, spec['effort_source'])
-        self.sigma = math.radians(sigma_deg)  # rad
-        guards = declare_guards(self, self.arm, self.sigma,
-                                effort_timeout=declare(self, spec['effort_timeout']),
-                                stuck_timeout=declare(self, spec['stuck_timeout']))
-        kp_default, kd_default, _ = controller_defaults(self.arm)
-        kd = per_joint_or_default(declare(self, spec['kd'], list(kd_default)), self.arm.nv,
-                                  LIVE_KD)
-        self.kd = per_joint(kd or kd_default, self.arm.joint_names, 'kd')
-        kp = per_joint_or_default(declare(self, spec['kp'], list(kp_default)), self.arm.nv,
-                                  LIVE_KP)
-        self.kp = per_joint(kp or kp_default, self.arm.joint_names, 'kp')
-        self.control_rate = declare(self, spec['control_rate'])  # Hz
+            section[key] = declare(self, spec[key],
+                                   defaults.tolist() if key == self.gains_key else None)
+        settings = pipeline_settings(self.arm, section)
+        self.effort_source = settings.effort_source
+        self.sigma = settings.guards.noise_stddev  # rad
+        self.control_rate = declare_shared(self, 'control_rate')  # Hz
         self.max_loop_delay = declare_shared(self, 'max_loop_delay')  # s
-        self.pipeline = EstimationPipeline(self.arm, name, gains, max_gap,
-                                           period=self.sample_period, guards=guards,
-                                           options=options, effort_source=self.effort_source)
+        self._watch_controller()
+        self.pipeline = settings.build(self.arm)
         self._check_noise(self.pipeline.estimator)
         effective = self.pipeline.estimator.gains.tolist()
+        gains = settings.gains
         if gains is None or list(gains) != effective:
             # make the parameter say what is used (e.g. the PUMA's values on another arm)
             self.set_parameters([Parameter(self.gains_key, Parameter.Type.DOUBLE_ARRAY,
@@ -157,7 +159,92 @@ class ObserverNode(ManagedNode):
         self.health = Health(self, 1.0 / self.sample_period, self._health)
         self.get_logger().info(
             f'{self.arm.source}: joints {", ".join(self.arm.joint_names)}; estimator {name}, '
-            f'gains {effective}; effort from {self.effort_source}')
+            f'gains {effective}; effort from {self.effort_source}; loop checks (delay margin, '
+            f'noise through kd): on the kp, kd and control_rate of {self._controller_name} '
+            'once it runs; until then (an estimates-only run) skipped')
+
+    # -- the controller's gains: the loop this estimator is in -----------------------------------
+    def _watch_controller(self) -> None:
+        """
+        Follow the controller's kp, kd and control_rate, for the loop checks.
+
+        The controller owns its gains and may change them live; parameter events carry every
+        change (and its declarations) to any node, so the checks here follow the gains the
+        controller runs, not a copy that can drift from them. One that started before this
+        node is asked once, on its get_parameters service, until it answers.
+        """
+        ns = self.get_namespace().rstrip('/')
+        self._controller_name = f'{ns}/{CONTROLLER_NODE}'
+        #: the controller's kp, kd (per joint) and control_rate (Hz); None until it is seen
+        self.loop: Optional[dict] = None
+        #: the loop checks' verdict on the controller's latest gains ('' = passed or not run)
+        self.loop_error = ''
+        self.loop_checks = 0   # how often the loop checks ran on a controller's gains
+        self._loop_values: dict = {}
+        self.sub_events = self.create_subscription(
+            ParameterEvent, '/parameter_events', self._on_parameter_event,
+            qos_profile_parameter_events)
+        self._ask = self.create_client(GetParameters, f'{self._controller_name}/get_parameters')
+        self._asked = False
+        wall = Clock(clock_type=ClockType.STEADY_TIME)   # on a lockstep /clock as well
+        ask_period = 0.5  # seconds between looks for a running controller
+        self._ask_timer = self.create_timer(ask_period, self._ask_controller, clock=wall)
+
+    def _ask_controller(self) -> None:
+        if self.loop is not None:
+            self._ask_timer.cancel()
+            return
+        if self._asked or not self._ask.service_is_ready():
+            return
+        self._asked = True
+        future = self._ask.call_async(GetParameters.Request(names=list(LOOP_KEYS)))
+        future.add_done_callback(self._on_controller_parameters)
+
+    def _on_controller_parameters(self, future) -> None:
+        self._asked = False
+        result = future.result()
+        if result is not None and len(result.values) == len(LOOP_KEYS):
+            self._take_loop_values(dict(zip(LOOP_KEYS, result.values)))
+
+    def _on_parameter_event(self, event: ParameterEvent) -> None:
+        if event.node != self._controller_name:
+            return
+        values = {p.name: p.value for p in (*event.new_parameters, *event.changed_parameters)
+                  if p.name in LOOP_KEYS}
+        if values:
+            self._take_loop_values(values)
+
+    def _take_loop_values(self, values: dict) -> None:
+        for key, value in values.items():
+            value = Parameter.from_parameter_msg(RosParameter(name=key, value=value)).value
+            if value is not None and (key == 'control_rate' or len(value)):
+                self._loop_values[key] = value
+        got = self._loop_values
+        if not all(k in got for k in LOOP_KEYS) or self.pipeline is None:
+            return
+        try:
+            loop = {'kp': per_joint(list(got['kp']), self.arm.joint_names, 'kp'),
+                    'kd': per_joint(list(got['kd']), self.arm.joint_names, 'kd'),
+                    'control_rate': float(got['control_rate'])}
+        except ModelError as exc:
+            self.get_logger().error(f'{self._controller_name}: {exc}; loop checks not run')
+            return
+        if self.loop is not None and all(np.array_equal(loop[k], self.loop[k])
+                                         for k in LOOP_KEYS):
+            return
+        self.loop = loop
+        self.loop_checks += 1
+        try:
+            self._check_noise(self.pipeline.estimator)
+        except ModelError as exc:
+            self.loop_error = str(exc)
+            self.get_logger().error(f'loop check on the kp of {self._controller_name}: '
+                                    f'{loop["kp"].tolist()}, kd {loop["kd"].tolist()}: {exc}')
+            return
+        self.loop_error = ''
+        self.get_logger().info(f'loop checks passed on the kp of {self._controller_name}: '
+                               f'{loop["kp"].tolist()}, kd {loop["kd"].tolist()}, '
+                               f'{loop["control_rate"]:g} Hz')
 
     # -- parameters ----------------------------------------------------------------------------
     def _check_parameters(self, params) -> SetParametersResult:
@@ -184,11 +271,15 @@ class ObserverNode(ManagedNode):
                 self.get_logger().info(f'gains now {self.pipeline.estimator.gains.tolist()}')
 
     def _check_noise(self, est) -> None:
-        check_estimate_noise(self.arm, est, self.kd, self.sigma, self.sample_period)
+        """Check ``est`` in the controller's loop; nothing to check without a controller."""
+        loop = self.loop
+        if loop is None:
+            return
+        check_estimate_noise(self.arm, est, loop['kd'], self.sigma, self.sample_period)
         if est.name in LINEAR_ESTIMATORS:
-            check_delay_margin(f'{est.name} gains {est.gains.tolist()}', self.arm, self.kp,
-                               self.kd, est.name, est.gains, self.sample_period,
-                               self.control_rate, self.sigma, self.max_loop_delay)
+            check_delay_margin(f'{est.name} gains {est.gains.tolist()}', self.arm, loop['kp'],
+                               loop['kd'], est.name, est.gains, self.sample_period,
+                               loop['control_rate'], self.sigma, self.max_loop_delay)
 
     # -- messages ------------------------------------------------------------------------------
     # -- lockstep: efforts at their ticks, samples once every tick before them is in --------
@@ -289,6 +380,8 @@ class ObserverNode(ManagedNode):
             return ERROR, f'stuck sensor on {", ".join(pipe.stuck.stuck)}', values
         if self.sources.flagged:
             return ERROR, f'two sources publish {", ".join(self.sources.flagged)}', values
+        if self.loop_error:
+            return ERROR, f'loop check on the controller gains: {self.loop_error}', values
         if pipe.past_limit:
             return WARN, f'past the URDF limits: {pipe.past_limit}', values
         if pipe.effort_stale:

@@ -1,8 +1,10 @@
 """
 One estimation path: validation, the held effort and an estimator, sample by sample.
 
-``observer_node``, ``replay_bag`` and ``run_experiment`` all feed measurements and effort
-commands through :class:`EstimationPipeline`, so the same messages give the same estimates.
+``observer_node``, ``replay_bag``, ``tune_estimator`` and ``run_experiment`` all build their
+:class:`EstimationPipeline` from one :class:`PipelineSettings` (made from the parameter file's
+observer section by :func:`manip_observer.config.params.pipeline_settings`) and feed it
+measurements and effort commands, so the same settings and messages give the same estimates.
 
 Beyond the format checks of :mod:`manip_observer.core.validation`, the pipeline guards against
 values that are finite but absurd (:class:`Guards`): positions outside the URDF limits, samples
@@ -14,7 +16,7 @@ and a stuck sensor.
 """
 
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -56,6 +58,37 @@ class Guards:
     stuck_timeout: float = 0.5          # s
     slope_samples: int = 8              # samples of the least-squares restart velocity
     fallback_gains: Optional[Sequence[float]] = None  # 1/s, the kinematic fallback's a
+
+
+@dataclass
+class PipelineSettings:
+    """
+    Everything an :class:`EstimationPipeline` is built from, but the arm.
+
+    One object from the parameter file's observer section, the same for the node, the replay,
+    the tuner and the experiment: a setting the file gives reaches every one of them.
+    """
+
+    estimator: str = 'observer'
+    gains: Optional[Sequence[float]] = None  # the estimator's unit; None: its default
+    options: Dict[str, Any] = field(default_factory=dict)  # the estimator's own settings
+    guards: Guards = field(default_factory=Guards)
+    max_gap: float = DEFAULT_MAX_GAP         # s
+    period: float = NOMINAL_PERIOD           # s, the sample interval gains are checked at
+    effort_source: str = 'command'           # one of EFFORT_SOURCES
+    unsafe: bool = False                     # skip the gains' stability check (studies)
+
+    def build(self, model: ArmModel) -> 'EstimationPipeline':
+        """
+        Return a fresh pipeline of these settings on ``model``.
+
+        :param model: the arm
+        :raises ModelError: on an unknown estimator or effort source, or refused gains
+        """
+        return EstimationPipeline(model, self.estimator, self.gains, self.max_gap,
+                                  unsafe=self.unsafe, period=self.period,
+                                  options=dict(self.options), guards=self.guards,
+                                  effort_source=self.effort_source)
 
 
 @dataclass
