@@ -119,6 +119,28 @@ def test_shared_sensor_keys_are_read_and_the_sim_noise_follows(tmp_path):
     assert Setup.from_params(str(p)).noise_stddev_deg == 0.05    # set: it no longer follows
 
 
+def test_the_observer_sections_guards_and_effort_source_reach_the_experiment(tmp_path):
+    p = tmp_path / 'p.yaml'
+    p.write_text('observer:\n  ros__parameters:\n    outlier_sigmas: 0.5\n'
+                 '    max_velocity: [0.05]\n    effort_source: joint_states\n'
+                 'controller:\n  ros__parameters:\n    outlier_sigmas: 9.0\n'
+                 'run_experiment:\n  ros__parameters:\n    duration: 1.5\n')
+    s = Setup.from_params(str(p))
+    # the pipeline's keys are the observer's, not the controller's (it declares them too)
+    assert (s.outlier_sigmas, s.max_velocity, s.effort_source) == (0.5, [0.05], 'joint_states')
+    base = Setup.from_params()
+    base.duration = 1.5
+    gated = simulate(s, 'observer', 0)
+    plain = simulate(base, 'observer', 0)
+    assert gated.rejected.get('outlier', 0) > 0 and not plain.rejected
+    # the measured effort: the applied torque at each sample, not the commands at theirs
+    s.outlier_sigmas, s.max_velocity = base.outlier_sigmas, base.max_velocity
+    measured = simulate(s, 'observer', 0)
+    assert not measured.rejected and not measured.diverged
+    assert not np.array_equal(measured.v_est, plain.v_est)
+    np.testing.assert_array_equal(measured.q_meas[0], plain.q_meas[0])  # the same start
+
+
 @pytest.mark.parametrize('change, words', [
     ({'kp': [1e12, 500.0]}, 'unstable'),
     ({'kd': [55.0, 400.0], 'gains': [140.0, 140.0]}, 'noise torque'),
