@@ -80,7 +80,7 @@ def build_parser() -> exits.Parser:
                         "model_params, '' = the URDF's values")
     p.add_argument('--jobs', type=int, default=default_jobs(),
                    help='--compare over several bags: processes, one bag each '
-                        '(default: %(default)s)')
+                        '(default: 2, or 1 on a one-core machine)')
     p.add_argument('--cluster', metavar='ADDRESS|local', default=None,
                    help='--compare over several bags: on a Dask cluster, the scheduler at '
                         'ADDRESS (tcp://HOST:8786), or local: a LocalCluster of --jobs workers; '

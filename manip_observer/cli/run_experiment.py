@@ -124,7 +124,8 @@ def _study(args, setup: Setup, urdf_arm, out: Path, cluster: Optional[Cluster],
     return paths, text
 
 
-def _main(argv: Optional[Sequence[str]]) -> int:
+def build_parser() -> exits.Parser:
+    """Return ``run_experiment``'s argument parser (docs/tools.md shows its help)."""
     parser = exits.Parser(
         prog='run_experiment',
         description='Offline closed loop of the paper (section V), every estimator on the same '
@@ -209,7 +210,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              "controller; the simulated arm stays the URDF's (default: the "
                              "parameter file's model_params, '' = the URDF's values)")
     parser.add_argument('--jobs', type=int, default=default_jobs(),
-                        help='parallel processes (default: %(default)s)')
+                        help='parallel processes (default: 2, or 1 on a one-core machine)')
     parser.add_argument('--cluster', metavar='ADDRESS|local', default=None,
                         help='run every stage on a Dask cluster: the scheduler at ADDRESS '
                              '(tcp://HOST:8786; workers with --nthreads 1 that read the paths '
@@ -220,7 +221,11 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                              '(written as each task finishes) instead of running them again')
     parser.add_argument('--no-figures', action='store_true', help='skip the PNG figures')
     parser.add_argument('--quiet', action='store_true', help='no progress output')
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
+    args = build_parser().parse_args(argv)
     setup = Setup.from_params(args.params)
     setup.allow_unsafe_gains = bool(args.allow_unsafe_gains)
     setup.true_velocity = bool(args.true_velocity)
