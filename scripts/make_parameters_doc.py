@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """
-Write docs/parameters.md, and each node's table in docs/nodes.md, from the parameter tables.
+Write docs/parameters.md from the parameter tables.
 
 The tables are manip_observer/config/tables.py's.
 """
@@ -8,17 +8,16 @@ The tables are manip_observer/config/tables.py's.
 from pathlib import Path
 import sys
 
-from manip_observer.config.tables import markdown, with_node_tables
+from manip_observer.config.tables import markdown
 
 DOCS = Path(__file__).resolve().parent.parent / 'docs'
 OUT = DOCS / 'parameters.md'
-NODES_DOC = DOCS / 'nodes.md'
 
 
 def main() -> int:
-    """Write the files; with ``--check``, exit 1 when one differs from the tables instead."""
+    """Write the file; with ``--check``, exit 1 when it differs from the tables instead."""
     stale = 0
-    for path, text in ((OUT, markdown()), (NODES_DOC, with_node_tables(NODES_DOC.read_text()))):
+    for path, text in ((OUT, markdown()),):
         if '--check' in sys.argv[1:]:
             same = path.exists() and path.read_text() == text
             stale += not same

@@ -25,10 +25,6 @@ def _sections(path: Path):
 def test_the_generated_parameter_reference_is_up_to_date():
     # scripts/make_parameters_doc.py writes it; a table changed without it fails here
     assert (ROOT / 'docs' / 'parameters.md').read_text() == tables.markdown()
-    nodes = (ROOT / 'docs' / 'nodes.md').read_text()
-    assert nodes == tables.with_node_tables(nodes)
-    for name in ('sim_arm', 'observer', 'controller'):
-        assert tables.NODE_TABLE_START.format(name) in nodes
 
 
 @pytest.mark.parametrize('path', PARAM_FILES, ids=lambda p: p.name)
