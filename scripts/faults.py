@@ -2,7 +2,7 @@
 """
 Inject each fault of the README's "faults and what happens" table and measure the outcome.
 
-Run: ``.venv/bin/python scripts/faults.py [--out docs/faults.md]`` (a minute or two). The two
+Run: ``.venv/bin/python scripts/faults.py [--out FILE.md]`` (a minute or two). The two
 kills run the three nodes as processes on config/manip_observer.yaml, as launch.sh does; the
 other faults run the nodes in one executor and feed them the fault through their topics or
 their own callbacks. Every outcome is measured on ``joint_states_true`` (the simulated truth)

@@ -50,17 +50,24 @@ def with_usage(text: str) -> str:
     :param text: the file, its markers in place
     :raises ValueError: when a tool's start marker is missing or has no end marker after it
     """
+    columns = os.environ.get('COLUMNS')
     os.environ['COLUMNS'] = str(WIDTH)
-    for tool, make in helps().items():
-        start = START.format(tool)
-        if start not in text:
-            raise ValueError(f'docs/tools.md: no usage marker for {tool}')
-        head, rest = text.split(start, 1)
-        if END not in rest:
-            raise ValueError(f'docs/tools.md: the usage block of {tool} has no end marker')
-        _, tail = rest.split(END, 1)
-        body = make().rstrip('\n')
-        text = '\n'.join([head + start, '```', body, '```', END]) + tail
+    try:
+        for tool, make in helps().items():
+            start = START.format(tool)
+            if start not in text:
+                raise ValueError(f'docs/tools.md: no usage marker for {tool}')
+            head, rest = text.split(start, 1)
+            if END not in rest:
+                raise ValueError(f'docs/tools.md: the usage block of {tool} has no end marker')
+            _, tail = rest.split(END, 1)
+            body = make().rstrip('\n')
+            text = '\n'.join([head + start, '```', body, '```', END]) + tail
+    finally:
+        if columns is None:
+            del os.environ['COLUMNS']
+        else:
+            os.environ['COLUMNS'] = columns
     return text
 
 
