@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """
-Inject each fault of the README's "faults and what happens" table and measure the outcome.
+Inject each fault of docs/faults.md's table and measure the outcome.
 
 Run: ``.venv/bin/python scripts/faults.py [--out FILE.md]`` (a minute or two). The two
 kills run the three nodes as processes on config/manip_observer.yaml, as launch.sh does; the
