@@ -185,7 +185,7 @@ class Plant:
         self.max_step = (MAX_STIFF_STEP / self.stiffness.rate if self.stiffness.rate > 0.0
                          else math.inf)
         # the most physics periods one RK4 step may span (a test of ints per advance)
-        self._single = (math.inf if not stability_rule else
+        self._single = (math.inf if not stability_rule or math.isinf(self.max_step) else
                         max(0, math.floor(self.max_step / self.dt + 1e-9)))
         n = self.substeps(1)
         if n > MAX_SUBSTEPS:
