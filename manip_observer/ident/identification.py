@@ -574,6 +574,14 @@ def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
         sol = None
         for start in starts:
             trial = solve(start)
+            if settle and trial.status == 0:
+                # a start still descending when its budget ran out is given a second budget
+                # before the starts are compared: one that stopped early in a local valley
+                # must not win over one on its way to a lower floor (PUMA rotor_x0.5: a stop
+                # at 140x the cost of the floor the third start reaches in 533 evaluations)
+                more = solve(trial.x)
+                if more.cost <= trial.cost:
+                    trial = more
             if sol is None or trial.cost < sol.cost:
                 sol = trial
         success, message = bool(sol.success), str(sol.message)
