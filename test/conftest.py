@@ -94,7 +94,9 @@ def starts_nodes(args) -> bool:
         return False
     names = {Path(w.strip('"\'')).name for w in words}
     modules = {b for a, b in zip(words, words[1:]) if a == '-m'}
-    scripts = [w for w in words if w.endswith('.py') and Path(w).is_file()]
+    # the script a Python interpreter runs (not .py files given to a tool such as flake8)
+    run = words[1:2] if Path(words[0]).name.startswith('python') else words[:1]
+    scripts = [w for w in run if w.endswith('.py') and Path(w).is_file()]
     return bool(names & NODE_PROGRAMS or modules & NODE_MODULES
                 or any(_script_runs_nodes(Path(w).resolve()) for w in scripts))
 

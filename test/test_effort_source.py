@@ -102,6 +102,7 @@ def test_observer_node_loads_model_params(ros, tmp_path):
     assert '\n' not in str(info.value)
 
 
+@pytest.mark.live
 @pytest.mark.parametrize('exe, args, words', [
     ('observer_node', ['-p', 'model_params:={tmp}/none.yaml'], 'cannot read model file'),
     ('controller_node', ['-p', 'model_params:={tmp}/bad.yaml'], 'not a model file'),

@@ -710,6 +710,7 @@ def test_estimates_handed_over_in_memory_reach_the_controller_at_once(ros):
     assert 'joint_states_estimated' not in {s.topic_name.lstrip('/') for s in ctl.subscriptions}
 
 
+@pytest.mark.live
 # -- executables -------------------------------------------------------------------------------
 @pytest.mark.parametrize('exe', ['sim_arm_node', 'observer_node', 'controller_node'])
 def test_executable_help_and_bad_input(exe):

@@ -236,6 +236,7 @@ def test_the_lockstep_sim_arm_tracks_a_stiff_wrist(ros, stiff_urdf, tmp_path):
     assert len(tau) > 100 and not np.any(tau >= 0.99 * limit), tau.max(axis=0)
 
 
+@pytest.mark.live
 def test_the_sim_arm_refuses_a_physics_rate_too_slow_for_the_wrist_in_one_line(stiff_urdf):
     # 150 Hz: h dt = 67, 45 sub-steps per period, more than the cap
     res = subprocess.run([sys.executable, '-m', 'manip_observer.ros.sim_arm_node', '--ros-args',

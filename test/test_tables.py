@@ -92,6 +92,7 @@ def test_check_refuses_out_of_range_and_unknown_choices_in_one_line():
         tables.check(mode, 'c')
 
 
+@pytest.mark.live
 def test_a_file_the_node_refuses_the_offline_tools_refuse_with_the_same_line(tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_text('observer:\n  ros__parameters:\n    max_gap: 1\n')
