@@ -297,7 +297,7 @@ def test_absurd_effort_into_the_observer_is_refused(ros):
     pub = ros.publisher(Float64MultiArray, 'effort_controller/commands', subscribers=2)
     n = len(est)
     pub.publish(Float64MultiArray(data=[1e6, 1e6]))
-    assert ros.spin_until(lambda: obs.pipeline.events['effort_clamped'] >= 1, 5.0)
+    assert ros.spin_until(lambda: obs.pipeline.rejected['effort_beyond_limit'] >= 1, 5.0)
     ros.tester.destroy_publisher(pub)
     assert ros.spin_until(lambda: len(est) > n + 75, 10.0)
     v = np.array([m.velocity for m in est[n:]])
@@ -307,7 +307,7 @@ def test_absurd_effort_into_the_observer_is_refused(ros):
     # full torque the arm never applied); it is refused, as the arm refuses it
     assert obs.pipeline.rejected['effort_beyond_limit'] == 1
     assert np.all(np.abs(v) <= 4.0)
-    # by the clamp, not by max_velocity's restart of an estimate already gone
+    # by the refusal, not by max_velocity's restart of an estimate already gone
     assert not [k for k in obs.pipeline.events if k.startswith('restart_')], obs.pipeline.events
     assert np.all(np.abs(v[-10:] - v_true[-10:]) < 0.3)   # and comes back to the truth
 
