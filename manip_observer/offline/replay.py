@@ -27,6 +27,7 @@ from ..bag.cdr import (decode_float64_multi_array, decode_joint_state, encode_jo
                        JointStateData)
 from ..config.params import ConfigError, load_arm, load_params, node_params, pipeline_settings
 from ..config.tables import default, SHARED
+from ..estimators import ESTIMATORS
 from ..runtime.pipeline import EstimationPipeline
 
 PROG = 'replay_bag'
@@ -249,13 +250,20 @@ def format_counts(counter: dict) -> str:
     return ', '.join(f'{k} {v}' for k, v in counter.items()) if counter else 'none'
 
 
+def gain_unit(estimator: str) -> str:
+    """Return the unit of ``estimator``'s gains (the first word of its ``gain_doc``)."""
+    cls = ESTIMATORS.get(estimator)
+    return cls.gain_doc.split(',')[0] if cls is not None else ''
+
+
 def format_summary(s: dict) -> str:
     """Return the human-readable summary of :func:`replay`."""
     gains = ', '.join(f'{g:g}' for g in s['gains'])
     lines = [
         f'{s["input"]} ({s["storage"]}) -> {s["output"]} (sqlite3)',
         f'  read:      {s["read"]} messages ({format_counts(s["read_per_topic"])})',
-        f'  estimator: {s["estimator"]}, gains [{gains}] 1/s, joints {", ".join(s["joints"])}',
+        f'  estimator: {s["estimator"]}, gains [{gains}] {gain_unit(s["estimator"])}, '
+        f'joints {", ".join(s["joints"])}',
         f'  estimated: {s["estimated"]} of {s["joint_states"]} joint states; '
         f'effort commands used: {s["effort_accepted"]} of {s["effort_commands"]}',
         f'  rejected:  {format_counts(s["rejected"])}',
