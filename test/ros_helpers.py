@@ -28,6 +28,12 @@ class Harness:
         self.executor.add_node(node)
         return node
 
+    def remove(self, node: Node) -> None:
+        """Stop spinning ``node`` and destroy it now (its publishers and subscriptions go)."""
+        self.nodes.remove(node)
+        self.executor.remove_node(node)
+        node.destroy_node()
+
     def spin_until(self, condition: Callable[[], bool], timeout: float) -> bool:
         """
         Spin until ``condition()`` holds or ``timeout`` seconds have passed.

@@ -114,6 +114,8 @@ def test_controller_node_runs_the_excitation_from_the_measured_position(ros):
     traj = given._excitation(np.zeros(2), 0.0)
     np.testing.assert_array_equal(traj.coefficients, [[0.1, 0.0], [-0.2, 0.05]])
     assert traj.scale == 1.0        # small and slow: fits as given
+    # gone before the next one starts: two controllers on one arm hold it (test_faults)
+    ros.remove(given)
     node = ros.add(ControllerNode(context=ros.context, parameter_overrides=params(
         trajectory='excitation', move_start=0.0, input_timeout=10.0, max_loop_delay=0.0,
         excitation_amplitude=[0.3], excitation_seed=4)))

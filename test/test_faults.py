@@ -12,11 +12,13 @@ import signal
 import subprocess
 import sys
 import time
+from unittest import mock
 
 from diagnostic_msgs.msg import DiagnosticArray
 from manip_observer.config.params import LIVE_KP
 from manip_observer.core.safety import SafetyError
-from manip_observer.ros.common import joint_state, ParamError, stamp_to_seconds
+from manip_observer.ros.common import (joint_state, ParamError, stamp_to_seconds,
+                                       STREAM_QOS_ENV)
 from manip_observer.ros.controller_node import ControllerNode
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.ros.sim_arm_node import SimArmNode
@@ -277,13 +279,18 @@ def test_a_stalled_sim_arm_is_braked_and_the_fault_latched_without_saturating(ro
 
 # -- in-process: absurd values into the running loop ---------------------------------------
 def three_nodes(ros, **controller):
+    # the three on one executor in this process, with the tester: on a loaded machine that one
+    # thread falls behind the streams, and a depth-10 queue would drop the one injected message
+    # a test is about. Deep reliable queues keep every message (the handling is under test, not
+    # the delivery; the nodes' drop behaviour is test_nodes' and the soak's)
     from_file = ['--ros-args', '--params-file', PARAMS]
-    sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
-        '-p', 'sim_arm:command_timeout:=0.5']))
-    obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file))
-    extra = [a for k, v in controller.items() for a in ('-p', f'controller:{k}:={v}')]
-    ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
-        '-p', 'controller:move_start:=0.2'] + extra))
+    with mock.patch.dict(os.environ, {STREAM_QOS_ENV: 'reliable:1000'}):
+        sim = ros.add(SimArmNode(context=ros.context, cli_args=from_file + [
+            '-p', 'sim_arm:command_timeout:=0.5']))
+        obs = ros.add(ObserverNode(context=ros.context, cli_args=from_file))
+        extra = [a for k, v in controller.items() for a in ('-p', f'controller:{k}:={v}')]
+        ctl = ros.add(ControllerNode(context=ros.context, cli_args=from_file + [
+            '-p', 'controller:move_start:=0.2'] + extra))
     return sim, obs, ctl
 
 
@@ -320,11 +327,11 @@ def test_position_glitches_are_rejected_as_outliers_and_out_of_limits(ros):
     assert ros.spin_until(lambda: pub.get_subscription_count() >= 2, 5.0)
     q = np.array(est[-1].position)
     n = len(est)
-    for bad in ([1e10, q[1]], [q[0] + 0.3, q[1]]):
+    for k, bad in enumerate(([1e10, q[1]], [q[0] + 0.3, q[1]])):
         stamp = ros.tester.get_clock().now().to_msg()
         pub.publish(joint_state(NAMES, stamp, bad))
-        assert ros.spin_until(lambda: sum(obs.pipeline.rejected.values()) >= 1, 5.0)
-        ros.spin_for(0.05)
+        assert ros.spin_until(lambda: sum(obs.pipeline.rejected.values()) >= k + 1, 5.0), \
+            obs.pipeline.rejected
     assert ros.spin_until(lambda: len(est) > n + 30, 5.0)
     assert obs.pipeline.rejected['out_of_limits'] == 1
     assert obs.pipeline.rejected['outlier'] == 1

@@ -2,6 +2,7 @@
 
 import json
 from pathlib import Path
+import re
 import subprocess
 import sys
 
@@ -84,7 +85,10 @@ def test_a_lockstep_arm_short_of_its_subscribers_starts_after_start_timeout(ros)
     ros.collect(JointState, 'joint_states')
     returncode, err = _arm_alone(ros, 'wait_for_subscribers:=3', 'start_timeout:=0.5')
     assert returncode == 1, err[-2000:]
-    assert 'starting with 1 of 3 joint_states subscribers after start_timeout 0.5 s' in err
+    # 1 of 3 once the arm has discovered this process's subscriber; on a loaded machine the
+    # 0.5 s can pass before discovery has matched it (0 of 3): both are fewer than awaited
+    assert re.search(r'starting with [01] of 3 joint_states subscribers after start_timeout '
+                     r'0\.5 s', err), err[-2000:]
     lines = [x for x in err.splitlines() if 'lockstep:' in x]
     assert len(lines) == 1 and 'acknowledgement' in lines[0], err[-2000:]
 
