@@ -16,7 +16,7 @@ from .paths import default_params, default_urdf
 from .tables import check_section, default, GUARDS, NODES, OBSERVER, ParamError, SHARED
 from ..core.model import ArmModel, ModelError
 from ..core.model_file import apply_model_file, read_model_file
-from ..estimators import ESTIMATORS, FRICTION_STEPS
+from ..estimators import estimator_settings, ESTIMATORS, Setting
 from ..runtime.pipeline import Guards, PipelineSettings
 
 
@@ -45,69 +45,58 @@ class ConfigError(ValueError):
     """A parameter file or value that cannot be used; the message is one line."""
 
 
-#: the parameter holding each estimator's gains (observer section); the paper's two share one
-GAINS_KEY = {'observer': 'gains', 'filtered_diff': 'gains', 'kalman': 'kalman_gains',
-             'levant': 'levant_gains', 'full_order': 'full_order_gains',
-             'model_kf': 'model_kf_gains'}
-
-
-#: model_kf's own parameters (observer section) and the options they set
-MODEL_KF_OPTIONS = {'model_kf_correlation_time': 'correlation_time',
-                    'model_kf_dynamics': 'dynamics'}
-
-
 def gains_key(estimator: str) -> str:
     """Return the observer-section key of ``estimator``'s gains (``gains`` for the paper's)."""
-    return GAINS_KEY.get(estimator, 'gains')
+    cls = ESTIMATORS.get(estimator)
+    return cls.gain_key if cls is not None else 'gains'
+
+
+def gains_keys() -> list:
+    """Return the observer-section keys of the registered estimators' gains, sorted."""
+    return sorted({cls.gain_key for cls in ESTIMATORS.values()})
+
+
+def option_keys() -> list:
+    """Return the observer-section keys of the registered estimators' own options."""
+    gains = set(gains_keys())
+    return [s.name for s in estimator_settings() if not s.shared and s.name not in gains]
+
+
+def _option_value(setting: Setting, value: Any) -> Any:
+    # a parameter's value as its estimator option (its type checked; the file's own lines)
+    name = setting.name
+    if setting.kind == 'bool':
+        if not isinstance(value, bool):
+            raise ConfigError(f'{name}: expected true or false, got {value!r}')
+        return value
+    if setting.kind in ('double', 'integer'):
+        kind = float if setting.kind == 'double' else int
+        try:
+            return kind(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f'{name}: not a number ({value!r})') from None
+    if setting.choices and value not in setting.choices:
+        raise ConfigError(f'{name}: expected one of {", ".join(setting.choices)}, '
+                          f'got {value!r}')
+    return value
 
 
 def estimator_options(estimator: str, params: dict) -> dict:
     """
     Return the estimator's own settings from a node's parameters (shared keys merged in).
 
+    The settings are the class's ``OPTIONS``: each parameter the section sets, checked for
+    its type, under the estimator's keyword; the rest keep the estimator's defaults.
+
     :param estimator: the estimator's name
     :param params: the parameters, e.g. :func:`node_params` of ``observer``
     :raises ConfigError: on a value of the wrong type
     """
     out = {}
-    if 'friction_step' in getattr(ESTIMATORS.get(estimator), 'options', {}):
-        value = params.get('friction_step')
+    for setting in getattr(ESTIMATORS.get(estimator), 'OPTIONS', ()):
+        value = params.get(setting.name)
         if value is not None:
-            if value not in FRICTION_STEPS:
-                raise ConfigError(f'friction_step: expected one of {", ".join(FRICTION_STEPS)}, '
-                                  f'got {value!r}')
-            out['friction_step'] = value
-    if estimator not in ('kalman', 'model_kf'):
-        return out
-    if params.get('position_noise_stddev_deg') is not None:
-        try:
-            out['position_noise_stddev_deg'] = float(params['position_noise_stddev_deg'])
-        except (TypeError, ValueError):
-            raise ConfigError('position_noise_stddev_deg: not a number '
-                              f'({params["position_noise_stddev_deg"]!r})') from None
-    if estimator == 'model_kf':
-        return {**out, **_model_kf_options(params)}
-    if params.get('kalman_steady_state') is not None:
-        value = params['kalman_steady_state']
-        if not isinstance(value, bool):
-            raise ConfigError(f'kalman_steady_state: expected true or false, got {value!r}')
-        out['steady_state'] = value
-    return out
-
-
-def _model_kf_options(params: dict) -> dict:
-    out = {}
-    value = params.get('model_kf_correlation_time')
-    if value is not None:
-        try:
-            out['correlation_time'] = float(value)  # s
-        except (TypeError, ValueError):
-            raise ConfigError(f'model_kf_correlation_time: not a number ({value!r})') from None
-    value = params.get('model_kf_dynamics')
-    if value is not None:
-        if not isinstance(value, bool):
-            raise ConfigError(f'model_kf_dynamics: expected true or false, got {value!r}')
-        out['dynamics'] = value
+            out[setting.option] = _option_value(setting, value)
     return out
 
 
@@ -328,4 +317,4 @@ def per_joint_or_default(values: Optional[Sequence[float]], n: int,
 
 __all__ = ['ConfigError', 'ModelError', 'load_params', 'node_params', 'load_arm',
            'per_joint_or_default', 'is_shipped_urdf', 'controller_defaults', 'gains_key',
-           'estimator_options', 'GAINS_KEY', 'MODEL_KF_OPTIONS', 'pipeline_settings']
+           'estimator_options', 'gains_keys', 'option_keys', 'pipeline_settings']

@@ -16,8 +16,8 @@ from ..core.hydro import SEA_WATER_DENSITY
 from ..core.sensor import NOISE_DEFAULTS, NOISE_MODELS
 from ..core.trajectory import TRAJECTORIES
 from ..core.validation import DEFAULT_MAX_GAP
-from ..estimators import (ESTIMATORS, FRICTION_STEPS, NOMINAL_NOISE_STDDEV_DEG,
-                          NOMINAL_PERIOD)
+from ..estimators import (estimator_settings, ESTIMATORS, NOMINAL_NOISE_STDDEV_DEG,
+                          NOMINAL_PERIOD, Setting)
 from ..runtime.loop_margin import MAX_LOOP_DELAY
 from ..runtime.pipeline import EFFORT_SOURCES, Guards
 from ..runtime.supervisor import GOAL_EFFORT_SHARE, ON_STALE, WatchdogSettings
@@ -290,66 +290,50 @@ SIM_ARM = (
 )
 
 
+def estimator_param(setting: Setting) -> Param:
+    """Return the parameter of an estimator's setting (its gains or an option)."""
+    return Param(setting.name, setting.kind, setting.description, setting.default,
+                 read_only=setting.read_only, low=setting.low, high=setting.high,
+                 default_doc=setting.default_doc, choices=setting.choices)
+
+
+def estimator_params() -> Tuple[Param, ...]:
+    """
+    Return the observer's parameters of the registered estimators: gains and options.
+
+    Generated from the classes (:func:`~manip_observer.estimators.estimator_settings`); the
+    shared parameters they read (``position_noise_stddev_deg``) are :data:`SHARED`'s.
+    """
+    return tuple(estimator_param(s) for s in estimator_settings() if not s.shared)
+
+
+def observer_table() -> Tuple[Param, ...]:
+    """Return observer_node's own parameters for the estimators registered now."""
+    return (
+        AUTOSTART,
+        *DESCRIPTION,
+        Param('estimator', 'string',
+              f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer',
+              choices=tuple(ESTIMATORS)),
+        *estimator_params(),
+        Param('effort_source', 'string',
+              'where the effort the model uses comes from: command (the effort_controller/'
+              "commands topic) | joint_states (the measurement's effort field, e.g. joint "
+              'torque sensors or motor currents; a sample without it is rejected)', 'command',
+              choices=EFFORT_SOURCES),
+        Param('max_gap', 'double',
+              's: a longer gap between samples, or a longer backward jump, restarts the '
+              'estimator', DEFAULT_MAX_GAP, low=1e-4, high=3600.0),
+        Param('effort_timeout', 'double',
+              's: an effort command older than this is no longer taken as applied (the '
+              'kinematic fallback estimates, flagged); 0 = never', Guards.effort_timeout,
+              low=0.0, high=3600.0),
+        STUCK_TIMEOUT,
+    )
+
+
 #: observer_node's own parameters
-OBSERVER = (
-    AUTOSTART,
-    *DESCRIPTION,
-    Param('estimator', 'string',
-          f'the velocity estimator: {" | ".join(ESTIMATORS)}', 'observer',
-          choices=tuple(ESTIMATORS)),
-    Param('gains', 'double[]',
-          '1/s per joint (or one for all): K of the observer, a of filtered_diff; checked '
-          'for stability at the sample_period (default '
-          f'{NOMINAL_PERIOD * 1e3:.3f} ms)',
-          read_only=False, default_doc='[20.0, 30.0] on a two-joint arm, 20 per joint '
-          'otherwise'),
-    Param('friction_step', 'string',
-          'observer, full_order: how the friction enters the discrete law: explicit (eq. (5) '
-          'as printed; refused where unstable), implicit (backward Euler on the friction: '
-          'stable for any friction over inertia, a light wrist) or auto (explicit where the '
-          "largest Delta lambda_max(H^-1 f') over the joint range is at most 1 and the gains "
-          'keep it stable, implicit otherwise); the start-up line says which', 'auto',
-          choices=FRICTION_STEPS),
-    Param('kalman_gains', 'double[]',
-          'rad^2/s^5 per joint (or one for all): kalman, spectral density S of the white '
-          'jerk (process noise); larger is a higher bandwidth (and less lag in a loop: '
-          'the live loop needs S >= 50 at the live kp, kd)', read_only=False,
-          default_doc='[1.0]'),
-    Param('kalman_steady_state', 'bool',
-          'kalman: use the fixed steady-state gain (discrete Riccati solution at '
-          'sample_period) instead of propagating the covariance', False),
-    Param('levant_gains', 'double[]',
-          'rad/s^3 per joint (or one for all): levant, Lipschitz constant L of the '
-          'acceleration', read_only=False, default_doc='[20.0]'),
-    Param('full_order_gains', 'double[]',
-          '1/s per joint (or one for all): full_order (Nicosia-Tomei), bandwidth w; '
-          'L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',
-          read_only=False, default_doc='[5.0]'),
-    Param('model_kf_gains', 'double[]',
-          'N^2 m^2/s per joint (or one for all): model_kf, spectral density S of the '
-          'disturbance torque (stationary RMS sqrt(S T / 2)); a light wrist joint wants '
-          'its own', read_only=False,
-          default_doc="2 rms^2 / T from the model's torque_residual_rms, else rms = 1 N m"),
-    Param('model_kf_correlation_time', 'double',
-          's: model_kf, correlation time T of the Gauss-Markov disturbance torque',
-          1.0, low=1e-3, high=1e6),
-    Param('model_kf_dynamics', 'bool',
-          'model_kf: predict through the model (false: the constant-acceleration kalman '
-          'filter)', True),
-    Param('effort_source', 'string',
-          'where the effort the model uses comes from: command (the effort_controller/'
-          "commands topic) | joint_states (the measurement's effort field, e.g. joint "
-          'torque sensors or motor currents; a sample without it is rejected)', 'command',
-          choices=EFFORT_SOURCES),
-    Param('max_gap', 'double',
-          's: a longer gap between samples, or a longer backward jump, restarts the '
-          'estimator', DEFAULT_MAX_GAP, low=1e-4, high=3600.0),
-    Param('effort_timeout', 'double',
-          's: an effort command older than this is no longer taken as applied (the '
-          'kinematic fallback estimates, flagged); 0 = never', Guards.effort_timeout,
-          low=0.0, high=3600.0),
-    STUCK_TIMEOUT,
-)
+OBSERVER = observer_table()
 
 
 #: controller_node's own parameters

@@ -3,13 +3,15 @@ Joint-velocity estimators behind one interface, and their registry.
 
 Each estimator is a :class:`~manip_observer.estimators.base.VelocityEstimator` in its own
 module; :data:`ESTIMATORS` maps the contract's names to the classes and :func:`make_estimator`
-builds one by name. The node, the bag replay and the offline experiment use these only.
+builds one by name. The node, the bag replay and the offline experiment use these only. Each
+class declares its parameters (``GAINS``, ``OPTIONS``); :func:`estimator_settings` collects
+them for the parameter tables and the parameter file's reading.
 """
 
-from typing import Any, Dict, Optional, Sequence, Type
+from typing import Any, Dict, Optional, Sequence, Tuple, Type
 
-from .base import (FRICTION_STEPS, NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD, STABILITY_BOUND,
-                   VelocityEstimator)
+from .base import (FRICTION_STEPS, NOMINAL_NOISE_STDDEV_DEG, NOMINAL_PERIOD, Setting,
+                   STABILITY_BOUND, VelocityEstimator)
 from .filtered_diff import FilteredDifferentiator
 from .full_order import FullOrderObserver
 from .kalman import KalmanFilter
@@ -23,6 +25,24 @@ ESTIMATORS: Dict[str, Type[VelocityEstimator]] = {
     cls.name: cls for cls in (ReducedOrderObserver, FilteredDifferentiator, KalmanFilter,
                               LevantDifferentiator, FullOrderObserver,
                               ModelKalmanFilter)}
+
+
+def estimator_settings() -> Tuple[Setting, ...]:
+    """
+    Return every registered estimator's gains and options, each parameter once.
+
+    In the order of :data:`ESTIMATORS`, each class's gains then its options; a parameter two
+    estimators share (the same :class:`~.base.Setting`) comes at its first.
+
+    :raises ModelError: when two estimators declare different parameters of one name
+    """
+    out: Dict[str, Setting] = {}
+    for name, cls in ESTIMATORS.items():
+        for setting in (cls.GAINS, *cls.OPTIONS):
+            if out.setdefault(setting.name, setting) != setting:
+                raise ModelError(f'estimator {name}: parameter {setting.name} differs from '
+                                 'the one of the same name of another estimator')
+    return tuple(out.values())
 
 
 def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] = None, *,
@@ -47,8 +67,8 @@ def make_estimator(name: str, model: ArmModel, gains: Optional[Sequence[float]] 
     return cls(model, gains, unsafe=unsafe, period=period, **options)
 
 
-__all__ = ['ESTIMATORS', 'FilteredDifferentiator', 'FRICTION_STEPS', 'FullOrderObserver',
-           'KalmanFilter',
+__all__ = ['ESTIMATORS', 'estimator_settings', 'FilteredDifferentiator', 'FRICTION_STEPS',
+           'FullOrderObserver', 'KalmanFilter',
            'LevantDifferentiator', 'make_estimator', 'ModelKalmanFilter',
-           'NOMINAL_NOISE_STDDEV_DEG', 'NOMINAL_PERIOD', 'ReducedOrderObserver',
+           'NOMINAL_NOISE_STDDEV_DEG', 'NOMINAL_PERIOD', 'ReducedOrderObserver', 'Setting',
            'STABILITY_BOUND', 'VelocityEstimator']

@@ -9,7 +9,8 @@ experiment all drive estimators through :meth:`VelocityEstimator.update` only.
 """
 
 from abc import ABC, abstractmethod
-from typing import Any, Dict, Optional, Sequence
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -23,21 +24,81 @@ STABILITY_BOUND = 2.0
 NOMINAL_PERIOD = 1.0 / 150.0
 
 
+@dataclass(frozen=True)
+class Setting:
+    """
+    A parameter an estimator reads: its gains, or one of its options.
+
+    The fields are those of the nodes' parameter tables (``config.tables.Param``), which are
+    generated from these. A setting two estimators share is the same object in both classes.
+    """
+
+    name: str   # the parameter, in the observer's section of the parameter file
+    kind: str   # its type: bool | integer | double | string | double[]
+    description: str
+    default: Any = None
+    keyword: str = ''   # the estimator's option it sets; '' = ``name`` (unused for the gains)
+    read_only: bool = True
+    low: Optional[float] = None    # inclusive range of a scalar
+    high: Optional[float] = None
+    default_doc: str = ''
+    choices: Tuple[str, ...] = ()
+    #: a parameter every node shares (the ``/**`` section, ``config.tables.SHARED``), read by
+    #: the estimator but not its own
+    shared: bool = False
+
+    @property
+    def option(self) -> str:
+        """Return the estimator's keyword this setting sets."""
+        return self.keyword or self.name
+
+
+def gains_setting(name: str, description: str, default_doc: str) -> Setting:
+    """Return the setting of an estimator's gains: a tunable list, one per joint or one."""
+    return Setting(name, 'double[]', description, read_only=False, default_doc=default_doc)
+
+
+#: the gains of the paper's two estimators (the observer and filtered_diff share them)
+PAPER_GAINS = gains_setting(
+    'gains', '1/s per joint (or one for all): K of the observer, a of filtered_diff; checked '
+    f'for stability at the sample_period (default {NOMINAL_PERIOD * 1e3:.3f} ms)',
+    '[20.0, 30.0] on a two-joint arm, 20 per joint otherwise')
+#: the sensor's position noise, the Kalman filters' measurement noise (a shared parameter)
+POSITION_NOISE = Setting(
+    'position_noise_stddev_deg', 'double', "degrees, the sensor's position noise sigma",
+    NOMINAL_NOISE_STDDEV_DEG, shared=True)
+
+
 class VelocityEstimator(ABC):
     """
     Estimate joint velocities from sampled joint positions (and, optionally, efforts).
 
-    Subclasses set ``name``, ``needs_effort`` and ``options`` (their own keyword settings and
-    defaults) and implement :meth:`_check_stability`, :meth:`_step` and, when they keep more
-    state than the velocity, :meth:`_start`.
+    Subclasses set ``name``, ``needs_effort``, ``GAINS`` (the parameter of their gains) and
+    ``OPTIONS`` (their own settings beyond the gains: name, type, default, description), and
+    implement :meth:`_check_stability`, :meth:`_step` and, when they keep more state than the
+    velocity, :meth:`_start`. ``gain_key`` and ``options`` follow from ``GAINS`` and
+    ``OPTIONS``; the parameter tables, the parameter file's reading and the nodes take them from
+    the class (``estimators.ESTIMATORS``), so a new estimator is its module and its line there.
     """
 
     name = ''
     needs_effort = False
-    #: the estimator's own settings beyond the gains: {keyword: default}
+    #: the parameter holding the gains (observer section)
+    GAINS: Setting = PAPER_GAINS
+    #: the estimator's own settings beyond the gains
+    OPTIONS: Tuple[Setting, ...] = ()
+    #: the name of the gains' parameter (``GAINS.name``)
+    gain_key = PAPER_GAINS.name
+    #: the options as keyword arguments and their defaults: {keyword: default} (from ``OPTIONS``)
     options: Dict[str, Any] = {}
     #: what the gains are, with their unit (for messages and ``-h``)
     gain_doc = '1/s'
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Derive ``gain_key`` and ``options`` from the class's ``GAINS`` and ``OPTIONS``."""
+        super().__init_subclass__(**kwargs)
+        cls.gain_key = cls.GAINS.name
+        cls.options = {s.option: s.default for s in cls.OPTIONS}
 
     def __init__(self, model: ArmModel, gains: Optional[Sequence[float]] = None, *,
                  unsafe: bool = False, period: float = NOMINAL_PERIOD, **options: Any):
@@ -276,6 +337,15 @@ FRICTION_STEPS = ('explicit', 'implicit', 'auto')
 #: ``auto`` takes the explicit step while Delta lambda_max(H^-1 f') stays at or below this over
 #: the joint range (the explicit step's friction damping diverges at :data:`STABILITY_BOUND`)
 EXPLICIT_FRICTION_BOUND = 1.0
+#: the ``friction_step`` setting (the observer and full_order share it)
+FRICTION_STEP = Setting(
+    'friction_step', 'string',
+    'observer, full_order: how the friction enters the discrete law: explicit (eq. (5) '
+    'as printed; refused where unstable), implicit (backward Euler on the friction: '
+    'stable for any friction over inertia, a light wrist) or auto (explicit where the '
+    "largest Delta lambda_max(H^-1 f') over the joint range is at most 1 and the gains "
+    'keep it stable, implicit otherwise); the start-up line says which', 'auto',
+    choices=FRICTION_STEPS)
 
 
 class FrictionStep:

@@ -24,7 +24,8 @@ from typing import Optional
 
 import numpy as np
 
-from .base import FrictionStep, implicit_friction_step, VelocityEstimator
+from .base import (FRICTION_STEP, FrictionStep, gains_setting, implicit_friction_step,
+                   VelocityEstimator)
 from ..core.model import ModelError
 from ..core.safety import check_rate
 
@@ -35,7 +36,11 @@ class FullOrderObserver(FrictionStep, VelocityEstimator):
     name = 'full_order'
     needs_effort = True
     gain_doc = '1/s, bandwidth w (L_D = 2 w, k_P = H w^2)'
-    options = {'friction_step': 'auto'}
+    GAINS = gains_setting(
+        'full_order_gains', '1/s per joint (or one for all): full_order (Nicosia-Tomei), '
+        'bandwidth w; L_D = 2 w, k_P = H w^2; checked for stability at the sample_period',
+        '[5.0]')
+    OPTIONS = (FRICTION_STEP,)
 
     def default_gains(self) -> np.ndarray:
         """Return w = 5 1/s per joint: good in the sweeps with and without a model error."""

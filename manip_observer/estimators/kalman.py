@@ -18,7 +18,7 @@ from typing import Optional
 import numpy as np
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
-from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
+from .base import gains_setting, POSITION_NOISE, Setting, VelocityEstimator
 from ..core.model import ModelError
 
 #: state covariance at a (re)start: position from the sensor, then (1 rad/s)^2, (10 rad/s^2)^2
@@ -103,7 +103,15 @@ class KalmanFilter(VelocityEstimator):
 
     name = 'kalman'
     gain_doc = 'rad^2/s^5, jerk spectral density S'
-    options = {'position_noise_stddev_deg': NOMINAL_NOISE_STDDEV_DEG, 'steady_state': False}
+    GAINS = gains_setting(
+        'kalman_gains', 'rad^2/s^5 per joint (or one for all): kalman, spectral density S of '
+        'the white jerk (process noise); larger is a higher bandwidth (and less lag in a loop: '
+        'the live loop needs S >= 50 at the live kp, kd)', '[1.0]')
+    OPTIONS = (POSITION_NOISE,
+               Setting('kalman_steady_state', 'bool',
+                       'kalman: use the fixed steady-state gain (discrete Riccati solution at '
+                       'sample_period) instead of propagating the covariance', False,
+                       keyword='steady_state'))
 
     def _configure(self) -> None:
         sigma_deg = self.settings['position_noise_stddev_deg']

@@ -21,7 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from .base import VelocityEstimator
+from .base import gains_setting, VelocityEstimator
 
 #: the non-recursive form's coefficients (l0, l1, l2)
 LAMBDA = (1.1, 2.12, 2.0)
@@ -32,6 +32,8 @@ class LevantDifferentiator(VelocityEstimator):
 
     name = 'levant'
     gain_doc = 'rad/s^3, Lipschitz constant L of the acceleration'
+    GAINS = gains_setting('levant_gains', 'rad/s^3 per joint (or one for all): levant, '
+                          'Lipschitz constant L of the acceleration', '[20.0]')
 
     def default_gains(self) -> np.ndarray:
         """

@@ -63,7 +63,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import solve_discrete_are, solve_discrete_lyapunov
 
-from .base import NOMINAL_NOISE_STDDEV_DEG, VelocityEstimator
+from .base import gains_setting, POSITION_NOISE, Setting, VelocityEstimator
 from .kalman import (DEFAULT_JERK_DENSITY, process_noise, START_ACCELERATION_VAR, start_state,
                      START_VELOCITY_VAR)
 from ..core.model import ModelError
@@ -107,8 +107,17 @@ class ModelKalmanFilter(VelocityEstimator):
     name = 'model_kf'
     needs_effort = True
     gain_doc = 'N^2 m^2/s, spectral density S of the disturbance torque'
-    options = {'position_noise_stddev_deg': NOMINAL_NOISE_STDDEV_DEG,
-               'correlation_time': CORRELATION_TIME, 'dynamics': True}
+    GAINS = gains_setting(
+        'model_kf_gains', 'N^2 m^2/s per joint (or one for all): model_kf, spectral density S '
+        'of the disturbance torque (stationary RMS sqrt(S T / 2)); a light wrist joint wants '
+        'its own', "2 rms^2 / T from the model's torque_residual_rms, else rms = 1 N m")
+    OPTIONS = (POSITION_NOISE,
+               Setting('model_kf_correlation_time', 'double',
+                       's: model_kf, correlation time T of the Gauss-Markov disturbance torque',
+                       CORRELATION_TIME, keyword='correlation_time', low=1e-3, high=1e6),
+               Setting('model_kf_dynamics', 'bool',
+                       'model_kf: predict through the model (false: the constant-acceleration '
+                       'kalman filter)', True, keyword='dynamics'))
 
     def __init__(self, model, gains=None, **kwargs):
         """

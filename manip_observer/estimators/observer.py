@@ -4,7 +4,7 @@ from typing import Optional
 
 import numpy as np
 
-from .base import FrictionStep, implicit_friction_step, VelocityEstimator
+from .base import FRICTION_STEP, FrictionStep, implicit_friction_step, VelocityEstimator
 from ..core.safety import check_rate
 
 
@@ -34,7 +34,7 @@ class ReducedOrderObserver(FrictionStep, VelocityEstimator):
     name = 'observer'
     needs_effort = True
     gain_doc = '1/s, K'
-    options = {'friction_step': 'auto'}
+    OPTIONS = (FRICTION_STEP,)
 
     def default_gains(self) -> np.ndarray:
         """Return the paper's K = diag(20, 30) on a two-joint arm, 20 per joint otherwise."""

@@ -219,13 +219,8 @@ class Setup:
         return [float(v) for v in values] if values else None
 
     def options_for(self, estimator: str) -> dict:
-        """Return the estimator's own settings (friction step, Kalman sigma and gain mode)."""
-        return estimator_options(estimator, {
-            'position_noise_stddev_deg': self.position_noise_stddev_deg,
-            'kalman_steady_state': bool(self.kalman_steady_state),
-            'friction_step': self.friction_step,
-            'model_kf_correlation_time': self.model_kf_correlation_time,
-            'model_kf_dynamics': bool(self.model_kf_dynamics)})
+        """Return the estimator's own settings (its ``OPTIONS`` this setup has fields of)."""
+        return estimator_options(estimator, self.observer_section())
 
     def sensor(self, n: int, seed: int, low, high) -> Potentiometer:
         """Return the simulated potentiometer of ``n`` joints (range [low, high], rad)."""

@@ -46,7 +46,7 @@ from .common import (declare, declare_guard_values, declare_shared, ERROR, Healt
                      stamp_to_seconds, stream_qos, WARN)
 from .managed import ManagedNode
 from ..bag.cdr import encode_joint_state
-from ..config.params import (estimator_options, GAINS_KEY, gains_key, MODEL_KF_OPTIONS,
+from ..config.params import (estimator_options, gains_key, gains_keys, option_keys,
                              pipeline_settings)
 from ..config.tables import NODES
 from ..core.model import ModelError, per_joint
@@ -107,14 +107,14 @@ class ObserverNode(ManagedNode):
         section = {'estimator': name, **declare_guard_values(self, self.arm)}
         for key in ('sample_period', 'position_noise_stddev_deg'):
             section[key] = declare_shared(self, key)
-        for key in ('kalman_steady_state', 'friction_step', *MODEL_KF_OPTIONS, 'max_gap',
-                    'effort_source', 'effort_timeout', 'stuck_timeout'):
+        for key in (*option_keys(), 'max_gap', 'effort_source', 'effort_timeout',
+                    'stuck_timeout'):
             section[key] = declare(self, spec[key])
         self.sample_period = section['sample_period']  # s
         self.gains_key = gains_key(name)
         defaults = make_estimator(name, self.arm, period=self.sample_period,
                                   **estimator_options(name, section)).default_gains()
-        for key in sorted(set(GAINS_KEY.values())):
+        for key in gains_keys():
             section[key] = declare(self, spec[key],
                                    defaults.tolist() if key == self.gains_key else None)
         settings = pipeline_settings(self.arm, section)
