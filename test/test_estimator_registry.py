@@ -110,6 +110,22 @@ def test_a_registered_estimator_runs_from_a_parameter_section(registered, arm):
                                 'lowpass_diff_gains': [1e6]}).build(arm)
 
 
+def test_a_registered_estimator_takes_its_parameters_from_the_experiments_file(
+        registered, arm, tmp_path):
+    path = tmp_path / 'params.yaml'
+    path.write_text('observer:\n  ros__parameters:\n    lowpass_diff_gains: [15.0]\n'
+                    '    lowpass_diff_deadband: 0.01\n')
+    setup = Setup.from_params(str(path))
+    assert setup.estimator_params == {'lowpass_diff_gains': [15.0],
+                                      'lowpass_diff_deadband': 0.01}
+    assert setup.gains_for('lowpass_diff') == [15.0]
+    assert setup.options_for('lowpass_diff') == {'deadband': 0.01}
+    settings = pipeline_settings(arm, setup.observer_section(), estimator='lowpass_diff')
+    assert (settings.gains, settings.options) == ([15.0], {'deadband': 0.01})
+    # the estimators with a field of their own keep it
+    assert Setup.from_params().estimator_params == {}
+
+
 def test_two_estimators_declaring_different_parameters_of_one_name_are_refused(monkeypatch):
     class Clash(LowPassDifference):
         name = 'clash'

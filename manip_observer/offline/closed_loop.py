@@ -15,7 +15,7 @@ The plant (RK4 at ``physics_rate``), the potentiometer (``publish_rate``), the e
 
 from dataclasses import dataclass, field
 import math
-from typing import Dict, List, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
@@ -36,6 +36,7 @@ from ..core.sensor import NOMINAL_NOISE_STDDEV_DEG, Potentiometer
 from ..core.trajectory import (excitation, excitation_coefficients, ExcitationError,
                                ExcitationSettings, QuinticTrajectory, TRAJECTORIES)
 from ..core.validation import all_true, any_true, DEFAULT_MAX_GAP
+from ..estimators import estimator_settings
 
 ESTIMATOR_NAMES = ('observer', 'filtered_diff')
 #: the observer section's keys that set the estimation pipeline, beyond the estimators' gains
@@ -87,6 +88,9 @@ class Setup:
     model_kf_gains: Optional[List[float]] = None    # N^2 m^2/s, disturbance density S
     model_kf_correlation_time: float = default(OBSERVER, 'model_kf_correlation_time')
     model_kf_dynamics: bool = default(OBSERVER, 'model_kf_dynamics')
+    # the registered estimators' parameters that have no field above (an estimator's gains and
+    # options from its class, ``estimators.ESTIMATORS``): {parameter: value}
+    estimator_params: Dict[str, Any] = field(default_factory=dict)
     noise_model: str = default(SIM_ARM, 'noise_model')  # gaussian | student_t | spikes | coloured
     student_t_dof: float = default(SIM_ARM, 'student_t_dof')
     spike_probability: float = default(SIM_ARM, 'spike_probability')  # per sample and joint
@@ -147,10 +151,13 @@ class Setup:
         merged.update({k: observer[k] for k in PIPELINE_KEYS if k in observer})
         merged.update(node_params(params, 'run_experiment'))
         known = cls.__dataclass_fields__
-        kwargs = {}
+        own = {s.name for s in estimator_settings() if not s.shared}
+        kwargs: Dict[str, Any] = {'estimator_params': {}}
         for key, value in merged.items():
             if key in known:
                 kwargs[key] = value
+            elif key in own:
+                kwargs['estimator_params'][key] = value
         if 'noise_stddev_deg' not in merged and 'position_noise_stddev_deg' in merged:
             kwargs['noise_stddev_deg'] = merged['position_noise_stddev_deg']  # it follows
         setup = cls(**kwargs)
@@ -210,12 +217,13 @@ class Setup:
     def observer_section(self) -> dict:
         """Return the observer's parameters of this run (the pipeline's settings' source)."""
         keys = {p.name for p in SHARED + GUARDS + OBSERVER} & set(self.__dataclass_fields__)
-        return {k: getattr(self, k) for k in keys}
+        return {**self.estimator_params, **{k: getattr(self, k) for k in keys}}
 
     def gains_for(self, estimator: str) -> Optional[List[float]]:
         """Return the configured gains of ``estimator`` (None: the estimator's default)."""
         key = gains_key(estimator)
-        values = getattr(self, key, None)
+        values = getattr(self, key, None) if key in self.__dataclass_fields__ \
+            else self.estimator_params.get(key)
         return [float(v) for v in values] if values else None
 
     def options_for(self, estimator: str) -> dict:
