@@ -4,7 +4,7 @@ from typing import Optional
 
 import numpy as np
 
-from .base import VelocityEstimator
+from .base import PAPER_GAINS, VelocityEstimator
 from ..core.safety import check_rate
 
 
@@ -19,6 +19,7 @@ class FilteredDifferentiator(VelocityEstimator):
 
     name = 'filtered_diff'
     gain_doc = '1/s, a'
+    GAINS = PAPER_GAINS
 
     def default_gains(self) -> np.ndarray:
         """Return the paper's a = (20, 30) on a two-joint arm, 20 per joint otherwise."""

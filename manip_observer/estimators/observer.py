@@ -4,7 +4,8 @@ from typing import Optional
 
 import numpy as np
 
-from .base import FRICTION_STEP, FrictionStep, implicit_friction_step, VelocityEstimator
+from .base import (FRICTION_STEP, FrictionStep, implicit_friction_step, PAPER_GAINS,
+                   VelocityEstimator)
 from ..core.safety import check_rate
 
 
@@ -34,6 +35,7 @@ class ReducedOrderObserver(FrictionStep, VelocityEstimator):
     name = 'observer'
     needs_effort = True
     gain_doc = '1/s, K'
+    GAINS = PAPER_GAINS
     OPTIONS = (FRICTION_STEP,)
 
     def default_gains(self) -> np.ndarray:
