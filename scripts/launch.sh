@@ -2,7 +2,8 @@
 # shellcheck source-path=SCRIPTDIR
 # Run the paper's experiment live: the simulated arm, the observer, the controller and the
 # recorder, for the whole move plus settling; then stop them all and print the tracking and
-# estimation summary read back from the recorded bag. Sets up .venv on first use.
+# estimation summary read back from the recorded bag (--no-sim: the observer and the recorder
+# on a real arm's joint_states). Sets up .venv on first use.
 # Exit 0 on a clean run (also when stopped early with Ctrl-C), 2 on bad usage, 1 when a process
 # died early, did not stop cleanly, or the bag is missing.
 set -euo pipefail
@@ -19,7 +20,8 @@ READY_WAIT=30     # seconds the recorder gets to subscribe before the arm starts
 usage() {
   cat <<EOF
 usage: scripts/launch.sh [--duration S] [--record BAG] [--params FILE] [--estimator E]
-                         [--max-error DEG] [--no-sim] [--composed [--handoff H]] [--lockstep]
+                         [--max-error DEG] [--no-sim [--control] [--allow-shipped-urdf]]
+                         [--composed [--handoff H]] [--lockstep] [-- ROS_ARGS...]
 
 Start sim_arm_node, observer_node, controller_node and record_bag (topics: ${TOPICS[*]}),
 each with --ros-args --params-file FILE; stop them after S seconds or on Ctrl-C; print the
@@ -34,10 +36,21 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
                   replay: live it needs kalman_gains >= 50 at the default gains (a FILE)
   --max-error DEG fail (exit 1) when a joint's largest tracking error exceeds DEG (default 2;
                   a command within 1 % of an effort limit fails the run too)
-  --no-sim        no simulated arm: observer_node, controller_node and record_bag only, on a
-                  real arm's joint_states (and its effort_controller/commands input) in this
-                  ROS domain; /joint_states_true is not recorded, the tracking summary is
-                  taken against the measured positions and there is no estimation error
+  --no-sim        no simulated arm: estimates only, observer_node and record_bag on a real
+                  arm's joint_states in the caller's ROS domain, no command sent; records
+                  /joint_states, /joint_states_estimated, /diagnostics (and
+                  /effort_controller/commands with effort_source: command), as remapped; the
+                  summary gives counts, rejections and rates; the run fails without an
+                  estimate, on a watchdog ERROR or a rate below 90 %. Refuses the shipped
+                  PUMA URDF (urdf_path ''): write your arm's file with configure_arm
+  --control       with --no-sim: controller_node too, which drives the arm through
+                  effort_controller/commands (tracking taken on the measured positions)
+  --allow-shipped-urdf
+                  with --no-sim: accept the shipped PUMA URDF (a simulated PUMA started apart)
+  -- ROS_ARGS     the rest goes to every node as ROS arguments, after --params-file FILE,
+                  e.g. -- --ros-args -r joint_states:=/arm/joint_states; the recorder and the
+                  summary take the remapped names. A plain -p NAME:=V overrides FILE's /**
+                  value, not one in a node's section: there -p NODE:NAME:=V
   --lockstep      the arm owns the clock: /clock at each sample and control tick, every node
                   on use_sim_time, the arm advancing past a tick only once the controller has
                   acknowledged it (the same run on any machine, at whatever speed it allows);
@@ -47,8 +60,10 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
   --handoff H     with --composed: topic | memory, how the estimates reach the controller
                   (run_composed --handoff; default memory)
 
-Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST; ROS_DOMAIN_ID to a random
-domain in 0-101. Node logs go to a temporary folder, kept and named when a run fails.
+Environment: ROS_AUTOMATIC_DISCOVERY_RANGE defaults to LOCALHOST and ROS_DOMAIN_ID to a random
+domain in 0-101 (an isolated simulated run); with --no-sim both stay the caller's (ROS's
+defaults, domain 0 and SUBNET, when unset). Node logs go to a temporary folder, kept and named
+when a run fails.
 EOF
 }
 
@@ -63,6 +78,9 @@ PARAMS="$ROOT/config/manip_observer.yaml"
 ESTIMATOR=''
 MAX_ERROR='2'
 NO_SIM=0
+CONTROL=0
+ALLOW_SHIPPED=0
+EXTRA=()
 COMPOSED=0
 HANDOFF=''
 LOCKSTEP=0
@@ -71,6 +89,9 @@ while [ $# -gt 0 ]; do
   case "$1" in
     -h|--help) usage; exit 0 ;;
     --no-sim) NO_SIM=1; shift; continue ;;
+    --control) CONTROL=1; shift; continue ;;
+    --allow-shipped-urdf) ALLOW_SHIPPED=1; shift; continue ;;
+    --) shift; EXTRA=("$@"); break ;;
     --composed) COMPOSED=1; shift; continue ;;
     --lockstep) LOCKSTEP=1; shift; continue ;;
     --duration|--record|--params|--estimator|--max-error|--handoff)
@@ -105,13 +126,14 @@ fi
 if [ "$LOCKSTEP" = 1 ] && { [ "$NO_SIM" = 1 ] || [ "$COMPOSED" = 1 ]; }; then
   bad_usage "--lockstep: the simulated arm's own processes only (not with --no-sim or --composed)"
 fi
+if [ "$NO_SIM" = 0 ] && { [ "$CONTROL" = 1 ] || [ "$ALLOW_SHIPPED" = 1 ]; }; then
+  bad_usage "--control, --allow-shipped-urdf: with --no-sim only"
+fi
+if [ "$NO_SIM" = 1 ] && [ "$COMPOSED" = 1 ] && [ "$CONTROL" = 0 ]; then
+  bad_usage "--composed --no-sim: with --control only (estimates only run observer_node)"
+fi
 if [ -z "$BAG" ]; then
   BAG="$ROOT/bags/run-$(date +%Y%m%d-%H%M%S)"
-fi
-if [ "$NO_SIM" = 1 ]; then
-  # a real arm publishes no ground truth
-  TOPICS=(/joint_states /joint_states_estimated /effort_controller/commands
-          /desired_joint_states /diagnostics)
 fi
 if [ -e "$BAG" ] || [ -L "$BAG" ]; then
   bad_usage "--record $BAG: already exists; give a new bag folder"
@@ -122,8 +144,61 @@ source "$ROOT/scripts/setup_env.sh"
 set +e  # from here on, failures are handled one by one: everything started must be stopped
 BIN="$(dirname "$VENV_PY")"
 
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 102))}"
+if [ "$NO_SIM" = 0 ]; then  # the simulated run: isolated unless told otherwise
+  export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+  export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 102))}"
+fi
+
+# What the nodes make of their arguments (manip_observer.config.ros_args): the observer's
+# urdf_path and effort_source, and the names each recorded topic is remapped to.
+ROS_ARGS=(--ros-args --params-file "$PARAMS")
+if ! PLAN="$("$VENV_PY" - "${ROS_ARGS[@]}" "${EXTRA[@]}" <<'EOF'
+import sys
+from manip_observer.config.params import is_shipped_urdf
+from manip_observer.config.ros_args import parameter, parse_ros_args, topic
+try:
+    ros = parse_ros_args(sys.argv[1:])
+    urdf = parameter(ros, 'observer', 'urdf_path', '') or ''
+    print(f"shipped\t{int(is_shipped_urdf(str(urdf)))}")
+    print(f"effort_source\t{parameter(ros, 'observer', 'effort_source', 'command')}")
+    print(f"urdf\t{urdf}")
+    for node, name in (('observer', 'joint_states'), ('sim_arm', 'joint_states_true'),
+                       ('observer', 'joint_states_estimated'),
+                       ('observer', 'effort_controller/commands'),
+                       ('controller', 'desired_joint_states'), ('observer', 'diagnostics')):
+        print(f"/{name}\t{topic(ros, node, name)}")
+except Exception as exc:  # noqa: B902 - one line for any unreadable argument or file
+    print(f'launch.sh: the ROS arguments: {exc}'.splitlines()[0], file=sys.stderr)
+    sys.exit(2)
+EOF
+)"; then
+  exit 2
+fi
+declare -A REMAPPED=()
+URDF_SHIPPED=1
+EFFORT_SOURCE=command
+URDF_PATH=''
+while IFS=$'\t' read -r key value; do
+  case "$key" in
+    shipped) URDF_SHIPPED="$value" ;;
+    effort_source) EFFORT_SOURCE="$value" ;;
+    urdf) URDF_PATH="$value" ;;
+    *) REMAPPED[$key]="$value" ;;
+  esac
+done <<<"$PLAN"
+if [ "$NO_SIM" = 1 ] && [ "$URDF_SHIPPED" = 1 ] && [ "$ALLOW_SHIPPED" = 0 ]; then
+  bad_usage "--no-sim: urdf_path is the shipped PUMA-560 URDF, not your arm's; write a" \
+            "parameter file for your arm with configure_arm --urdf FILE -o FILE (or" \
+            "--allow-shipped-urdf for a simulated PUMA)"
+fi
+if [ "$NO_SIM" = 1 ]; then
+  # a real arm publishes no ground truth; estimates only: no controller, no command
+  TOPICS=(/joint_states /joint_states_estimated /diagnostics)
+  if [ "$CONTROL" = 1 ] || [ "$EFFORT_SOURCE" = command ]; then
+    TOPICS+=(/effort_controller/commands)
+  fi
+  if [ "$CONTROL" = 1 ]; then TOPICS+=(/desired_joint_states); fi
+fi
 # Every process of this run inherits the mark, so a caller can check none is left behind.
 export MANIP_OBSERVER_LAUNCH_ID="${MANIP_OBSERVER_LAUNCH_ID:-$$-$(date +%s%N)}"
 # Every node started here gets SIGTERM when this shell dies, even by SIGKILL (PR_SET_PDEATHSIG).
@@ -240,16 +315,21 @@ on_signal() {
 trap on_signal INT TERM HUP
 trap cleanup EXIT
 
-echo "$PROG: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE," \
+DOMAIN="${ROS_DOMAIN_ID:-0 (unset)}"
+DISCOVERY="${ROS_AUTOMATIC_DISCOVERY_RANGE:-SUBNET (unset)}"
+echo "$PROG: ROS_DOMAIN_ID=$DOMAIN, discovery $DISCOVERY," \
      "${DURATION} s, params $PARAMS, bag $BAG" >&2
-if [ "$NO_SIM" = 1 ]; then
-  echo "$PROG: --no-sim: no simulated arm is started. observer_node and controller_node run" \
-       "on the real arm's joint_states and the controller sends effort_controller/commands" \
-       "to it (domain $ROS_DOMAIN_ID, discovery $ROS_AUTOMATIC_DISCOVERY_RANGE): the arm's" \
-       "driver must publish and subscribe there; the controller starts on the first" \
-       "estimate." >&2
+if [ "$NO_SIM" = 1 ] && [ "$CONTROL" = 1 ]; then
+  echo "$PROG: --no-sim --control: no simulated arm is started. observer_node and" \
+       "controller_node run on the real arm's ${REMAPPED[/joint_states]} and the controller" \
+       "sends ${REMAPPED[/effort_controller/commands]} to it (domain $DOMAIN, discovery" \
+       "$DISCOVERY): the arm's driver must publish and subscribe there; the controller" \
+       "starts on the first estimate." >&2
+elif [ "$NO_SIM" = 1 ]; then
+  echo "$PROG: --no-sim: no simulated arm is started and no command is sent: observer_node" \
+       "estimates on the real arm's ${REMAPPED[/joint_states]} (domain $DOMAIN, discovery" \
+       "$DISCOVERY), URDF ${URDF_PATH:-shipped}." >&2
 fi
-ROS_ARGS=(--ros-args --params-file "$PARAMS")
 CONTROLLER_ARGS=()
 SIM_ARGS=()
 LOCKSTEP_OBSERVER=()
@@ -264,13 +344,15 @@ fi
 OBSERVER_ARGS=("${ROS_ARGS[@]}" "${LOCKSTEP_OBSERVER[@]}")
 # Node-qualified: a plain -p is a /** override, which the file's observer: section outranks.
 if [ -n "$ESTIMATOR" ]; then OBSERVER_ARGS+=(-p "observer:estimator:=$ESTIMATOR"); fi
+OBSERVER_ARGS+=("${EXTRA[@]}")
 
 # The recorder first, subscribed to every topic by type before any publisher exists, with the
 # observer and the controller (they publish nothing before the arm's first sample); the arm
 # only once the recorder is ready, so that the bag holds the run from its first sample.
 TYPED=()
-for t in "${TOPICS[@]}"; do
-  case "$t" in
+for name in "${TOPICS[@]}"; do
+  t="${REMAPPED[$name]}"
+  case "$name" in
     /effort_controller/commands) TYPED+=("$t:std_msgs/msg/Float64MultiArray") ;;
     /diagnostics) TYPED+=("$t:diagnostic_msgs/msg/DiagnosticArray") ;;
     *) TYPED+=("$t:sensor_msgs/msg/JointState") ;;
@@ -280,7 +362,10 @@ start record_bag "$BIN/record_bag" -o "$BAG" --ready-file "$LOG_DIR/record_bag.r
   "${TYPED[@]}" "${ROS_ARGS[@]}"
 if [ "$COMPOSED" = 0 ]; then
   start observer_node "$BIN/observer_node" "${OBSERVER_ARGS[@]}"
-  start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}" "${CONTROLLER_ARGS[@]}"
+  if [ "$NO_SIM" = 0 ] || [ "$CONTROL" = 1 ]; then
+    start controller_node "$BIN/controller_node" "${ROS_ARGS[@]}" "${CONTROLLER_ARGS[@]}" \
+      "${EXTRA[@]}"
+  fi
 fi
 ready_by=$(( $(now_us) + READY_WAIT * 1000000 ))
 while [ ! -f "$LOG_DIR/record_bag.ready" ] && alive 0 && [ "$(now_us)" -lt "$ready_by" ]; do
@@ -298,6 +383,7 @@ if [ "$COMPOSED" = 1 ]; then
   COMPOSED_ARGS=(--executor lean)
   if [ -n "$HANDOFF" ]; then COMPOSED_ARGS+=(--handoff "$HANDOFF"); fi
   if [ "$NO_SIM" = 1 ]; then COMPOSED_ARGS+=(--no-sim); fi
+  if [ "$ALLOW_SHIPPED" = 1 ]; then COMPOSED_ARGS+=(--allow-shipped-urdf); fi
   SIM_WAIT=()
   if [ "$NO_SIM" = 0 ]; then SIM_WAIT=(-p sim_arm:wait_for_subscribers:=3); fi
   start run_composed "$BIN/run_composed" "${COMPOSED_ARGS[@]}" "${OBSERVER_ARGS[@]}" \
@@ -309,7 +395,7 @@ else
     # the arm starts once observer, controller and recorder subscribe to joint_states, so the
     # bag and the observer hold every sample from the first
     start sim_arm_node "$BIN/sim_arm_node" "${ROS_ARGS[@]}" -p sim_arm:wait_for_subscribers:=3 \
-      "${SIM_ARGS[@]}"
+      "${SIM_ARGS[@]}" "${EXTRA[@]}"
   fi
   # the nodes started (not the logs found: a log appears only once its process has run)
   NODE_LOGS=()
@@ -370,16 +456,17 @@ if [ ! -f "$BAG/metadata.yaml" ]; then
   exit 1
 fi
 if [ "$NO_SIM" = 1 ] && ! grep -q -E '\[observer\].*: published [1-9]' "$OBSERVER_LOG"; then
-  echo "$PROG: --no-sim: the observer estimated nothing: no joint_states of the arm's joints" \
-       "arrived in domain $ROS_DOMAIN_ID (is the arm's driver running there, with the URDF's" \
-       "joint names?)" >&2
+  echo "$PROG: --no-sim: the observer estimated nothing: no ${REMAPPED[/joint_states]} of the" \
+       "arm's joints arrived in domain $DOMAIN (is the arm's driver running there, with the" \
+       "URDF's joint names?)" >&2
   FAILED=1
 fi
 echo "$PROG: final counters:" >&2
 grep -h -E '\]: (published|sent) ' "${NODE_LOGS[@]}" | sed 's/^/  /' >&2 || true
-SUMMARY_ARGS=("$BAG")
+SUMMARY_ARGS=("$BAG" --params "$PARAMS" --urdf "$URDF_PATH")
 if [ -n "$MAX_ERROR" ]; then SUMMARY_ARGS+=(--max-error "$MAX_ERROR"); fi
-if [ -n "$PARAMS" ]; then SUMMARY_ARGS+=(--params "$PARAMS"); fi
+if [ "$NO_SIM" = 1 ] && [ "$CONTROL" = 0 ]; then SUMMARY_ARGS+=(--estimates-only); fi
+for name in "${TOPICS[@]}"; do SUMMARY_ARGS+=(--remap "$name:=${REMAPPED[$name]}"); done
 if ! "$VENV_PY" -m manip_observer.cli.launch_summary "${SUMMARY_ARGS[@]}"; then
   FAILED=1
 fi

@@ -135,3 +135,40 @@ def test_stops_cleanly_on_sigint(graph, tmp_path, exe, node_name, extra):
         pass
     if exe == 'record_bag':
         assert (tmp_path / 'bag' / 'metadata.yaml').is_file()
+
+
+@pytest.mark.live
+@pytest.mark.parametrize('extra', [[], ['-p', 'urdf_path:={shipped}'],
+                                   ['-p', 'observer:urdf_path:={shipped}']])
+def test_run_composed_no_sim_refuses_the_shipped_urdf(extra):
+    """A real arm is not run with the PUMA's model: one line, exit 2, no node built."""
+    from manip_observer.config.paths import default_urdf
+    args = [a.format(shipped=default_urdf()) for a in extra]
+    res = subprocess.run([str(BIN / 'run_composed'), '--no-sim', '--ros-args', *args],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert 'configure_arm --urdf FILE -o FILE' in res.stderr
+
+
+@pytest.mark.live
+def test_run_composed_no_sim_takes_the_arms_own_urdf(graph, tmp_path):
+    """Another URDF (the PUMA's text in a file of its own), or --allow-shipped-urdf, runs."""
+    from manip_observer.config.paths import default_urdf
+    urdf = tmp_path / 'arm.urdf'
+    urdf.write_text(default_urdf().read_text())
+    for extra in (['--no-sim', '--ros-args', '-p', f'urdf_path:={urdf}'],
+                  ['--no-sim', '--allow-shipped-urdf', '--ros-args']):
+        ns = f'/t{uuid.uuid4().hex[:8]}'
+        proc = subprocess.Popen([str(BIN / 'run_composed'), *extra, '-r', f'__ns:={ns}'],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+        try:
+            wait_for_node(graph, 'observer', ns, proc)
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=STOP_TIMEOUT)
+            assert proc.returncode == 0, err[-2000:]
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate(timeout=10)

@@ -232,6 +232,8 @@ def test_a_node_that_dies_early_fails_the_run(tmp_path, case):
     (['--handoff', 'memory'], 'topic or memory, with --composed'),
     (['--composed', '--handoff', 'shared'], 'topic or memory, with --composed'),
     (['--composed', '--handoff'], '--handoff: expects a value'),
+    (['--control'], 'with --no-sim only'), (['--allow-shipped-urdf'], 'with --no-sim only'),
+    (['--no-sim', '--composed'], 'with --control only'),
 ])
 def test_bad_usage_exits_2(tmp_path, args, words):
     rc, out, err = launch('--record', str(tmp_path / 'bag'), *args, mark=uuid.uuid4().hex,
@@ -333,7 +335,7 @@ def test_summary_rate_is_the_publishers_not_the_recorders(tmp_path):
 
 
 @live
-def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
+def test_no_sim_control_runs_against_an_arm_started_apart(tmp_path):
     # the "real arm": a sim arm started here, apart from launch.sh, in the same ROS domain
     bag = tmp_path / 'bag'
     mark = uuid.uuid4().hex
@@ -345,7 +347,8 @@ def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
                             '-p', 'sim_arm:physics_rate:=750.0'],
                            stdout=arm_log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        rc, out, err = launch('--no-sim', '--duration', '8', '--record', str(bag), *LOADED,
+        rc, out, err = launch('--no-sim', '--control', '--allow-shipped-urdf', '--duration', '8',
+                              '--record', str(bag), *LOADED,
                               mark=mark)
         assert arm.poll() is None, 'launch.sh stopped the arm it did not start'
     finally:
@@ -357,7 +360,7 @@ def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
             arm.wait(timeout=10)
         arm_log.close()
     envelope_held(rc, err)
-    assert '--no-sim: no simulated arm is started' in err
+    assert '--no-sim --control: no simulated arm is started' in err
     assert processes_marked(mark) == []
     summary = summarize(bag)
     # no ground truth from a real arm: not recorded; tracking taken on the measurement
@@ -377,7 +380,105 @@ def test_no_sim_runs_against_an_arm_started_apart(tmp_path):
 
 @live
 def test_no_sim_without_an_arm_fails_and_says_why(tmp_path):
-    rc, out, err = launch('--no-sim', '--duration', '3', '--record', str(tmp_path / 'bag'),
-                          mark=uuid.uuid4().hex)
+    rc, out, err = launch('--no-sim', '--allow-shipped-urdf', '--duration', '3', '--record',
+                          str(tmp_path / 'bag'), mark=uuid.uuid4().hex)
     assert rc == 1
     assert 'the observer estimated nothing' in err
+    assert 'launch_summary: FAILED: no estimates on /joint_states_estimated' in err
+
+
+#: the stand-in driver of an arm: publishes a two-joint arm's joint_states (the shipped URDF's
+#: joints, a slow sine) at 150 Hz on /arm/joint_states in the test's domain, once observer and
+#: recorder subscribe, until SIGINT; says so once it has published the first argv[1] samples
+STAND_IN = r"""
+import math, signal, sys, time
+stop = []
+signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from manip_observer.config.paths import use_package_dds_profile
+use_package_dds_profile()
+rclpy.init()
+node = rclpy.create_node('arm_driver')
+pub = node.create_publisher(JointState, '/arm/joint_states',
+                            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+count = int(sys.argv[1])
+deadline = time.monotonic() + 60.0
+while pub.get_subscription_count() < 2 and time.monotonic() < deadline:
+    time.sleep(0.01)
+start = time.monotonic()
+k = 0
+while not stop:
+    msg = JointState(name=['shoulder', 'elbow'])
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.position = [0.2 * math.sin(k / 150.0), 0.1 * math.cos(k / 150.0)]
+    pub.publish(msg)
+    k += 1
+    if k == count:
+        print(f'published {count}', flush=True)
+    time.sleep(max(0.0, start + k / 150.0 - time.monotonic()))
+"""
+
+
+@live
+def test_no_sim_refuses_the_shipped_urdf(tmp_path):
+    """A real arm is not driven with the PUMA's model: '' or the shipped file, exit 2."""
+    shipped = ROOT / 'config' / 'puma560_links23.urdf'
+    for extra in ([], ['--control'], ['--', '--ros-args', '-p', f'urdf_path:={shipped}']):
+        rc, out, err = launch('--no-sim', '--record', str(tmp_path / 'bag'), *extra,
+                              mark=uuid.uuid4().hex, timeout=60.0)
+        assert rc == 2, err
+        assert len(err.strip().splitlines()) == 1, err
+        assert 'configure_arm --urdf FILE -o FILE' in err, err
+        assert not (tmp_path / 'bag').exists()
+
+
+@live
+def test_no_sim_estimates_only_on_a_remapped_arm(tmp_path):
+    """--no-sim: the observer and the recorder on /arm/joint_states; nothing commanded."""
+    samples = 300   # 2 s at 150 Hz before the stop
+    urdf = tmp_path / 'arm.urdf'   # the arm's own file (the PUMA's text, not the shipped file)
+    urdf.write_text((ROOT / 'config' / 'puma560_links23.urdf').read_text())
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    # the observer takes every sample (reliable, deep queues): the count below is exact
+    env = dict(os.environ, MANIP_OBSERVER_STREAM_QOS='reliable:1000')
+    arm = subprocess.Popen([sys.executable, '-c', STAND_IN, str(samples)], env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           start_new_session=True)
+    proc = subprocess.Popen(
+        ['bash', str(LAUNCH), '--no-sim', '--duration', '60', '--record', str(bag),
+         '--', '--ros-args', '-r', 'joint_states:=/arm/joint_states',
+         '-p', f'urdf_path:={urdf}'],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(env, MANIP_OBSERVER_LAUNCH_ID=mark), start_new_session=True)
+    try:
+        line = arm.stdout.readline()   # once the first samples are out
+        assert line.strip() == f'published {samples}', line
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
+    finally:
+        reap(proc, mark)
+        arm.send_signal(signal.SIGINT)
+        arm.communicate(timeout=15)
+    envelope_held(proc.returncode, err)
+    assert 'no command is sent' in err
+    assert 'controller_node' not in err and 'sent ' not in err
+    # every sample estimated (reliable and deep: the observer got the first ones at least),
+    # none rejected
+    estimates = int(re.search(r'published (\d+) estimates; rejected 0;', err).group(1))
+    assert estimates >= samples, err[-3000:]
+    summary = summarize(bag, names={'/joint_states': '/arm/joint_states'},
+                        estimates_only=True)
+    topics = summary['topics']
+    assert set(topics) == {'/arm/joint_states', '/joint_states_estimated', '/diagnostics',
+                           '/effort_controller/commands'}, topics
+    assert topics['/effort_controller/commands']['count'] == 0
+    assert set(summary['nodes']) <= {'/observer'}
+    # the summary: counts and rejections, no tracking
+    assert f'Summary of {bag} (' in out and ', estimates only' in out
+    shown = next(line for line in out.splitlines() if line.startswith('  estimates: '))
+    assert f'on /joint_states_estimated for {topics["/arm/joint_states"]["count"]} samples ' \
+           'on /arm/joint_states; rejected 0' in shown, shown
+    assert 'tracking' not in out

@@ -25,11 +25,27 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--params', metavar='YAML', default=None,
                         help="the run's parameter file: its URDF's effort limits count the "
                              "commands at a limit, which fail the run (default: the package's)")
+    parser.add_argument('--urdf', metavar='FILE', default=None,
+                        help="the run's URDF (default: the urdf_path of --params)")
+    parser.add_argument('-r', '--remap', action='append', default=[], metavar='NAME:=TOPIC',
+                        help='the topic NAME (e.g. joint_states) was recorded as TOPIC, as '
+                        "remapped by the nodes' -r NAME:=TOPIC (repeatable)")
+    parser.add_argument('--estimates-only', action='store_true',
+                        help='a run of the observer alone (launch.sh --no-sim): counts, '
+                        'rejections and rates, no tracking; fails without an estimate')
     args = parser.parse_args(argv)
+    names = {}
+    for rule in args.remap:
+        name, sep, topic = rule.partition(':=')
+        if not sep or not name.strip('/') or not topic.strip('/'):
+            parser.error(f'--remap {rule}: not NAME:=TOPIC')
+        names['/' + name.strip('/')] = '/' + topic.strip('/')
     shared = node_params(load_params(args.params), '**')
-    arm = load_arm(shared.get('urdf_path') or '', shared.get('joints') or None)
+    urdf = shared.get('urdf_path') or '' if args.urdf is None else args.urdf
+    arm = load_arm(urdf, shared.get('joints') or None)
     try:
-        summary = summarize(Path(args.bag), arm.effort_limit.tolist())
+        summary = summarize(Path(args.bag), arm.effort_limit.tolist(), names,
+                            args.estimates_only)
     except BagError as exc:
         raise BadInput(str(exc)) from None
     print(format_summary(summary))

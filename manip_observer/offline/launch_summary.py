@@ -11,6 +11,7 @@ a watchdog that held (an ERROR status) or a node whose mean rate over the run fe
 of its nominal one fails it too. It is what ``scripts/launch.sh`` prints at the end of a run.
 """
 
+import ast
 import math
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
@@ -34,6 +35,9 @@ LEVELS = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
 #: a node whose lowest rate over a full second falls below this share of its nominal one fails
 RATE_SHARE = 0.9
 COMMAND_TOPIC = '/effort_controller/commands'
+#: the topics read, by their default names (``summarize``'s ``names`` maps them when remapped)
+TOPICS = (TRUE_TOPIC, MEASURED_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC, DIAGNOSTICS_TOPIC,
+          COMMAND_TOPIC)
 #: s, the end of the run over which the final error is taken
 FINAL_WINDOW = 0.5
 
@@ -66,11 +70,17 @@ def _rate(times_ns: List[int]) -> float:
     return (len(times_ns) - 1) / span if span > 0 else math.nan
 
 
-def summarize(bag: Path, effort_limit: Optional[Sequence[float]] = None) -> Dict:
+def summarize(bag: Path, effort_limit: Optional[Sequence[float]] = None,
+              names: Optional[Dict[str, str]] = None, estimates_only: bool = False) -> Dict:
     """
     Compute the summary of a run from its bag.
 
     :param bag: the bag recorded by ``scripts/launch.sh`` (sqlite3 or mcap)
+    :param names: the topic each default name (``/joint_states``, ...) was recorded under
+        (remapped); the others keep theirs
+    :param estimates_only: a run of the observer alone (``launch.sh --no-sim``): no tracking,
+        ``estimates`` holds the estimates and samples counted, and the observer's rejections
+        by reason from its last status (None without one)
     :returns: ``{'bag', 'duration_s', 'topics': {topic: {'type', 'count', 'rate_hz',
         'receipt_rate_hz'}},
         'joints', 'tracking': {'pos_err_rms_deg', 'pos_err_max_deg', 'samples'},
@@ -85,6 +95,9 @@ def summarize(bag: Path, effort_limit: Optional[Sequence[float]] = None) -> Dict
         error over the last 0.5 s against the last desired position, per joint.
     :raises BagError: when the bag cannot be read
     """
+    names = names or {}
+    TRUE_TOPIC, MEASURED_TOPIC, DESIRED_TOPIC, ESTIMATED_TOPIC, DIAGNOSTICS_TOPIC, \
+        COMMAND_TOPIC = (names.get(t, t) for t in TOPICS)  # noqa: N806 - the recorded names
     commands: List[Sequence[float]] = []
     log_times: Dict[str, List[int]] = {}
     header_times: Dict[str, List[int]] = {}
@@ -178,9 +191,26 @@ def summarize(bag: Path, effort_limit: Optional[Sequence[float]] = None) -> Dict
         limit = np.asarray(effort_limit, dtype=float)
         saturated = int(sum(bool(np.any(np.abs(np.asarray(c, dtype=float)[:len(limit)])
                                         >= SATURATION_SHARE * limit)) for c in commands))
-    return {'bag': str(bag), 'duration_s': duration, 'topics': topics, 'joints': list(joints),
-            'tracking': tracking, 'estimation': estimation, 'nodes': nodes,
-            'saturated_commands': saturated}
+    summary = {'bag': str(bag), 'duration_s': duration, 'topics': topics,
+               'joints': list(joints), 'tracking': tracking, 'estimation': estimation,
+               'nodes': nodes, 'saturated_commands': saturated}
+    if estimates_only:
+        observer = next((n for n in nodes.values() if 'estimates' in n['last']), {'last': {}})
+        summary['estimates'] = {
+            'topic': ESTIMATED_TOPIC, 'count': topics.get(ESTIMATED_TOPIC, {}).get('count', 0),
+            'samples_topic': MEASURED_TOPIC,
+            'samples': topics.get(MEASURED_TOPIC, {}).get('count', 0),
+            'rejected': _rejected(observer['last'].get('rejected'))}
+    return summary
+
+
+def _rejected(text: Optional[str]) -> Optional[Dict[str, int]]:
+    """Return the observer's rejections by reason from its status value ``{'reason': n}``."""
+    try:
+        value = ast.literal_eval(text) if text else None
+    except (ValueError, SyntaxError):
+        return None
+    return {str(k): int(v) for k, v in value.items()} if isinstance(value, dict) else None
 
 
 def _diagnostics(msg, nodes: Dict[str, Dict]) -> None:
@@ -231,7 +261,11 @@ def failures(summary: Dict, max_error_deg: Optional[float] = None) -> List[str]:
             out.append(f'{name}: ran at {mean:.1f} Hz, below 90 % of {nominal:g} Hz')
     if summary.get('saturated_commands'):
         out.append(f'{summary["saturated_commands"]} commands within 1 % of an effort limit')
-    if max_error_deg is not None:
+    estimates = summary.get('estimates')
+    if estimates is not None and not estimates['count']:
+        out.append(f'no estimates on {estimates["topic"]} ({estimates["samples"]} samples on '
+                   f'{estimates["samples_topic"]})')
+    if max_error_deg is not None and estimates is None:
         worst = summary['tracking']['pos_err_max_deg']
         for joint, err in zip(summary['joints'], worst):
             if not err <= max_error_deg:
@@ -242,11 +276,29 @@ def failures(summary: Dict, max_error_deg: Optional[float] = None) -> List[str]:
 
 def format_summary(summary: Dict) -> str:
     """Return the summary as the text ``scripts/launch.sh`` prints."""
+    lines = [f'Summary of {summary["bag"]} ({summary["duration_s"]:.2f} s recorded)']
+    estimates = summary.get('estimates')
+    if estimates is not None:
+        lines[0] += ', estimates only'
+        rejected = estimates['rejected']
+        said = 'unknown (no /diagnostics of the observer)' if rejected is None else \
+            f'{sum(rejected.values())}' + (f' {rejected}' if rejected else '')
+        lines.append(f'  estimates: {estimates["count"]} on {estimates["topic"]} for '
+                     f'{estimates["samples"]} samples on {estimates["samples_topic"]}; rejected '
+                     f'{said}')
+    else:
+        lines += _tracking_lines(summary)
+    _nodes_and_topics(summary, lines)
+    return '\n'.join(lines)
+
+
+def _tracking_lines(summary: Dict) -> List[str]:
+    """Return the tracking and estimation lines of the summary."""
     def row(values):
         return '  '.join(f'{v:10.4f}' for v in values)
 
     joints = summary['joints']
-    lines = [f'Summary of {summary["bag"]} ({summary["duration_s"]:.2f} s recorded)']
+    lines = []
     lines.append('  ' + ' ' * 38 + '  '.join(f'{j:>10}' for j in joints))
     tracking, estimation = summary['tracking'], summary['estimation']
     label = 'tracking RMS, measured q - q_d (deg)' if tracking.get('position') == 'measured' \
@@ -261,6 +313,11 @@ def format_summary(summary: Dict) -> str:
     lines.append(f'  {"estimation error RMS, v^ - v (rad/s)":<38}'
                  f'{row(estimation["est_err_rms"])}   ({estimation["matched"]} matched)')
     lines.append(f'  {"estimation error max (rad/s)":<38}{row(estimation["est_err_max"])}')
+    return lines
+
+
+def _nodes_and_topics(summary: Dict, lines: List[str]) -> None:
+    """Append the nodes' and the topics' lines of the summary to ``lines``."""
     if summary.get('nodes'):
         lines.append('  nodes (/diagnostics):')
         for name, node in sorted(summary['nodes'].items()):
@@ -275,4 +332,3 @@ def format_summary(summary: Dict) -> str:
     for topic, info in summary['topics'].items():
         lines.append(f'    {topic:<30} {info["count"]:>7} messages  {info["rate_hz"]:8.1f} Hz'
                      f'  {info["type"]}')
-    return '\n'.join(lines)

@@ -6,7 +6,8 @@ in that process with one ``--ros-args`` (one ``--params-file``, node-qualified `
 observer:key:=value`` overrides) and spun together on one executor: their messages go through
 the middleware still (the topics and the graph are those of the separate nodes: a recorder or
 a probe in another process sees them), but without a process switch between the nodes. A stop
-signal (SIGINT, SIGTERM, SIGHUP) stops them all (exit 0).
+signal (SIGINT, SIGTERM, SIGHUP) stops them all (exit 0). With ``--no-sim`` (a real arm) it
+refuses the shipped PUMA URDF (exit 2) unless ``--allow-shipped-urdf``.
 
 With ``--handoff memory`` the observer hands each estimate to the controller in the process
 (:meth:`ControllerNode.take_estimates_in_memory`) as it publishes it: the controller's command
@@ -19,10 +20,12 @@ estimate must not run at once).
 from typing import Callable, List, Optional
 
 from rclpy.node import Node
+import yaml
 
 from . import controller_node, observer_node, sim_arm_node
 from .common import EXECUTORS, ParamError, run_nodes
-from ..config.params import ConfigError
+from ..config.params import ConfigError, is_shipped_urdf
+from ..config.ros_args import parameter, parse_ros_args
 from ..core.model import ModelError
 from ..exits import BadInput, EXIT_OK, Parser, run
 
@@ -54,7 +57,11 @@ options:
                      MultiThreadedExecutor or the experimental EventsExecutor (default
                      {DEFAULT_EXECUTOR}; events is for measurements only: with rclpy 7.1.6
                      it does not stop on a signal, the process needs SIGKILL)
-  --no-sim           observer and controller only (against a real arm's joint_states)
+  --no-sim           observer and controller only (against a real arm's joint_states);
+                     refuses the shipped PUMA URDF (urdf_path ''): write a parameter file
+                     for your arm with configure_arm --urdf FILE -o FILE
+  --allow-shipped-urdf
+                     with --no-sim: accept the shipped URDF (a simulated PUMA run apart)
   --handoff H        topic | memory: the estimates reach the controller over the topic, or
                      in the process as the observer publishes them (lean and single
                      executors only; default memory on those, topic on the others)"""
@@ -62,8 +69,8 @@ options:
 
 def help_text() -> str:
     """Return the ``--help`` text: the options, then each node's parameters."""
-    lines = [f'usage: {PROG} [-h] [--executor E] [--no-sim] [--handoff H] '
-             '[--ros-args [-p NODE:NAME:=VALUE ...] [--params-file FILE]]', '',
+    lines = [f'usage: {PROG} [-h] [--executor E] [--no-sim [--allow-shipped-urdf]] '
+             '[--handoff H] [--ros-args [-p NODE:NAME:=VALUE ...] [--params-file FILE]]', '',
              SUMMARY, '']
     for module, _ in NODES:
         lines += [f'parameters of {module.PROG} (as in its -h):']
@@ -82,6 +89,7 @@ def parse_own(own: List[str]):
     parser = Parser(prog=PROG, add_help=False)
     parser.add_argument('--executor', choices=EXECUTORS, default=DEFAULT_EXECUTOR)
     parser.add_argument('--no-sim', action='store_true')
+    parser.add_argument('--allow-shipped-urdf', action='store_true')
     parser.add_argument('--handoff', choices=HANDOFFS, default=None)
     options = parser.parse_args(own)
     if options.handoff is None:
@@ -89,7 +97,32 @@ def parse_own(own: List[str]):
     if options.handoff == 'memory' and options.executor not in SINGLE_THREADED:
         parser.error(f'--handoff memory: a single-threaded executor only '
                      f'({" or ".join(SINGLE_THREADED)}), not {options.executor}')
+    if options.allow_shipped_urdf and not options.no_sim:
+        parser.error('--allow-shipped-urdf: with --no-sim only')
     return options
+
+
+#: why ``--no-sim`` refuses the shipped URDF: a real arm driven with the PUMA's model
+SHIPPED_REFUSAL = ("--no-sim: urdf_path is the shipped PUMA-560 URDF, not your arm's; write a "
+                   'parameter file for your arm with configure_arm --urdf FILE -o FILE (or '
+                   '--allow-shipped-urdf for a simulated PUMA)')
+
+
+def refuse_shipped_urdf(ros_args: List[str]) -> None:
+    """
+    Refuse the shipped URDF on a real arm: the observer's ``urdf_path`` '' or the PUMA's.
+
+    Read from the ROS arguments as rcl ranks them (:mod:`manip_observer.config.ros_args`),
+    before any node is built. Arguments it cannot read are left to rcl, which refuses them.
+
+    :raises BadInput: with :data:`SHIPPED_REFUSAL`
+    """
+    try:
+        urdf = parameter(parse_ros_args(ros_args), 'observer', 'urdf_path', '')
+    except (OSError, ValueError, yaml.YAMLError):
+        return
+    if is_shipped_urdf(str(urdf or '')):
+        raise BadInput(SHIPPED_REFUSAL)
 
 
 def hand_over_in_memory(nodes: List[Node]) -> None:
@@ -116,6 +149,8 @@ def main(args: Optional[List[str]] = None) -> int:
             sys.stdout.write(help_text())
             return EXIT_OK
         options = parse_own(own)
+        if options.no_sim and not options.allow_shipped_urdf:
+            refuse_shipped_urdf(argv[argv.index('--ros-args'):] if '--ros-args' in argv else [])
         connect = hand_over_in_memory if options.handoff == 'memory' else None
         return run_nodes(PROG, factories(options.no_sim), help_text(), argv,
                          executor=options.executor, own_args=lambda _own: None,
