@@ -482,3 +482,15 @@ def test_no_sim_estimates_only_on_a_remapped_arm(tmp_path):
     assert f'on /joint_states_estimated for {topics["/arm/joint_states"]["count"]} samples ' \
            'on /arm/joint_states; rejected 0' in shown, shown
     assert 'tracking' not in out
+
+
+@live
+def test_no_sim_keeps_the_callers_ros_domain(tmp_path, monkeypatch):
+    """--no-sim takes no isolated default: an unset ROS_DOMAIN_ID stays ROS's (0)."""
+    # discovery OFF: the nodes of this run see no other process (nor each other)
+    monkeypatch.delenv('ROS_DOMAIN_ID')
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'OFF')
+    rc, out, err = launch('--no-sim', '--allow-shipped-urdf', '--duration', '1', '--record',
+                          str(tmp_path / 'bag'), mark=uuid.uuid4().hex)
+    assert 'ROS_DOMAIN_ID=0 (unset), discovery OFF,' in err, err[-3000:]
+    assert rc == 1 and 'the observer estimated nothing' in err
