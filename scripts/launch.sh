@@ -47,10 +47,10 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
                   effort_controller/commands (tracking taken on the measured positions)
   --allow-shipped-urdf
                   with --no-sim: accept the shipped PUMA URDF (a simulated PUMA started apart)
-  -- ROS_ARGS     the rest goes to every node as ROS arguments, after --params-file FILE,
-                  e.g. -- --ros-args -r joint_states:=/arm/joint_states; the recorder and the
-                  summary take the remapped names. A plain -p NAME:=V overrides FILE's /**
-                  value, not one in a node's section: there -p NODE:NAME:=V
+  -- ROS_ARGS     the rest goes to every node (not the recorder) as ROS arguments, after
+                  --params-file FILE, e.g. -- --ros-args -r joint_states:=/arm/joint_states;
+                  the recorder and the summary take the remapped names. A plain -p NAME:=V
+                  overrides FILE's /** value, not one in a node's section: -p NODE:NAME:=V
   --lockstep      the arm owns the clock: /clock at each sample and control tick, every node
                   on use_sim_time, the arm advancing past a tick only once the controller has
                   acknowledged it (the same run on any machine, at whatever speed it allows);

@@ -24,7 +24,7 @@ from ..runtime.supervisor import SATURATION_SHARE
 TRUE_TOPIC = '/joint_states_true'
 
 
-#: without ground truth (a real arm, ``launch.sh --no-sim``) tracking is taken on the measurement
+#: without ground truth (a real arm, ``launch.sh --no-sim --control``): tracking on the measurement
 MEASURED_TOPIC = '/joint_states'
 DESIRED_TOPIC = '/desired_joint_states'
 ESTIMATED_TOPIC = '/joint_states_estimated'
