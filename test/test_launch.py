@@ -334,6 +334,54 @@ def test_summary_rate_is_the_publishers_not_the_recorders(tmp_path):
     assert info['receipt_rate_hz'] == pytest.approx(600 / 3.5, rel=1e-3)  # 171 Hz
 
 
+def _estimates_only_bag(path: Path, estimates: int) -> None:
+    """Write 10 samples on /arm/joint_states, ``estimates`` estimates and one observer status."""
+    from manip_observer.bag.bagfile import BagWriter, joint_state, typestore
+    types = typestore().types
+    period = 1_000_000_000 // 150
+    with BagWriter(path) as bag:
+        bag.add_topic('/arm/joint_states', 'sensor_msgs/msg/JointState')
+        bag.add_topic('/joint_states_estimated', 'sensor_msgs/msg/JointState')
+        bag.add_topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray')
+        for k in range(10):
+            bag.write_message('/arm/joint_states', k * period,
+                              joint_state(k * period, ['a', 'b'], [0.0, 0.0]))
+        for k in range(estimates):
+            bag.write_message('/joint_states_estimated', k * period,
+                              joint_state(k * period, ['a', 'b'], [0.0, 0.0], [0.0, 0.0]))
+        kv = types['diagnostic_msgs/msg/KeyValue']
+        status = types['diagnostic_msgs/msg/DiagnosticStatus'](
+            level=1, name='/observer', message='2 rejected', hardware_id='',
+            values=[kv(key='estimates', value=str(estimates)),
+                    kv(key='rejected', value="{'jump': 2}")])
+        header = joint_state(9 * period, []).header
+        bag.write_message('/diagnostics', 9 * period,
+                          types['diagnostic_msgs/msg/DiagnosticArray'](header=header,
+                                                                       status=[status]))
+
+
+@pytest.mark.parametrize('estimates', [0, 8])
+def test_estimates_only_summary_counts_under_the_remapped_names(tmp_path, estimates, capsys):
+    """launch_summary --estimates-only --remap: counts and rejections; no estimate fails it."""
+    from manip_observer.cli.launch_summary import main
+    _estimates_only_bag(tmp_path / 'bag', estimates)
+    rc = main([str(tmp_path / 'bag'), '--estimates-only', '--max-error', '0',
+               '--remap', 'joint_states:=/arm/joint_states'])
+    out, err = capsys.readouterr()
+    assert f'  estimates: {estimates} on /joint_states_estimated for 10 samples on ' \
+           "/arm/joint_states; rejected 2 {'jump': 2}" in out.splitlines(), out
+    assert 'tracking' not in out and 'estimation error' not in out
+    if estimates:
+        assert rc == 0 and err == '', err   # --max-error is not a criterion here
+    else:
+        assert rc == 1
+        assert err.strip() == ('launch_summary: FAILED: no estimates on /joint_states_estimated '
+                               '(10 samples on /arm/joint_states)')
+    # without the remapping the samples are not found
+    summary = summarize(tmp_path / 'bag', estimates_only=True)
+    assert summary['estimates']['samples'] == 0
+
+
 @live
 def test_no_sim_control_runs_against_an_arm_started_apart(tmp_path):
     # the "real arm": a sim arm started here, apart from launch.sh, in the same ROS domain
@@ -464,7 +512,7 @@ def test_no_sim_estimates_only_on_a_remapped_arm(tmp_path):
         arm.communicate(timeout=15)
     envelope_held(proc.returncode, err)
     assert 'no command is sent' in err
-    assert 'controller_node' not in err and 'sent ' not in err
+    assert 'controller_node' not in err and not re.search(r'\bsent \d+ commands', err)
     # every sample estimated (reliable and deep: the observer got the first ones at least),
     # none rejected
     estimates = int(re.search(r'published (\d+) estimates; rejected 0;', err).group(1))
