@@ -189,7 +189,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                    help='samples (or aba calls) per timed chunk; the best chunk counts '
                         '(%(default)s)')
     p.add_argument('--profile-samples', type=int, default=30000,
-                   help='samples of the profiled Panda pipeline run (%(default)s)')
+                   help='samples of the profiled pipeline runs (%(default)s; 0: none)')
     p.add_argument('--arms', nargs='+', choices=('puma', 'ur5', 'panda'),
                    help='only these arms (default: all)')
     p.add_argument('--estimators', nargs='+', choices=[v[0] for v in VARIANTS],
@@ -232,7 +232,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print('\n(pipeline = add_joint_state + the 250 Hz add_effort calls between two samples; '
           '% of the 150 Hz sample period is of the pipeline figure)')
 
-    for arm_name, arm in arms(['puma', 'panda']).items():
+    for arm_name, arm in (arms(['puma', 'panda']) if args.profile_samples > 0 else {}).items():
         motion = Motion(arm, args.profile_samples, seed=1)
         pipe = EstimationPipeline(arm, 'observer', unsafe=True)
         text, total = profile_top(lambda: run_pipeline(pipe, motion), top=18)
