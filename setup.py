@@ -43,6 +43,7 @@ setup(
             'run_experiment = manip_observer.cli.run_experiment:main',
             'identify_model = manip_observer.cli.identify_model:main',
             'tune_estimator = manip_observer.cli.tune_estimator:main',
+            'configure_arm = manip_observer.cli.configure_arm:main',
             'run_composed = manip_observer.ros.run_composed:main',
         ],
     },

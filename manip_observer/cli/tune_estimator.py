@@ -12,9 +12,10 @@ import yaml
 
 from .. import exits
 from ..bag.bagfile import BagError
-from ..config.params import ConfigError, gains_key, load_params, node_params
+from ..config.params import ConfigError, gains_key, is_shipped_urdf, load_params, node_params
 from ..config.paths import default_params
 from ..config.tables import default, SHARED
+from ..config.writer import doc_sections, write_param_file
 from ..core.model import ModelError
 from ..estimators import ESTIMATORS
 from ..offline import compare, tune
@@ -75,30 +76,38 @@ def measured_period(events: Sequence[tuple]) -> float:
 
 
 def write_params(path: Path, start: Optional[str], result: dict, joints: List[str],
-                 period: float, model_params: Optional[str]) -> None:
-    """Write the start file with the winner's estimator, gains and the bag's sample period."""
+                 period: float, model_params: Optional[str], urdf: Optional[str] = None,
+                 shipped: bool = True) -> None:
+    """
+    Write the start file with the winner's estimator, gains and the bag's sample period.
+
+    With ``urdf`` (another arm than the start file's) its absolute path and ``joints`` are
+    written, and the start file's per-joint lists of another length and the PUMA's rotor
+    inertia are left out (:func:`~manip_observer.config.writer.doc_sections`): the nodes'
+    defaults for this arm apply.
+    """
     source = Path(start) if start else default_params()
     doc = yaml.safe_load(source.read_text()) or {}
     best = result['best']
     chosen = result['estimators'][best]
     shared = doc.setdefault('/**', {}).setdefault('ros__parameters', {})
     shared['sample_period'] = float(period)
+    if urdf:
+        shared['urdf_path'] = str(Path(urdf).resolve())
+        shared['joints'] = list(joints)
     if model_params is not None:
         shared['model_params'] = str(model_params)
     observer = doc.setdefault('observer', {}).setdefault('ros__parameters', {})
     observer['estimator'] = best
     observer[gains_key(best)] = [float(g) for g in chosen['gains']]
-    lines = [f'# tune_estimator {source.name} on a bag: estimator {best}, sample_period '
+    lines = [f'tune_estimator {source.name} on a bag: estimator {best}, sample_period '
              f'{period:.6g} s (measured)',
-             '# cv_err_rms (rad/s, decimation cross-validation) per joint at its gain:']
+             'cv_err_rms (rad/s, decimation cross-validation) per joint at its gain:']
     for name, g, cv in zip(joints, chosen['gains'], chosen['cv_err_rms']):
-        lines.append(f'#   {name}: gain {g:.4g}, cv_err_rms {cv:.4g}')
-    lines.append('# ranking by mean cv_err_rms: ' + ', '.join(
+        lines.append(f'  {name}: gain {g:.4g}, cv_err_rms {cv:.4g}')
+    lines.append('ranking by mean cv_err_rms: ' + ', '.join(
         f'{n} {result["estimators"][n]["score"]:.4g}' for n in result['ranking']))
-    try:
-        path.write_text('\n'.join(lines) + '\n' + yaml.safe_dump(doc, sort_keys=False))
-    except OSError as exc:
-        raise exits.BadInput(f'{path}: cannot write ({exc.strerror})') from None
+    write_param_file(path, lines, doc_sections(doc, len(joints), shipped))
 
 
 def format_result(result: dict, joints: List[str], truth: Optional[dict]) -> str:
@@ -168,7 +177,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                      f'{math.degrees(sigma):.4g} deg; estimators ranked by mean cv_err_rms '
                      '(rad/s)\n')
     sys.stdout.write(format_result(result, joints, reported))
-    write_params(output, args.params, result, joints, period, args.model_params)
+    write_params(output, args.params, result, joints, period, args.model_params, args.urdf,
+                 shipped=is_shipped_urdf(probe.model.source))
     if args.report:
         report = {'input': str(args.input), 'joints': list(joints), 'sample_period': period,
                   'sigma': sigma, 'ranking': result['ranking'], 'best': result['best'],
