@@ -19,8 +19,8 @@ END = '<!-- end of usage -->'
 #: argparse wraps its help at the terminal's width, read from COLUMNS
 WIDTH = 100
 #: the tools whose parser is a cli module's build_parser()
-PARSERS = ('record_bag', 'reindex_bag', 'play_bag', 'replay_bag', 'tune_estimator',
-           'identify_model', 'run_experiment')
+PARSERS = ('record_bag', 'reindex_bag', 'play_bag', 'replay_bag', 'configure_arm',
+           'tune_estimator', 'identify_model', 'run_experiment')
 
 
 def _parser_help(tool: str) -> str:
