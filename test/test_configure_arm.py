@@ -82,27 +82,16 @@ def pin_model(urdf: Path, joints):
     return pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
 
 
-def check_move(urdf: Path, controller: dict, sim: dict, joints):
-    """Recompute the move's peak speed and feed-forward torque with Pinocchio, per joint."""
+def move_shares(urdf: Path, joints, q0, q1, T: float):
+    """Return the quintic's peak speed and feed-forward torque over the limits, by Pinocchio."""
     model = pin_model(urdf, joints)
     data = model.createData()
     idx = [model.joints[model.getJointId(j)].idx_v for j in joints]
-    low = model.lowerPositionLimit[idx]
-    high = model.upperPositionLimit[idx]
-    q0 = np.array(sim['initial_position'])
-    q1 = np.array(controller['goal_position'])
-    np.testing.assert_allclose(q0, low + 0.5 * (high - low), atol=1e-6)
-    np.testing.assert_allclose(q1, q0 + 0.25 * (high - low), atol=1e-6)
-    assert np.all((low < q0) & (q0 < high) & (low < q1) & (q1 < high))
-    T = controller['move_duration']
     s = np.linspace(0.0, 1.0, 2001)
     shape = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
     rate = (30 * s ** 2 - 60 * s ** 3 + 30 * s ** 4) / T
     accel = (60 * s - 180 * s ** 2 + 120 * s ** 3) / T ** 2
     d = q1 - q0
-    vlim = model.velocityLimit[idx]
-    elim = model.effortLimit[idx]
-    assert np.all(15.0 / 8.0 * np.abs(d) / T <= 0.8 * vlim + 1e-12)
     peak = np.zeros(len(joints))
     for k in range(s.size):
         q = pin.neutral(model)
@@ -113,8 +102,24 @@ def check_move(urdf: Path, controller: dict, sim: dict, joints):
         a[idx] = d * accel[k]
         tau = pin.rnea(model, data, q, v, a) + model.damping * v
         peak = np.maximum(peak, np.abs(tau[idx]))
-    assert np.all(peak <= 0.8 * elim), (peak / elim).tolist()
-    return peak / elim
+    return 15.0 / 8.0 * np.abs(d) / T / model.velocityLimit[idx], peak / model.effortLimit[idx]
+
+
+def check_move(urdf: Path, controller: dict, sim: dict, joints):
+    """Check the move's start, goal and its peak speed and torque within 0.8 of the limits."""
+    model = pin_model(urdf, joints)
+    idx = [model.joints[model.getJointId(j)].idx_v for j in joints]
+    low = model.lowerPositionLimit[idx]
+    high = model.upperPositionLimit[idx]
+    q0 = np.array(sim['initial_position'])
+    q1 = np.array(controller['goal_position'])
+    np.testing.assert_allclose(q0, low + 0.5 * (high - low), atol=1e-6)
+    np.testing.assert_allclose(q1, q0 + 0.25 * (high - low), atol=1e-6)
+    assert np.all((low < q0) & (q0 < high) & (low < q1) & (q1 < high))
+    speed, torque = move_shares(urdf, joints, q0, q1, controller['move_duration'])
+    assert np.all(speed <= 0.8 + 1e-12), speed.tolist()
+    assert np.all(torque <= 0.8), torque.tolist()
+    return q0, q1
 
 
 def test_every_arm_gets_a_file_of_its_own_length_the_nodes_accept(tmp_path, capsys, small_urdf):
@@ -137,13 +142,20 @@ def test_every_arm_gets_a_file_of_its_own_length_the_nodes_accept(tmp_path, caps
         assert arm.joint_names == (joints or arm.joint_names) and arm.nv == n
         controller = node_params(params, 'controller')
         assert all(k > 0.0 for k in controller['kp'])
-        check_move(urdf, controller, node_params(params, 'sim_arm'), arm.joint_names)
+        q0, q1 = check_move(urdf, controller, node_params(params, 'sim_arm'), arm.joint_names)
+        if urdf == small_urdf:
+            # tracked within 2 degrees as it is, the move is the shortest within the bounds
+            speed, torque = move_shares(urdf, arm.joint_names, q0, q1,
+                                        controller['move_duration'] - 0.01)
+            assert max(speed.max(), torque.max()) > 0.8
 
 
-@pytest.mark.parametrize('arm', ['small', pytest.param('ur5', marks=needs_erd)])
+@pytest.mark.parametrize('arm', ['small', pytest.param('ur5', marks=needs_erd),
+                                 pytest.param('panda', marks=needs_erd)])
 def test_the_arm_tracks_the_move_within_2_degrees_offline(tmp_path, capsys, small_urdf, arm):
-    urdf = small_urdf if arm == 'small' else UR5
-    out = configure(tmp_path, capsys, urdf)
+    urdf, joints = {'small': (small_urdf, None), 'ur5': (UR5, None),
+                    'panda': (PANDA, PANDA_ARM)}[arm]
+    out = configure(tmp_path, capsys, urdf, joints)
     setup = Setup.from_params(str(out))     # run_experiment --params FILE's closed loop
     assert setup.urdf_path == str(urdf.resolve())
     run = simulate(setup, 'observer', 0)

@@ -1,9 +1,12 @@
 """``configure_arm``: a complete, commented parameter file for any fixed-base arm."""
 
+import math
 from pathlib import Path
 import sys
 import tempfile
 from typing import Optional, Sequence
+
+import numpy as np
 
 from .. import exits
 from ..bag.bagfile import BagError
@@ -34,7 +37,9 @@ def build_parser() -> exits.Parser:
                      'with max_loop_delay and input_timeout, noise torque within the effort '
                      "limits); a demonstration quintic from the middle of each joint's range to "
                      'the middle + 0.25 x the range, within 0.8 of the URDF velocity and effort '
-                     'limits (feed-forward with gravity); the sim arm starting at mid-range; the '
+                     'limits (feed-forward with gravity), lengthened until the offline closed '
+                     'loop on the file tracks it within 2 degrees; the sim arm starting at '
+                     'mid-range; the '
                      "sensor's sigma and sample period measured from --bag (else the paper's "
                      "0.0818 degrees and 1/150 s). Every per-joint list has the arm's length. "
                      'Exit 2 with one line on a URDF or joint list it cannot configure, or when '
@@ -132,7 +137,8 @@ def _sections(arm, rule: dict, omega: float, sensor: dict, move: tuple,
             ('controller', controller), ('run_experiment', experiment)]
 
 
-def _header(arm, omega: float, sensor: dict, move: tuple) -> list:
+def _header(arm, omega: float, sensor: dict, move: tuple, bound: float,
+            error: Optional[np.ndarray] = None) -> list:
     start, goal, duration = move
     speed, torque = ac.feedforward_peak(arm, start, goal, duration)
     lines = [f'configure_arm: {Path(arm.source).name}, joints {" ".join(arm.joint_names)}',
@@ -141,12 +147,27 @@ def _header(arm, omega: float, sensor: dict, move: tuple) -> list:
              f"sensor: {sensor['source']}",
              f'loop bandwidth of the any-arm rule: {omega:.4g} rad/s (the largest of '
              f'{ac.BANDWIDTHS[0]:.4g} x 0.9^k that passes)',
-             f'the move, {duration:g} s: peak speed / velocity limit and peak feed-forward '
-             'torque / effort limit per joint:']
-    for name, s, v, t, e in zip(arm.joint_names, speed, arm.velocity_limit, torque,
-                                arm.effort_limit):
-        lines.append(f'  {name}: {s / v:.3f}, {t / e:.3f}')
+             f'the move: {duration:g} s ({bound:g} s is the shortest within {ac.SHARE:g} of the '
+             'limits); per joint: peak speed / velocity limit, peak feed-forward torque / '
+             'effort limit' + (', offline tracking error (degrees, max)' if error is not None
+                               else '') + ':']
+    for k, (name, s, v, t, e) in enumerate(zip(arm.joint_names, speed, arm.velocity_limit,
+                                               torque, arm.effort_limit)):
+        track = f', {error[k]:.3g}' if error is not None else ''
+        lines.append(f'  {name}: {s / v:.3f}, {t / e:.3f}{track}')
     return lines
+
+
+def _track(arm, trial: Path, write, move: tuple) -> tuple:
+    """Return the move lengthened until the offline loop tracks it, and its tracking error."""
+    start, goal, duration = move
+    for _ in range(ac.TRACK_TRIES):
+        write((start, goal, duration), None)
+        error = ac.tracking_error(trial)
+        if float(np.max(error)) <= ac.TRACK_DEG:
+            break
+        duration = math.ceil(duration * ac.TRACK_STRETCH * 100.0 - 1e-9) / 100.0
+    return (start, goal, duration), error
 
 
 def _main(argv: Optional[Sequence[str]]) -> int:
@@ -170,24 +191,36 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         sensor = {'sigma_deg': NOMINAL_NOISE_STDDEV_DEG, 'period': NOMINAL_PERIOD,
                   'source': "the paper's"}
     move = ac.demonstration(arm)
+    bound = move[2]
     last = ''
     with tempfile.TemporaryDirectory(prefix='configure_arm') as tmp:
         trial = Path(tmp) / 'params.yaml'
         for omega in ac.BANDWIDTHS:
             rule = ac.rule_gains(arm, omega)
-            sections = _sections(arm, rule, omega, sensor, move, args.effort_source)
-            header = _header(arm, omega, sensor, move)
-            trial.write_text(param_file_text(header, sections))
+
+            def text(m: tuple, error) -> tuple:
+                return (_header(arm, omega, sensor, m, bound, error),
+                        _sections(arm, rule, omega, sensor, m, args.effort_source))
+
+            trial.write_text(param_file_text(*text(move, None)))
             try:
                 ac.check_nodes(load_params(trial))
             except (ModelError, ValueError) as exc:
                 last = str(exc).splitlines()[0]
                 continue
+            move, error = _track(arm, trial,
+                                 lambda m, e: trial.write_text(param_file_text(*text(m, e))),
+                                 move)
+            header, sections = text(move, error)
+            trial.write_text(param_file_text(header, sections))
+            ac.check_nodes(load_params(trial))   # the values written, checked once more
             write_param_file(output, header, sections)
             kp = ', '.join(f'{x:g}' for x in rule['kp'])
             sys.stdout.write(f'wrote {output}: {arm.nv} joints, omega {omega:.4g} rad/s, kp '
-                             f'[{kp}], move {move[2]:g} s, sigma {sensor["sigma_deg"]:g} deg, '
-                             f'sample_period {sensor["period"]:.6g} s\n')
+                             f'[{kp}], move {move[2]:g} s (tracked within '
+                             f'{float(np.max(error)):.3g} deg offline), sigma '
+                             f'{sensor["sigma_deg"]:g} deg, sample_period '
+                             f'{sensor["period"]:.6g} s\n')
             return exits.EXIT_OK
     raise exits.BadInput(f'{args.urdf}: no gains of the any-arm rule down to '
                          f'{ac.BANDWIDTHS[-1]:.3g} rad/s pass the checks (the last: {last})')

@@ -15,7 +15,8 @@ From a URDF (and optionally a bag of its joint states):
   range to the middle + 0.25 x the range, the shortest duration (to 0.01 s) whose peak speed
   stays within :data:`SHARE` of the URDF velocity limit and whose feed-forward torque
   (inverse dynamics of the path: inertia, Coriolis, friction, gravity) within :data:`SHARE` of
-  the effort limit.
+  the effort limit; lengthened by 1.25 at a time (at most :data:`TRACK_TRIES` times) until the
+  offline closed loop on the file tracks it within :data:`TRACK_DEG` degrees.
 """
 
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from ..core.safety import (check_estimate_noise, check_pd_gains, check_within_li
                            SafetyError)
 from ..core.trajectory import QuinticTrajectory
 from ..estimators import FilteredDifferentiator
+from ..offline.closed_loop import Setup, simulate
 from ..offline.replay import read_events
 from ..runtime.loop_margin import (check_delay_margin, check_input_timeout, LINEAR_ESTIMATORS,
                                    TIME_STEP)
@@ -53,6 +55,11 @@ PATH_SAMPLES = 401
 #: samples of each window of the bag's noise fit, and the fit's degree
 NOISE_WINDOW = 21
 NOISE_DEGREE = 3
+#: degrees: the demonstration move is lengthened until the offline closed loop on the file
+#: (observer in the loop, seed 0) tracks it this close, at most TRACK_TRIES times by 1.25
+TRACK_DEG = 2.0
+TRACK_TRIES = 8
+TRACK_STRETCH = 1.25
 #: the kinds of joints configure_arm does not configure (its units and checks are revolute)
 UNSUPPORTED = ('continuous', 'prismatic')
 
@@ -300,6 +307,19 @@ def demonstration(arm: ArmModel, share: float = SHARE) -> Tuple[np.ndarray, np.n
                          f'limit {arm.effort_limit[k]:g} N m')
 
 
+def tracking_error(path: 'str | Path', estimator: str = 'observer', seed: int = 0) -> np.ndarray:
+    """
+    Return each joint's largest |q - q_d| (degrees) of the offline closed loop on a file.
+
+    The loop of ``run_experiment --params FILE`` (its ``run_experiment`` section's duration and
+    plant), one seed; a diverged run is inf.
+    """
+    run = simulate(Setup.from_params(str(path)), estimator, seed)
+    if run.diverged:
+        return np.full(len(run.joint_names), np.inf)
+    return np.rad2deg(np.abs(run.q_true - run.q_des)).max(axis=0)
+
+
 def check_nodes(params: dict) -> ArmModel:
     """
     Run the controller's and the observer's start-up checks on a loaded parameter file.
@@ -387,4 +407,5 @@ def sim_publish_rate(period: float) -> float:
 
 
 __all__ = ['check_urdf', 'measure_bag', 'snap_period', 'demonstration', 'feedforward_peak',
-           'check_nodes', 'rule_gains', 'BANDWIDTHS', 'SHARE', 'MOVE_SHARE']
+           'check_nodes', 'rule_gains', 'tracking_error', 'BANDWIDTHS', 'SHARE', 'MOVE_SHARE',
+           'TRACK_DEG', 'TRACK_TRIES', 'TRACK_STRETCH']
