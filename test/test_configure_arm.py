@@ -201,6 +201,11 @@ def test_joints_leave_out_the_unsupported_one_and_refuse_it_when_asked(tmp_path,
                                str(tmp_path / 'y.yaml')])
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1 and 'joint joint4 is prismatic' in err
+    code = configure_arm.main(['--urdf', str(path), '--joints', 'joint1', 'elbow', '-o',
+                               str(tmp_path / 'y.yaml')])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and 'no movable joint named elbow' in err
+    assert not (tmp_path / 'y.yaml').exists()
 
 
 def test_no_passing_gains_exit_2_in_one_line(tmp_path, capsys, small_urdf, monkeypatch):
