@@ -252,3 +252,27 @@ def test_tune_estimator_on_another_arm_writes_none_of_the_pumas_values(tmp_path,
     assert 'kp' not in doc['controller']['ros__parameters']
     params = load_params(out)
     assert node_params(params, 'observer')['estimator'] == 'filtered_diff'
+
+
+def test_a_weak_joint_gets_the_largest_bandwidth_that_passes(tmp_path, capsys):
+    # joint1 at 0.2 N m: the fallback filter's noise through K_d at the PUMA's bandwidth is
+    # more than half of it, so the rule steps down
+    path = tmp_path / 'weak.urdf'
+    path.write_text(small_arm_urdf(
+        limit={1: '<limit lower="0" upper="1.5" effort="0.2" velocity="0.5"/>'}))
+    out = configure(tmp_path, capsys, path)
+    params = load_params(out)
+    arm = arm_config.check_nodes(params)
+    kp = node_params(params, 'controller')['kp']
+    omegas = [w for w in arm_config.BANDWIDTHS
+              if np.allclose(arm_config.rule_gains(arm, w)['kp'], kp)]
+    assert len(omegas) == 1 and omegas[0] < arm_config.BANDWIDTHS[0]
+    k = arm_config.BANDWIDTHS.index(omegas[0])
+    for omega in arm_config.BANDWIDTHS[:k]:      # every larger one is refused
+        rule = arm_config.rule_gains(arm, omega)
+        trial = {name: dict(section) for name, section in params.items()}
+        trial['controller'].update(kp=rule['kp'], kd=rule['kd'], fallback_gains=[
+            rule['estimators']['filtered_diff']] * 4)
+        trial['observer'].update(gains=[rule['estimators']['observer']] * 4)
+        with pytest.raises(ValueError, match='noise torque|delay'):
+            arm_config.check_nodes(trial)
