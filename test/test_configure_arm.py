@@ -276,3 +276,12 @@ def test_a_weak_joint_gets_the_largest_bandwidth_that_passes(tmp_path, capsys):
         trial['observer'].update(gains=[rule['estimators']['observer']] * 4)
         with pytest.raises(ValueError, match='noise torque|delay'):
             arm_config.check_nodes(trial)
+
+
+def test_the_shipped_puma_keeps_its_own_rotor_inertia(tmp_path, capsys):
+    from manip_observer.config.paths import default_urdf
+    out = configure(tmp_path, capsys, default_urdf())
+    params = load_params(out)
+    assert node_params(params, 'controller')['rotor_inertia'] == [4.71, 0.83]
+    arm = arm_config.check_nodes(params)
+    np.testing.assert_allclose(arm.rotor_inertia, [4.71, 0.83])

@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import exits
 from ..bag.bagfile import BagError
-from ..config.params import ConfigError, load_params
+from ..config.params import ConfigError, is_shipped_urdf, load_params
 from ..config.tables import CONTROLLER, default, OBSERVER, SHARED
 from ..config.writer import param_file_text, write_param_file
 from ..core.model import ModelError
@@ -75,7 +75,9 @@ def _sections(arm, rule: dict, omega: float, sensor: dict, move: tuple,
         (None, None, 'joints: the configured joints, in the order of every per-joint list'),
         ('urdf_path', str(Path(arm.source).resolve()), ''),
         ('joints', list(arm.joint_names), ''),
-        ('rotor_inertia', zeros, 'kg m^2: none beyond the URDF inertias'),
+        ('rotor_inertia', [float(x) for x in arm.rotor_inertia],
+         "kg m^2: the shipped PUMA's im1, im2" if is_shipped_urdf(arm.source)
+         else 'kg m^2: none beyond the URDF inertias'),
         ('sample_period', period, f"s, the sensor's Delta ({sensor['source']})"),
         ('position_noise_stddev_deg', sensor['sigma_deg'],
          f"degrees, the sensor's sigma ({sensor['source']})"),
