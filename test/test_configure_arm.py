@@ -285,3 +285,13 @@ def test_the_shipped_puma_keeps_its_own_rotor_inertia(tmp_path, capsys):
     assert node_params(params, 'controller')['rotor_inertia'] == [4.71, 0.83]
     arm = arm_config.check_nodes(params)
     np.testing.assert_allclose(arm.rotor_inertia, [4.71, 0.83])
+
+
+def test_gravity_beyond_the_effort_share_exits_2_naming_the_joint(tmp_path, capsys):
+    path = tmp_path / 'heavy.urdf'
+    path.write_text(small_arm_urdf(
+        limit={2: '<limit lower="0" upper="2.0" effort="1.0" velocity="0.5"/>'}))
+    code = configure_arm.main(['--urdf', str(path), '-o', str(tmp_path / 'h.yaml')])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1, err
+    assert 'joint joint2: holding the move against gravity needs' in err
