@@ -3,6 +3,7 @@
 from dataclasses import replace
 import json
 from pathlib import Path
+import re
 import subprocess
 import sys
 
@@ -247,3 +248,16 @@ def test_the_sim_arm_refuses_a_physics_rate_too_slow_for_the_wrist_in_one_line(s
     assert res.returncode == 2 and len(lines) == 1, res.stderr
     assert lines[0].startswith('sim_arm_node: parameter physics_rate: 150 Hz needs 45 RK4 '
                                'sub-steps per period') and 'joint wrist' in lines[0], lines
+
+
+def test_a_studys_start_up_line_gives_each_cases_own_step(tmp_path, capsys):
+    # the cases' plants are not the nominal one: friction x2 doubles the viscous damping rate
+    # (h = F / M is linear in F: the PUMA's elbow is the stiffest joint in both)
+    argv = ['--study', 'mismatch', '--cases', 'nominal', 'friction_x2', '--estimators',
+            'filtered_diff', '--seeds', '1', '--duration', '0.5', '--jobs', '1', '--no-figures',
+            '--out', str(tmp_path / 'study')]
+    assert run_experiment(argv) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    found = dict(re.findall(r'(nominal|friction_x2) x1 \(h = ([0-9.]+) 1/s on elbow\)', line))
+    assert set(found) == {'nominal', 'friction_x2'}, line
+    assert float(found['friction_x2']) == pytest.approx(2.0 * float(found['nominal']), rel=1e-3)

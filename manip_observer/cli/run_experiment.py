@@ -18,7 +18,7 @@ from ..offline.closed_loop import ESTIMATOR_NAMES, Setup
 from ..offline.mismatch import CASES, DEFAULT_CASES
 from ..offline.pool import Cluster, STORE_NAME, TaskStore
 from ..offline.report import summary_markdown, write_results
-from ..offline.runs import default_jobs, run_experiment
+from ..offline.runs import cached_plant, default_jobs, run_experiment
 from ..studies import arms, identified
 from ..studies.report import mismatch_text, write_study
 from ..studies.sweeps import (check_estimators, documented_best, mismatch_study, noise_markdown,
@@ -48,7 +48,7 @@ def _on_arm(args, setup: Setup, urdf_arm, estimators: Sequence[str]):
     return setup, cases, rule
 
 
-def _plant_line(setup: Setup, urdf_arm, cases: bool = False) -> str:
+def _plant_line(setup: Setup, urdf_arm, cases: Sequence[str] = ()) -> str:
     """
     Return the simulated arm's RK4 step for the start-up line.
 
@@ -62,10 +62,18 @@ def _plant_line(setup: Setup, urdf_arm, cases: bool = False) -> str:
                   stability_rule=setup.stability_rule)
     most = setup.steps_per_advance()
     longest = f' per advance of up to {most} periods' if most > 1 else ''
-    return (f'plant {Path(arm.source).name}: physics {setup.physics_rate:g} Hz, '
-            f'{plant.describe_step(most)}{longest}'
-            # a study's cases (friction, water) step by the same rule on their own stiffness
-            + ("; the cases' plants by the same rule" if cases else ''))
+    line = (f'plant {Path(arm.source).name}: physics {setup.physics_rate:g} Hz, '
+            f'{plant.describe_step(most)}{longest}')
+    steps = []
+    for case in (c for c in cases if c in CASES):   # an unknown one: the study's own error
+        # a study's cases (friction, water) step by the same rule on their own stiffness
+        mp = cached_plant(setup, case)
+        p = Plant(mp.arm, np.clip(np.zeros(arm.nv), arm.lower_limit, arm.upper_limit),
+                  physics_rate=setup.physics_rate, hydro=mp.hydro, extra_torque=mp.extra_torque,
+                  stability_rule=setup.stability_rule)
+        steps.append(f'{case} x{p.substeps(most)} (h = {p.stiffness.rate:.4g} 1/s on '
+                     f'{p.stiffness.joint})')
+    return line + ('; the cases: RK4 sub-steps per advance ' + ', '.join(steps) if steps else '')
 
 
 def _diverged(result: dict, setup: Setup) -> str:
@@ -328,7 +336,11 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     if args.cluster is not None and not args.cluster:
         raise exits.BadInput('--cluster: empty address (tcp://HOST:PORT, or local)')
     # a plant too stiff to step: one line, exit 2
-    line = _plant_line(setup, urdf_arm, args.study in ('mismatch', 'identified'))
+    study_cases: Sequence[str] = ()
+    if args.study in ('mismatch', 'identified'):
+        study_cases = args.cases or [c for c in DEFAULT_CASES
+                                     if args.urdf is None or c != 'water']
+    line = _plant_line(setup, urdf_arm, study_cases)
     if not args.quiet:
         sys.stdout.write(line + '\n')
     try:
