@@ -93,7 +93,7 @@ def time_aba(arm: ArmModel, motion: Motion, chunk: int, repeat: int) -> float:
     """Return µs per ``pin.aba`` call on the motion's state: the best of ``repeat`` chunks."""
     model, data = arm.model, arm.model.createData()
     q, v, tau = (np.ascontiguousarray(x) for x in motion.aba_state)
-    assert arm._identity, 'the benchmark arms are in Pinocchio order'
+    assert arm.in_pin_order, 'the benchmark arms are in Pinocchio order'
     aba = pin.aba
 
     def body() -> None:

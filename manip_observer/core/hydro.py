@@ -228,14 +228,14 @@ class Hydrodynamics:
         :param v: velocities (rad/s)
         """
         arm = self.arm
-        qp, vp = arm._to_pin(q), arm._to_pin(v)
+        qp, vp = arm.to_pin(q), arm.to_pin(v)
         model, data = arm.model, self.data
         zero = np.zeros(model.nv)
         fext = self.drag_forces(qp, vp)
         # rnea(q, v, 0) - rnea(q, v, 0, fext) = sum_i J_i^T f_i
         drag = (np.array(pin.rnea(model, data, qp, vp, zero))
                 - np.array(pin.rnea(model, data, qp, vp, zero, fext)))
-        return arm._from_pin(self.lift_torque(qp) + drag)
+        return arm.from_pin(self.lift_torque(qp) + drag)
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Return the plant's static torque in water (N m): the dry g(q) less buoyancy."""
@@ -253,7 +253,7 @@ class Hydrodynamics:
         :param v: velocities (rad/s)
         """
         arm = self.arm
-        qp, vp = arm._to_pin(q), arm._to_pin(v)
+        qp, vp = arm.to_pin(q), arm.to_pin(v)
         model, data = arm.model, self.data
         kinetic = 0.5 * float(vp @ pin.crba(model, data, qp) @ vp)   # armature included
         potential = float(pin.computePotentialEnergy(model, data, qp)

@@ -269,13 +269,13 @@ class ArmModel:
         """Return the net-weight term of g(q) (N m); zero without one."""
         if self.net_weight is None:
             return np.zeros(self.nv)
-        qp = self._to_pin(q)
+        qp = self.to_pin(q)
         zero = np.zeros(self.nv)
         y = pin.computeJointTorqueRegressor(self.model, self.data, qp, zero, zero)
         w = np.zeros(10 * self.nv)
         for k, jpin in enumerate(self._perm):
             w[10 * jpin:10 * jpin + 4] = self.net_weight[k]
-        return self._from_pin(np.asarray(y) @ w)
+        return self.from_pin(np.asarray(y) @ w)
 
     def set_rotor_inertia(self, rotor_inertia: Optional[Sequence[float]]) -> None:
         """
@@ -292,30 +292,43 @@ class ArmModel:
         self.rotor_inertia = values
 
     # -- order conversion ----------------------------------------------------------------------
-    def _to_pin(self, x: np.ndarray) -> np.ndarray:
+    @property
+    def pin_index(self) -> np.ndarray:
+        """Return the Pinocchio velocity index of each joint, in ``joint_names`` order."""
+        return self._perm
+
+    @property
+    def in_pin_order(self) -> bool:
+        """Return whether ``joint_names`` is Pinocchio's order: the conversions change nothing."""
+        return self._identity
+
+    def to_pin(self, x: np.ndarray) -> np.ndarray:
+        """Return a per-joint vector in ``joint_names`` order as one in Pinocchio's order."""
         return x if self._identity else x[self._inv]
 
-    def _from_pin(self, x: np.ndarray) -> np.ndarray:
+    def from_pin(self, x: np.ndarray) -> np.ndarray:
+        """Return a per-joint vector in Pinocchio's order as one in ``joint_names`` order."""
         return x if self._identity else x[self._perm]
 
-    def _mat_from_pin(self, m: np.ndarray) -> np.ndarray:
+    def matrix_from_pin(self, m: np.ndarray) -> np.ndarray:
+        """Return an (nv, nv) matrix in Pinocchio's order with rows and columns as the joints'."""
         return m if self._identity else m[np.ix_(self._perm, self._perm)]
 
     # -- dynamics ------------------------------------------------------------------------------
     def inertia(self, q: np.ndarray) -> np.ndarray:
         """Return H(q) (kg m^2), rotor inertia included, symmetric."""
         # Pinocchio's Python bindings return new arrays (copies of data's): no copy here
-        return self._mat_from_pin(pin.crba(self.model, self.data, self._to_pin(q)))
+        return self.matrix_from_pin(pin.crba(self.model, self.data, self.to_pin(q)))
 
     def coriolis(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Return C(q, v) (N m s/rad), Christoffel symbols of the first kind (Property 3 holds)."""
-        return self._mat_from_pin(
-            pin.computeCoriolisMatrix(self.model, self.data, self._to_pin(q), self._to_pin(v)))
+        return self.matrix_from_pin(
+            pin.computeCoriolisMatrix(self.model, self.data, self.to_pin(q), self.to_pin(v)))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Return g(q) (N m), the net-weight term included."""
-        g = self._from_pin(
-            pin.computeGeneralizedGravity(self.model, self.data, self._to_pin(q)))
+        g = self.from_pin(
+            pin.computeGeneralizedGravity(self.model, self.data, self.to_pin(q)))
         if self.net_weight is not None:
             g = g + self.net_weight_torque(q)
         return g
@@ -392,15 +405,15 @@ class ArmModel:
         tau_net = tau - self.friction(v)
         if self.net_weight is not None:
             tau_net = tau_net - self.net_weight_torque(q)
-        return self._from_pin(pin.aba(self.model, self.data, self._to_pin(q), self._to_pin(v),
-                                      self._to_pin(tau_net)))
+        return self.from_pin(pin.aba(self.model, self.data, self.to_pin(q), self.to_pin(v),
+                                     self.to_pin(tau_net)))
 
     forward_dynamics = psi
 
     def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Return tau = H a + C v + f(v) + g (N m), by ``pin.rnea`` (net weight included)."""
-        tau = pin.rnea(self.model, self.data, self._to_pin(q), self._to_pin(v), self._to_pin(a))
-        tau = self._from_pin(tau) + self.friction(v)
+        tau = pin.rnea(self.model, self.data, self.to_pin(q), self.to_pin(v), self.to_pin(a))
+        tau = self.from_pin(tau) + self.friction(v)
         if self.net_weight is not None:
             tau = tau + self.net_weight_torque(q)
         return tau

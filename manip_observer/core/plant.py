@@ -58,17 +58,17 @@ def _drag_damping(water: Hydrodynamics, q: np.ndarray) -> np.ndarray:
     arm = water.arm
     model = arm.model
     data = model.createData()   # its own: the water's data is the plant's drag's
-    qp = arm._to_pin(q)
+    qp = arm.to_pin(q)
     pin.computeJointJacobians(model, data, qp)
-    vlim = arm._to_pin(np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0.0),
-                                arm.velocity_limit, 0.0))
+    vlim = arm.to_pin(np.where(np.isfinite(arm.velocity_limit) & (arm.velocity_limit > 0.0),
+                               arm.velocity_limit, 0.0))
     damping = np.zeros((model.nv, model.nv))
     for jid, dl, dq, to_point, _ in water._drag:
         jac = np.reshape(pin.getJointJacobian(model, data, jid, pin.LOCAL), (6, model.nv))
         jp = to_point @ jac   # 3 x nv, m/s per rad/s
         speed = float(np.linalg.norm(jp, axis=0) @ vlim)                    # m/s
         damping += (dl + 2.0 * dq * speed) * (jp.T @ jp)
-    return arm._mat_from_pin(damping)
+    return arm.matrix_from_pin(damping)
 
 
 def stiffness(arm: ArmModel, water: Optional[Hydrodynamics] = None,
@@ -265,7 +265,7 @@ class Plant:
     def _rk4(self, tau: np.ndarray, h: float) -> None:
         """Take one RK4 step of ``h`` seconds under the effort ``tau`` (N m), held over it."""
         q, v = self.q, self.v
-        if self.model._identity and self.model.linear_dynamics and self.extra_torque is None:
+        if self.model.in_pin_order and self.model.linear_dynamics and self.extra_torque is None:
             # the same arithmetic as forward_dynamics without its order conversions (the
             # offline experiment spends most of its time here)
             model, data, F = self.model.model, self.model.data, self.model.F
@@ -288,14 +288,14 @@ class Plant:
     def _step_in_water(self, tau: np.ndarray, h: float) -> None:
         arm = self.model
         model, data, F, aba = arm.model, arm.data, arm.F, pin.aba
-        q, v = arm._to_pin(self.q), arm._to_pin(self.v)
-        tau, F = arm._to_pin(tau), arm._to_pin(F)
-        if arm._linear_friction:
+        q, v = arm.to_pin(self.q), arm.to_pin(self.v)
+        tau, F = arm.to_pin(tau), arm.to_pin(F)
+        if arm.linear_friction:
             def fr(vp):
                 return F * vp
         else:
             def fr(vp):  # the full friction model (Coulomb, offset), in Pinocchio's order
-                return arm._to_pin(arm.friction(arm._from_pin(vp)))
+                return arm.to_pin(arm.friction(arm.from_pin(vp)))
         # buoyancy at every stage (one generalized-gravity call, it keeps RK4's order and the
         # energy); the drag once per step, held over it like the effort
         lift = self.water.lift_torque
@@ -310,8 +310,8 @@ class Plant:
         k4q = v + h * k3v
         q4 = q + h * k3q
         k4v = aba(model, data, q4, k4q, tau - fr(k4q) + lift(q4), fext)
-        self.q = arm._from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
-        self.v = arm._from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
+        self.q = arm.from_pin(q + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q))
+        self.v = arm.from_pin(v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v))
 
     def acceleration(self, tau: np.ndarray) -> np.ndarray:
         """Return q'' (rad/s^2) at the current state under ``tau`` (the water's forces too)."""
@@ -320,10 +320,10 @@ class Plant:
                 tau = tau + self.extra_torque(self.q, self.v)
             return self.model.forward_dynamics(self.q, self.v, tau)
         arm = self.model
-        qp, vp = arm._to_pin(self.q), arm._to_pin(self.v)
+        qp, vp = arm.to_pin(self.q), arm.to_pin(self.v)
         fext = self.water.drag_forces(qp, vp)
-        tau_net = arm._to_pin(tau - arm.friction(self.v)) + self.water.lift_torque(qp)
-        return arm._from_pin(np.array(pin.aba(arm.model, arm.data, qp, vp, tau_net, fext)))
+        tau_net = arm.to_pin(tau - arm.friction(self.v)) + self.water.lift_torque(qp)
+        return arm.from_pin(np.array(pin.aba(arm.model, arm.data, qp, vp, tau_net, fext)))
 
     def holding_torque(self) -> np.ndarray:
         """

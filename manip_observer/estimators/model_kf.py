@@ -151,7 +151,7 @@ class ModelKalmanFilter(VelocityEstimator):
         self._stiff = self.use_model and bool(np.any(self.model.friction_slope() > 0.0))
         # for H^-1 from computeMinverse's upper triangle, in the model's joint order
         self._upper = np.triu(np.ones((self.n, self.n), dtype=bool))
-        perm = np.asarray(self.model._perm)
+        perm = np.asarray(self.model.pin_index)
         self._order = None if np.array_equal(perm, np.arange(self.n)) else perm
         if not self.unsafe:
             self._check_stability(None, self.period)   # the default gains are not checked
@@ -188,7 +188,7 @@ class ModelKalmanFilter(VelocityEstimator):
             return np.eye(self.n), np.zeros((self.n, self.n))
         arm = self.model
         # H^-1 by Pinocchio's O(n^2) recursion (only its upper triangle is filled)
-        minv = pin.computeMinverse(arm.model, arm.data, arm._to_pin(q))
+        minv = pin.computeMinverse(arm.model, arm.data, arm.to_pin(q))
         bm = np.where(self._upper, minv, minv.T)
         if self._order is not None:
             bm = bm[self._order][:, self._order]

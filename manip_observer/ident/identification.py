@@ -199,8 +199,8 @@ class Regressor:
                 self.names += [f'{name}.{p}' for p in NET_WEIGHT_NAMES]
         self.p = len(self.names)
         # columns of the Pinocchio regressor (10 per joint, Pinocchio order) in our link order
-        self._link_cols = np.concatenate([10 * arm._perm[k] + np.arange(10) for k in range(n)])
-        self._nw_cols = np.concatenate([10 * arm._perm[k] + np.arange(4) for k in range(n)])
+        self._link_cols = np.concatenate([10 * arm.pin_index[k] + np.arange(10) for k in range(n)])
+        self._nw_cols = np.concatenate([10 * arm.pin_index[k] + np.arange(4) for k in range(n)])
 
     def matrix(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """
@@ -212,13 +212,13 @@ class Regressor:
         """
         arm, n = self.arm, self.n
         model, data = arm.model, arm.model.createData()
-        rows = np.asarray(arm._perm)  # Pinocchio row of each joint
+        rows = np.asarray(arm.pin_index)  # Pinocchio row of each joint
         N = q.shape[0]
         W = np.zeros((N * n, self.p))
         zero = np.zeros(n)
         eye = np.eye(n)
         for s in range(N):
-            qp, vp, ap = arm._to_pin(q[s]), arm._to_pin(v[s]), arm._to_pin(a[s])
+            qp, vp, ap = arm.to_pin(q[s]), arm.to_pin(v[s]), arm.to_pin(a[s])
             y = pin.computeJointTorqueRegressor(model, data, qp, vp, ap)
             block = W[s * n:(s + 1) * n]
             block[:, :10 * n] = np.asarray(y)[rows][:, self._link_cols]
