@@ -6,7 +6,8 @@ import sys
 
 from manip_observer.bag.bagfile import (BagError, BagReader, joint_state, serialize, STORAGES,
                                         typestore)
-from manip_observer.bag.recording import RecordingBag, reindex
+from manip_observer.bag.recording import RecordingBag
+from manip_observer.bag.reindex import reindex
 from manip_observer.cli.reindex_bag import main as reindex_main
 import pytest
 from rosbags.highlevel import AnyReader

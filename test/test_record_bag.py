@@ -12,7 +12,7 @@ import time
 import uuid
 
 from manip_observer.bag.bagfile import BagError, BagReader, typestore
-from manip_observer.bag.recording import reindex
+from manip_observer.bag.reindex import reindex
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor

@@ -416,7 +416,8 @@ def test_installed_executable(tmp_path):
 @pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
 def test_incomplete_bag_is_refused_naming_reindex_bag(tmp_path, capsys, storage):
     from manip_observer.bag.bagfile import serialize
-    from manip_observer.bag.recording import RecordingBag, reindex
+    from manip_observer.bag.recording import RecordingBag
+    from manip_observer.bag.reindex import reindex
 
     bag = tmp_path / 'killed'
     rec = RecordingBag(bag, storage).open()

@@ -14,7 +14,7 @@ from typing import Optional, Sequence
 
 from .. import exits
 from ..bag.bagfile import BagError, BagReader
-from ..bag.recording import reindex
+from ..bag.reindex import reindex
 
 PROG = 'reindex_bag'
 
