@@ -38,7 +38,8 @@ from benchmarks.common import erd_robots  # noqa: E402, I100
 from manip_observer.config.params import load_params, node_params  # noqa: E402
 from manip_observer.offline.closed_loop import Setup, simulate  # noqa: E402
 from manip_observer.offline.mismatch import plant_for  # noqa: E402
-from manip_observer.offline.replay import make_pipeline, read_events, truth_rms  # noqa: E402
+from manip_observer.offline.replay import (  # noqa: E402
+    make_pipeline, read_events, ReplaySettings, truth_rms)
 from manip_observer.offline.runs import cached_arm  # noqa: E402
 from manip_observer.studies import arms, identified  # noqa: E402
 
@@ -107,10 +108,7 @@ def main() -> int:
     print(f'# tune_estimator ({time.perf_counter() - t0:.1f} s):')
     print('\n'.join('  ' + line for line in text.strip().splitlines()))
     # judge on the second part, against its truth
-    ns = argparse.Namespace(input=str(test), joint_states_topic='/joint_states',
-                            effort_topic='/effort_controller/commands', urdf=str(urdf),
-                            joints=JOINTS, rotor_inertia=None, model_params=str(model),
-                            effort_source=None)
+    ns = ReplaySettings(input=str(test), urdf=str(urdf), joints=JOINTS, model_params=str(model))
     events, truth, _ = read_events(ns)
     observer = node_params(load_params(tuned), 'observer')
     header = [line for line in tuned.read_text().splitlines() if line.startswith('# ranking')]
@@ -118,8 +116,7 @@ def main() -> int:
     package = node_params(load_params(None), 'observer')   # no tuned gains: the defaults
 
     def err(name, gains, model_params=str(model), params=observer):
-        one = argparse.Namespace(**{**vars(ns), 'estimator': name, 'gains': gains,
-                                    'model_params': model_params})
+        one = replace(ns, estimator=name, gains=gains, model_params=model_params)
         return np.array(truth_rms(events, make_pipeline(one, params), truth))
 
     grid = np.geomspace(2.0, 0.95 * args.rate, 25)

@@ -87,8 +87,9 @@ def floor(inp: Path, out: Path) -> int:
 def replay(inp: Path, out: Path) -> dict:
     """Run the package's replay as ``replay_bag INPUT -o OUTPUT`` does; return its summary."""
     args = build_parser().parse_args([str(inp), '-o', str(out)])
-    args.input = args.input[0]              # INPUT_BAG... parses to a list: one bag here
-    return replay_engine.replay(args)
+    # INPUT_BAG... parses to a list: one bag here
+    return replay_engine.replay(replay_engine.ReplaySettings.from_options(args,
+                                                                          input=args.input[0]))
 
 
 @contextmanager

@@ -131,8 +131,9 @@ def test_replay_output_is_the_same_bytes_without_the_fast_path(tmp_path, monkeyp
 
     def replay(out):
         args = build_parser().parse_args([str(bag), '-o', str(out)])
-        args.input = args.input[0]          # INPUT_BAG... parses to a list: one bag here
-        summary = replay_bag.replay(args)
+        # INPUT_BAG... parses to a list: one bag here
+        summary = replay_bag.replay(replay_bag.ReplaySettings.from_options(args,
+                                                                           input=args.input[0]))
         with Reader(out) as reader:
             return summary, [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
 

@@ -8,6 +8,7 @@ from manip_observer.bag.bagfile import BagWriter, float64_multi_array, joint_sta
 from manip_observer.cli import replay_bag
 from manip_observer.offline.closed_loop import Setup, simulate
 from manip_observer.offline.compare import reference_velocity
+from manip_observer.offline.replay import compare_bag, ReplaySettings
 import numpy as np
 import pytest
 
@@ -123,3 +124,14 @@ def test_bad_compare_usage_exits_2_with_one_line(tmp_path, capsys, argv, match):
     code, _, err = run([SAMPLE, *argv], capsys)
     assert code == 2 and match in err
     assert len(err.strip().splitlines()) <= 3    # argparse: usage and the error
+
+
+def test_compare_bag_takes_settings_and_gives_the_command_lines_ranking(tmp_path, capsys):
+    names = ['observer', 'filtered_diff']
+    report = tmp_path / 'r.json'
+    code, _, err = run([SAMPLE, '--compare', *names, '--report', report], capsys)
+    assert code == 0, err
+    ranking = compare_bag(ReplaySettings(input=str(SAMPLE), compare=names))
+    assert json.loads(json.dumps(ranking)) == json.loads(report.read_text())['compare']
+    with pytest.raises(ValueError, match='^compare window: must be > 0 s'):
+        compare_bag(ReplaySettings(input=str(SAMPLE), compare=names, compare_window=0.0))

@@ -7,7 +7,7 @@ from manip_observer.bag.bagfile import BagReader, ns_to_sec, stamp_to_ns
 from manip_observer.cli.replay_bag import build_parser
 from manip_observer.core.model import ArmModel, ModelError
 from manip_observer.estimators import make_estimator
-from manip_observer.offline.replay import replay
+from manip_observer.offline.replay import replay, ReplaySettings
 import numpy as np
 import pytest
 
@@ -86,8 +86,8 @@ def replayed(tmp_path, friction_step: str) -> tuple:
                       f'    friction_step: {friction_step}\n')
     out = tmp_path / f'out_{friction_step}'
     args = build_parser().parse_args([str(BAG), '-o', str(out), '--params', str(params)])
-    args.input = args.input[0]          # as replay_bag's main does for one bag
-    summary = replay(args)
+    # one bag, as replay_bag's main takes it
+    summary = replay(ReplaySettings.from_options(args, input=args.input[0]))
     estimates = []
     with BagReader(out) as reader:
         for m in reader.messages(['/joint_states_estimated']):

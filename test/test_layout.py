@@ -138,3 +138,11 @@ def test_ros_is_imported_only_by_the_nodes_and_the_mains():
            for t, _, line, _ in _imports(m, p)
            if t.split('.')[0] in ros and _layer(m) not in ROS_LAYERS]
     assert not bad, bad
+
+
+def test_argparse_only_in_the_command_lines():
+    # the rest of the package takes settings (the cli modules turn their options into them)
+    bad = [f'{m}:{line} imports argparse' for m, p in MODULES.items()
+           for t, _, line, _ in _imports(m, p)
+           if t.split('.')[0] == 'argparse' and _layer(m) not in ('cli', 'exits')]
+    assert not bad, bad

@@ -60,15 +60,11 @@ def early_effort_estimates() -> dict:
     before it (up to 4 ms earlier). This is the estimate with every command that early: the
     scale of the effort-timing difference between the live observer and replay_bag.
     """
-    import argparse
-
     from manip_observer.bag.bagfile import ns_to_sec
     from manip_observer.config.params import load_params, node_params
-    from manip_observer.offline.replay import make_pipeline
+    from manip_observer.offline.replay import make_pipeline, ReplaySettings
 
-    args = argparse.Namespace(urdf=None, joints=None, rotor_inertia=None, estimator=None,
-                              gains=None)
-    pipe = make_pipeline(args, node_params(load_params(None), 'observer'))
+    pipe = make_pipeline(ReplaySettings(), node_params(load_params(None), 'observer'))
     est = {}
     previous = None
     with BagReader(SAMPLE) as reader:

@@ -1,6 +1,6 @@
 """tune_estimator: per-joint gains from a bag without truth, checked against the bag's truth."""
 
-import argparse
+from dataclasses import replace
 from pathlib import Path
 import subprocess
 import sys
@@ -8,7 +8,8 @@ import sys
 from manip_observer.cli import tune_estimator
 from manip_observer.config.params import load_params, node_params
 from manip_observer.offline import compare, tune
-from manip_observer.offline.replay import make_pipeline, read_events, truth_rms
+from manip_observer.offline.replay import (make_pipeline, read_events, ReplaySettings,
+                                           truth_rms)
 import numpy as np
 import pytest
 
@@ -17,12 +18,8 @@ SAMPLE = ROOT / 'bags' / 'puma_paper_sqlite3'
 BIN = Path(sys.executable).parent
 
 
-def bag_args(**over) -> argparse.Namespace:
-    base = {'input': str(SAMPLE), 'joint_states_topic': '/joint_states',
-            'effort_topic': '/effort_controller/commands', 'urdf': None, 'joints': None,
-            'rotor_inertia': None, 'model_params': None, 'effort_source': None}
-    base.update(over)
-    return argparse.Namespace(**base)
+def bag_args(**over) -> ReplaySettings:
+    return ReplaySettings(input=str(SAMPLE), **over)
 
 
 @pytest.mark.parametrize('name, fine', [('filtered_diff', np.geomspace(4.0, 40.0, 21)),
@@ -36,8 +33,7 @@ def test_half_rate_gains_carried_unchanged_are_near_the_truths_best(name, fine):
     sigma = np.radians(observer['position_noise_stddev_deg'])
 
     def make(gains):
-        return make_pipeline(argparse.Namespace(**{**vars(args), 'estimator': name,
-                                                   'gains': gains}), observer)
+        return make_pipeline(replace(args, estimator=name, gains=gains), observer)
 
     chosen = tune.tune_one(events, make, ['shoulder', 'elbow'], sigma, compare.WINDOW,
                            1.0 / 150.0, name)

@@ -1,6 +1,5 @@
 """``replay_bag``: the command line of :mod:`manip_observer.offline.replay`."""
 
-import argparse
 import contextlib
 import json
 from pathlib import Path
@@ -18,7 +17,7 @@ from ..offline.fleet import compare_one, find_bags, fleet_paths, format_overall,
     overall_ranking
 from ..offline.pool import Cluster
 from ..offline.replay import (compare_bag, ESTIMATED_TOPIC, format_counts, format_ranking,
-                              format_summary, PROG, replay, write_report)
+                              format_summary, PROG, replay, ReplaySettings, write_report)
 from ..offline.runs import default_jobs
 from ..runtime.pipeline import EFFORT_SOURCES
 
@@ -97,15 +96,12 @@ def _fleet(args, bags) -> int:
         raise exits.BadInput(f'--jobs: must be >= 1, got {args.jobs}')
     if args.cluster is not None and not args.cluster:
         raise exits.BadInput('--cluster: empty address (tcp://HOST:PORT, or local)')
-    if not args.compare_window > 0.0:
-        raise exits.BadInput(f'--compare-window: must be > 0 s, got {args.compare_window}')
-    shared = argparse.Namespace(**{k: v for k, v in vars(args).items()
-                                   if k not in ('input', 'jobs', 'cluster')})
+    shared = ReplaySettings.from_options(args, input='')
     with contextlib.ExitStack() as stack:
         cluster = None
         if args.cluster is not None:
             cluster = stack.enter_context(Cluster(args.cluster, args.jobs, prog=PROG))
-            cluster.check_paths(read=fleet_paths(bags, args))
+            cluster.check_paths(read=fleet_paths(bags, shared))
         rankings = over_bags(compare_one, bags, shared, args.jobs, cluster)
     overall = overall_ranking(rankings)
     for ranking in rankings:
@@ -122,11 +118,12 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     if args.compare:
         if args.output:
             raise exits.BadInput('-o/--output: no bag is written with --compare')
+        if not args.compare_window > 0.0:
+            raise exits.BadInput(f'--compare-window: must be > 0 s, got {args.compare_window}')
         bags = find_bags(args.input)
         if len(args.input) > 1 or len(bags) > 1 or bags[0] != Path(args.input[0]):
             return _fleet(args, bags)
-        args.input = args.input[0]
-        ranking = compare_bag(args)
+        ranking = compare_bag(ReplaySettings.from_options(args, input=args.input[0]))
         sys.stdout.write(format_ranking(ranking))
         if args.report:
             write_report(args.report, {'compare': ranking})
@@ -137,7 +134,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     args.input = args.input[0]
     if not args.output:
         raise exits.BadInput('-o/--output: required (the bag to write), unless --compare')
-    summary = replay(args)
+    summary = replay(ReplaySettings.from_options(args))
     sys.stdout.write(format_summary(summary))
     if summary['joint_states'] and not summary['estimated']:
         sys.stderr.write(f'{PROG}: warning: {args.input}: no joint state was accepted '

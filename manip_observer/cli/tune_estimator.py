@@ -1,6 +1,6 @@
 """``tune_estimator``: per-joint gains for every estimator from a bag, the best one written."""
 
-import argparse
+from dataclasses import replace
 import json
 import math
 from pathlib import Path
@@ -18,7 +18,7 @@ from ..config.tables import default, SHARED
 from ..core.model import ModelError
 from ..estimators import ESTIMATORS
 from ..offline import compare, tune
-from ..offline.replay import make_pipeline, read_events, truth_rms
+from ..offline.replay import make_pipeline, read_events, ReplaySettings, truth_rms
 from ..runtime.pipeline import EFFORT_SOURCES
 
 PROG = 'tune_estimator'
@@ -131,7 +131,8 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     observer = node_params(load_params(args.params), 'observer')
     sigma = math.radians(float(observer.get('position_noise_stddev_deg',
                                             default(SHARED, 'position_noise_stddev_deg'))))
-    events, truth, has_effort = read_events(args)
+    settings = ReplaySettings.from_options(args)
+    events, truth, has_effort = read_events(settings)
     period = measured_period(events)
     observer['sample_period'] = period
     if args.estimators:
@@ -141,9 +142,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
 
     def maker(name: str):
         def make(gains):
-            one = argparse.Namespace(**{**vars(args), 'estimator': name, 'gains': gains,
-                                        'rotor_inertia': None})
-            return make_pipeline(one, observer)
+            return make_pipeline(replace(settings, estimator=name, gains=gains), observer)
         return make
 
     makers = {}

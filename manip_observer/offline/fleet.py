@@ -7,13 +7,13 @@ a process pool or on a Dask cluster) and returns the results in the bags' order;
 scores something per bag (``replay_bag --compare``: :func:`compare_one`) gives its per-bag
 results to a combining step (:func:`overall_ranking`) for the table over all of them.
 
-Each task carries the bag's path and the parsed options, never the bag's content: a worker
+Each task carries the bag's path and the replay settings, never the bag's content: a worker
 reads the bag, the parameter file, the URDF and the model file at the paths given (hence
 :func:`fleet_paths`, what :meth:`~manip_observer.offline.pool.Cluster.check_paths` checks
 before any task is sent).
 """
 
-import argparse
+from dataclasses import replace
 import math
 from pathlib import Path
 import sys
@@ -22,7 +22,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 import numpy as np
 
 from .pool import map_tasks, Progress
-from .replay import compare_bag, PROG
+from .replay import compare_bag, PROG, ReplaySettings
 from .. import exits
 
 
@@ -72,9 +72,9 @@ def find_bags(paths: Sequence[str]) -> List[Path]:
     return out
 
 
-def fleet_paths(bags: Sequence[Path], args: argparse.Namespace) -> List[str]:
-    """Return every path a fleet's tasks read: the bags and the options' files."""
-    files = [getattr(args, name, None) for name in ('params', 'urdf', 'model_params')]
+def fleet_paths(bags: Sequence[Path], settings: ReplaySettings) -> List[str]:
+    """Return every path a fleet's tasks read: the bags and the settings' files."""
+    files = [settings.params, settings.urdf, settings.model_params]
     return [str(b) for b in bags] + [str(f) for f in files if f]
 
 
@@ -85,7 +85,7 @@ def over_bags(func: Callable, bags: Sequence[Path], shared, jobs: int = 1, clust
 
     :param func: a module-level function (sent by reference to a cluster's workers)
     :param bags: the bags (their paths are what the tasks carry)
-    :param shared: what every task gets beside its bag (picklable; e.g. the parsed options)
+    :param shared: what every task gets beside its bag (picklable; e.g. the replay settings)
     :param jobs: processes (1: in this process); a LocalCluster's workers with ``local``
     :param cluster: None, or a :class:`~manip_observer.offline.pool.Cluster` (or its address)
     :param quiet: no progress bar (it is shown on a terminal only: stdout holds the tables)
@@ -103,12 +103,12 @@ def over_bags(func: Callable, bags: Sequence[Path], shared, jobs: int = 1, clust
 
 def compare_one(task: tuple) -> dict:
     """
-    Rank the estimators on one bag: ``task`` = (bag, parsed ``replay_bag`` options).
+    Rank the estimators on one bag: ``task`` = (bag, :class:`ReplaySettings` of the fleet).
 
     :returns: :func:`~manip_observer.offline.replay.compare_bag`'s ranking of that bag
     """
-    bag, args = task
-    return compare_bag(argparse.Namespace(**{**vars(args), 'input': bag}))
+    bag, settings = task
+    return compare_bag(replace(settings, input=bag))
 
 
 def overall_ranking(rankings: Sequence[dict]) -> dict:

@@ -9,13 +9,13 @@ effort commands (held from their bag log time) through the one
     in the bag it also reports the RMS estimation error per joint.
 """
 
-import argparse
 from collections import Counter
+from dataclasses import dataclass, fields, replace
 import json
 import math
 from pathlib import Path
 import sys
-from typing import Dict, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -37,14 +37,60 @@ ESTIMATED_TOPIC = '/joint_states_estimated'
 TRUTH_TOPIC = '/joint_states_true'
 
 
-def _setting(args_value, params: dict, key: str, default=None):
-    if args_value is not None:
-        return args_value
+@dataclass(frozen=True)
+class ReplaySettings:
+    """
+    What to replay and how: the bags, the topics and the overrides of the parameter file.
+
+    A None override takes the parameter file's value (observer section and shared keys).
+    """
+
+    #: the bag to read (directory, .db3 or .mcap)
+    input: str = ''  # noqa: A003 - replay_bag's INPUT_BAG
+    #: the bag to write (sqlite3; :func:`replay` only)
+    output: str = ''
+    #: the ROS 2 parameter file; None: the package's
+    params: Optional[str] = None
+    estimator: Optional[str] = None
+    #: the estimator's gains, one per joint or one for all
+    gains: Optional[Sequence[float]] = None
+    urdf: Optional[str] = None
+    joints: Optional[Sequence[str]] = None
+    #: kg m^2, one per joint or one for all
+    rotor_inertia: Optional[Sequence[float]] = None
+    #: an identified model's file; '' the URDF's values
+    model_params: Optional[str] = None
+    #: 'command' or 'joint_states'
+    effort_source: Optional[str] = None
+    joint_states_topic: str = '/joint_states'
+    effort_topic: str = '/effort_controller/commands'
+    #: s, half-width of the hidden samples' fit in :func:`compare_bag`
+    compare_window: float = compare.WINDOW
+    #: the estimators :func:`compare_bag` ranks
+    compare: Sequence[str] = ()
+
+    @classmethod
+    def from_options(cls, options: Any, **changes) -> 'ReplaySettings':
+        """
+        Return the settings that ``options`` holds as attributes of the same names, changed.
+
+        :param options: e.g. a parsed command line; an attribute it lacks, or None, keeps the
+            default
+        :param changes: settings that replace the options'
+        """
+        given = {f.name: getattr(options, f.name) for f in fields(cls)
+                 if getattr(options, f.name, None) is not None}
+        return cls(**{**given, **changes})
+
+
+def _setting(value, params: dict, key: str, default=None):
+    if value is not None:
+        return value
     value = params.get(key, default)
     return default if value is None else value
 
 
-def make_pipeline(args, observer: dict) -> EstimationPipeline:
+def make_pipeline(settings: ReplaySettings, observer: dict) -> EstimationPipeline:
     """
     Build the model and the pipeline from the options over the parameter file's values.
 
@@ -52,22 +98,21 @@ def make_pipeline(args, observer: dict) -> EstimationPipeline:
     observer section, as observer_node makes them: the file's guards, time-outs, ``max_gap``,
     ``sample_period`` and ``effort_source`` included.
 
-    :param args: the parsed command line
+    :param settings: the overrides of the parameter file
     :param observer: the parameter file's observer parameters (shared keys merged)
     :raises ModelError: on a bad URDF, joint list, rotor inertia, estimator or gains
     :raises ConfigError: on a parameter of the wrong type
     """
-    urdf = str(_setting(args.urdf, observer, 'urdf_path', ''))
-    joints = _setting(args.joints, observer, 'joints', None) or None
-    rotor = _setting(args.rotor_inertia, observer, 'rotor_inertia', None)
-    model_params = str(_setting(getattr(args, 'model_params', None), observer, 'model_params',
-                                ''))
+    urdf = str(_setting(settings.urdf, observer, 'urdf_path', ''))
+    joints = _setting(settings.joints, observer, 'joints', None) or None
+    rotor = _setting(settings.rotor_inertia, observer, 'rotor_inertia', None)
+    model_params = str(_setting(settings.model_params, observer, 'model_params', ''))
     arm = load_arm(urdf, joints, rotor, model_params)
-    settings = pipeline_settings(
-        arm, observer, estimator=args.estimator,
-        gains=list(args.gains) if args.gains is not None else None,
-        effort_source=getattr(args, 'effort_source', None))
-    return settings.build(arm)
+    pipeline = pipeline_settings(
+        arm, observer, estimator=settings.estimator,
+        gains=list(settings.gains) if settings.gains is not None else None,
+        effort_source=settings.effort_source)
+    return pipeline.build(arm)
 
 
 def _rms_error(estimates: Dict[int, np.ndarray], truth: Dict[int, dict],
@@ -124,21 +169,21 @@ def _progress(total: int):
     return tqdm(total=total, unit='msg', file=sys.stderr, desc=PROG, leave=False)
 
 
-def replay(args) -> dict:
+def replay(settings: ReplaySettings) -> dict:
     """
-    Replay a bag as the parsed command line says and return the summary.
+    Replay ``settings.input`` into ``settings.output`` and return the summary.
 
-    :param args: the parsed command line (see :func:`build_parser`)
+    :param settings: the bags, the topics and the overrides of the parameter file
     :raises BagError: on an unreadable bag or an unwritable output
     :raises exits.BadInput: on a missing joint-states topic or an observer with no effort topic
     :raises ModelError: on a bad model, estimator or gains
     :raises ConfigError: on a bad parameter file
     """
-    observer = node_params(load_params(args.params), 'observer')
-    pipe = make_pipeline(args, observer)
+    observer = node_params(load_params(settings.params), 'observer')
+    pipe = make_pipeline(settings, observer)
     joints = pipe.model.joint_names
-    inp, out = Path(args.input), Path(args.output)
-    js_topic, effort_topic = args.joint_states_topic, args.effort_topic
+    inp, out = Path(settings.input), Path(settings.output)
+    js_topic, effort_topic = settings.joint_states_topic, settings.effort_topic
     if out.exists() or out.is_symlink():
         raise BagError(f'{out}: exists already, not overwriting')
     with BagReader(inp) as reader:
@@ -283,9 +328,10 @@ def format_summary(s: dict) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def read_events(args) -> tuple:
+def read_events(settings: ReplaySettings) -> tuple:
     """Return the bag's joint states and efforts as compare events, and its truth by stamp."""
-    inp, js_topic, effort_topic = Path(args.input), args.joint_states_topic, args.effort_topic
+    inp = Path(settings.input)
+    js_topic, effort_topic = settings.joint_states_topic, settings.effort_topic
     events, truth = [], {}
     with BagReader(inp) as reader:
         if not check_type(reader, js_topic, JOINT_STATE):
@@ -323,49 +369,51 @@ def truth_rms(events, pipe: EstimationPipeline, truth: dict) -> Optional[list]:
     return _rms_error(estimates, truth, pipe.model.joint_names)[0]
 
 
-def compare_bag(args) -> dict:
+def compare_bag(settings: ReplaySettings) -> dict:
     """
-    Rank ``args.compare``'s estimators on the bag by decimation cross-validation.
+    Rank ``settings.compare``'s estimators on the bag by decimation cross-validation.
 
     See :mod:`manip_observer.offline.compare` for the criterion. With ``/joint_states_true`` in the
     bag each estimator's ordinary (full-rate) ``est_err_rms`` is given beside its score.
 
-    :param args: the parsed command line
+    :param settings: the bag, the estimators, the window and the overrides of the parameter file
+    :raises ValueError: on a window that is not > 0 s
     :raises exits.BadInput: on a missing topic or a model-based estimator without efforts
     """
-    if not args.compare_window > 0.0:
-        raise exits.BadInput(f'--compare-window: must be > 0 s, got {args.compare_window}')
-    observer = node_params(load_params(args.params), 'observer')
+    window = settings.compare_window
+    if not window > 0.0:
+        raise ValueError(f'compare window: must be > 0 s, got {window}')
+    observer = node_params(load_params(settings.params), 'observer')
     try:
         sigma_deg = observer.get('position_noise_stddev_deg',
                                  default(SHARED, 'position_noise_stddev_deg'))  # degrees
         sigma = math.radians(float(sigma_deg))  # rad
     except (TypeError, ValueError):
         raise ConfigError('position_noise_stddev_deg: not a number') from None
-    events, truth, has_effort = read_events(args)
+    events, truth, has_effort = read_events(settings)
     scores = {}
     joints: Sequence[str] = []
-    for name in dict.fromkeys(args.compare):          # each once, in the order given
-        one = argparse.Namespace(**{**vars(args), 'estimator': name, 'gains': None})
+    for name in dict.fromkeys(settings.compare):          # each once, in the order given
+        one = replace(settings, estimator=name, gains=None)
         pipe = make_pipeline(one, observer)
         joints = pipe.model.joint_names
         if pipe.estimator.needs_effort and not has_effort:
-            raise exits.BadInput(f'{args.input}: no {args.effort_topic} topic; the {name} '
-                                 'estimator needs effort commands')
+            raise exits.BadInput(f'{settings.input}: no {settings.effort_topic} topic; the '
+                                 f'{name} estimator needs effort commands')
         scores[name] = compare.cross_validate(
-            events, lambda: make_pipeline(one, observer), joints, sigma, args.compare_window)
+            events, lambda: make_pipeline(one, observer), joints, sigma, window)
         scores[name]['gains'] = pipe.estimator.gains.tolist()
         if truth:
             scores[name]['est_err_rms'] = truth_rms(events, pipe, truth)
     ranking = compare.rank(scores)
     for place, name in enumerate(ranking, 1):
         scores[name]['rank'] = place
-    return {'input': str(args.input), 'joints': list(joints),
+    return {'input': str(settings.input), 'joints': list(joints),
             'criterion': 'decimation cross-validation: estimate from the even samples, '
                          'reference = slope of a local cubic least-squares fit of the hidden '
-                         f'odd samples within +-{args.compare_window:g} s; cv_err_rms = '
+                         f'odd samples within +-{window:g} s; cv_err_rms = '
                          'sqrt(mean (v^ - v_ref)^2 - sigma^2 mean |w|^2)',
-            'window': args.compare_window, 'sigma': sigma, 'ranking': ranking,
+            'window': window, 'sigma': sigma, 'ranking': ranking,
             'estimators': scores, 'truth': bool(truth)}
 
 

@@ -30,7 +30,6 @@ other's mean, 2 standard errors of the paired per-seed difference); judged on tr
 ``filtered_diff`` (tracking error, mean over joints, on every seed) before and after.
 """
 
-import argparse
 from dataclasses import replace
 import math
 from pathlib import Path
@@ -52,7 +51,7 @@ from ..ident.identification import identify
 from ..offline.closed_loop import simulate
 from ..offline.mismatch import CASES
 from ..offline.pool import resumable_map, TaskStore
-from ..offline.replay import read_events, truth_rms
+from ..offline.replay import read_events, ReplaySettings, truth_rms
 from ..offline.report import pyplot, save_figure
 from ..offline.runs import cached_arm, cached_plant, run_many
 from ..runtime.pipeline import EstimationPipeline
@@ -300,9 +299,7 @@ def _replay_case(task: tuple) -> list:
     bags, settings = task
     rms: Dict[tuple, list] = {key: [] for key, _, _ in settings}
     for bag in bags:
-        ns = argparse.Namespace(input=bag, joint_states_topic='/joint_states',
-                                effort_topic='/effort_controller/commands')
-        events, truth, _ = read_events(ns)
+        events, truth, _ = read_events(ReplaySettings(input=bag))
         for key, setup, name in settings:
             pipe = EstimationPipeline(cached_arm(setup), name, setup.gains_for(name),
                                       setup.max_gap, period=setup.sample_period,
