@@ -4,7 +4,7 @@ The messaging floor of an observer: a bare rclpy node that relays every joint st
 
 Subscribes ``joint_states`` and publishes, for each sample, the message it received on
 ``relay_joint_states`` (same stamp, same size), with the nodes' executor (rclpy's
-SingleThreadedExecutor), QoS (``ros_common.stream_qos``) and FastDDS profile. Nothing else: no
+SingleThreadedExecutor), QoS (``ros.qos.stream_qos``) and FastDDS profile. Nothing else: no
 parameters, no timer, no /diagnostics. ``benchmarks/suite_cpu.py`` runs it beside the live suite
 and reads its CPU time as the unit a node's cost is measured in. Runs until SIGINT.
 
@@ -30,7 +30,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from sensor_msgs.msg import JointState
-    from manip_observer.ros.common import stream_qos
+    from manip_observer.ros.qos import stream_qos
 
     rclpy.init()
     node = rclpy.create_node('bare_relay')

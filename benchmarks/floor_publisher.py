@@ -3,7 +3,7 @@
 The floor of a live hop: a bare rclpy node that publishes a JointState on a timer.
 
 Started by ``live_latency.py --floor`` as a process of its own, as the sim arm is: the same
-executor (rclpy's SingleThreadedExecutor), the same QoS (``ros_common.stream_qos``), the same
+executor (rclpy's SingleThreadedExecutor), the same QoS (``ros.qos.stream_qos``), the same
 FastDDS profile (config/fastdds.xml) and a message of the same size as the arm's
 ``joint_states`` (the arm's joint names, one position each, velocity and effort empty). Nothing
 else: no physics, no parameters read, no other timer. It waits until ``TOPIC`` has a subscriber
@@ -43,7 +43,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.task import Future
     from sensor_msgs.msg import JointState
-    from manip_observer.ros.common import joint_state, now_ns, ns_to_stamp, stream_qos
+    from manip_observer.ros.messages import joint_state, now_ns, ns_to_stamp
+    from manip_observer.ros.qos import stream_qos
 
     rclpy.init()
     node = rclpy.create_node('floor_publisher')

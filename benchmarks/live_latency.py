@@ -255,8 +255,8 @@ def observer_callback_cost(samples: int, params: Path) -> List[float]:
     import rclpy
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
+    from manip_observer.ros.messages import now_ns, ns_to_stamp
     from manip_observer.ros.observer_node import ObserverNode
-    from manip_observer.ros.common import now_ns, ns_to_stamp
 
     context = rclpy.Context()
     rclpy.init(context=context, args=['--ros-args', '--params-file', str(params),
@@ -416,7 +416,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     env.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
-    from manip_observer.ros.common import stream_qos, STREAM_QOS_ENV
+    from manip_observer.ros.qos import stream_qos, STREAM_QOS_ENV
     if args.qos:
         env[STREAM_QOS_ENV] = os.environ[STREAM_QOS_ENV] = args.qos
     qos = stream_qos()

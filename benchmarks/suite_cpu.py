@@ -72,7 +72,7 @@ def program(pid: int) -> Optional[str]:
 def one_run(args, env: Dict[str, str], run_dir: Path) -> dict:
     """Run the suite and the relay once; return CPU seconds per process and the latencies."""
     from sensor_msgs.msg import JointState
-    from manip_observer.ros.common import stream_qos
+    from manip_observer.ros.qos import stream_qos
 
     duration = args.settle + args.window + 8.0  # s: the nodes' start-up and a margin
     launch = [str(ROOT / 'scripts' / 'launch.sh'), '--duration', f'{duration:g}',

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'test'))
 
 from builtin_interfaces.msg import Time  # noqa: E402
-from manip_observer.ros.common import joint_state  # noqa: E402, I100
+from manip_observer.ros.messages import joint_state  # noqa: E402, I100
 from manip_observer.ros.controller_node import ControllerNode  # noqa: E402, I100
 from manip_observer.ros.observer_node import ObserverNode  # noqa: E402, I100
 from manip_observer.ros.sim_arm_node import SimArmNode  # noqa: E402, I100

@@ -5,7 +5,7 @@ from fractions import Fraction
 from manip_observer.bag.bagfile import ns_to_sec, stamp_to_sec
 from manip_observer.bag.cdr import decode_joint_state, encode_joint_state
 from manip_observer.core.clock import ns_to_seconds
-from manip_observer.ros.common import ns_to_stamp, stamp_to_seconds
+from manip_observer.ros.messages import ns_to_stamp, stamp_to_seconds
 
 #: a 150 Hz sample grid from 0 s, 10 minutes long, in integer ns (the sim arm's rounding)
 GRID = [(k * 10**9 + 75) // 150 for k in range(150 * 600)]

@@ -7,7 +7,7 @@ import sys
 from manip_observer.config.params import load_arm
 from manip_observer.core.model import ModelError
 from manip_observer.core.model_file import model_document, write_model_file
-from manip_observer.ros.common import joint_state, stamp_to_seconds
+from manip_observer.ros.messages import joint_state, stamp_to_seconds
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.runtime.pipeline import EstimationPipeline
 import numpy as np

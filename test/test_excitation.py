@@ -1,10 +1,11 @@
 """The excitation trajectory: from rest, periodic, inside the limits; in the controller node."""
 
+from manip_observer.config.tables import ParamError
 from manip_observer.core.trajectory import (excitation, ExcitationError, ExcitationSettings,
                                             ExcitationTrajectory, random_coefficients)
 from manip_observer.offline.closed_loop import Setup, simulate
-from manip_observer.ros.common import joint_state, ParamError
 from manip_observer.ros.controller_node import ControllerNode
+from manip_observer.ros.messages import joint_state
 import numpy as np
 import pytest
 from ros_helpers import params

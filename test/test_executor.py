@@ -7,8 +7,8 @@ import time
 
 from manip_observer.bag.cdr import encode_joint_state
 from manip_observer.ros import executor as lean_executor
-from manip_observer.ros.common import joint_state, ns_to_stamp, raw_subscription
 from manip_observer.ros.executor import LeanExecutor
+from manip_observer.ros.messages import joint_state, ns_to_stamp, raw_subscription
 import pytest
 import rclpy
 from rclpy.context import Context

@@ -15,9 +15,10 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from manip_observer.config.params import LIVE_KP
+from manip_observer.config.tables import ParamError
 from manip_observer.core.safety import SafetyError
-from manip_observer.ros.common import joint_state, ParamError, stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
+from manip_observer.ros.messages import joint_state, stamp_to_seconds
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.ros.sim_arm_node import SimArmNode
 import numpy as np

@@ -7,9 +7,10 @@ from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from manip_observer.config.paths import default_urdf
+from manip_observer.config.tables import ParamError
 from manip_observer.core.model import ModelError
-from manip_observer.ros.common import joint_state, ns_to_stamp, ParamError, stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
+from manip_observer.ros.messages import joint_state, ns_to_stamp, stamp_to_seconds
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.ros.sim_arm_node import SimArmNode
 import numpy as np

@@ -5,11 +5,11 @@ import math
 from pathlib import Path
 
 from manip_observer.config.params import load_arm
+from manip_observer.config.tables import ParamError
 from manip_observer.core.hydro import Hydrodynamics, HydroParams
 from manip_observer.core.model import ArmModel, ModelError
 from manip_observer.core.plant import Plant
 from manip_observer.offline.closed_loop import Setup, simulate
-from manip_observer.ros.common import ParamError
 from manip_observer.ros.sim_arm_node import SimArmNode
 import numpy as np
 import pytest

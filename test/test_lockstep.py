@@ -96,13 +96,13 @@ N_SAMPLES = 12                       # 80 ms of simulated time
 
 def _sample_ns(i: int) -> int:
     """Return sample i's time as the lockstep arm stamps it (1500 Hz steps, every 10th)."""
-    from manip_observer.ros.common import LOCKSTEP_ORIGIN_NS
+    from manip_observer.ros.messages import LOCKSTEP_ORIGIN_NS
     return LOCKSTEP_ORIGIN_NS + int(round(i * 10 * 1e9 / 1500.0))
 
 
 def _events():
     """Yield ('sample', i, ns) and ('tick', j, ns) in the arm's order (a sample first on a tie)."""
-    from manip_observer.ros.common import LOCKSTEP_ORIGIN_NS
+    from manip_observer.ros.messages import LOCKSTEP_ORIGIN_NS
     ticks = range(LOCKSTEP_ORIGIN_NS, _sample_ns(N_SAMPLES) + 1, TICK_NS)
     merged = [(ns, 1, 'tick', j) for j, ns in enumerate(ticks)]
     merged += [(_sample_ns(i), 0, 'sample', i) for i in range(1, N_SAMPLES + 1)]
@@ -128,7 +128,7 @@ def _counting(node, topic: str, counts: dict) -> None:
 
 
 def _stamp(ns: int):
-    from manip_observer.ros.common import ns_to_stamp
+    from manip_observer.ros.messages import ns_to_stamp
     return ns_to_stamp(ns)
 
 
@@ -144,7 +144,7 @@ def _controller_run(estimate_first: bool) -> tuple:
     Each sample's joint_states and estimate go out one after the other, the second only once
     the controller has taken the first: the estimate first when ``estimate_first``.
     """
-    from manip_observer.ros.common import joint_state
+    from manip_observer.ros.messages import joint_state
     from manip_observer.ros.controller_node import ControllerNode
     from ros_helpers import Harness
     from rosgraph_msgs.msg import Clock
@@ -202,7 +202,7 @@ def _observer_run(with_clock: bool) -> list:
     /clock message taken first); without, it has taken no /clock at all (rclpy's time source
     subscribes best effort, depth 1: a loaded machine can leave it behind the arm's clock).
     """
-    from manip_observer.ros.common import joint_state
+    from manip_observer.ros.messages import joint_state
     from manip_observer.ros.observer_node import ObserverNode
     from ros_helpers import Harness
     from rosgraph_msgs.msg import Clock

@@ -5,7 +5,7 @@ from pathlib import Path
 from manip_observer.bag.bagfile import BagReader, BagWriter
 from manip_observer.bag.cdr import decode_joint_state
 from manip_observer.cli import replay_bag
-from manip_observer.ros.common import ns_to_stamp
+from manip_observer.ros.messages import ns_to_stamp
 from manip_observer.ros.observer_node import ObserverNode
 import numpy as np
 import pytest

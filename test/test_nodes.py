@@ -4,14 +4,15 @@ from pathlib import Path
 import subprocess
 import sys
 
+from manip_observer.bag.bagfile import stamp_to_ns
 from manip_observer.bag.cdr import encode_joint_state
 from manip_observer.config.params import LIVE_KD, LIVE_KP
+from manip_observer.config.tables import ParamError
 from manip_observer.core.controller import ComputedTorqueController
 from manip_observer.core.plant import Plant
 from manip_observer.core.safety import SafetyError
-from manip_observer.ros.common import joint_state, ns_to_stamp, ParamError, stamp_to_ns
-from manip_observer.ros.common import stamp_to_seconds
 from manip_observer.ros.controller_node import ControllerNode
+from manip_observer.ros.messages import joint_state, ns_to_stamp, stamp_to_seconds
 from manip_observer.ros.observer_node import ObserverNode
 from manip_observer.ros.run_composed import hand_over_in_memory
 from manip_observer.ros.sim_arm_node import SimArmNode

@@ -206,7 +206,7 @@ def test_the_lockstep_sim_arm_tracks_a_stiff_wrist(ros, stiff_urdf, tmp_path):
     from manip_observer.ros.controller_node import ControllerNode
     from manip_observer.ros.observer_node import ObserverNode
     from manip_observer.ros.sim_arm_node import SimArmNode
-    from manip_observer.ros.common import stamp_to_seconds
+    from manip_observer.ros.messages import stamp_to_seconds
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
     args = ['--ros-args', '--params-file', str(_live_params(tmp_path / 'p.yaml', stiff_urdf))]

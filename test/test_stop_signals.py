@@ -6,7 +6,7 @@ The race: rclpy's signal thread shuts the context down, which ends ``spin``; Pyt
 SIGINT handler would then raise a KeyboardInterrupt in the main thread during the teardown
 (``destroy_node``, ``try_shutdown``) and break it off (exit 130, or exit 1 with pybind11's
 "Unable to convert call argument"). The first test makes that order of events certain
-(without ``StopSignals`` of ``manip_observer.ros.common`` it exits 130 every time); the second
+(without ``StopSignals`` of ``manip_observer.ros.run`` it exits 130 every time); the second
 sends SIGINT to a running observer_node at random moments, as the launch script does.
 """
 
@@ -32,7 +32,7 @@ pytestmark = pytest.mark.timeout(240)
 RACER = """
 import os, signal, sys
 from rclpy.node import Node
-from manip_observer.ros.common import run_node
+from manip_observer.ros.run import run_node
 
 WHERE = sys.argv[1]
 
@@ -152,7 +152,7 @@ def test_sigint_at_random_moments_always_exits_0(tmp_path):
 HANGER = """
 import os, signal, sys, time
 from rclpy.node import Node
-from manip_observer.ros.common import run_node
+from manip_observer.ros.run import run_node
 
 
 class Hanger(Node):
@@ -176,7 +176,7 @@ sys.exit(run_node('hanger', Hanger, 'a test node', (), []))
 
 
 def test_a_teardown_that_hangs_is_cut_with_the_tracebacks(tmp_path):
-    from manip_observer.ros.common import TEARDOWN_TIMEOUT
+    from manip_observer.ros.run import TEARDOWN_TIMEOUT
     script = tmp_path / 'hanger.py'
     script.write_text(HANGER)
     t0 = time.monotonic()

@@ -49,16 +49,19 @@ from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from .common import (declare, declare_guards, declare_shared, ERROR, Health,
-                     load_arm_from_params, LOCKSTEP_ORIGIN_NS, log_final, now_ns, ns_to_seconds,
-                     ns_to_stamp, OK, ParamError, QOS_DEPTH, raw_subscription, read_joint_state,
-                     ReceivedJointState, run_node, stamp_to_ns, stamp_to_seconds, stream_qos,
-                     WARN)
+from .diagnostics import ERROR, Health, log_final, OK, WARN
 from .managed import ManagedNode
+from .messages import (LOCKSTEP_ORIGIN_NS, now_ns, ns_to_stamp, raw_subscription, read_joint_state,
+                       ReceivedJointState, stamp_to_seconds)
+from .parameters import declare, declare_guards, declare_shared, load_arm_from_params
+from .qos import QOS_DEPTH, stream_qos
+from .run import run_node
+from ..bag.bagfile import stamp_to_ns
 from ..bag.cdr import encode_float64_multi_array, encode_joint_state
 from ..config.params import (controller_defaults, LIVE_KD, LIVE_KP, per_joint_or_default,
                              PUMA_GAINS, PUMA_GOAL)
-from ..config.tables import NODES
+from ..config.tables import NODES, ParamError
+from ..core.clock import ns_to_seconds
 from ..core.controller import (ComputedTorqueController, disturbance_limit, hold_lead,
                                NonFiniteEffort)
 from ..core.goals import GoalError, parse_goal

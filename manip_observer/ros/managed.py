@@ -21,7 +21,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
-from .common import declare
+from .parameters import declare
 from ..config.tables import AUTOSTART, DESCRIPTION
 from ..core.model import ModelError
 from ..exits import first_line

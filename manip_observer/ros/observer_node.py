@@ -40,15 +40,18 @@ from rclpy.qos import qos_profile_parameter_events
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from .common import (declare, declare_guard_values, declare_shared, ERROR, Health,
-                     load_arm_from_params, log_final, now_ns, ns_to_seconds, OK, QOS_DEPTH,
-                     raw_subscription, ReceivedJointState, run_node, stamp_to_ns,
-                     stamp_to_seconds, stream_qos, WARN)
+from .diagnostics import ERROR, Health, log_final, OK, WARN
 from .managed import ManagedNode
+from .messages import now_ns, raw_subscription, ReceivedJointState, stamp_to_seconds
+from .parameters import declare, declare_guard_values, declare_shared, load_arm_from_params
+from .qos import QOS_DEPTH, stream_qos
+from .run import run_node
+from ..bag.bagfile import stamp_to_ns
 from ..bag.cdr import encode_joint_state
 from ..config.params import (estimator_options, GAINS_KEY, gains_key, MODEL_KF_OPTIONS,
                              pipeline_settings)
 from ..config.tables import NODES
+from ..core.clock import ns_to_seconds
 from ..core.model import ModelError, per_joint
 from ..core.monitors import SourceTracker
 from ..core.safety import check_estimate_noise

@@ -21,8 +21,9 @@ from typing import Callable, List, Optional
 from rclpy.node import Node
 
 from . import controller_node, observer_node, sim_arm_node
-from .common import EXECUTORS, ParamError, run_nodes
+from .run import EXECUTORS, run_nodes
 from ..config.params import ConfigError
+from ..config.tables import ParamError
 from ..core.model import ModelError
 from ..exits import BadInput, EXIT_OK, Parser, run
 

@@ -29,12 +29,15 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 
-from .common import (declare, declare_shared, ERROR, Health, load_arm_from_params,
-                     LOCKSTEP_ORIGIN_NS, log_final, now_ns, ns_to_stamp, OK, ParamError,
-                     QOS_DEPTH, raw_subscription, run_node, stamp_to_ns, stream_qos, WARN)
+from .diagnostics import ERROR, Health, log_final, OK, WARN
+from .messages import LOCKSTEP_ORIGIN_NS, now_ns, ns_to_stamp, raw_subscription
+from .parameters import declare, declare_shared, load_arm_from_params
+from .qos import QOS_DEPTH, stream_qos
+from .run import run_node
+from ..bag.bagfile import stamp_to_ns
 from ..bag.cdr import encode_joint_state
 from ..config.params import per_joint_or_default, PUMA_INITIAL
-from ..config.tables import NODES
+from ..config.tables import NODES, ParamError
 from ..core.controller import ABSURD_EFFORT_SHARE, beyond_limit, limit_effort, usable_limit
 from ..core.hydro import HYDRO_KEYS, HydroParams
 from ..core.model import ModelError, per_joint
