@@ -366,7 +366,11 @@ BAD = {
         'no /joint_states topic'),
     'existing output': (_existing_output, 'exists already'),
     'observer without effort topic': (
-        lambda p: [make_bag(p / 'in', [(T0, T0, PUMA, [0, 0])])], 'needs effort'),
+        lambda p: [make_bag(p / 'in', [(T0, T0, PUMA, [0, 0])])],
+        'needs effort commands (use --effort-topic, or --estimator filtered_diff)'),
+    'joint states without effort': (
+        lambda p: [make_bag(p / 'in', [(T0, T0, PUMA, [0, 0])]), '--effort-source',
+                   'joint_states'], '; record the effort field or use --effort-source command'),
     'negative gain': (lambda p: [_good(p), '--gains', '-1'], 'gains'),
     'unstable gain': (lambda p: [_good(p), '--gains', '400'], 'keep the rate below'),
     'wrong gain count': (lambda p: [_good(p), '--gains', '1', '2', '3'], '3 values'),

@@ -16,8 +16,9 @@ from ..offline import compare
 from ..offline.fleet import compare_one, find_bags, fleet_paths, format_overall, over_bags, \
     overall_ranking
 from ..offline.pool import Cluster
-from ..offline.replay import (compare_bag, ESTIMATED_TOPIC, format_counts, format_ranking,
-                              format_summary, PROG, replay, ReplaySettings, write_report)
+from ..offline.replay import (compare_bag, EffortMissing, ESTIMATED_TOPIC, format_counts,
+                              format_ranking, format_summary, PROG, replay, ReplaySettings,
+                              write_report)
 from ..offline.runs import default_jobs
 from ..runtime.pipeline import EFFORT_SOURCES
 
@@ -27,6 +28,11 @@ USAGE = ('%(prog)s INPUT_BAG -o OUTPUT_BAG [--estimator NAME] [--gains G...] [--
          '       [--effort-source command|joint_states]\n'
          '       %(prog)s INPUT_BAG... --compare NAME... [--compare-window S]\n'
          '       [--jobs J] [--cluster ADDRESS|local] [options above]')
+
+
+#: what to do about a bag without the efforts the estimator needs, per effort source
+EFFORT_REMEDY = {'command': ' (use --effort-topic, or --estimator filtered_diff)',
+                 'joint_states': '; record the effort field or use --effort-source command'}
 
 
 def build_parser() -> exits.Parser:
@@ -134,7 +140,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     args.input = args.input[0]
     if not args.output:
         raise exits.BadInput('-o/--output: required (the bag to write), unless --compare')
-    summary = replay(ReplaySettings.from_options(args))
+    try:
+        summary = replay(ReplaySettings.from_options(args))
+    except EffortMissing as exc:
+        raise exits.BadInput(f'{exc}{EFFORT_REMEDY[exc.source]}') from None
     sys.stdout.write(format_summary(summary))
     if summary['joint_states'] and not summary['estimated']:
         sys.stderr.write(f'{PROG}: warning: {args.input}: no joint state was accepted '

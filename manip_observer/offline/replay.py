@@ -37,6 +37,15 @@ ESTIMATED_TOPIC = '/joint_states_estimated'
 TRUTH_TOPIC = '/joint_states_true'
 
 
+class EffortMissing(exits.BadInput):
+    """A bag without the efforts the replay needs; ``source``: the effort source lacking them."""
+
+    def __init__(self, message: str, source: str):
+        """Name the bag and the problem; ``source``: ``'command'`` or ``'joint_states'``."""
+        super().__init__(message)
+        self.source = source
+
+
 @dataclass(frozen=True)
 class ReplaySettings:
     """
@@ -175,7 +184,8 @@ def replay(settings: ReplaySettings) -> dict:
 
     :param settings: the bags, the topics and the overrides of the parameter file
     :raises BagError: on an unreadable bag or an unwritable output
-    :raises exits.BadInput: on a missing joint-states topic or an observer with no effort topic
+    :raises exits.BadInput: on a missing joint-states topic
+    :raises EffortMissing: on an estimator that needs efforts the bag does not hold
     :raises ModelError: on a bad model, estimator or gains
     :raises ConfigError: on a bad parameter file
     """
@@ -193,9 +203,8 @@ def replay(settings: ReplaySettings) -> dict:
         from_js = pipe.effort_source == 'joint_states'
         has_effort = check_type(reader, effort_topic, EFFORT) and not from_js
         if pipe.estimator.needs_effort and not has_effort and not from_js:
-            raise exits.BadInput(f'{inp}: no {effort_topic} topic; the {pipe.estimator.name} '
-                                 'estimator needs effort commands (use --effort-topic, or '
-                                 '--estimator filtered_diff)')
+            raise EffortMissing(f'{inp}: no {effort_topic} topic; the {pipe.estimator.name} '
+                                'estimator needs effort commands', 'command')
         has_truth = check_type(reader, TRUTH_TOPIC, JOINT_STATE)
         read: Counter = Counter()
         dropped: Counter = Counter()
@@ -242,10 +251,9 @@ def replay(settings: ReplaySettings) -> dict:
                                                    effort=js.effort)
                         if est is None:
                             if from_js and pipe.last_rejection.startswith('effort_'):
-                                raise exits.BadInput(
+                                raise EffortMissing(
                                     f'{inp}: {js_topic} at {ns_to_sec(stamp_ns):.6f} s: '
-                                    f'{pipe.last_rejection}; record the effort field or use '
-                                    '--effort-source command')
+                                    f'{pipe.last_rejection}', 'joint_states')
                             continue
                         estimated += 1
                         # the CDR written directly: rosbags' bytes (test/test_cdr.py)
