@@ -23,9 +23,10 @@ from rclpy.node import Node
 import yaml
 
 from . import controller_node, observer_node, sim_arm_node
-from .common import EXECUTORS, ParamError, run_nodes
+from .run import EXECUTORS, run_nodes
 from ..config.params import ConfigError, is_shipped_urdf
 from ..config.ros_args import parameter, parse_ros_args
+from ..config.tables import ParamError
 from ..core.model import ModelError
 from ..exits import BadInput, EXIT_OK, Parser, run
 
