@@ -87,20 +87,26 @@ def plant_alone(setup: Setup, repeat: int) -> tuple:
     return best_times(body, repeat)
 
 
+def _cpu() -> float:
+    """Return the CPU seconds of this process and its finished children (one job runs here)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def batch(setup: Setup, seeds: int, jobs: int) -> tuple:
     """
     Run ``seeds`` seeds of each estimator on ``jobs`` processes.
 
-    :returns: (wall s, CPU s of the worker processes, metrics per estimator)
+    :returns: (wall s, CPU s of this process and the workers, metrics per estimator)
     """
     tasks = [(name, setup, name, seed, False) for name in ESTIMATOR_NAMES
              for seed in range(seeds)]
     t0 = time.perf_counter()
-    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    c0 = _cpu()
     results = runs.run_many(tasks, jobs, quiet=True)
     wall = time.perf_counter() - t0
-    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
+    cpu = _cpu() - c0
     metrics: Dict[str, List[dict]] = {name: [] for name in ESTIMATOR_NAMES}
     for key, m, _ in results:
         metrics[key].append(m)
