@@ -1,8 +1,8 @@
 """configure_arm: a complete parameter file for the UR5, the Panda and a small test arm."""
 
 from pathlib import Path
-import sysconfig
 
+from arm_urdfs import needs_erd, PANDA, PANDA_ARM, small_arm_urdf, UR5, write_small_urdf
 from manip_observer.cli import configure_arm
 from manip_observer.config.params import load_params, node_params
 from manip_observer.offline.closed_loop import Setup, simulate
@@ -13,49 +13,12 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-ROBOTS = Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / \
-    'example-robot-data' / 'robots'
-UR5 = ROBOTS / 'ur_description' / 'urdf' / 'ur5_robot.urdf'
-PANDA = ROBOTS / 'panda_description' / 'urdf' / 'panda.urdf'
-PANDA_ARM = [f'panda_joint{k}' for k in range(1, 8)]
 UR5_BAG = ROOT / 'bags' / 'ur5_pd_gravity_sqlite3'
-needs_erd = pytest.mark.skipif(not UR5.is_file(), reason='example-robot-data is not installed')
-
-#: the small test arm: (axis, upper limit rad, effort limit N m, link mass kg); every range
-#: starts at 0 rad, every velocity limit is 0.5 rad/s
-SMALL = (('0 0 1', 1.5, 2.0, 0.5), ('0 1 0', 2.0, 5.0, 0.4), ('0 1 0', 1.0, 3.0, 0.3),
-         ('1 0 0', 2.5, 2.0, 0.2))
-
-
-def small_arm_urdf(joint_extra=None, link_extra=None, limit=None, kinds=None,
-                   inertial=None) -> str:
-    """Return the 4-joint test arm's URDF, each joint's XML changeable for the bad cases."""
-    joint_extra, link_extra = joint_extra or {}, link_extra or {}
-    limit, kinds, inertial = limit or {}, kinds or {}, inertial or {}
-    parts = ['<?xml version="1.0"?>', '<robot name="small4">', '<link name="base"/>']
-    parent = 'base'
-    for k, (axis, upper, effort, mass) in enumerate(SMALL, 1):
-        body = inertial.get(k, f'<inertial><origin xyz="0.1 0 0"/><mass value="{mass}"/>'
-                               '<inertia ixx="1e-3" ixy="0" ixz="0" iyy="2e-3" iyz="0" '
-                               'izz="2e-3"/></inertial>')
-        lim = limit.get(k, f'<limit lower="0" upper="{upper}" effort="{effort}" '
-                           'velocity="0.5"/>')
-        xyz = '0 0 0.1' if k == 1 else '0.2 0 0'
-        parts += [f'<link name="link{k}">{body}{link_extra.get(k, "")}</link>',
-                  f'<joint name="joint{k}" type="{kinds.get(k, "revolute")}">'
-                  f'<parent link="{parent}"/><child link="link{k}"/>'
-                  f'<origin xyz="{xyz}"/><axis xyz="{axis}"/>{lim}'
-                  f'{joint_extra.get(k, "")}</joint>']
-        parent = f'link{k}'
-    parts.append('</robot>')
-    return '\n'.join(parts) + '\n'
 
 
 @pytest.fixture
 def small_urdf(tmp_path) -> Path:
-    path = tmp_path / 'small4.urdf'
-    path.write_text(small_arm_urdf())
-    return path
+    return write_small_urdf(tmp_path)
 
 
 def configure(tmp_path, capsys, urdf, joints=None, extra=()):
