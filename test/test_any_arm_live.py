@@ -72,9 +72,25 @@ def envelope(run: dict, joints, limits: np.ndarray) -> tuple:
     return largest, final, at_limit, q_des
 
 
-@pytest.mark.parametrize('arm', ['small', pytest.param('ur5', marks=needs_erd),
-                                 pytest.param('panda', marks=needs_erd)])
-def test_the_configured_arm_tracks_its_move_live_in_lockstep(tmp_path, capsys, arm):
+#: panda_joint1's slowest closed-loop mode at the move's goal: -0.11 +- 0.99j 1/s (the
+#: linearised H(q) e'' + K_d e' + K_p e = 0), K_p = M omega^2 at the lightest effective inertia
+#: M over the range, 9 times lighter there; 1 s after the move it crosses the goal, then swings
+#: out to 0.6 degrees
+PANDA_SWING = ('panda_joint1 swings about its goal at 1 rad/s, damping ratio 0.11: the gains of '
+               'the lightest effective inertia over the range, 9x lighter than at the goal')
+
+
+@pytest.mark.parametrize('arm, rest', [
+    ('small', 'settle'), pytest.param('ur5', 'settle', marks=needs_erd),
+    pytest.param('panda', 'settle', marks=needs_erd),
+    pytest.param('panda', 'file', marks=[needs_erd, pytest.mark.xfail(
+        strict=True, raises=AssertionError, reason=PANDA_SWING)])])
+def test_the_configured_arm_tracks_its_move_live_in_lockstep(tmp_path, capsys, arm, rest):
+    """
+    Run the file in lockstep: the move, then 1 s at rest (settle) or the file's own run (file).
+
+    The file's run_experiment duration gives the move 2 s of rest.
+    """
     urdf, joints = {'small': (None, None), 'ur5': (UR5, None),
                     'panda': (PANDA, PANDA_ARM)}[arm]
     urdf = urdf or write_small_urdf(tmp_path)
@@ -86,6 +102,8 @@ def test_the_configured_arm_tracks_its_move_live_in_lockstep(tmp_path, capsys, a
     controller = node_params(doc, 'controller')
     joints = node_params(doc, '**')['joints']
     duration = round(controller['move_start'] + controller['move_duration'] + SETTLE, 3)
+    if rest == 'file':
+        duration = node_params(doc, 'run_experiment')['duration']
     bag = tmp_path / 'bag'
     res = subprocess.run(['bash', str(LAUNCH), '--params', str(params), '--lockstep',
                           '--duration', str(duration), '--record', str(bag)],
