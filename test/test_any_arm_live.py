@@ -82,7 +82,8 @@ PANDA_SWING = ('panda_joint1 swings about its goal at 1 rad/s, damping ratio 0.1
 
 @pytest.mark.parametrize('arm, rest', [
     ('small', 'settle'), pytest.param('ur5', 'settle', marks=needs_erd),
-    pytest.param('panda', 'settle', marks=needs_erd),
+    # the Panda's 1 s after the move is within 0.5 degrees (0.26) only because the swing has
+    # not come back yet: judged over the file's own rest it fails, and the test says so
     pytest.param('panda', 'file', marks=[needs_erd, pytest.mark.xfail(
         strict=True, raises=AssertionError, reason=PANDA_SWING)])])
 def test_the_configured_arm_tracks_its_move_live_in_lockstep(tmp_path, capsys, arm, rest):
