@@ -19,25 +19,31 @@ SENSOR_RATE = 150.0    # Hz
 PHYSICS_RATE = 750.0   # Hz: a common multiple of both
 
 
-def excitation(n: int, amplitude: float, seed: int, base_hz: float = 0.1, harmonics: int = 5):
-    """Return q_d(t), q_d'(t), q_d''(t) (rad, rad/s, rad/s^2) of a random sum of sines."""
+def excitation(n: int, amplitude: float, seed: int, base_hz: float = 0.1, harmonics: int = 5,
+               still=()):
+    """
+    Return q_d(t), q_d'(t), q_d''(t) (rad, rad/s, rad/s^2) of a random sum of sines.
+
+    The joints in ``still`` (indices) are held at their centre.
+    """
     rng = np.random.default_rng(seed)
     phase = rng.uniform(0.0, 2.0 * math.pi, (harmonics, n))
     w = 2.0 * math.pi * base_hz * np.arange(1, harmonics + 1)   # rad/s
-    amp = amplitude / np.arange(1, harmonics + 1)                # rad
+    amp = np.outer(amplitude / np.arange(1, harmonics + 1), np.ones(n))  # rad
+    amp[:, list(still)] = 0.0
     centre = np.linspace(0.3, 0.8, n)                            # rad
 
     def at(t):
         arg = np.outer(w, np.ones(n)) * t + phase
-        q = centre + np.sum(amp[:, None] * np.sin(arg), axis=0)
-        v = np.sum((amp * w)[:, None] * np.cos(arg), axis=0)
-        a = -np.sum((amp * w * w)[:, None] * np.sin(arg), axis=0)
+        q = centre + np.sum(amp * np.sin(arg), axis=0)
+        v = np.sum(amp * w[:, None] * np.cos(arg), axis=0)
+        a = -np.sum(amp * (w * w)[:, None] * np.sin(arg), axis=0)
         return q, v, a
     return at
 
 
 def simulate(arm, duration: float = 40.0, amplitude: float = 1.0, noise_deg: float = 0.0818,
-             seed: int = 0, hydro=None):
+             seed: int = 0, hydro=None, still=()):
     """
     Run the plant ``arm`` along the excitation and return the recorded signals.
 
@@ -47,11 +53,12 @@ def simulate(arm, duration: float = 40.0, amplitude: float = 1.0, noise_deg: flo
     :param noise_deg: degrees, sigma of the position noise
     :param seed: the excitation's and the noise's seed
     :param hydro: the water around the plant (``HydroParams``), None: in air
+    :param still: indices of the joints held at their centre
     :returns: dict with t (s), q (noisy, rad), q_true, v_true, t_cmd (s), cmd (N m) and
         effort (N m, the command held at each sample time)
     """
     n = arm.nv
-    traj = excitation(n, amplitude, seed)
+    traj = excitation(n, amplitude, seed, still=still)
     q0, v0, _ = traj(0.0)
     plant = Plant(arm, q0, v0, physics_rate=PHYSICS_RATE, hydro=hydro)
     rng = np.random.default_rng(seed + 1000)

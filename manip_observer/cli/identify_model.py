@@ -21,7 +21,8 @@ from ..core.model_file import model_document, write_model_file, write_urdf
 from ..ident.dataset import EFFORT_SOURCES, read_recording
 from ..ident.friction import FRICTION_MODELS
 from ..ident.identification import (DEFAULT_COULOMB_VELOCITY, DEFAULT_CUTOFF, IdentificationError,
-                                    identify, POOR_EXCITATION, REGULARISATION_CANDIDATES)
+                                    identify, INERTIAL_SHARE_WARNING, MIN_ACCELERATION_RMS,
+                                    POOR_EXCITATION, REGULARISATION_CANDIDATES)
 
 PROG = 'identify_model'
 
@@ -107,6 +108,14 @@ def _fmt(values) -> str:
     return '[' + ', '.join(f'{v:.4g}' for v in values) + ']'
 
 
+def _judged(values) -> list:
+    return [None if v is None else float(v) for v in values]
+
+
+def _figure(value) -> str:
+    return '-' if value is None else f'{value:.3f}'
+
+
 def _prior(args, params: dict) -> tuple:
     urdf = args.urdf if args.urdf is not None else str(params.get('urdf_path') or '')
     joints = args.joints or params.get('joints') or None
@@ -155,6 +164,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         'poor_excitation': bool(res.poor_excitation),
         'poor_excitation_threshold': POOR_EXCITATION,
         'torque_residual_rms_urdf': [float(x) for x in res.residual_rms_prior],
+        'r_squared': _judged(res.fitness.r_squared),
+        'inertial_share': _judged(res.fitness.inertial_share),
+        'acceleration_rms_heldout': [float(x) for x in res.fitness.acceleration_rms],
+        'min_acceleration_rms': MIN_ACCELERATION_RMS,
         'friction_models': {f.joint: {'chosen': f.chosen, 'slope_at_rest': f.slope_at_rest,
                                       'heldout_rms': f.heldout_rms}
                             for f in res.friction_fits},
@@ -176,11 +189,15 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         + (' (chosen by validation: ' + ', '.join(f'{k:g} {v:.3g}' for k, v in
                                                   res.validation.items()) + ')'
            if res.validation else ''),
-        f'  {"joint":12s} {before:>14s} {"identified":>11s}  (N m RMS, held out)',
+        f'  {"joint":12s} {before:>14s} {"identified":>11s} {"R2":>7s} {"inertial":>8s}'
+        '  (N m RMS, held out; R2 of the effort and the share of it beyond g and f that '
+        'H a + C v explains; '
+        f'not judged (-) under {MIN_ACCELERATION_RMS:g} rad/s^2 RMS)',
     ]
     for k, name in enumerate(prior.joint_names):
         lines.append(f'  {name:12s} {res.residual_rms_prior[k]:14.4g} '
-                     f'{res.residual_rms[k]:11.4g}')
+                     f'{res.residual_rms[k]:11.4g} {_figure(res.fitness.r_squared[k]):>7s} '
+                     f'{_figure(res.fitness.inertial_share[k]):>8s}')
     arm = res.arm
     if res.friction_fits:
         models = list(res.friction_fits[0].heldout_rms)
@@ -209,6 +226,11 @@ def _main(argv: Optional[Sequence[str]]) -> int:
                          f'{res.condition_number:.3g} > {POOR_EXCITATION:g}): the parameters '
                          "the data do not determine stay near the URDF's; record a richer "
                          'motion (larger, faster, over more of the range)\n')
+    for name, share in zip(prior.joint_names, res.fitness.inertial_share):
+        if share is not None and share < INERTIAL_SHARE_WARNING:
+            sys.stderr.write(f'{PROG}: warning: {name}: the inertial terms explain '
+                             f'{100.0 * share:.0f} % of the held-out effort beyond gravity and '
+                             'friction: its accelerations are not predicted\n')
     if not res.fit.success:
         sys.stderr.write(f'{PROG}: warning: the fit stopped early ({res.fit.message})\n')
     return exits.EXIT_OK

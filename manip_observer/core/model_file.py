@@ -33,7 +33,8 @@ Layout (SI units; every per-joint list in the order of ``joints``)::
       shoulder: [0.0, 0.0, 0.0, 0.0]
     torque_residual_rms: [0.5, 0.2]         # N m per joint, held-out, identified model
     # and what identify_model reports: source_bag, urdf, the filter, the base parameters,
-    # the condition number, torque_residual_rms_urdf
+    # the condition number, torque_residual_rms_urdf, r_squared, inertial_share (per joint,
+    # null: not judged)
 """
 
 from pathlib import Path

@@ -611,6 +611,75 @@ def residual_rms(W: np.ndarray, tau: np.ndarray, theta: np.ndarray) -> np.ndarra
     return np.sqrt(np.mean(e ** 2, axis=0))
 
 
+#: rad/s^2: a joint whose held-out (smoothed) acceleration RMS is below this is not judged
+#: (R² and the inertial share are None): it barely moves. Above the noise floor: the paper's
+#: potentiometer noise (0.0818 deg) smoothed at 5 Hz alone gives a joint held still 0.17
+MIN_ACCELERATION_RMS = 0.5
+#: the inertial share under which identify_model warns
+INERTIAL_SHARE_WARNING = 0.5
+
+
+def _share(e: np.ndarray, d: np.ndarray) -> Optional[float]:
+    """Return 1 - sum(e^2) / sum((d - mean d)^2), None when d barely varies."""
+    spread = float(np.sum((d - np.mean(d)) ** 2))
+    if not spread > 1e-12 * max(d.size, 1):
+        return None
+    return 1.0 - float(np.sum(e ** 2)) / spread
+
+
+@dataclass
+class Fitness:
+    """Per joint on the held-out part: how much of the effort the model explains."""
+
+    r_squared: List[Optional[float]]        # 1 - sum (tau - tau_hat)^2 / sum (tau - mean)^2
+    inertial_share: List[Optional[float]]   # the same of tau - g - f by H a + C v
+    acceleration_rms: np.ndarray            # rad/s^2 per joint, the held-out RMS
+
+
+def fitness(reg: Regressor, theta: np.ndarray, q: np.ndarray, v: np.ndarray, a: np.ndarray,
+            tau: np.ndarray, friction_fits: Sequence = ()) -> Fitness:
+    """
+    Return R² and the inertial terms' share of the effort, per joint, on these samples.
+
+    tau_hat = g(q) + f(q') + tau_inertial with g the gravity (and net weight), f the friction
+    with the offset (the chosen friction models' where ``friction_fits`` has them) and
+    tau_inertial = H(q) q'' + C(q, q') q' (rotor inertia included), all from ``theta``.
+    A joint whose acceleration RMS is below :data:`MIN_ACCELERATION_RMS` is not judged (None).
+
+    :param reg: the regressor ``theta`` is laid out for
+    :param theta: the parameters
+    :param q: rad, (N, n) smoothed positions
+    :param v: rad/s, (N, n)
+    :param a: rad/s^2, (N, n)
+    :param tau: N m, (N, n) the smoothed effort
+    :param friction_fits: per joint, :class:`~manip_observer.ident.friction.JointFriction`
+    """
+    n, N = reg.n, tau.shape[0]
+    full = (reg.matrix(q, v, a) @ theta).reshape(N, n)
+    static = (reg.matrix(q, np.zeros_like(v), np.zeros_like(a)) @ theta).reshape(N, n)
+    c = 10 * n
+    offset = theta[c + 3 * n:c + 4 * n] if reg.offset else np.zeros(n)
+    fric = (v * theta[c + n:c + 2 * n] + np.tanh(v / reg.vs) * theta[c + 2 * n:c + 3 * n]
+            + offset)
+    gravity = static - offset
+    inertial = full - static - (fric - offset)
+    for k, f in enumerate(friction_fits):
+        if f.chosen != 'fit':
+            fric[:, k] = friction.evaluate(f.chosen, f.params[f.chosen], v[:, k])
+    acc = np.sqrt(np.mean(a ** 2, axis=0))
+    r2: List[Optional[float]] = []
+    share: List[Optional[float]] = []
+    for k in range(n):
+        if not acc[k] >= MIN_ACCELERATION_RMS:
+            r2.append(None)
+            share.append(None)
+            continue
+        d = tau[:, k] - gravity[:, k] - fric[:, k]
+        r2.append(_share(d - inertial[:, k], tau[:, k]))
+        share.append(_share(d - inertial[:, k], d))
+    return Fitness(r2, share, acc)
+
+
 @dataclass
 class Identification:
     """What :func:`identify` found."""
@@ -635,6 +704,8 @@ class Identification:
     condition_number_without_offset: float = 0.0    # the same with the offsets' columns left out
     #: per joint, the friction models' fits and the choice (empty: the fit's own friction)
     friction_fits: list = field(default_factory=list)
+    #: per joint on the held-out part, R² and the inertial share (None: not judged)
+    fitness: Optional[Fitness] = None
 
 
 def choose_regularisation(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
@@ -738,10 +809,12 @@ def identify(prior: ArmModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray, *,
         fits = friction.select(arm, sm.q, sm.v, sm.a, sm.tau, split, friction_models, offset)
         rms = np.array([f.heldout_rms[f.chosen] for f in fits])
     arm.torque_residual_rms = rms
+    hold = slice(split, None) if split < N else slice(0, None)
+    judged = fitness(reg, result.theta, sm.q[hold], sm.v[hold], sm.a[hold], sm.tau[hold], fits)
     return Identification(arm, reg, base, result.theta, theta0, base.values(result.theta),
                           base.values(theta0), cond, not cond <= POOR_EXCITATION, rms, rms0,
                           split, N - split, sm, result, regularisation, scores,
-                          cond_no_offset, fits)
+                          cond_no_offset, fits, judged)
 
 
 def check_physical(arm: ArmModel) -> str:
@@ -757,4 +830,5 @@ def check_physical(arm: ArmModel) -> str:
 __all__ = ['identify', 'Identification', 'IdentificationError', 'Regressor', 'smooth',
            'base_parameters', 'condition_number', 'fit', 'residual_rms', 'check_physical',
            'POOR_EXCITATION', 'DEFAULT_CUTOFF', 'DEFAULT_COULOMB_VELOCITY', 'ModelError',
-           'choose_regularisation', 'REGULARISATION_CANDIDATES']
+           'choose_regularisation', 'REGULARISATION_CANDIDATES', 'fitness', 'Fitness',
+           'MIN_ACCELERATION_RMS', 'INERTIAL_SHARE_WARNING']

@@ -1,0 +1,101 @@
+"""
+The identification's held-out R² and inertial share per joint (identify, identify_model).
+
+R² = 1 - sum (tau - tau_hat)^2 / sum (tau - mean)^2 of the identified model; the inertial share
+is the same of d = tau - g(q) - f(q') by H(q) q'' + C(q, q') q'. On the exact PUMA plant both are
+near 1 and agree with the true model's, computed here with Pinocchio's rnea; on an effort that
+is gravity, friction and noise only the share is under 0.5 and identify_model warns; a joint
+held still is not judged.
+"""
+
+import ident_sim
+from manip_observer.cli import identify_model
+from manip_observer.config.params import load_arm
+from manip_observer.ident.identification import identify, MIN_ACCELERATION_RMS
+import numpy as np
+import pinocchio as pin
+import pytest
+import yaml
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def true_figures(arm, q, v, a, tau):
+    """Return R² and the inertial share per joint of ``arm`` (the truth) on these samples."""
+    model, data = arm.model, arm.model.createData()
+    inertial, gravity = np.zeros_like(tau), np.zeros_like(tau)
+    for s in range(tau.shape[0]):
+        qp = arm.to_pin(q[s])
+        g = arm.from_pin(pin.computeGeneralizedGravity(model, data, qp))
+        # rnea holds the rotor inertia (the model's armature)
+        full = arm.from_pin(pin.rnea(model, data, qp, arm.to_pin(v[s]), arm.to_pin(a[s])))
+        gravity[s] = g
+        inertial[s] = full - g
+    fric = np.array([arm.friction(vs) for vs in v])
+    d = tau - gravity - fric
+    e = d - inertial
+    r2 = 1.0 - np.sum(e ** 2, axis=0) / np.sum((tau - tau.mean(axis=0)) ** 2, axis=0)
+    share = 1.0 - np.sum(e ** 2, axis=0) / np.sum((d - d.mean(axis=0)) ** 2, axis=0)
+    return r2, share
+
+
+def held_out(res):
+    sm, k = res.smoothed, res.train_samples
+    return sm.q[k:], sm.v[k:], sm.a[k:], sm.tau[k:]
+
+
+def test_exact_plant_explains_the_effort_and_its_accelerations():
+    true = load_arm()
+    run = ident_sim.simulate(true, duration=30.0, seed=0)
+    res = identify(load_arm(), run['t'], run['q'], run['effort'])
+    r2, share = true_figures(true, *held_out(res))
+    assert np.all(r2 > 0.97) and np.all(share > 0.9), (r2, share)
+    np.testing.assert_allclose(res.fitness.r_squared, r2, atol=0.01)
+    np.testing.assert_allclose(res.fitness.inertial_share, share, atol=0.03)
+    # tau_hat is what residual_rms measures
+    q, v, a, tau = held_out(res)
+    assert np.all(np.asarray(res.fitness.r_squared) < 1.0)
+    resid = res.residual_rms ** 2 * tau.shape[0]
+    np.testing.assert_allclose(
+        res.fitness.r_squared, 1.0 - resid / np.sum((tau - tau.mean(axis=0)) ** 2, axis=0))
+
+
+def test_effort_without_the_inertial_terms_scores_high_r2_low_share(tmp_path, capsys):
+    true = load_arm()
+    run = ident_sim.simulate(true, duration=30.0, seed=2)
+    # the effort: gravity and friction of the true motion plus noise, no H q'' + C q'
+    rng = np.random.default_rng(5)
+    grav = np.array([true.gravity(q) for q in run['q_true']])
+    fric = np.array([true.friction(v) for v in run['v_true']])
+    run['effort'] = grav + fric + 1.0 * rng.standard_normal(grav.shape)
+    res = identify(load_arm(), run['t'], run['q'], run['effort'])
+    assert all(s < 0.5 for s in res.fitness.inertial_share), res.fitness.inertial_share
+    assert res.fitness.r_squared[0] > 0.9, res.fitness.r_squared
+    bag = ident_sim.write_bag(tmp_path / 'bag', true.joint_names, run, joint_effort=True,
+                              with_commands=False)
+    model = tmp_path / 'MODEL.yaml'
+    assert identify_model.main([str(bag), '-o', str(model), '--effort-source',
+                                'joint_states']) == 0
+    out, err = capsys.readouterr()
+    doc = yaml.safe_load(model.read_text())
+    warnings = [line for line in err.splitlines() if 'inertial terms explain' in line]
+    assert len(warnings) == 2, err
+    for name, share, line in zip(true.joint_names, doc['inertial_share'], warnings):
+        assert share < 0.5 and name in line and f'{100.0 * share:.0f} %' in line
+    assert len(doc['r_squared']) == 2 and doc['r_squared'][0] > 0.9
+    assert f'{doc["r_squared"][0]:.3f}' in out and f'{doc["inertial_share"][0]:.3f}' in out
+
+
+def test_a_joint_held_still_is_not_judged(tmp_path, capsys):
+    true = load_arm()
+    run = ident_sim.simulate(true, duration=30.0, seed=3, still=[1])
+    res = identify(load_arm(), run['t'], run['q'], run['effort'])
+    assert res.fitness.acceleration_rms[1] < MIN_ACCELERATION_RMS
+    assert res.fitness.r_squared[1] is None and res.fitness.inertial_share[1] is None
+    assert res.fitness.r_squared[0] > 0.9 and res.fitness.inertial_share[0] > 0.9
+    bag = ident_sim.write_bag(tmp_path / 'bag', true.joint_names, run)
+    model = tmp_path / 'MODEL.yaml'
+    assert identify_model.main([str(bag), '-o', str(model)]) == 0
+    doc = yaml.safe_load(model.read_text())
+    assert doc['r_squared'][1] is None and doc['inertial_share'][1] is None
+    assert 'inertial terms explain' not in capsys.readouterr().err
