@@ -4,12 +4,12 @@ The identification's held-out R² and inertial share per joint (identify, identi
 R² = 1 - sum (tau - tau_hat)^2 / sum (tau - mean)^2 of the identified model; the inertial share
 is the same of d = tau - g(q) - f(q') by H(q) q'' + C(q, q') q'. On the exact PUMA plant both are
 near 1 and agree with the true model's, computed here with Pinocchio's rnea; on an effort that
-is gravity, friction and noise only the share is under 0.5 and identify_model warns; a joint
-held still is not judged.
+is gravity, friction and noise only the share is under 0.5 and identify_model warns, and
+tune_estimator with that model for a model-based estimator; a joint held still is not judged.
 """
 
 import ident_sim
-from manip_observer.cli import identify_model
+from manip_observer.cli import identify_model, tune_estimator
 from manip_observer.config.params import load_arm
 from manip_observer.ident.identification import identify, MIN_ACCELERATION_RMS
 import numpy as np
@@ -65,17 +65,19 @@ def test_effort_without_the_inertial_terms_scores_high_r2_low_share(tmp_path, ca
     run = ident_sim.simulate(true, duration=30.0, seed=2)
     # the effort: gravity and friction of the true motion plus noise, no H q'' + C q'
     rng = np.random.default_rng(5)
-    grav = np.array([true.gravity(q) for q in run['q_true']])
-    fric = np.array([true.friction(v) for v in run['v_true']])
-    run['effort'] = grav + fric + 1.0 * rng.standard_normal(grav.shape)
+
+    def effort(t):
+        q = np.column_stack([np.interp(t, run['t'], x) for x in run['q_true'].T])
+        v = np.column_stack([np.interp(t, run['t'], x) for x in run['v_true'].T])
+        return np.array([true.gravity(qi) + true.friction(vi) for qi, vi in zip(q, v)]) \
+            + rng.standard_normal(q.shape)
+    run['effort'], run['cmd'] = effort(run['t']), effort(run['t_cmd'])
     res = identify(load_arm(), run['t'], run['q'], run['effort'])
     assert all(s < 0.5 for s in res.fitness.inertial_share), res.fitness.inertial_share
     assert res.fitness.r_squared[0] > 0.9, res.fitness.r_squared
-    bag = ident_sim.write_bag(tmp_path / 'bag', true.joint_names, run, joint_effort=True,
-                              with_commands=False)
+    bag = ident_sim.write_bag(tmp_path / 'bag', true.joint_names, run)
     model = tmp_path / 'MODEL.yaml'
-    assert identify_model.main([str(bag), '-o', str(model), '--effort-source',
-                                'joint_states']) == 0
+    assert identify_model.main([str(bag), '-o', str(model)]) == 0
     out, err = capsys.readouterr()
     doc = yaml.safe_load(model.read_text())
     warnings = [line for line in err.splitlines() if 'inertial terms explain' in line]
@@ -84,6 +86,14 @@ def test_effort_without_the_inertial_terms_scores_high_r2_low_share(tmp_path, ca
         assert share < 0.5 and name in line and f'{100.0 * share:.0f} %' in line
     assert len(doc['r_squared']) == 2 and doc['r_squared'][0] > 0.9
     assert f'{doc["r_squared"][0]:.3f}' in out and f'{doc["inertial_share"][0]:.3f}' in out
+    # tune_estimator with this model warns for a model-based estimator, not a model-free one
+    for name, expected in (('observer', 2), ('filtered_diff', 0)):
+        assert tune_estimator.main([str(bag), '-o', str(tmp_path / f'{name}.yaml'),
+                                    '--estimators', name, '--model-params', str(model)]) == 0
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if 'inertial terms explain' in line]
+        assert len(lines) == expected, err
+        assert all('observer' in line for line in lines)
 
 
 def test_a_joint_held_still_is_not_judged(tmp_path, capsys):
@@ -99,3 +109,17 @@ def test_a_joint_held_still_is_not_judged(tmp_path, capsys):
     doc = yaml.safe_load(model.read_text())
     assert doc['r_squared'][1] is None and doc['inertial_share'][1] is None
     assert 'inertial terms explain' not in capsys.readouterr().err
+
+
+def test_the_chosen_friction_models_enter_tau_hat():
+    true = load_arm()
+    true.set_friction(true.F, [3.0, 1.0], [0.2], [0.5, -0.3])  # v_s 0.2: the fit's is 0.05
+    run = ident_sim.simulate(true, duration=30.0, seed=1)
+    res = identify(load_arm(), run['t'], run['q'], run['effort'],
+                   friction_models=('coulomb', 'stribeck', 'sigmoid'))
+    assert all(f.chosen != 'fit' for f in res.friction_fits)
+    # R² of the residual that residual_rms reports (the chosen models' held-out RMS)
+    tau = held_out(res)[3]
+    resid = res.residual_rms ** 2 * tau.shape[0]
+    np.testing.assert_allclose(
+        res.fitness.r_squared, 1.0 - resid / np.sum((tau - tau.mean(axis=0)) ** 2, axis=0))

@@ -130,6 +130,31 @@ def format_result(result: dict, joints: List[str], truth: Optional[dict]) -> str
     return '\n'.join(lines) + '\n'
 
 
+def weak_inertial_joints(model_params: Optional[str], joints: Sequence[str]) -> List[tuple]:
+    """
+    Return (joint, share) of the joints whose inertial share in the model file is under 0.5.
+
+    The share (``inertial_share``, identify_model) is the part of the held-out effort beyond
+    gravity and friction that H q'' + C q' explains; a file without it gives none.
+    """
+    if not model_params:
+        return []
+    try:
+        doc = yaml.safe_load(Path(model_params).read_text())
+    except (OSError, yaml.YAMLError):
+        return []    # make_pipeline has read it: reported there
+    shares = doc.get('inertial_share') if isinstance(doc, dict) else None
+    names = doc.get('joints') if isinstance(doc, dict) else None
+    if not isinstance(shares, list) or not isinstance(names, list) \
+            or len(shares) != len(names):
+        return []
+    weak = []
+    for name, share in zip(names, shares):
+        if name in joints and isinstance(share, (int, float)) and share < 0.5:
+            weak.append((name, float(share)))
+    return weak
+
+
 def _main(argv: Optional[Sequence[str]]) -> int:
     args = build_parser().parse_args(argv)
     if not args.compare_window > 0.0:
@@ -163,6 +188,14 @@ def _main(argv: Optional[Sequence[str]]) -> int:
             raise exits.BadInput(f'{args.input}: no {args.effort_topic} topic; the {name} '
                                  'estimator needs effort commands')
         makers[name] = maker(name)
+    model_based = [n for n in names if ESTIMATORS[n].needs_effort]
+    for joint, share in weak_inertial_joints(args.model_params, joints):
+        if model_based:
+            sys.stderr.write(f'{PROG}: warning: {joint}: in the model file the inertial terms '
+                             f'explain {100.0 * share:.0f} % of its held-out effort beyond '
+                             'gravity and friction; the model-based estimators '
+                             f'({", ".join(model_based)}) rest on accelerations it does '
+                             'not predict there\n')
     result = tune.tune(events, makers, joints, sigma, args.compare_window, period)
     if result['best'] is None:
         raise exits.BadInput('every estimator refused every gain of its grid')
