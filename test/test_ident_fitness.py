@@ -72,9 +72,7 @@ def test_effort_without_the_inertial_terms_scores_high_r2_low_share(tmp_path, ca
         return np.array([true.gravity(qi) + true.friction(vi) for qi, vi in zip(q, v)]) \
             + rng.standard_normal(q.shape)
     run['effort'], run['cmd'] = effort(run['t']), effort(run['t_cmd'])
-    res = identify(load_arm(), run['t'], run['q'], run['effort'])
-    assert all(s < 0.5 for s in res.fitness.inertial_share), res.fitness.inertial_share
-    assert res.fitness.r_squared[0] > 0.9, res.fitness.r_squared
+    # identified once, by identify_model (its figures are identify's, written to the file)
     bag = ident_sim.write_bag(tmp_path / 'bag', true.joint_names, run)
     model = tmp_path / 'MODEL.yaml'
     assert identify_model.main([str(bag), '-o', str(model)]) == 0
@@ -82,6 +80,7 @@ def test_effort_without_the_inertial_terms_scores_high_r2_low_share(tmp_path, ca
     doc = yaml.safe_load(model.read_text())
     warnings = [line for line in err.splitlines() if 'inertial terms explain' in line]
     assert len(warnings) == 2, err
+    assert all(s < 0.5 for s in doc['inertial_share']), doc['inertial_share']
     for name, share, line in zip(true.joint_names, doc['inertial_share'], warnings):
         assert share < 0.5 and name in line and f'{100.0 * share:.0f} %' in line
     assert len(doc['r_squared']) == 2 and doc['r_squared'][0] > 0.9
