@@ -155,6 +155,7 @@ ROS_ARGS=(--ros-args --params-file "$PARAMS")
 if ! PLAN="$("$VENV_PY" - "${ROS_ARGS[@]}" "${EXTRA[@]}" <<'EOF'
 import sys
 from manip_observer.config.params import is_shipped_urdf
+from manip_observer.config.paths import default_urdf
 from manip_observer.config.ros_args import parameter, parse_ros_args, topic
 try:
     ros = parse_ros_args(sys.argv[1:])
@@ -162,6 +163,13 @@ try:
     print(f"shipped\t{int(is_shipped_urdf(str(urdf)))}")
     print(f"effort_source\t{parameter(ros, 'observer', 'effort_source', 'command')}")
     print(f"urdf\t{urdf}")
+    # the simulated run: each node with no urdf_path gets the sim arm's file (model and plant
+    # agree; none waits for /robot_description)
+    sim = parameter(ros, 'sim_arm', 'urdf_path', '') or str(default_urdf())
+    print(f"sim_urdf\t{sim}")
+    for node in ('observer', 'controller', 'sim_arm'):
+        if not parameter(ros, node, 'urdf_path', ''):
+            print(f"unset_urdf\t{node}")
     for node, name in (('observer', 'joint_states'), ('sim_arm', 'joint_states_true'),
                        ('observer', 'joint_states_estimated'),
                        ('observer', 'effort_controller/commands'),
@@ -178,11 +186,15 @@ declare -A REMAPPED=()
 URDF_SHIPPED=1
 EFFORT_SOURCE=command
 URDF_PATH=''
+SIM_URDF=''
+UNSET_URDF=()
 while IFS=$'\t' read -r key value; do
   case "$key" in
     shipped) URDF_SHIPPED="$value" ;;
     effort_source) EFFORT_SOURCE="$value" ;;
     urdf) URDF_PATH="$value" ;;
+    sim_urdf) SIM_URDF="$value" ;;
+    unset_urdf) UNSET_URDF+=("$value") ;;
     *) REMAPPED[$key]="$value" ;;
   esac
 done <<<"$PLAN"
@@ -329,6 +341,11 @@ elif [ "$NO_SIM" = 1 ]; then
   echo "$PROG: --no-sim: no simulated arm is started and no command is sent: observer_node" \
        "estimates on the real arm's ${REMAPPED[/joint_states]} (domain $DOMAIN, discovery" \
        "$DISCOVERY), URDF ${URDF_PATH:-shipped}." >&2
+fi
+if [ "$NO_SIM" = 0 ]; then
+  # the sim arm's URDF, explicit, to each node without one (node-qualified: the file's node
+  # sections are outranked)
+  for node in "${UNSET_URDF[@]}"; do ROS_ARGS+=(-p "$node:urdf_path:=$SIM_URDF"); done
 fi
 CONTROLLER_ARGS=()
 SIM_ARGS=()

@@ -16,7 +16,10 @@ class Harness:
     def __init__(self):
         """Initialise a fresh context with its own executor and a tester node."""
         self.context = Context()
-        rclpy.init(context=self.context)
+        # the nodes take the shipped PUMA at once with no urdf_path (its wait's own tests set
+        # robot_description_wait on the node)
+        rclpy.init(args=['test', '--ros-args', '-p', 'robot_description_wait:=0.0'],
+                   context=self.context)
         self.executor = LeanExecutor(context=self.context)   # the nodes' own executor
         self.tester = Node('tester', context=self.context)
         self.executor.add_node(self.tester)

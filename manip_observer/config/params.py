@@ -218,7 +218,8 @@ def is_shipped_urdf(urdf_path: str) -> bool:
 
 def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
              rotor_inertia: Optional[Sequence[float]] = None,
-             model_params: str = '', description: str = '') -> ArmModel:
+             model_params: str = '', description: str = '',
+             description_is_arm: bool = False) -> ArmModel:
     """
     Build the arm model the way every executable does.
 
@@ -236,6 +237,8 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
         ``urdf_path``; then ``urdf_path``'s URDF is the arm's own, and a description with more
         movable joints than it (a gripper) needs ``joints``. The shipped URDF's text is the
         shipped URDF (its PUMA defaults apply)
+    :param description_is_arm: ``description`` is the whole arm, all its movable joints (the
+        /robot_description topic with no ``urdf_path``)
     :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file
     """
     doc = None
@@ -251,7 +254,7 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
         if description:
             arm = ArmModel.from_urdf_string(description, joints or None, None,
                                             source='robot_description')
-            if not joints:
+            if not joints and not description_is_arm:
                 own = ArmModel.from_urdf(path).joint_names
                 if len(arm.joint_names) > len(own):
                     raise ModelError(

@@ -171,6 +171,10 @@ DESCRIPTION = (
           'take the URDF from the latched /robot_description topic (std_msgs/String, '
           "robot_state_publisher's) at configure instead; with autostart the node configures "
           'once it has arrived', False),
+    Param('robot_description_wait', 'double',
+          's: with urdf_path and robot_description empty, configure waits this long for the '
+          'latched /robot_description topic and takes it; none by then: the shipped PUMA '
+          "(the simulated demo's model, with a WARN); 0 = no wait", 2.0, low=0.0, high=60.0),
 )
 
 

@@ -237,7 +237,8 @@ class ControllerNode(ManagedNode):
         return True
 
     def _configure(self) -> None:
-        arm = self.arm = load_arm_from_params(self, description=self.description())
+        arm = self.arm = load_arm_from_params(
+            self, description=self.description(), description_is_arm=self.description_is_arm)
         n = arm.nv
         spec = {s.name: s for s in PARAMS}
         kp_default, kd_default, goal_default = controller_defaults(arm)
@@ -367,7 +368,8 @@ class ControllerNode(ManagedNode):
         self.graph_timer = self.create_timer(graph_period, self._check_publishers)
         self.health = Health(self, self.loop_rate, self._health)
         self.get_logger().info(
-            f'{arm.source}: joints {", ".join(arm.joint_names)}; kp {self.controller.kp.tolist()}'
+            f'URDF from {self.urdf_from}: joints {", ".join(arm.joint_names)}; '
+            f'kp {self.controller.kp.tolist()}'
             f', kd {self.controller.kd.tolist()}, '
             + (f'{self.control_rate:g} Hz' if self.trigger == 'timer'
                else 'a step on each estimate'))

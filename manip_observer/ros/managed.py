@@ -6,23 +6,28 @@ cleanup, or at once when configure fails); ``autostart`` goes to active from the
 which raises a configure error as a plain node's constructor would (one line, exit 2). The URDF
 may come as text: the ``robot_description`` parameter, or the latched ``/robot_description``
 topic (``robot_description_topic``), whose latest message configure reads; with ``autostart``
-such a node configures and activates once the first message has arrived.
+such a node configures and activates once the first message has arrived. With neither and no
+``urdf_path``, configure waits up to ``robot_description_wait`` s for that topic, as
+robot_state_publisher publishes it, and takes it as the arm; nothing by then: the shipped PUMA,
+with a WARN.
 
 rclpy's ``~/change_state`` raises out of the executor on a transition the present state does
 not have (``activate`` while unconfigured): the node would die of an operator's typo. Here the
 request is refused and logged, and the node goes on in its state.
 """
 
+import time
 from typing import Dict, List, Optional
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
 from .parameters import declare
-from ..config.tables import AUTOSTART, DESCRIPTION
+from ..config.tables import AUTOSTART, DESCRIPTION, SHARED
 from ..core.model import ModelError
 from ..exits import first_line
 
@@ -112,6 +117,11 @@ class ManagedNode(LifecycleNode):
         self.autostart = declare(self, AUTOSTART)
         spec = {p.name: p for p in DESCRIPTION}
         self._description = declare(self, spec['robot_description']) or ''
+        self._wait = declare(self, spec['robot_description_wait'])   # s
+        #: where configure's URDF came from (its start-up line says it)
+        self.urdf_from = ''
+        #: the URDF text is the whole arm (the waited-for topic: no urdf_path to compare with)
+        self.description_is_arm = False
         self._description_received: Optional[str] = None   # the latest /robot_description
         self._awaiting_description = False   # autostart once it has arrived
         if declare(self, spec['robot_description_topic']):
@@ -141,11 +151,65 @@ class ManagedNode(LifecycleNode):
 
         :raises ModelError: when it is to come from /robot_description and none has come
         """
+        self.description_is_arm = False
         if self._from_topic:
             if self._description_received is None:
                 raise ModelError('robot_description_topic: no /robot_description received yet')
+            self.urdf_from = 'the /robot_description topic'
             return self._description_received
-        return self._description
+        if self._description:
+            self.urdf_from = 'the robot_description parameter'
+            return self._description
+        urdf_path = declare(self, SHARED[1]) or ''
+        if urdf_path:
+            self.urdf_from = urdf_path
+            return ''
+        text = self._wait_for_description(self._wait) if self._wait > 0 else None
+        if text:
+            self.urdf_from = 'the /robot_description topic'
+            self.description_is_arm = True
+            return text
+        if not self.context.ok():
+            raise ModelError('stopped while waiting for /robot_description')
+        self.urdf_from = 'the shipped PUMA-560 URDF'
+        self.get_logger().warn(
+            f'no urdf_path, robot_description or /robot_description (waited {self._wait:g} s): '
+            "the shipped PUMA-560 links 2-3, the simulated demo's model, not a real arm's; "
+            'for your arm write a parameter file with configure_arm --urdf FILE -o FILE')
+        return ''
+
+    def _wait_for_description(self, timeout: float) -> Optional[str]:
+        """
+        Return the latched /robot_description's text, waited for up to ``timeout`` s (None).
+
+        The node need not spin: its own wait set takes the message, or an executor spinning
+        the node meanwhile hands it over.
+        """
+        got: List[str] = []
+        sub = self.create_subscription(String, '/robot_description',
+                                       lambda msg: got.append(msg.data), DESCRIPTION_QOS)
+        wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, self.context.handle)
+        sigint = SignalHandlerGuardCondition(context=self.context)   # Ctrl-C ends the wait
+        end = time.monotonic() + timeout
+        try:
+            while not got and self.context.ok():
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                wait_set.clear_entities()
+                wait_set.add_subscription(sub.handle)
+                wait_set.add_guard_condition(sigint.handle)
+                wait_set.wait(int(left * 1e9))
+                if sigint.handle.pointer in wait_set.get_ready_entities('guard_condition'):
+                    break
+                if sub.handle.pointer in wait_set.get_ready_entities('subscription'):
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if taken is not None:
+                        got.append(taken[0].data)
+        finally:
+            sigint.destroy()
+            self.destroy_subscription(sub)
+        return got[0] if got else None
 
     def _on_description(self, msg: String) -> None:
         self._description_received = msg.data

@@ -102,7 +102,8 @@ class ObserverNode(ManagedNode):
         self.pipeline = None
 
     def _configure(self) -> None:
-        self.arm = load_arm_from_params(self, description=self.description())
+        self.arm = load_arm_from_params(
+            self, description=self.description(), description_is_arm=self.description_is_arm)
         spec = {s.name: s for s in PARAMS}
         name = declare(self, spec['estimator'])
         # the observer section as the node has it: the one input of pipeline_settings, as the
@@ -162,7 +163,8 @@ class ObserverNode(ManagedNode):
         self.health = Health(self, 1.0 / self.sample_period, self._health)
         note = self.pipeline.estimator.describe()
         self.get_logger().info(
-            f'{self.arm.source}: joints {", ".join(self.arm.joint_names)}; estimator {name}, '
+            f'URDF from {self.urdf_from}: joints {", ".join(self.arm.joint_names)}; '
+            f'estimator {name}, '
             f'gains {effective}{"; " + note if note else ""}; effort from {self.effort_source}; '
             f'loop checks (delay margin, noise through kd): on the kp, kd and control_rate of '
             f'{self._controller_name} once it runs; until then (an estimates-only run) skipped')

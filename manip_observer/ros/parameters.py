@@ -124,13 +124,14 @@ def declare_shared(node: Node, name: str) -> Any:
 
 
 def load_arm_from_params(node: Node, use_model_params: bool = True,
-                         description: str = '') -> ArmModel:
+                         description: str = '', description_is_arm: bool = False) -> ArmModel:
     """
     Declare the shared parameters and build the arm model from them.
 
     :param node: the node
     :param use_model_params: apply ``model_params`` (declared either way)
     :param description: URDF text used instead of ``urdf_path``'s file (a robot_description)
+    :param description_is_arm: that text is the whole arm (no urdf_path's URDF to compare with)
     :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file (one line)
     """
     joints = declare(node, SHARED[0])
@@ -138,7 +139,8 @@ def load_arm_from_params(node: Node, use_model_params: bool = True,
     rotor_inertia = declare(node, SHARED[2])
     model_params = declare_shared(node, 'model_params') or ''
     return load_arm(urdf_path or '', joints or None, rotor_inertia,
-                    model_params if use_model_params else '', description)
+                    model_params if use_model_params else '', description,
+                    description_is_arm)
 
 
 def usage(prog: str, summary: str, specs: Sequence[Param]) -> str:
