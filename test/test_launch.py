@@ -1,5 +1,6 @@
 """scripts/launch.sh as a process: the live loop runs, is recorded, summarised, and stopped."""
 
+import json
 import math
 import os
 from pathlib import Path
@@ -436,10 +437,11 @@ def test_no_sim_without_an_arm_fails_and_says_why(tmp_path):
 
 
 #: the stand-in driver of an arm: publishes a two-joint arm's joint_states (the shipped URDF's
-#: joints, a slow sine) at 150 Hz on /arm/joint_states in the test's domain, once observer and
-#: recorder subscribe, until SIGINT; says so once it has published the first argv[1] samples
+#: joints, a slow sine; or argv[2]'s JSON [names, centres]) at 150 Hz on /arm/joint_states in
+#: the test's domain, once observer and recorder subscribe, until SIGINT; says so once it has
+#: published the first argv[1] samples; with argv[3] 'stop' it publishes no more after those
 STAND_IN = r"""
-import math, signal, sys, time
+import json, math, signal, sys, time
 stop = []
 signal.signal(signal.SIGINT, lambda *_: stop.append(1))
 import rclpy
@@ -452,19 +454,23 @@ node = rclpy.create_node('arm_driver')
 pub = node.create_publisher(JointState, '/arm/joint_states',
                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
 count = int(sys.argv[1])
+names, centre = json.loads(sys.argv[2]) if len(sys.argv) > 2 else (['shoulder', 'elbow'], [0, 0])
+last = count if sys.argv[3:] == ['stop'] else None
 deadline = time.monotonic() + 60.0
 while pub.get_subscription_count() < 2 and time.monotonic() < deadline:
     time.sleep(0.01)
 start = time.monotonic()
 k = 0
 while not stop:
-    msg = JointState(name=['shoulder', 'elbow'])
-    msg.header.stamp = node.get_clock().now().to_msg()
-    msg.position = [0.2 * math.sin(k / 150.0), 0.1 * math.cos(k / 150.0)]
-    pub.publish(msg)
-    k += 1
-    if k == count:
-        print(f'published {count}', flush=True)
+    if k != last:
+        msg = JointState(name=names)
+        msg.header.stamp = node.get_clock().now().to_msg()
+        wave = (0.2 * math.sin(k / 150.0), 0.1 * math.cos(k / 150.0))
+        msg.position = [c + wave[j % 2] for j, c in enumerate(centre)]
+        pub.publish(msg)
+        k += 1
+        if k == count:
+            print(f'published {count}', flush=True)
     time.sleep(max(0.0, start + k / 150.0 - time.monotonic()))
 """
 
@@ -542,3 +548,60 @@ def test_no_sim_keeps_the_callers_ros_domain(tmp_path, monkeypatch):
                           str(tmp_path / 'bag'), mark=uuid.uuid4().hex)
     assert 'ROS_DOMAIN_ID=0 (unset), discovery OFF,' in err, err[-3000:]
     assert rc == 1 and 'the observer estimated nothing' in err
+
+
+@live
+def test_the_guides_steps_on_a_four_joint_arm(tmp_path):
+    """getting_started.md's "Your arm in ten minutes", steps 1 and 2, as written."""
+    from test_configure_arm import small_arm_urdf, SMALL
+    names = [f'joint{k}' for k in range(1, 5)]
+    urdf = tmp_path / 'small4.urdf'
+    urdf.write_text(small_arm_urdf())
+    bin_dir = Path(sys.executable).parent
+    done = subprocess.run([str(bin_dir / 'configure_arm'), '--urdf', str(urdf), '-o',
+                           str(tmp_path / 'arm.yaml')], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    bag = tmp_path / 'bag'
+    mark = uuid.uuid4().hex
+    # the observer takes every sample (reliable, deep queues): the counts below are exact
+    env = dict(os.environ, MANIP_OBSERVER_STREAM_QOS='reliable:1000')
+    centres = [upper / 2 for _, upper, _, _ in SMALL]   # mid-range, inside every limit
+    arm = subprocess.Popen([sys.executable, '-c', STAND_IN, '1', json.dumps([names, centres])],
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           start_new_session=True)
+    proc = subprocess.Popen(
+        ['bash', str(LAUNCH), '--no-sim', '--params', str(tmp_path / 'arm.yaml'), '--record',
+         str(bag), '--duration', '4', '--', '--ros-args', '-r',
+         'joint_states:=/arm/joint_states'],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(env, MANIP_OBSERVER_LAUNCH_ID=mark), start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
+    finally:
+        reap(proc, mark)
+        arm.send_signal(signal.SIGINT)
+        arm.communicate(timeout=15)
+    assert proc.returncode == 0, err[-3000:]
+    assert 'no command is sent' in err and 'controller_node' not in err
+    published = re.search(r'published (\d+) estimates; rejected 0;', err)
+    assert published, err[-3000:]
+    stamps = {'/arm/joint_states': [], '/joint_states_estimated': []}
+    commands = 0
+    with BagReader(bag) as reader:
+        for m in reader.messages():
+            if m.topic in stamps:
+                msg = reader.deserialize(m.rawdata, m.msgtype)
+                assert list(msg.name) == names, (m.topic, msg.name)
+                stamps[m.topic].append((msg.header.stamp.sec, msg.header.stamp.nanosec))
+            commands += m.topic == '/effort_controller/commands'
+    samples, estimates = stamps['/arm/joint_states'], stamps['/joint_states_estimated']
+    assert len(samples) > 150, len(samples)   # the run had a second of samples at least
+    # every sample recorded was estimated, none rejected: the observer (stopped after the
+    # recorder) published at least as many estimates; the bag's estimates are its samples' up
+    # to the last one recorded (the recorder stops first: the latest may be left out)
+    assert int(published.group(1)) >= len(samples), (published.group(0), len(samples))
+    assert estimates == [s for s in samples if s <= estimates[-1]]
+    print(f'{len(samples)} samples, {len(estimates)} estimates recorded; '
+          f'{published.group(0)}')
+    assert commands == 0   # nothing commanded
