@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 from manip_observer.config.params import load_arm
+from manip_observer.config.paths import default_urdf
 from manip_observer.core.model import ModelError
 from manip_observer.core.model_file import model_document, write_model_file
 from manip_observer.ros.messages import joint_state, stamp_to_seconds
@@ -110,8 +111,9 @@ def test_observer_node_loads_model_params(ros, tmp_path):
 ])
 def test_nodes_refuse_a_bad_model_file_or_effort_source(exe, args, words, tmp_path):
     (tmp_path / 'bad.yaml').write_text('format: something else\n')
-    argv = [str(Path(sys.executable).parent / exe), '--ros-args'] + \
-        [a.format(tmp=tmp_path) for a in args]
+    # the URDF explicit: no wait for /robot_description, no WARN of the shipped one
+    argv = [str(Path(sys.executable).parent / exe), '--ros-args', '-p',
+            f'urdf_path:={default_urdf()}'] + [a.format(tmp=tmp_path) for a in args]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()

@@ -16,6 +16,7 @@ from unittest import mock
 
 from diagnostic_msgs.msg import DiagnosticArray
 from manip_observer.config.params import LIVE_KP
+from manip_observer.config.paths import default_urdf
 from manip_observer.config.tables import ParamError
 from manip_observer.core.safety import SafetyError
 from manip_observer.ros.controller_node import ControllerNode
@@ -70,8 +71,11 @@ class Loop:
         self.logs = {}
         for exe in ('sim_arm_node', 'observer_node', 'controller_node'):
             self.logs[exe] = open(tmp_path / f'{exe}.log', 'w+')
+            # the sim arm's URDF given to each, as launch.sh gives it: none waits for
+            # /robot_description
             self.procs[exe] = subprocess.Popen(
-                [str(BIN / exe), '--ros-args', '--params-file', PARAMS] + EXTRA.get(exe, []),
+                [str(BIN / exe), '--ros-args', '--params-file', PARAMS, '-p',
+                 f'urdf_path:={default_urdf()}'] + EXTRA.get(exe, []),
                 stdout=self.logs[exe], stderr=subprocess.STDOUT, start_new_session=True)
 
     def _keeper(self, topic):
