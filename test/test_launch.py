@@ -81,13 +81,13 @@ def launch(*args, mark: str, timeout: float = LAUNCH_TIMEOUT):
         reap(proc, mark)
 
 
-def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None):
+def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None, before_stop=None):
     """
     Run launch.sh until its bag holds a second of joint states, then send it ``sig``.
 
     The recorder writes its bag in place and commits as it goes (the nodes start only once it
     is ready). Return (exit code, stdout, stderr, the marked processes still running after it
-    exited); those are killed.
+    exited); those are killed. ``before_stop`` is called just before the signal.
     """
     env = dict(os.environ, MANIP_OBSERVER_LAUNCH_ID=mark, **(env_extra or {}))
     proc = subprocess.Popen(['bash', str(LAUNCH), '--duration', '60', '--record', str(bag),
@@ -95,6 +95,8 @@ def launch_and_stop(bag: Path, sig: int, *args, mark: str, env_extra=None):
                             env=env, start_new_session=True)
     try:
         wait_recording(proc, bag)
+        if before_stop is not None:
+            before_stop()
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=LAUNCH_TIMEOUT)
     finally:
@@ -145,11 +147,25 @@ def test_launch_runs_records_summarises_and_stops_on_ctrl_c(tmp_path):
     # SIGINT (what Ctrl-C sends the script) once the bag holds a second of joint states: a
     # deadline on the wall clock would count the machine's start-up (the deadline's stop is
     # test_no_sim_runs_against_an_arm_started_apart's, and every lockstep run's)
-    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, *LOADED, mark=mark)
+    logs = tmp_path / 'logs'   # launch.sh's log folder, made in TMPDIR (gone after a success)
+    logs.mkdir()
+    started = {}
+
+    def read_logs():
+        for name in ('observer_node', 'controller_node'):
+            started[name] = next(logs.glob(f'*/{name}.log')).read_text()
+
+    rc, out, err, left = launch_and_stop(bag, signal.SIGINT, *LOADED, mark=mark,
+                                         env_extra={'TMPDIR': str(logs)}, before_stop=read_logs)
     envelope_held(rc, err)
     assert 'interrupted' in err
     assert left == [], f'processes left running: {left}'
     assert (bag / 'metadata.yaml').is_file()
+    # the model is the plant's: each node given the sim arm's URDF, none waited for
+    # /robot_description nor fell back to the PUMA
+    urdf = ROOT / 'config' / 'puma560_links23.urdf'
+    for name, log in started.items():
+        assert f'URDF from {urdf}: joints shoulder, elbow' in log and '[WARN]' not in log, log
 
     summary = summarize(bag)
     topics = summary['topics']
