@@ -569,7 +569,7 @@ def test_no_sim_keeps_the_callers_ros_domain(tmp_path, monkeypatch):
 @live
 def test_the_guides_steps_on_a_four_joint_arm(tmp_path):
     """getting_started.md's "Your arm in ten minutes", steps 1 and 2, as written."""
-    from test_configure_arm import small_arm_urdf, SMALL
+    from arm_urdfs import small_arm_urdf, SMALL
     guide = (ROOT / 'docs' / 'getting_started.md').read_text()
     assert 'configure_arm --urdf my_arm.urdf -o arm.yaml\n' in guide
     assert 'scripts/launch.sh --no-sim --params arm.yaml --record bags/arm1 \\\n' \

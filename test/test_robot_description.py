@@ -2,6 +2,7 @@
 
 import time
 
+from arm_urdfs import small_arm_urdf
 from manip_observer.config.paths import default_urdf
 from manip_observer.ros.controller_node import ControllerNode
 from manip_observer.ros.managed import DESCRIPTION_QOS
@@ -9,7 +10,6 @@ from manip_observer.ros.observer_node import ObserverNode
 import pytest
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
-from test_configure_arm import small_arm_urdf
 
 pytestmark = [pytest.mark.live, pytest.mark.timeout(120)]
 
@@ -44,7 +44,9 @@ def test_nothing_on_the_topic_falls_back_to_the_puma_with_a_warn(ros, capfd):
     assert time.monotonic() - start >= 0.3   # it waited
     assert obs.arm.source == str(default_urdf()) and obs.arm.joint_names == ['shoulder', 'elbow']
     err = capfd.readouterr().err
-    warn = next(line for line in err.splitlines() if '[WARN]' in line)
+    # the node's own WARN (rcl's logging_rosout may add one of its own for a node name that an
+    # earlier test of this process used)
+    warn = next(line for line in err.splitlines() if '[WARN]' in line and '[observer]' in line)
     assert 'waited 0.3 s' in warn and "the simulated demo's model" in warn and \
         'configure_arm --urdf FILE -o FILE' in warn, warn
     assert 'URDF from the shipped PUMA-560 URDF: joints shoulder, elbow' in err, err
@@ -58,4 +60,5 @@ def test_an_explicit_urdf_path_never_waits(ros, capfd):
     assert time.monotonic() - start < 15.0   # no topic: a wait would have taken 30 s
     assert obs.arm.joint_names == ['shoulder', 'elbow']
     err = capfd.readouterr().err
-    assert f'URDF from {default_urdf()}: joints shoulder, elbow' in err and '[WARN]' not in err
+    assert f'URDF from {default_urdf()}: joints shoulder, elbow' in err, err
+    assert not [line for line in err.splitlines() if '[WARN]' in line and '[observer]' in line]
