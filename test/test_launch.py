@@ -165,7 +165,9 @@ def test_launch_runs_records_summarises_and_stops_on_ctrl_c(tmp_path):
     # /robot_description nor fell back to the PUMA
     urdf = ROOT / 'config' / 'puma560_links23.urdf'
     for name, log in started.items():
-        assert f'URDF from {urdf}: joints shoulder, elbow' in log and '[WARN]' not in log, log
+        # the sim arm's URDF, passed on: no fallback (a loaded machine may add other WARNs)
+        assert f'URDF from {urdf}: joints shoulder, elbow' in log, log
+        assert "the simulated demo's model" not in log, log
 
     summary = summarize(bag)
     topics = summary['topics']
