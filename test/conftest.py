@@ -6,6 +6,7 @@ from pathlib import Path
 import random
 import re
 import shlex
+import signal
 import subprocess
 
 # Before any rclpy import: a random domain (0-101, FastDDS's safe range on Linux) and
@@ -13,6 +14,12 @@ import subprocess
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(0, 101)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('MPLBACKEND', 'Agg')
+# A test process started with SIGINT ignored (an asynchronous command of a shell without job
+# control) hands that on to every child it starts, and bash cannot trap a signal ignored when
+# it started: launch.sh would not see the Ctrl-C the tests send it. The tests' children get
+# SIGINT as a terminal's foreground job does.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 # the package's FastDDS profile, as every executable uses it (here for in-process nodes too)
 from manip_observer.config.params import load_arm  # noqa: E402
 from manip_observer.config.paths import use_package_dds_profile  # noqa: E402
