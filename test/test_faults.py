@@ -313,7 +313,6 @@ def test_absurd_effort_into_the_observer_is_refused(ros):
     ros.tester.destroy_publisher(pub)
     assert ros.spin_until(lambda: len(est) > n + 75, 10.0)
     v = np.array([m.velocity for m in est[n:]])
-    v_true = np.array([m.velocity for m in true[-75:]])
     print(f'1e6 N m effort: largest estimate {np.max(np.abs(v), axis=0)} rad/s')
     # taken, this effort would drive the estimates to 1e207 rad/s (clamped to the URDF limit:
     # full torque the arm never applied); it is refused, as the arm refuses it
@@ -321,7 +320,12 @@ def test_absurd_effort_into_the_observer_is_refused(ros):
     assert np.all(np.abs(v) <= 4.0)
     # by the refusal, not by max_velocity's restart of an estimate already gone
     assert not [k for k in obs.pipeline.events if k.startswith('restart_')], obs.pipeline.events
-    assert np.all(np.abs(v[-10:] - v_true[-10:]) < 0.3)   # and comes back to the truth
+    # and comes back to the truth: the last ten estimates against the true state at their stamps
+    truth = {stamp_to_seconds(m.header.stamp): m.velocity for m in true}
+    back = [(m.velocity, truth[t]) for m in est[-40:]
+            if (t := stamp_to_seconds(m.header.stamp)) in truth][-10:]
+    assert len(back) == 10, len(back)
+    assert np.all(np.abs(np.array([b[0] for b in back]) - np.array([b[1] for b in back])) < 0.3)
 
 
 def test_position_glitches_are_rejected_as_outliers_and_out_of_limits(ros):

@@ -330,9 +330,12 @@ def test_sigkill_of_launch_takes_its_nodes_and_sighup_stops_cleanly(tmp_path):
     # own: the killed run's participants linger in the graph for their lease time)
     domain = spare_domain(int(os.environ['ROS_DOMAIN_ID']))
     bag = tmp_path / 'hup'
-    rc, out, err, _ = launch_and_stop(bag, signal.SIGHUP, mark=uuid.uuid4().hex,
-                                      env_extra={'ROS_DOMAIN_ID': str(domain)})
-    assert rc == 0, err[-3000:]
+    rc, out, err, left = launch_and_stop(bag, signal.SIGHUP, mark=uuid.uuid4().hex,
+                                         env_extra={'ROS_DOMAIN_ID': str(domain)})
+    # the stop is judged (its tracking is the machine's: a wall-clock run on a loaded machine
+    # may miss --max-error, and test_lockstep judges the tracking)
+    assert 'interrupted' in err and left == [], err[-3000:]
+    assert not any(why in err for why in RUN_FAILURES), err[-3000:]
     assert f'Summary of {bag}' in out
 
 
