@@ -622,11 +622,13 @@ def test_the_guides_steps_on_a_four_joint_arm(tmp_path):
             commands += m.topic == '/effort_controller/commands'
     samples, estimates = stamps['/arm/joint_states'], stamps['/joint_states_estimated']
     assert len(samples) > 150, len(samples)   # the run had a second of samples at least
-    # every sample recorded was estimated, none rejected: the observer (stopped after the
-    # recorder) published at least as many estimates; the bag's estimates are its samples' up
-    # to the last one recorded (the recorder stops first: the latest may be left out)
-    assert int(published.group(1)) >= len(samples), (published.group(0), len(samples))
-    assert estimates == [s for s in samples if s <= estimates[-1]]
+    # every sample the observer received was estimated, none rejected: the bag's estimates are
+    # its samples' from the observer's first to the last one recorded (the stand-in publishes
+    # before the observer has matched it, and the recorder stops first: its first samples and
+    # the latest estimates may be outside that window)
+    assert int(published.group(1)) >= len(estimates), (published.group(0), len(estimates))
+    assert len(estimates) > 150, len(estimates)
+    assert estimates == [s for s in samples if estimates[0] <= s <= estimates[-1]]
     print(f'{len(samples)} samples, {len(estimates)} estimates recorded; '
           f'{published.group(0)}')
     assert commands == 0   # nothing commanded
