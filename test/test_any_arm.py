@@ -1,9 +1,8 @@
 """run_experiment --urdf on example-robot-data's UR5 and Panda: the gain rule and the CLI."""
 
 import json
-from pathlib import Path
-import sysconfig
 
+from arm_urdfs import needs_erd, PANDA, PANDA_ARM, UR5
 from manip_observer.cli.run_experiment import main
 from manip_observer.config.params import load_arm
 from manip_observer.config.paths import default_urdf
@@ -12,12 +11,6 @@ from manip_observer.studies import arms
 import numpy as np
 import pytest
 
-ROBOTS = Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / \
-    'example-robot-data' / 'robots'
-UR5 = ROBOTS / 'ur_description' / 'urdf' / 'ur5_robot.urdf'
-PANDA = ROBOTS / 'panda_description' / 'urdf' / 'panda.urdf'
-PANDA_ARM = [f'panda_joint{k}' for k in range(1, 8)]
-needs_erd = pytest.mark.skipif(not UR5.is_file(), reason='example-robot-data is not installed')
 #: a short closed loop: 1 s at rest (the move starts 1 s after the first estimate), then 0.5 s
 SHORT = ['--seeds', '1', '--duration', '1.5', '--jobs', '1', '--no-figures', '--quiet']
 
