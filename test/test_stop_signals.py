@@ -216,3 +216,71 @@ def test_sigusr1_prints_where_a_running_node_is_and_it_runs_on(tmp_path, ros):
     text = log.read_text()
     assert proc.returncode == 0, text[-2000:]
     assert 'in spin' in text, text[-3000:]   # where the main thread was: the executor's spin
+
+
+# A node whose start-up gets a SIGINT half-way and then goes on creating entities: rclpy's
+# signal thread must not shut the context down under it (a race inside the middleware, a
+# segfault on a loaded machine); the stop is honoured once the node is built, without a spin.
+STARTER = """
+import os, signal, sys, time
+import rclpy
+from rclpy.node import Node
+from std_msgs.msg import String
+from manip_observer.ros.run import run_node
+
+
+class Starter(Node):
+    def __init__(self):
+        super().__init__('starter')
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)   # more start-up: time for a signal thread to shut the context down
+        if not rclpy.ok():
+            sys.stderr.write('context shut down during the start-up\\n')
+        self.pub = self.create_publisher(String, 'out', 10)
+        self.sub = self.create_subscription(String, 'in', lambda _: None, 10)
+        self.timer = self.create_timer(0.01, lambda: sys.stderr.write('spun\\n'))
+        sys.stderr.write('built\\n')
+
+
+sys.exit(run_node('starter', Starter, 'a test node', (), []))
+"""
+
+
+def test_sigint_during_the_start_up_stops_once_the_nodes_are_built(tmp_path):
+    script = tmp_path / 'starter.py'
+    script.write_text(STARTER)
+    proc = run_child([sys.executable, str(script)])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert 'built' in proc.stderr, proc.stderr[-2000:]
+    assert 'context shut down during the start-up' not in proc.stderr
+    assert 'spun' not in proc.stderr   # stopped before the executor's spin
+    assert 'Traceback' not in proc.stderr
+
+
+def test_sigint_while_waiting_for_robot_description_stops_it_at_once(tmp_path, ros):
+    # a start-up wait (robot_description_wait) ends on a stop signal, not at its timeout
+    topic = f'/t{os.getpid()}_{random.randrange(10**6)}/robot_description'
+    log = tmp_path / 'controller.log'
+    with log.open('w') as out:
+        proc = subprocess.Popen([str(BIN / 'controller_node'), '--ros-args', '-p',
+                                 'robot_description_wait:=60.0', '-r',
+                                 f'/robot_description:={topic}'],
+                                stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while ros.tester.count_publishers(topic) + ros.tester.count_subscribers(topic) == 0:
+            assert proc.poll() is None, log.read_text()[-2000:]
+            assert time.monotonic() < deadline, 'controller_node never waited for ' + topic
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        proc.wait(timeout=STOP_TIMEOUT)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    text = log.read_text()
+    assert proc.returncode == 0, text[-2000:]
+    assert 'Traceback' not in text
+    assert took < STOP_TIMEOUT   # the 60 s wait cut short

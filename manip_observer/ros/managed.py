@@ -27,11 +27,15 @@ from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
 from .parameters import declare
+from .run import StopSignals
 from ..config.tables import AUTOSTART, DESCRIPTION, SHARED
 from ..core.model import ModelError
 from ..exits import first_line
 
 #: robot_state_publisher's robot_description: latched (transient local), reliable, depth 1
+#: s: the longest single wait for /robot_description while a process starts (a noted stop
+#: signal is seen within it)
+STOP_POLL = 0.1
 DESCRIPTION_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)
 
@@ -169,7 +173,7 @@ class ManagedNode(LifecycleNode):
             self.urdf_from = 'the /robot_description topic'
             self.description_is_arm = True
             return text
-        if not self.context.ok():
+        if not self.context.ok() or StopSignals.noted():
             raise ModelError('stopped while waiting for /robot_description')
         self.urdf_from = 'the shipped PUMA-560 URDF'
         self.get_logger().warn(
@@ -183,7 +187,9 @@ class ManagedNode(LifecycleNode):
         Return the latched /robot_description's text, waited for up to ``timeout`` s (None).
 
         The node need not spin: its own wait set takes the message, or an executor spinning
-        the node meanwhile hands it over.
+        the node meanwhile hands it over. A stop signal ends the wait: rclpy's (its guard
+        condition) or, while a process starts, one noted by :class:`StopSignals` (a wait of
+        at most ``STOP_POLL`` s at a time).
         """
         got: List[str] = []
         sub = self.create_subscription(String, '/robot_description',
@@ -192,14 +198,14 @@ class ManagedNode(LifecycleNode):
         sigint = SignalHandlerGuardCondition(context=self.context)   # Ctrl-C ends the wait
         end = time.monotonic() + timeout
         try:
-            while not got and self.context.ok():
+            while not got and self.context.ok() and not StopSignals.noted():
                 left = end - time.monotonic()
                 if left <= 0:
                     break
                 wait_set.clear_entities()
                 wait_set.add_subscription(sub.handle)
                 wait_set.add_guard_condition(sigint.handle)
-                wait_set.wait(int(left * 1e9))
+                wait_set.wait(int(min(left, STOP_POLL) * 1e9))
                 if sigint.handle.pointer in wait_set.get_ready_entities('guard_condition'):
                     break
                 if sub.handle.pointer in wait_set.get_ready_entities('subscription'):

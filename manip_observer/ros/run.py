@@ -14,6 +14,7 @@ from typing import Callable, List, Optional, Sequence
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.signals import install_signal_handlers, SignalHandlerOptions
 
 from .executor import LeanExecutor
 from .parameters import usage
@@ -65,23 +66,33 @@ class StopSignals:
     """
     Python-level SIGINT and SIGTERM handlers that only note the signal.
 
-    rclpy's own handlers (installed by ``rclpy.init``, chained to these) shut the context down
-    from a thread of their own, which ends ``spin``. Python's default SIGINT handler raised a
-    KeyboardInterrupt on top of that, at the main thread's next bytecode: often only once the
+    rclpy's own handlers shut the context down from a thread of their own, which ends
+    ``spin``; they are installed only once the nodes are built (:func:`run_nodes`). During the
+    start-up these note a stop signal, and the process stops once the nodes are built: rclpy's
+    handlers then would shut the context down while the main thread creates entities on it, a
+    race inside the middleware (a segfault on a loaded machine). Python's default SIGINT
+    handler raised a KeyboardInterrupt at the main thread's next bytecode: often only once the
     teardown (``destroy_node``, ``try_shutdown``) had begun, which it then broke off (exit 130,
-    or pybind11's "Unable to convert call argument" from inside rclpy). Installed before
-    ``rclpy.init``, these leave the stop to rclpy alone; a signal that comes before rclpy's
-    handlers are in place is seen in :attr:`received`.
+    or pybind11's "Unable to convert call argument" from inside rclpy). rclpy's handlers chain
+    to these.
     """
+
+    #: the stop signals noted in this process
+    received: List[int] = []
 
     def __init__(self):
         """Install the handlers (main thread only)."""
-        self.received: List[int] = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._note)
 
-    def _note(self, signum, _frame) -> None:
-        self.received.append(signum)
+    @staticmethod
+    def _note(signum, _frame) -> None:
+        StopSignals.received.append(signum)
+
+    @staticmethod
+    def noted() -> bool:
+        """Return whether a stop signal has come (a start-up's long waits end on it)."""
+        return bool(StopSignals.received)
 
 
 def run_node(prog: str, node_factory: Callable[[], Node], summary: str,
@@ -144,9 +155,12 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
     # hangs anywhere (start-up, spin, teardown) can say where (faulthandler's handler is C's,
     # so it answers while the main thread waits inside rcl)
     faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+    # a crash (SIGSEGV, SIGABRT, ...) writes every thread's traceback to stderr
+    faulthandler.enable(all_threads=True)
     try:
         use_package_dds_profile()  # before rclpy.init: FastDDS reads it then
-        rclpy.init(args=[prog] + ros_args)
+        # rclpy's signal handlers once the nodes are built (StopSignals)
+        rclpy.init(args=[prog] + ros_args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: B902 - rcl raises RCLError on bad --ros-args
         raise BadInput(f'bad ROS arguments ({first_line(exc)})') from None
     signal.signal(signal.SIGHUP, _sighup_stops)
@@ -160,23 +174,24 @@ def run_nodes(prog: str, factories: Sequence[Callable[[], Node]], help_text: str
             try:
                 nodes.append(factory())
             except (ModelError, ConfigError, ParamError, BadInput):
-                if not rclpy.ok():
+                if stops.received or not rclpy.ok():
                     return EXIT_OK
                 raise
             except ValueError as exc:
-                if not rclpy.ok():
+                if stops.received or not rclpy.ok():
                     return EXIT_OK
                 raise BadInput(str(exc)) from None
             except Exception as exc:  # noqa: B902 - e.g. RCLError on an unreadable params file
-                if not rclpy.ok():
+                if stops.received or not rclpy.ok():
                     return EXIT_OK  # a stop signal while starting shut the context down
                 if type(exc).__name__ == 'RCLError':
                     raise BadInput(first_line(exc)) from None
                 raise
-        if not rclpy.ok():
-            return EXIT_OK  # a stop signal while starting: no executor on a dead context
         if connect is not None:
             connect(nodes)
+        install_signal_handlers(SignalHandlerOptions.ALL)
+        if stops.received or not rclpy.ok():
+            return EXIT_OK  # a stop signal while starting: the nodes torn down, no spin
         try:
             spinner = make_executor(executor)
             for node in nodes:
