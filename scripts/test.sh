@@ -12,6 +12,9 @@ cd "$ROOT"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((RANDOM % 102))}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export MPLBACKEND=Agg
+# one BLAS thread per process: two workers (and the nodes they start) already fill the two
+# cores, and a threaded OpenBLAS on the package's small matrices only waits for its threads
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 paths=(test)
 for arg in "$@"; do
   case "$arg" in

@@ -214,7 +214,9 @@ def test_one_blas_thread_limits_and_restores_every_blas_library():
     def threads():
         return [d['num_threads'] for d in threadpoolctl.threadpool_info()
                 if d['user_api'] == 'blas']
-    before = threads()
-    with one_blas_thread():
-        assert threads() and all(n == 1 for n in threads())
-    assert threads() == before
+    with threadpoolctl.threadpool_limits(limits=2, user_api='blas'):   # whatever the env's
+        before = threads()
+        assert before and all(n == 2 for n in before)
+        with one_blas_thread():
+            assert all(n == 1 for n in threads())
+        assert threads() == before

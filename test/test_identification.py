@@ -68,6 +68,28 @@ def held_out_exact(res, true_arm):
 
 
 # -- ArmModel's full friction model and net weight -------------------------------------------
+def test_log_cholesky_parameters_invert_pinocchios_map():
+    # Pinocchio's forward map (log-Cholesky -> dynamic parameters) is the reference: random
+    # links come back to their x. |x| < 2.5 keeps the pseudo-inertia's condition number under
+    # e^10; at 1e-16 relative that is 1e-11, well inside 1e-9
+    from manip_observer.ident.identification import _log_cholesky, is_physical
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        x = np.clip(rng.standard_normal(10) * 0.7, -2.5, 2.5)
+        theta = pin.LogCholeskyParameters(x).toDynamicParameters()
+        np.testing.assert_allclose(_log_cholesky(theta), x, rtol=0, atol=1e-9)
+    # a point mass (no rotational inertia about its centre: a singular pseudo-inertia) has no
+    # log-Cholesky x; the shifted factorisation's reproduces its parameters to 1e-12 tr(J)
+    theta = pin.Inertia(2.0, np.array([0.1, -0.2, 0.05]), np.zeros((3, 3))).toDynamicParameters()
+    back = pin.LogCholeskyParameters(_log_cholesky(theta)).toDynamicParameters()
+    np.testing.assert_allclose(back, theta, rtol=0, atol=1e-10)
+    # principal moments that break the triangle inequality (not physical): the nearest x
+    theta = pin.Inertia(1.0, np.zeros(3), np.diag([0.1, 0.1, 0.5])).toDynamicParameters()
+    back = pin.LogCholeskyParameters(_log_cholesky(theta)).toDynamicParameters()
+    assert np.all(np.isfinite(back)) and is_physical(back)
+    assert np.abs(back - theta).max() < 0.5
+
+
 def test_urdf_only_model_is_unchanged_bit_for_bit():
     arm = load_arm()
     rng = np.random.default_rng(3)

@@ -346,9 +346,34 @@ def condition_number(W: np.ndarray, base: BaseParameters,
     return float(s[0] / s[-1]) if s[-1] > 0.0 else float('inf')
 
 
+#: of tr(J): the shift that makes a singular pseudo-inertia factorisable (:func:`_log_cholesky`)
+LOG_CHOLESKY_SHIFT = 1e-12
+
+
 def _log_cholesky(theta10: np.ndarray) -> np.ndarray:
-    """Return log-Cholesky parameters x with FromLogCholeskyParameters(x) == theta10."""
+    """
+    Return log-Cholesky parameters x with FromLogCholeskyParameters(x) == theta10.
+
+    Closed form (Rucker and Wensing 2022): the 4 x 4 pseudo-inertia J = U U^T with U upper
+    triangular, U = e^alpha [[e^d1, s12, s13, t1], [0, e^d2, s23, t2], [0, 0, e^d3, t3],
+    [0, 0, 0, 1]], and x = (alpha, d1, d2, d3, s12, s23, s13, t1, t2, t3), Pinocchio's order.
+    U is the Cholesky factor of J with its rows and columns reversed. A J that is singular (a
+    URDF's point mass, a link floored by :func:`physical_link`) is factorised as J + 1e-12
+    tr(J) I: x is then 1e-12 relative off, a start for the fit, not its result. A J that is
+    not positive semi-definite takes the nearest x by least squares.
+    """
     theta10 = np.asarray(theta10, dtype=float)
+    J = pin.PseudoInertia.FromDynamicParameters(theta10).toMatrix()
+    for shift in (0.0, LOG_CHOLESKY_SHIFT * max(float(np.trace(J)), 1e-300)):
+        try:
+            U = np.linalg.cholesky((J + shift * np.eye(4))[::-1, ::-1])[::-1, ::-1]
+        except np.linalg.LinAlgError:
+            continue
+        d = np.diag(U)
+        if np.all(d > 0.0):
+            U = U / d[3]
+            return np.array([np.log(d[3]), *np.log(np.diag(U)[:3]), U[0, 1], U[1, 2],
+                             U[0, 2], U[0, 3], U[1, 3], U[2, 3]])
 
     def res(x):
         return pin.LogCholeskyParameters(x).toDynamicParameters() - theta10
@@ -446,6 +471,7 @@ def fit(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
                     max_nfev, settle=True)[regularisation]
 
 
+@on_one_blas_thread
 def fit_path(W: np.ndarray, tau: np.ndarray, reg: Regressor, prior: np.ndarray,
              weights: Sequence[float], reference: Optional[np.ndarray] = None,
              max_nfev: int = 300, settle: bool = False) -> Dict[float, Fit]:
