@@ -1,11 +1,13 @@
 """launch.sh --lockstep: the arm owns the clock, and a run is the same run on any machine."""
 
 import json
+import os
 from pathlib import Path
 import re
 import subprocess
 import sys
 
+from conftest import spare_domain
 from manip_observer.bag.same_run import COMMANDS, differences, run_content, STAMPED
 import numpy as np
 import pytest
@@ -17,14 +19,27 @@ LAUNCH = ROOT / 'scripts' / 'launch.sh'
 PARAMS = str(ROOT / 'config' / 'manip_observer.yaml')
 
 
+def _command(bag: Path, *extra: str) -> list:
+    return ['bash', str(LAUNCH), '--lockstep', '--duration', '5', '--record', str(bag), *extra]
+
+
 def _launch(bag: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run(['bash', str(LAUNCH), '--lockstep', '--duration', '5', '--record',
-                           str(bag), *extra], capture_output=True, text=True, timeout=200)
+    return subprocess.run(_command(bag, *extra), capture_output=True, text=True, timeout=200)
 
 
 def test_two_lockstep_runs_are_the_same_run_and_track_as_offline(tmp_path):
-    first = _launch(tmp_path / 'a', '--max-error', '2')
-    second = _launch(tmp_path / 'b')
+    # the two at once, each on a domain of its own: each run is the other's load
+    env = dict(os.environ, ROS_DOMAIN_ID=str(spare_domain(int(os.environ['ROS_DOMAIN_ID']))))
+    with subprocess.Popen(_command(tmp_path / 'b'), stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, env=env) as other:
+        try:
+            first = _launch(tmp_path / 'a', '--max-error', '2')
+            out, err = other.communicate(timeout=200)
+        finally:
+            if other.poll() is None:
+                other.kill()
+                other.communicate(timeout=30)
+    second = subprocess.CompletedProcess(other.args, other.returncode, out, err)
     assert first.returncode == 0, first.stderr[-3000:]
     assert second.returncode == 0, second.stderr[-3000:]
     a, b = run_content(tmp_path / 'a'), run_content(tmp_path / 'b')

@@ -33,6 +33,8 @@ PLAY_TIMEOUT = 60.0  # seconds for play_bag to play the 11 s sample at its recor
 # Tolerance: the median sample's difference below a third of the observer's own RMS error on
 # this bag (0.030, 0.046 rad/s against the truth).
 TOLERANCE_MEDIAN = 0.01  # rad/s
+#: s without an estimate after the play: nothing more in flight (an estimate takes ms)
+QUIET = 1.0
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -131,10 +133,16 @@ def test_live_observer_on_played_bag_equals_replay(tmp_path):
             executor.spin_once(timeout_sec=0.05)
         out, err = player.communicate(timeout=10)
         assert player.returncode == 0, err
-        # the last estimates are in flight: wait until every offline stamp arrived (bounded)
+        # the last estimates are in flight: wait until every offline stamp arrived, or none
+        # has come for QUIET s (the rest were dropped live), bounded
         deadline = time.monotonic() + 10.0
+        count, since = len(live), time.monotonic()
         while len(live) < len(offline) and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
+            if len(live) != count:
+                count, since = len(live), time.monotonic()
+            elif time.monotonic() - since > QUIET:
+                break
     finally:
         if player is not None and player.poll() is None:
             stop(player)
