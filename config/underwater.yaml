@@ -3,8 +3,9 @@
 #       --params-file config/underwater.yaml
 #   run_experiment --out DIR --params config/underwater.yaml
 # (run_experiment's defaults are the paper's setup, so this file alone is the paper in water.)
-# Only the simulated arm is in water: the estimators and the controller keep the URDF's dry
-# model, so the water is their model error. Per link = per joint of `joints` (shoulder: the
+# By default only the simulated arm is in water: the estimators and the controller keep the
+# URDF's dry model, so the water is their model error; model_water: true gives them the water
+# too (config/underwater_model.yaml). Per link = per joint of `joints` (shoulder: the
 # upper arm, elbow: the forearm); points are x, y, z in the link's joint frame (x along the
 # link). Units SI.
 #
@@ -34,12 +35,11 @@
 #   spirit of the ROV damping models of T. I. Fossen, Handbook of Marine Craft Hydrodynamics
 #   and Motion Control, Wiley 2011. Underwater-manipulator hydrodynamics of this form were
 #   validated by T. W. McLain and S. M. Rock (IJRR 1998).
-sim_arm:
+/**:
   ros__parameters:
-    # Hz: half the dry 1500 (still a common multiple of 150 and 250) to keep an 11 s offline
-    # run under a second with the water's forces; measured: every metric of the paper's study
-    # within 1e-9 of the seed spread dry, within 0.03 of it in water (README, the arm in water)
-    physics_rate: 750.0
+    # the water: the simulated arm's, and with model_water: true (e.g. an overlay file, or
+    # -p model_water:=true) the observer's and controller's model's too
+    model_water: false
     water_density: 1025.0                         # kg/m^3
     buoyancy_volume: [0.00849, 0.00234]           # m^3 per link: half the dry weight
     buoyancy_center: [0.216, 0.0, 0.0, 0.215, 0.0, 0.0]   # m, x y z per link
@@ -47,3 +47,9 @@ sim_arm:
     drag_linear: [3.5, 1.8]                       # N s/m per link
     drag_quadratic: [35.0, 18.0]                  # N s^2/m^2 per link (C_d = 1.0)
     drag_point: [0.272, 0.0, 0.0, 0.271, 0.0, 0.0]       # m, x y z per link
+sim_arm:
+  ros__parameters:
+    # Hz: half the dry 1500 (still a common multiple of 150 and 250) to keep an 11 s offline
+    # run under a second with the water's forces; measured: every metric of the paper's study
+    # within 1e-9 of the seed spread dry, within 0.03 of it in water (README, the arm in water)
+    physics_rate: 750.0

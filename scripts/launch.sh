@@ -30,7 +30,9 @@ this script, even when it is SIGKILLed; SIGHUP stops the run like Ctrl-C.
 
   --duration S    seconds to run (default: move_start + move_duration of FILE + $SETTLE s)
   --record BAG    bag folder to create (default: bags/run-YYYYmmdd-HHMMSS in the checkout)
-  --params FILE   parameter file (default: config/manip_observer.yaml)
+  --params FILE   parameter file (default: config/manip_observer.yaml); repeated, the files
+                  apply in order, an overlay after its base (config/underwater.yaml, then
+                  config/underwater_model.yaml: the water in the model too)
   --estimator E   the observer's estimator: observer | filtered_diff | kalman | levant |
                   full_order | model_kf (default: from FILE). kalman's default S is for
                   replay: live it needs kalman_gains >= 50 at the default gains (a FILE)
@@ -74,7 +76,7 @@ bad_usage() {
 
 DURATION=''
 BAG=''
-PARAMS="$ROOT/config/manip_observer.yaml"
+PARAMS_FILES=()   # --params, in order (default: config/manip_observer.yaml)
 ESTIMATOR=''
 MAX_ERROR='2'
 NO_SIM=0
@@ -99,7 +101,7 @@ while [ $# -gt 0 ]; do
       case "$1" in
         --duration) DURATION="$2" ;;
         --record) BAG="$2" ;;
-        --params) PARAMS="$2" ;;
+        --params) PARAMS_FILES+=("$2") ;;
         --estimator) ESTIMATOR="$2" ;;
         --max-error) MAX_ERROR="$2" ;;
         --handoff) HANDOFF="$2" ;;
@@ -114,9 +116,13 @@ fi
 if [ -n "$DURATION" ] && ! [[ "$DURATION" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)$ ]]; then
   bad_usage "--duration $DURATION: not a number of seconds"
 fi
-if ! [ -f "$PARAMS" ] || ! [ -r "$PARAMS" ]; then
-  bad_usage "--params $PARAMS: no such readable file"
-fi
+[ ${#PARAMS_FILES[@]} -gt 0 ] || PARAMS_FILES=("$ROOT/config/manip_observer.yaml")
+for f in "${PARAMS_FILES[@]}"; do
+  if ! [ -f "$f" ] || ! [ -r "$f" ]; then
+    bad_usage "--params $f: no such readable file"
+  fi
+done
+PARAMS="$(IFS=,; echo "${PARAMS_FILES[*]}")"   # for the messages
 if [ -n "$ESTIMATOR" ] && ! [[ "$ESTIMATOR" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]]; then
   bad_usage "--estimator $ESTIMATOR: not an estimator name"
 fi
@@ -151,7 +157,8 @@ fi
 
 # What the nodes make of their arguments (manip_observer.config.ros_args): the observer's
 # urdf_path and effort_source, and the names each recorded topic is remapped to.
-ROS_ARGS=(--ros-args --params-file "$PARAMS")
+ROS_ARGS=(--ros-args)
+for f in "${PARAMS_FILES[@]}"; do ROS_ARGS+=(--params-file "$f"); done
 if ! PLAN="$("$VENV_PY" - "${ROS_ARGS[@]}" "${EXTRA[@]}" <<'EOF'
 import sys
 from manip_observer.config.params import is_shipped_urdf
@@ -217,13 +224,16 @@ export MANIP_OBSERVER_LAUNCH_ID="${MANIP_OBSERVER_LAUNCH_ID:-$$-$(date +%s%N)}"
 export MANIP_OBSERVER_PARENT_PID=$$
 
 if [ -z "$DURATION" ]; then
-  if ! DURATION="$("$VENV_PY" - "$PARAMS" "$SETTLE" <<'EOF'
+  if ! DURATION="$("$VENV_PY" - "$SETTLE" "${PARAMS_FILES[@]}" <<'EOF'
 import sys
 import yaml
-with open(sys.argv[1]) as f:
-    doc = yaml.safe_load(f) or {}
-p = (doc.get('controller') or {}).get('ros__parameters') or {}
-print(float(p.get('move_start', 1.0)) + float(p.get('move_duration', 3.0)) + float(sys.argv[2]))
+p = {}
+for path in sys.argv[2:]:   # in order: a later file's value wins
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    for section in ('/**', '**', 'controller', '/controller'):
+        p.update((doc.get(section) or {}).get('ros__parameters') or {})
+print(float(p.get('move_start', 1.0)) + float(p.get('move_duration', 3.0)) + float(sys.argv[1]))
 EOF
 )"; then
     bad_usage "--params $PARAMS: cannot read move_start and move_duration"
@@ -480,7 +490,8 @@ if [ "$NO_SIM" = 1 ] && ! grep -q -E '\[observer\].*: published [1-9]' "$OBSERVE
 fi
 echo "$PROG: final counters:" >&2
 grep -h -E '\]: (published|sent) ' "${NODE_LOGS[@]}" | sed 's/^/  /' >&2 || true
-SUMMARY_ARGS=("$BAG" --params "$PARAMS" --urdf "$URDF_PATH")
+SUMMARY_ARGS=("$BAG" --urdf "$URDF_PATH")
+for f in "${PARAMS_FILES[@]}"; do SUMMARY_ARGS+=(--params "$f"); done
 if [ -n "$MAX_ERROR" ]; then SUMMARY_ARGS+=(--max-error "$MAX_ERROR"); fi
 if [ "$NO_SIM" = 1 ] && [ "$CONTROL" = 0 ]; then SUMMARY_ARGS+=(--estimates-only); fi
 for name in "${TOPICS[@]}"; do SUMMARY_ARGS+=(--remap "$name:=${REMAPPED[$name]}"); done

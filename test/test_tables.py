@@ -17,7 +17,7 @@ PARAM_FILES = sorted((ROOT / 'config').glob('*.yaml'))
 def _sections(path: Path):
     for name, body in yaml.safe_load(path.read_text()).items():
         name = name.lstrip('/')
-        table = tables.SHARED if name == '**' else tables.NODES.get(name)
+        table = tables.ANY_NODE if name == '**' else tables.NODES.get(name)
         if table is not None:
             yield name, {p.name: p for p in table}, body['ros__parameters']
 

@@ -7,7 +7,7 @@ from typing import Optional, Sequence
 
 
 from ..bag.bagfile import BagError
-from ..config.params import ConfigError, load_arm, load_params, node_params
+from ..config.params import ConfigError, load_arm, load_params_files, node_params
 from ..core.model import ModelError
 from ..exits import BadInput, Parser, run
 from ..offline.launch_summary import failures, format_summary, summarize
@@ -22,9 +22,10 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser.add_argument('--json', metavar='FILE', help='also write the summary as JSON')
     parser.add_argument('--max-error', type=float, metavar='DEG', default=None,
                         help="fail when a joint's largest tracking error exceeds DEG")
-    parser.add_argument('--params', metavar='YAML', default=None,
+    parser.add_argument('--params', metavar='YAML', default=None, action='append',
                         help="the run's parameter file: its URDF's effort limits count the "
-                             "commands at a limit, which fail the run (default: the package's)")
+                             "commands at a limit, which fail the run (default: the package's);"
+                             ' repeated, the files apply in order')
     parser.add_argument('--urdf', metavar='FILE', default=None,
                         help="the run's URDF (default: the urdf_path of --params)")
     parser.add_argument('-r', '--remap', action='append', default=[], metavar='NAME:=TOPIC',
@@ -40,7 +41,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         if not sep or not name.strip('/') or not topic.strip('/'):
             parser.error(f'--remap {rule}: not NAME:=TOPIC')
         names['/' + name.strip('/')] = '/' + topic.strip('/')
-    shared = node_params(load_params(args.params), '**')
+    shared = node_params(load_params_files(args.params or [None]), '**')
     urdf = shared.get('urdf_path') or '' if args.urdf is None else args.urdf
     arm = load_arm(urdf, shared.get('joints') or None)
     try:

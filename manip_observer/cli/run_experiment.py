@@ -201,9 +201,10 @@ def build_parser() -> exits.Parser:
     parser.add_argument('--seeds', type=int, default=None,
                         help="number of seeds (default: the YAML's, 10, for paper; "
                              f'{STUDY_SEEDS} for the studies)')
-    parser.add_argument('--params', default=None, metavar='YAML',
+    parser.add_argument('--params', default=None, metavar='YAML', action='append',
                         help="parameter file (default: config/paper.yaml, the paper's gains; "
-                             'config/manip_observer.yaml has the live ones)')
+                             'config/manip_observer.yaml has the live ones); repeated, the '
+                             'files apply in order (an overlay after its base)')
     parser.add_argument('--estimators', nargs='+', metavar='NAME', default=None,
                         help='estimators to run (default: observer filtered_diff for paper, '
                              f'all of {" ".join(SWEEPS)} for the studies)')

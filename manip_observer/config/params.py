@@ -13,7 +13,9 @@ import numpy as np
 import yaml
 
 from .paths import default_params, default_urdf
-from .tables import check_section, default, GUARDS, NODES, OBSERVER, ParamError, SHARED
+from .tables import (ANY_NODE, check_section, default, GUARDS, NODES, OBSERVER, ParamError,
+                     SHARED)
+from ..core.hydro import HydroParams, model_in_water
 from ..core.model import ArmModel, ModelError
 from ..core.model_file import apply_model_file, read_model_file
 from ..estimators import estimator_settings, ESTIMATORS, Setting
@@ -192,12 +194,30 @@ def load_params(path: Optional['str | Path'] = None) -> dict:
     merged = {name: {**shared, **params} for name, params in nodes.items()}
     merged['**'] = dict(shared)
     for name, values in merged.items():
-        table = SHARED if name == '**' else NODES.get(name)
+        table = ANY_NODE if name == '**' else NODES.get(name)
         if table is not None:
             try:
                 check_section(table, values)
             except ParamError as exc:
                 raise ConfigError(f'{exc} ({path}, section {name})') from None
+    return merged
+
+
+def load_params_files(paths: Sequence['str | Path']) -> dict:
+    """
+    Read parameter files in order into one ``{node_name: {parameter: value}}``.
+
+    A later file's value wins, as with repeated ``--params-file`` of a node: an overlay (e.g.
+    config/underwater.yaml) after its base. Each file is checked as :func:`load_params` does.
+
+    :param paths: the YAML files, at least one
+    :raises ConfigError: on a missing or malformed file
+    """
+    merged: dict = {}
+    for path in paths:
+        params = load_params(path)
+        for name in set(merged) | set(params):
+            merged[name] = {**node_params(merged, name), **node_params(params, name)}
     return merged
 
 
@@ -219,7 +239,8 @@ def is_shipped_urdf(urdf_path: str) -> bool:
 def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
              rotor_inertia: Optional[Sequence[float]] = None,
              model_params: str = '', description: str = '',
-             description_is_arm: bool = False) -> ArmModel:
+             description_is_arm: bool = False,
+             water: Optional[HydroParams] = None) -> ArmModel:
     """
     Build the arm model the way every executable does.
 
@@ -239,7 +260,9 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
         shipped URDF (its PUMA defaults apply)
     :param description_is_arm: ``description`` is the whole arm, all its movable joints (the
         /robot_description topic with no ``urdf_path``)
-    :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file
+    :param water: the model in this water (``model_water``: :func:`~..core.hydro.model_in_water`)
+    :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file, or a
+        ``water`` without any term
     """
     doc = None
     if model_params:
@@ -275,6 +298,8 @@ def load_arm(urdf_path: str = '', joints: Optional[Sequence[str]] = None,
     arm.set_rotor_inertia(ri)
     if doc is not None:
         apply_model_file(arm, model_params)
+    if water is not None:
+        arm = model_in_water(arm, water)
     return arm
 
 

@@ -157,6 +157,39 @@ SHARED = (
 )
 
 
+#: the water around the arm (hydro.Hydrodynamics), shared: the simulated arm's truth, and the
+#: estimators' and controller's model with ``model_water``. Per link = per joint of `joints`,
+#: points in that joint's frame; all off when unset (config/underwater.yaml sets them)
+WATER = (
+    Param('model_water', 'bool',
+          "the observer's and the controller's model carries the water below (added mass in H "
+          'and C, buoyancy in g, the drag in psi and the feed-forward), as the simulated arm '
+          'integrates it; false: the dry URDF (the water is their model error); the sim arm '
+          'ignores it', False),
+    Param('water_density', 'double',
+          'kg/m^3, density of the surrounding water', SEA_WATER_DENSITY,
+          low=0.0, high=2000.0),
+    Param('buoyancy_volume', 'double[]',
+          'm^3 per link (or one for all), displaced volume V: buoyancy rho g V upward at '
+          'buoyancy_center', default_doc='none (no buoyancy)'),
+    Param('buoyancy_center', 'double[]',
+          'm, x y z per link flattened (or one x y z for all), centre of buoyancy in the '
+          "link's joint frame; the added mass sits there too", default_doc='the joint'),
+    Param('added_mass', 'double[]',
+          'kg per link (or one for all), water moving with the link: adds inertia at '
+          'buoyancy_center, no weight', default_doc='none'),
+    Param('drag_linear', 'double[]',
+          'N s/m per link (or one for all), d_l of the drag F = -(d_l + d_q |v|) v at '
+          'drag_point', default_doc='none'),
+    Param('drag_quadratic', 'double[]',
+          'N s^2/m^2 per link (or one for all), d_q of the drag at drag_point',
+          default_doc='none'),
+    Param('drag_point', 'double[]',
+          'm, x y z per link flattened (or one x y z for all), where the drag acts, in the '
+          "link's joint frame", default_doc='the joint'),
+)
+
+
 #: the managed nodes' (observer, controller) start
 AUTOSTART = Param('autostart', 'bool',
                   'configure and activate at start (a managed node: ~/change_state, '
@@ -268,29 +301,6 @@ SIM_ARM = (
     Param('lockstep_timeout', 'double',
           's of wall time a lockstep step waits for an estimate or an acknowledgement before '
           'the run ends as failed', 5.0, low=0.01, high=3600.0),
-    # the water around the arm (hydro.Hydrodynamics): per link = per joint of `joints`, points
-    # in that joint's frame; all off when unset (config/underwater.yaml sets them)
-    Param('water_density', 'double',
-          'kg/m^3, density of the surrounding water', SEA_WATER_DENSITY,
-          low=0.0, high=2000.0),
-    Param('buoyancy_volume', 'double[]',
-          'm^3 per link (or one for all), displaced volume V: buoyancy rho g V upward at '
-          'buoyancy_center', default_doc='none (no buoyancy)'),
-    Param('buoyancy_center', 'double[]',
-          'm, x y z per link flattened (or one x y z for all), centre of buoyancy in the '
-          "link's joint frame; the added mass sits there too", default_doc='the joint'),
-    Param('added_mass', 'double[]',
-          'kg per link (or one for all), water moving with the link: adds inertia at '
-          'buoyancy_center, no weight', default_doc='none'),
-    Param('drag_linear', 'double[]',
-          'N s/m per link (or one for all), d_l of the drag F = -(d_l + d_q |v|) v at '
-          'drag_point', default_doc='none'),
-    Param('drag_quadratic', 'double[]',
-          'N s^2/m^2 per link (or one for all), d_q of the drag at drag_point',
-          default_doc='none'),
-    Param('drag_point', 'double[]',
-          'm, x y z per link flattened (or one x y z for all), where the drag acts, in the '
-          "link's joint frame", default_doc='the joint'),
 )
 
 
@@ -460,10 +470,13 @@ CONTROLLER = (
 
 #: every node's whole table, by node name (the sections of the parameter file)
 NODES: Dict[str, Tuple[Param, ...]] = {
-    'sim_arm': SHARED + SIM_ARM,
-    'observer': SHARED + GUARDS + OBSERVER,
-    'controller': SHARED + GUARDS + CONTROLLER,
+    'sim_arm': SHARED + WATER + SIM_ARM,
+    'observer': SHARED + WATER + GUARDS + OBSERVER,
+    'controller': SHARED + WATER + GUARDS + CONTROLLER,
 }
+
+#: the keys a shared ``/**`` section may set: every node declares them
+ANY_NODE = SHARED + WATER
 
 
 def _rows(table: Sequence[Param]) -> list:
@@ -488,6 +501,8 @@ def markdown() -> str:
              '`replay_bag`, `identify_model` and `run_experiment` read the same file and check '
              'it against the same tables.', '']
     for title, table in (('Shared by every node (`/**`)', SHARED),
+                         ("The water (`/**`, or the sim arm's section for the simulated "
+                          'water alone)', WATER),
                          ('Measurement checks (observer and controller)', GUARDS),
                          ('sim_arm', SIM_ARM), ('observer', OBSERVER),
                          ('controller', CONTROLLER)):

@@ -162,13 +162,21 @@ class ComputedTorqueController:
 
     def feedforward(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
                     qd_ddot: np.ndarray) -> np.ndarray:
-        """Return H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) (N m); g(q) at rest."""
+        """
+        Return H(q) q_d'' + C(q, v) q_d' + F q_d' + g(q) (N m); g(q) at rest.
+
+        A model in water (``model_water``) adds the drag at q_d' beside F q_d' (its H, C and
+        g carry the added mass and the buoyancy).
+        """
         m = self.model
         if not (any_true(qd_dot != 0.0) or any_true(qd_ddot != 0.0)):
             # a trajectory at rest (before and after the move): the other terms are zeros
             return m.gravity(q)
-        return (m.inertia(q) @ qd_ddot + m.coriolis(q, v) @ qd_dot + m.friction(qd_dot)
-                + m.gravity(q))
+        tau = (m.inertia(q) @ qd_ddot + m.coriolis(q, v) @ qd_dot + m.friction(qd_dot)
+               + m.gravity(q))
+        if m.water is not None:
+            tau = tau - m.water_drag(q, qd_dot)
+        return tau
 
     def compute(self, q: np.ndarray, v: np.ndarray, qd: np.ndarray, qd_dot: np.ndarray,
                 qd_ddot: np.ndarray, disturbance: Optional[np.ndarray] = None

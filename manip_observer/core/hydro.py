@@ -261,6 +261,35 @@ class Hydrodynamics:
         return kinetic + potential
 
 
+def model_in_water(dry: ArmModel, params: HydroParams) -> ArmModel:
+    """
+    Return the estimators' and the controller's model of ``dry`` in water (``model_water``).
+
+    The plant model of :class:`Hydrodynamics` (added mass in the links' inertia, so in H and
+    C) with the water attached (:attr:`ArmModel.water`): its g(q) is the weight less the
+    buoyancy and the added mass's lift, its :meth:`ArmModel.psi` and inverse dynamics carry the
+    drag, exactly as the simulated arm integrates them. Friction, rotor inertia and effort
+    limits are ``dry``'s.
+
+    :param dry: the arm in air (the URDF's model, or an identified one without a net weight)
+    :param params: the water's parameters
+    :raises ModelError: when no term of the water acts, on a model that already carries a net
+        weight (the water counted twice), or on a bad value
+    """
+    if not params.enabled():
+        raise ModelError('model_water: true, but no water term is set (buoyancy_volume, '
+                         'added_mass, drag_linear or drag_quadratic, in the shared /** section '
+                         'for the observer and the controller)')
+    if dry.net_weight is not None:
+        raise ModelError('model_water: true with a model_params that has a net weight: the '
+                         'water counted twice (one or the other)')
+    water = Hydrodynamics(dry, params)
+    wet = water.arm.fork()
+    wet.source = dry.source   # the URDF's path: what the arm is (e.g. the shipped PUMA's)
+    wet.water = water
+    return wet
+
+
 def hydrodynamics(dry: ArmModel, params: Optional[HydroParams]) -> Optional[Hydrodynamics]:
     """Return the water model of ``dry`` under ``params``, or None when no term acts."""
     if params is None or not params.enabled():

@@ -73,6 +73,9 @@ class ArmModel:
         self._linear_friction = True
         #: N m per joint: the identification's held-out torque residual RMS (None: URDF values)
         self.torque_residual_rms: Optional[np.ndarray] = None
+        #: the water in the model (``core.hydro.model_in_water``): its ``lift_torque(q)`` and
+        #: ``drag_forces(q, v)`` in Pinocchio's order, over this model; None: in air
+        self.water = None
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -164,6 +167,7 @@ class ArmModel:
         self._linear_friction = other._linear_friction
         self.torque_residual_rms = (None if other.torque_residual_rms is None
                                     else np.array(other.torque_residual_rms, dtype=float))
+        self.water = other.water
         if hasattr(other, 'rotor_inertia'):
             self.rotor_inertia = np.array(other.rotor_inertia, dtype=float)
 
@@ -262,8 +266,8 @@ class ArmModel:
 
     @property
     def linear_dynamics(self) -> bool:
-        """Return whether the model is the URDF's alone: friction F v, no net weight."""
-        return self._linear_friction and self.net_weight is None
+        """Return whether the model is the URDF's alone: friction F v, no net weight, dry."""
+        return self._linear_friction and self.net_weight is None and self.water is None
 
     def net_weight_torque(self, q: np.ndarray) -> np.ndarray:
         """Return the net-weight term of g(q) (N m); zero without one."""
@@ -326,12 +330,26 @@ class ArmModel:
             pin.computeCoriolisMatrix(self.model, self.data, self.to_pin(q), self.to_pin(v)))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
-        """Return g(q) (N m), the net-weight term included."""
-        g = self.from_pin(
-            pin.computeGeneralizedGravity(self.model, self.data, self.to_pin(q)))
+        """Return g(q) (N m), the net-weight term included; in water, less the buoyancy."""
+        qp = self.to_pin(q)
+        g = pin.computeGeneralizedGravity(self.model, self.data, qp)
+        if self.water is not None:
+            g = g - self.water.lift_torque(qp)
+        g = self.from_pin(g)
         if self.net_weight is not None:
             g = g + self.net_weight_torque(q)
         return g
+
+    def water_drag(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Return the torque (N m) the water's drag puts on the joints at (q, v); 0 in air."""
+        if self.water is None:
+            return np.zeros(self.nv)
+        qp, vp = self.to_pin(q), self.to_pin(v)
+        zero = np.zeros(self.nv)
+        fext = self.water.drag_forces(qp, vp)
+        # rnea(q, v, 0) - rnea(q, v, 0, fext) = sum_i J_i^T f_i
+        return self.from_pin(np.asarray(pin.rnea(self.model, self.data, qp, vp, zero))
+                             - np.asarray(pin.rnea(self.model, self.data, qp, vp, zero, fext)))
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         """Return f(v) = F v + F_c tanh(v / v_s) + offset (+ f_s(v)) (N m); F v with the URDF."""
@@ -401,18 +419,33 @@ class ArmModel:
 
         One articulated-body (``pin.aba``) call; it is also the forward dynamics of eq. (2).
         f is :meth:`friction`; the net-weight term of g is subtracted here when there is one.
+        In water (:attr:`water`): H and C carry the added mass, g the buoyancy, and the drag
+        enters as the links' external forces, as the simulated arm integrates them.
         """
         tau_net = tau - self.friction(v)
         if self.net_weight is not None:
             tau_net = tau_net - self.net_weight_torque(q)
-        return self.from_pin(pin.aba(self.model, self.data, self.to_pin(q), self.to_pin(v),
-                                     self.to_pin(tau_net)))
+        qp, vp = self.to_pin(q), self.to_pin(v)
+        if self.water is None:
+            return self.from_pin(pin.aba(self.model, self.data, qp, vp, self.to_pin(tau_net)))
+        tau_pin = self.to_pin(tau_net) + self.water.lift_torque(qp)
+        return self.from_pin(pin.aba(self.model, self.data, qp, vp, tau_pin,
+                                     self.water.drag_forces(qp, vp)))
 
     forward_dynamics = psi
 
     def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """Return tau = H a + C v + f(v) + g (N m), by ``pin.rnea`` (net weight included)."""
-        tau = pin.rnea(self.model, self.data, self.to_pin(q), self.to_pin(v), self.to_pin(a))
+        """
+        Return tau = H a + C v + f(v) + g (N m), by ``pin.rnea`` (net weight included).
+
+        In water, less the buoyancy's and the drag's torques (:meth:`psi`'s inverse).
+        """
+        qp, vp, ap = self.to_pin(q), self.to_pin(v), self.to_pin(a)
+        if self.water is None:
+            tau = pin.rnea(self.model, self.data, qp, vp, ap)
+        else:
+            tau = (pin.rnea(self.model, self.data, qp, vp, ap, self.water.drag_forces(qp, vp))
+                   - self.water.lift_torque(qp))
         tau = self.from_pin(tau) + self.friction(v)
         if self.net_weight is not None:
             tau = tau + self.net_weight_torque(q)

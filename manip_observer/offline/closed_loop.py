@@ -15,16 +15,17 @@ The plant (RK4 at ``physics_rate``), the potentiometer (``publish_rate``), the e
 
 from dataclasses import dataclass, field
 import math
-from typing import Any, Dict, List, Optional
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
 from .mismatch import scale_links
-from ..config.params import (ConfigError, estimator_options, gains_key, load_arm, load_params,
-                             node_params, per_joint_or_default, pipeline_settings, PUMA_KD,
-                             PUMA_KP)
+from ..config.params import (ConfigError, estimator_options, gains_key, load_arm,
+                             load_params_files, node_params, per_joint_or_default,
+                             pipeline_settings, PUMA_KD, PUMA_KP)
 from ..config.paths import paper_params
-from ..config.tables import CONTROLLER, default, GUARDS, OBSERVER, SHARED, SIM_ARM
+from ..config.tables import CONTROLLER, default, GUARDS, OBSERVER, SHARED, SIM_ARM, WATER
 from ..core.blas import one_blas_thread
 from ..core.controller import (ComputedTorqueController, eq6_inputs, hold_lead, max_extrapolation,
                                NonFiniteEffort)
@@ -99,7 +100,9 @@ class Setup:
     plant_mass_scale: float = 1.0       # the simulated forearm's mass and inertia (model error)
     true_velocity: bool = False         # the controller gets the plant's velocity (reference)
     # the water around the simulated arm (hydro.HydroParams; per link, all off when unset)
-    water_density: float = default(SIM_ARM, 'water_density')  # kg/m^3
+    # and, with model_water, in the estimators' and controller's model too
+    model_water: bool = default(WATER, 'model_water')
+    water_density: float = default(WATER, 'water_density')  # kg/m^3
     buoyancy_volume: Optional[List[float]] = None   # m^3 per link
     buoyancy_center: Optional[List[float]] = None   # m, x y z per link in its joint frame
     added_mass: Optional[List[float]] = None        # kg per link
@@ -134,14 +137,16 @@ class Setup:
     seeds: int = 10
 
     @classmethod
-    def from_params(cls, path: Optional[str] = None) -> 'Setup':
+    def from_params(cls, path: 'Optional[str | Sequence[str]]' = None) -> 'Setup':
         """
         Read the setup from a ROS 2 parameter file (the paper's, config/paper.yaml, by default).
 
-        :param path: the YAML file
+        :param path: the YAML file, or files applied in order (an overlay after its base)
         :raises ConfigError: on an unreadable file or a value of the wrong type
         """
-        params = load_params(path or paper_params())
+        paths = [path] if isinstance(path, (str, Path)) else list(path or [])
+        params = load_params_files(paths or [paper_params()])
+        where = ', '.join(map(str, paths)) or 'parameters'   # for the messages
         merged: Dict[str, object] = {}
         for node in ('sim_arm', 'observer', 'controller'):
             merged.update(node_params(params, node))
@@ -161,9 +166,9 @@ class Setup:
         if 'noise_stddev_deg' not in merged and 'position_noise_stddev_deg' in merged:
             kwargs['noise_stddev_deg'] = merged['position_noise_stddev_deg']  # it follows
         setup = cls(**kwargs)
-        for key in ('hold_compensation', 'disturbance_feedforward'):
+        for key in ('hold_compensation', 'disturbance_feedforward', 'model_water'):
             if not isinstance(getattr(setup, key), bool):
-                raise ConfigError(f'{path or "parameters"}: {key} must be true or false, got '
+                raise ConfigError(f'{where}: {key} must be true or false, got '
                                   f'{getattr(setup, key)!r}')
         try:
             setup.noise_stddev_deg = float(setup.noise_stddev_deg)
@@ -175,7 +180,7 @@ class Setup:
             setup.seeds = int(setup.seeds)
             setup.quantization_bits = int(setup.quantization_bits)
         except (TypeError, ValueError):
-            raise ConfigError(f'{path or "parameters"}: duration, max_physics_step, seeds, '
+            raise ConfigError(f'{where}: duration, max_physics_step, seeds, '
                               'quantization_bits, noise_stddev_deg, position_noise_stddev_deg '
                               'and sample_period must be numbers') from None
         return setup
@@ -208,6 +213,18 @@ class Setup:
             return excitation(arm, q_start, t0, settings)
         except ExcitationError as exc:
             raise ConfigError(str(exc)) from None
+
+    def model_arm(self) -> ArmModel:
+        """
+        Return the estimators' and the controller's model of this run.
+
+        The URDF's (``model_params``' when set), in the water of the hydrodynamic keys with
+        ``model_water``; the plant's water is :meth:`hydro` either way.
+
+        :raises ModelError: on an unusable URDF or model file, or model_water without water
+        """
+        return load_arm(self.urdf_path, self.joints, self.rotor_inertia, self.model_params,
+                        water=self.hydro() if self.model_water is True else None)
 
     def hydro(self) -> HydroParams:
         """Return the water around the simulated arm (no term acting when none is set)."""
@@ -392,10 +409,11 @@ def _simulate(setup: Setup, estimator: str, seed: int, arm: Optional[ArmModel] =
         Coulomb friction, :mod:`manip_observer.offline.mismatch`); None: none
     """
     if arm is None:
-        arm = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, setup.model_params)
+        arm = setup.model_arm()
     if plant_arm is None:
-        # the simulated truth is the URDF's arm; an identified model is the estimators' only
-        truth = arm if not setup.model_params else \
+        # the simulated truth is the URDF's dry arm (the plant adds the water itself); an
+        # identified or wet model is the estimators' only
+        truth = arm if not (setup.model_params or setup.model_water) else \
             load_arm(setup.urdf_path, arm.joint_names, setup.rotor_inertia)
         plant_arm = truth if setup.plant_mass_scale == 1.0 else \
             scaled_last_link(truth, setup.plant_mass_scale)

@@ -23,11 +23,10 @@ _PLANTS: Dict[tuple, object] = {}
 
 
 def cached_arm(setup):
-    model_params = getattr(setup, 'model_params', '')
     key = (setup.urdf_path, tuple(setup.joints or ()), tuple(setup.rotor_inertia or ()),
-           model_params)
+           setup.model_params, setup.model_water is True and setup.hydro())
     if key not in _ARMS:
-        _ARMS[key] = load_arm(setup.urdf_path, setup.joints, setup.rotor_inertia, model_params)
+        _ARMS[key] = setup.model_arm()
     return _ARMS[key]
 
 

@@ -369,7 +369,8 @@ class ControllerNode(ManagedNode):
         self.health = Health(self, self.loop_rate, self._health)
         self.get_logger().info(
             f'URDF from {self.urdf_from}: joints {", ".join(arm.joint_names)}; '
-            f'kp {self.controller.kp.tolist()}'
+            + ('the water in the model; ' if arm.water is not None else '')
+            + f'kp {self.controller.kp.tolist()}'
             f', kd {self.controller.kd.tolist()}, '
             + (f'{self.control_rate:g} Hz' if self.trigger == 'timer'
                else 'a step on each estimate'))

@@ -164,7 +164,8 @@ class ObserverNode(ManagedNode):
         note = self.pipeline.estimator.describe()
         self.get_logger().info(
             f'URDF from {self.urdf_from}: joints {", ".join(self.arm.joint_names)}; '
-            f'estimator {name}, '
+            + ('the water in the model; ' if self.arm.water is not None else '')
+            + f'estimator {name}, '
             f'gains {effective}{"; " + note if note else ""}; effort from {self.effort_source}; '
             f'loop checks (delay margin, noise through kd): on the kp, kd and control_rate of '
             f'{self._controller_name} once it runs; until then (an estimates-only run) skipped')

@@ -15,7 +15,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ..config.params import load_arm
-from ..config.tables import check, GUARDS, Param, ParamError, SHARED
+from ..config.tables import check, GUARDS, Param, ParamError, SHARED, WATER
+from ..core.hydro import HYDRO_KEYS, HydroParams
 from ..core.model import ArmModel
 from ..exits import first_line
 from ..runtime.pipeline import Guards
@@ -129,7 +130,7 @@ def load_arm_from_params(node: Node, use_model_params: bool = True,
     Declare the shared parameters and build the arm model from them.
 
     :param node: the node
-    :param use_model_params: apply ``model_params`` (declared either way)
+    :param use_model_params: apply ``model_params`` and ``model_water`` (declared either way)
     :param description: URDF text used instead of ``urdf_path``'s file (a robot_description)
     :param description_is_arm: that text is the whole arm (no urdf_path's URDF to compare with)
     :raises ModelError: on an unusable URDF, joint list, rotor inertia or model file (one line)
@@ -138,9 +139,17 @@ def load_arm_from_params(node: Node, use_model_params: bool = True,
     urdf_path = declare(node, SHARED[1])
     rotor_inertia = declare(node, SHARED[2])
     model_params = declare_shared(node, 'model_params') or ''
+    water = declare_water(node)
+    model_water = declare(node, WATER[0])   # the sim arm's water is its own, always
     return load_arm(urdf_path or '', joints or None, rotor_inertia,
                     model_params if use_model_params else '', description,
-                    description_is_arm)
+                    description_is_arm, water if use_model_params and model_water else None)
+
+
+def declare_water(node: Node) -> HydroParams:
+    """Declare :data:`~manip_observer.config.tables.WATER` and return the water they give."""
+    spec = {s.name: s for s in WATER}
+    return HydroParams.from_mapping({k: declare(node, spec[k]) for k in HYDRO_KEYS})
 
 
 def usage(prog: str, summary: str, specs: Sequence[Param]) -> str:
@@ -158,4 +167,4 @@ def usage(prog: str, summary: str, specs: Sequence[Param]) -> str:
 
 
 __all__ = ['ROS_TYPES', 'declare', 'declare_guard_values', 'declare_guards', 'declare_shared',
-           'descriptor', 'load_arm_from_params', 'usage']
+           'declare_water', 'descriptor', 'load_arm_from_params', 'usage']

@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray, Header
 
 from .diagnostics import ERROR, Health, log_final, OK, WARN
 from .messages import LOCKSTEP_ORIGIN_NS, now_ns, ns_to_stamp, raw_subscription
-from .parameters import declare, declare_shared, load_arm_from_params
+from .parameters import declare, declare_shared, declare_water, load_arm_from_params
 from .qos import QOS_DEPTH, stream_qos
 from .run import run_node
 from ..bag.bagfile import stamp_to_ns
@@ -39,7 +39,6 @@ from ..bag.cdr import encode_joint_state
 from ..config.params import per_joint_or_default, PUMA_INITIAL
 from ..config.tables import NODES, ParamError
 from ..core.controller import ABSURD_EFFORT_SHARE, beyond_limit, limit_effort, usable_limit
-from ..core.hydro import HYDRO_KEYS, HydroParams
 from ..core.model import ModelError, per_joint
 from ..core.plant import Plant
 from ..core.sensor import NOISE_DEFAULTS, Potentiometer
@@ -174,7 +173,7 @@ class SimArmNode(Node):
                                         sample_rate=publish_rate, **noise_keys)
         except ValueError as exc:
             raise ParamError(f'parameter {exc}') from None
-        hydro = HydroParams.from_mapping({k: declare(self, spec[k]) for k in HYDRO_KEYS})
+        hydro = declare_water(self)   # the simulated arm's water (model_water is not its)
         try:
             self.plant = Plant(arm, q0, v0, physics_rate, hydro=hydro)
         except ModelError as exc:
