@@ -86,13 +86,12 @@ def test_effort_without_the_inertial_terms_scores_high_r2_low_share(tmp_path, ca
     assert len(doc['r_squared']) == 2 and doc['r_squared'][0] > 0.9
     assert f'{doc["r_squared"][0]:.3f}' in out and f'{doc["inertial_share"][0]:.3f}' in out
     # tune_estimator with this model warns for a model-based estimator, not a model-free one
-    for name, expected in (('observer', 2), ('filtered_diff', 0)):
-        assert tune_estimator.main([str(bag), '-o', str(tmp_path / f'{name}.yaml'),
-                                    '--estimators', name, '--model-params', str(model)]) == 0
-        err = capsys.readouterr().err
-        lines = [line for line in err.splitlines() if 'inertial terms explain' in line]
-        assert len(lines) == expected, err
-        assert all('observer' in line for line in lines)
+    assert tune_estimator.main([str(bag), '-o', str(tmp_path / 'tuned.yaml'), '--estimators',
+                                'observer', 'filtered_diff', '--model-params', str(model)]) == 0
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if 'inertial terms explain' in line]
+    assert len(lines) == 2, err   # one per joint
+    assert all('(observer)' in line and 'filtered_diff' not in line for line in lines), lines
 
 
 def test_a_joint_held_still_is_not_judged(tmp_path, capsys):

@@ -139,3 +139,16 @@ def test_launch_in_water_with_the_water_in_the_model_holds_the_envelope(tmp_path
     wet = Plant(dry, np.array(GOAL), np.zeros(2), 750.0, hydro=WATER).holding_torque()
     np.testing.assert_allclose(rest, wet, rtol=0, atol=1.0)
     assert abs(rest[0]) < abs(dry.gravity(np.array(GOAL))[0]) - 5.0
+
+
+def test_replay_takes_the_water_in_the_model_from_the_files_as_the_node_does():
+    # replay_bag's and tune_estimator's pipeline (offline.replay.make_pipeline) reads
+    # model_water and the shared water keys from the observer's section, as observer_node does
+    from manip_observer.config.params import load_params_files, node_params
+    from manip_observer.offline.replay import make_pipeline, ReplaySettings
+    wet = make_pipeline(ReplaySettings(), node_params(load_params_files(MODELLED), 'observer'))
+    dry = make_pipeline(ReplaySettings(), node_params(load_params_files(LIVE), 'observer'))
+    assert wet.model.water is not None and dry.model.water is None
+    q, v, tau = next(states())
+    np.testing.assert_allclose(wet.model.psi(q, v, tau), model_in_water(load_arm(), WATER).psi(
+        q, v, tau), rtol=0, atol=1e-12)
