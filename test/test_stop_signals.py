@@ -91,6 +91,13 @@ def test_sigint_during_the_teardown_still_exits_0(tmp_path, where):
     assert 'Traceback' not in proc.stderr and 'error' not in proc.stderr
 
 
+def kill_if_running(proc: subprocess.Popen) -> None:
+    """SIGKILL ``proc``'s process group if it is still running, and reap it."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+
+
 def start_observer(log: Path) -> subprocess.Popen:
     """Start an observer_node on the package's parameter file, its output to ``log``."""
     with log.open('w') as out:
@@ -130,9 +137,7 @@ def test_sigint_at_random_moments_always_exits_0(tmp_path):
                 except subprocess.TimeoutExpired:
                     pytest.fail(f'observer_node did not stop within {STOP_TIMEOUT} s')
             finally:
-                if proc.poll() is None:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait(timeout=10)
+                kill_if_running(proc)
             text = log.read_text()
             if proc.returncode != 0 or 'error' in text.lower().split('published')[-1]:
                 failures.append(f'run {run}: exit {proc.returncode}\n{text[-1500:]}')
@@ -210,9 +215,7 @@ def test_sigusr1_prints_where_a_running_node_is_and_it_runs_on(tmp_path, ros):
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=STOP_TIMEOUT)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+        kill_if_running(proc)
     text = log.read_text()
     assert proc.returncode == 0, text[-2000:]
     assert 'in spin' in text, text[-3000:]   # where the main thread was: the executor's spin
@@ -273,14 +276,12 @@ def test_sigint_while_waiting_for_robot_description_stops_it_at_once(tmp_path, r
             assert time.monotonic() < deadline, 'controller_node never waited for ' + topic
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
-        t0 = time.monotonic()
-        proc.wait(timeout=STOP_TIMEOUT)
-        took = time.monotonic() - t0
+        try:
+            proc.wait(timeout=STOP_TIMEOUT)   # the 60 s wait cut short
+        except subprocess.TimeoutExpired:
+            pytest.fail(f'controller_node did not stop within {STOP_TIMEOUT} s of SIGINT')
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=10)
+        kill_if_running(proc)
     text = log.read_text()
     assert proc.returncode == 0, text[-2000:]
     assert 'Traceback' not in text
-    assert took < STOP_TIMEOUT   # the 60 s wait cut short

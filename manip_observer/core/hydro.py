@@ -229,13 +229,21 @@ class Hydrodynamics:
         """
         arm = self.arm
         qp, vp = arm.to_pin(q), arm.to_pin(v)
-        model, data = arm.model, self.data
+        return arm.from_pin(self.lift_torque(qp) + self.drag_torque(qp, vp))
+
+    def drag_torque(self, q_pin: np.ndarray, v_pin: np.ndarray) -> np.ndarray:
+        """
+        Return the drag's joint torque sum_i J_i^T f_i (N m), in Pinocchio's joint order.
+
+        :param q_pin: positions (rad) in Pinocchio's joint order
+        :param v_pin: velocities (rad/s) in Pinocchio's joint order
+        """
+        model, data = self.arm.model, self.data
         zero = np.zeros(model.nv)
-        fext = self.drag_forces(qp, vp)
+        fext = self.drag_forces(q_pin, v_pin)
         # rnea(q, v, 0) - rnea(q, v, 0, fext) = sum_i J_i^T f_i
-        drag = (np.array(pin.rnea(model, data, qp, vp, zero))
-                - np.array(pin.rnea(model, data, qp, vp, zero, fext)))
-        return arm.from_pin(self.lift_torque(qp) + drag)
+        return (np.array(pin.rnea(model, data, q_pin, v_pin, zero))
+                - np.array(pin.rnea(model, data, q_pin, v_pin, zero, fext)))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """Return the plant's static torque in water (N m): the dry g(q) less buoyancy."""
@@ -259,6 +267,17 @@ class Hydrodynamics:
         potential = float(pin.computePotentialEnergy(model, data, qp)
                           - pin.computePotentialEnergy(self.lift_model, self.lift_data, qp))
         return kinetic + potential
+
+
+def modelled_water(values: Mapping[str, object]) -> Optional[HydroParams]:
+    """
+    Return the water of the estimators' and the controller's model, None for the dry model.
+
+    :param values: parameters by name (a node's, an observer section, a Setup's fields): their
+        water keys when ``model_water`` is true
+    :raises ModelError: on a water value that is not a number or a list of numbers
+    """
+    return HydroParams.from_mapping(values) if values.get('model_water') is True else None
 
 
 def model_in_water(dry: ArmModel, params: HydroParams) -> ArmModel:

@@ -73,8 +73,9 @@ class ArmModel:
         self._linear_friction = True
         #: N m per joint: the identification's held-out torque residual RMS (None: URDF values)
         self.torque_residual_rms: Optional[np.ndarray] = None
-        #: the water in the model (``core.hydro.model_in_water``): its ``lift_torque(q)`` and
-        #: ``drag_forces(q, v)`` in Pinocchio's order, over this model; None: in air
+        #: the water in the model (``core.hydro.model_in_water``): its ``lift_torque(q)``,
+        #: ``drag_forces(q, v)`` and ``drag_torque(q, v)`` in Pinocchio's order, over this
+        #: model; None: in air
         self.water = None
 
     # -- construction --------------------------------------------------------------------------
@@ -344,12 +345,7 @@ class ArmModel:
         """Return the torque (N m) the water's drag puts on the joints at (q, v); 0 in air."""
         if self.water is None:
             return np.zeros(self.nv)
-        qp, vp = self.to_pin(q), self.to_pin(v)
-        zero = np.zeros(self.nv)
-        fext = self.water.drag_forces(qp, vp)
-        # rnea(q, v, 0) - rnea(q, v, 0, fext) = sum_i J_i^T f_i
-        return self.from_pin(np.asarray(pin.rnea(self.model, self.data, qp, vp, zero))
-                             - np.asarray(pin.rnea(self.model, self.data, qp, vp, zero, fext)))
+        return self.from_pin(self.water.drag_torque(self.to_pin(q), self.to_pin(v)))
 
     def friction(self, v: np.ndarray) -> np.ndarray:
         """Return f(v) = F v + F_c tanh(v / v_s) + offset (+ f_s(v)) (N m); F v with the URDF."""

@@ -29,7 +29,7 @@ from ..config.tables import CONTROLLER, default, GUARDS, OBSERVER, SHARED, SIM_A
 from ..core.blas import one_blas_thread
 from ..core.controller import (ComputedTorqueController, eq6_inputs, hold_lead, max_extrapolation,
                                NonFiniteEffort)
-from ..core.hydro import HydroParams
+from ..core.hydro import HydroParams, modelled_water
 from ..core.model import ArmModel, per_joint
 from ..core.plant import Plant
 from ..core.safety import check_estimate_noise, check_pd_gains, check_within_limits
@@ -224,7 +224,7 @@ class Setup:
         :raises ModelError: on an unusable URDF or model file, or model_water without water
         """
         return load_arm(self.urdf_path, self.joints, self.rotor_inertia, self.model_params,
-                        water=self.hydro() if self.model_water is True else None)
+                        water=modelled_water(vars(self)))
 
     def hydro(self) -> HydroParams:
         """Return the water around the simulated arm (no term acting when none is set)."""

@@ -27,7 +27,7 @@ from ..bag.cdr import (decode_float64_multi_array, decode_joint_state, encode_jo
                        JointStateData)
 from ..config.params import ConfigError, load_arm, load_params, node_params, pipeline_settings
 from ..config.tables import default, SHARED
-from ..core.hydro import HydroParams
+from ..core.hydro import modelled_water
 from ..estimators import ESTIMATORS
 from ..runtime.pipeline import EstimationPipeline
 
@@ -118,8 +118,7 @@ def make_pipeline(settings: ReplaySettings, observer: dict) -> EstimationPipelin
     rotor = _setting(settings.rotor_inertia, observer, 'rotor_inertia', None)
     model_params = str(_setting(settings.model_params, observer, 'model_params', ''))
     # the water in the model as observer_node takes it (model_water and the shared water keys)
-    water = HydroParams.from_mapping(observer) if observer.get('model_water') is True else None
-    arm = load_arm(urdf, joints, rotor, model_params, water=water)
+    arm = load_arm(urdf, joints, rotor, model_params, water=modelled_water(observer))
     pipeline = pipeline_settings(
         arm, observer, estimator=settings.estimator,
         gains=list(settings.gains) if settings.gains is not None else None,

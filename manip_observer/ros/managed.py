@@ -32,10 +32,10 @@ from ..config.tables import AUTOSTART, DESCRIPTION, SHARED
 from ..core.model import ModelError
 from ..exits import first_line
 
-#: robot_state_publisher's robot_description: latched (transient local), reliable, depth 1
 #: s: the longest single wait for /robot_description while a process starts (a noted stop
 #: signal is seen within it)
 STOP_POLL = 0.1
+#: robot_state_publisher's robot_description: latched (transient local), reliable, depth 1
 DESCRIPTION_QOS = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                              reliability=ReliabilityPolicy.RELIABLE)
 

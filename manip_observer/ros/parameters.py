@@ -16,7 +16,7 @@ from rclpy.parameter import Parameter
 
 from ..config.params import load_arm
 from ..config.tables import check, GUARDS, Param, ParamError, SHARED, WATER
-from ..core.hydro import HYDRO_KEYS, HydroParams
+from ..core.hydro import modelled_water
 from ..core.model import ArmModel
 from ..exits import first_line
 from ..runtime.pipeline import Guards
@@ -139,17 +139,15 @@ def load_arm_from_params(node: Node, use_model_params: bool = True,
     urdf_path = declare(node, SHARED[1])
     rotor_inertia = declare(node, SHARED[2])
     model_params = declare_shared(node, 'model_params') or ''
-    water = declare_water(node)
-    model_water = declare(node, WATER[0])   # the sim arm's water is its own, always
+    water = declare_water(node)   # the sim arm's water is its own, always
     return load_arm(urdf_path or '', joints or None, rotor_inertia,
                     model_params if use_model_params else '', description,
-                    description_is_arm, water if use_model_params and model_water else None)
+                    description_is_arm, modelled_water(water) if use_model_params else None)
 
 
-def declare_water(node: Node) -> HydroParams:
-    """Declare :data:`~manip_observer.config.tables.WATER` and return the water they give."""
-    spec = {s.name: s for s in WATER}
-    return HydroParams.from_mapping({k: declare(node, spec[k]) for k in HYDRO_KEYS})
+def declare_water(node: Node) -> Dict[str, Any]:
+    """Declare :data:`~manip_observer.config.tables.WATER`; return their values by name."""
+    return {spec.name: declare(node, spec) for spec in WATER}
 
 
 def usage(prog: str, summary: str, specs: Sequence[Param]) -> str:

@@ -39,6 +39,7 @@ from ..bag.cdr import encode_joint_state
 from ..config.params import per_joint_or_default, PUMA_INITIAL
 from ..config.tables import NODES, ParamError
 from ..core.controller import ABSURD_EFFORT_SHARE, beyond_limit, limit_effort, usable_limit
+from ..core.hydro import HydroParams
 from ..core.model import ModelError, per_joint
 from ..core.plant import Plant
 from ..core.sensor import NOISE_DEFAULTS, Potentiometer
@@ -173,7 +174,8 @@ class SimArmNode(Node):
                                         sample_rate=publish_rate, **noise_keys)
         except ValueError as exc:
             raise ParamError(f'parameter {exc}') from None
-        hydro = declare_water(self)   # the simulated arm's water (model_water is not its)
+        # the simulated arm's water (model_water is not its)
+        hydro = HydroParams.from_mapping(declare_water(self))
         try:
             self.plant = Plant(arm, q0, v0, physics_rate, hydro=hydro)
         except ModelError as exc:
